@@ -1,0 +1,50 @@
+"""Shared fixtures. Real data is read from ../shared/data relative to the repository root;
+tests that need it skip with a clear reason when it is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, settings
+
+REPO = Path(__file__).resolve().parents[1]
+DATA_DIR = Path(os.environ.get("TRAJMEM_DATA", REPO.parent / "shared" / "data"))
+WINDOWS = DATA_DIR / "real_windows.npz"
+VOCAB = DATA_DIR / "vocab_nuplan_8192.npy"
+
+settings.register_profile(
+    "trajmem",
+    derandomize=True,  # seeded: the same examples every run
+    deadline=None,
+    max_examples=60,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+settings.load_profile("trajmem")
+
+
+def require(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"real data not found at {path} (expected ../shared/data beside the repository)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def windows():
+    from trajmem.data import load_windows
+
+    return load_windows(require(WINDOWS))
+
+
+@pytest.fixture(scope="session")
+def vocab():
+    return np.load(require(VOCAB), allow_pickle=False)
+
+
+@pytest.fixture(scope="session")
+def synth_set():
+    from trajmem import synth
+
+    return synth.generate(3000, seed=42)

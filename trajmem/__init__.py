@@ -1,0 +1,31 @@
+"""trajmem: trajectory memory for retrieval-based driving planners.
+
+Encode recorded trajectories, keep them with their unit keys in a :class:`TrajectoryMemory`,
+search it exactly (canonical, bit-reproducible scores) and measure the candidate sets.
+"""
+
+from . import data, encoders, index, kinematics, stats, synth
+from .errors import TrajmemError
+from .index.flat import knn
+from .memory import TrajectoryMemory
+from .query import Query, QueryProducer
+from .result import Candidates, SearchResult
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "TrajectoryMemory",
+    "Query",
+    "QueryProducer",
+    "SearchResult",
+    "Candidates",
+    "TrajmemError",
+    "knn",
+    "data",
+    "encoders",
+    "index",
+    "kinematics",
+    "stats",
+    "synth",
+    "__version__",
+]

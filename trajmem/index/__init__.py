@@ -1,0 +1,16 @@
+"""Indexes behind a memory. ``flat`` (exact) is the default."""
+
+from .base import Index, RowFilter
+from .canonical import canonical_topk, rescore, shortlist_slack
+from .flat import FlatIndex, flat_shortlists, knn
+
+__all__ = [
+    "Index",
+    "RowFilter",
+    "FlatIndex",
+    "flat_shortlists",
+    "knn",
+    "canonical_topk",
+    "rescore",
+    "shortlist_slack",
+]

@@ -1,0 +1,143 @@
+"""The exact flat index: float32 BLAS over memory-bounded chunks of rows, then canonical scores.
+
+Every row whose float32 score lies within :func:`shortlist_slack` of the K-th float32 score is
+kept, so the shortlist always holds the exact top-K (and every row tying with the K-th) and the
+canonical re-score makes the result independent of chunking and threading.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .base import RowFilter
+from .canonical import canonical_topk, shortlist_slack
+
+
+def default_chunk_rows(n: int, batch: int) -> int:
+    """Rows scored per block. One query streams the keys through gemv in large blocks; a
+    batch uses blocks of about 1,024 rows, where ``block @ queries.T`` runs at the speed of
+    FAISS's own blocked GEMM (larger blocks were measured 5–15 % slower here)."""
+    if batch == 1:
+        return int(min(n, 1 << 18))
+    return int(min(n, max(1024, (1 << 16) // batch)))
+
+
+class _Pool:
+    """Candidate (query, row, float32 score) triples of a batch, pruned to the slack band.
+
+    After each prune every query keeps exactly the rows whose score is at least its current
+    threshold: its K-th best score so far minus the slack. Thresholds only rise, so a row
+    dropped once could never have entered the final shortlist.
+    """
+
+    def __init__(self, batch: int, k: int, slack: np.float32) -> None:
+        self.b, self.k, self.slack = batch, k, slack
+        self.thr = np.full(batch, np.finfo(np.float32).min, dtype=np.float32)
+        self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.size = 0
+        self.pruned_size = 0
+
+    def add(self, scores: np.ndarray, start: int) -> None:
+        """Add the entries of a ``(C, B)`` block (rows ``start..``) at or above the thresholds."""
+        r, q = np.nonzero(scores >= self.thr[None, :])
+        if len(r):
+            self.parts.append((q.astype(np.int64), r.astype(np.int64) + start, scores[r, q]))
+            self.size += len(r)
+            if self.size > 2 * self.pruned_size + self.b * self.k:
+                self.prune()
+
+    def _merged(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not self.parts:
+            e = np.empty(0, np.int64)
+            return e, e, np.empty(0, np.float32)
+        if len(self.parts) > 1:
+            self.parts = [tuple(np.concatenate(x) for x in zip(*self.parts))]
+        return self.parts[0]
+
+    def prune(self) -> None:
+        q, r, s = self._merged()
+        order = np.lexsort((-s, q))  # by query, best first
+        q, r, s = q[order], r[order], s[order]
+        starts = np.searchsorted(q, np.arange(self.b))
+        counts = np.bincount(q, minlength=self.b)
+        full = counts >= self.k
+        kth = np.full(self.b, np.finfo(np.float32).min, dtype=np.float32)
+        kth[full] = s[starts[full] + self.k - 1]
+        self.thr = np.maximum(self.thr, np.where(full, kth - self.slack, self.thr)).astype(np.float32)
+        keep = s >= self.thr[q]
+        self.parts = [(q[keep], r[keep], s[keep])]
+        self.size = self.pruned_size = int(keep.sum())
+
+    def shortlists(self) -> list[np.ndarray]:
+        self.prune()
+        q, r, _ = self._merged()
+        bounds = np.searchsorted(q, np.arange(self.b + 1))
+        return [r[bounds[i] : bounds[i + 1]] for i in range(self.b)]
+
+
+def flat_shortlists(
+    keys: np.ndarray,
+    queries32: np.ndarray,
+    k: int,
+    *,
+    row_filter: RowFilter | None = None,
+    chunk_rows: int | None = None,
+) -> list[np.ndarray]:
+    """Per query, the rows (int64) whose float32 score may place them in the exact top-``k``.
+
+    ``keys (N, d)`` float32 unit rows (may be a memory map), ``queries32 (B, d)`` float32.
+    The working set is one ``(chunk_rows, B)`` score block plus the candidate pool.
+    """
+    n, d = keys.shape
+    b = len(queries32)
+    chunk = default_chunk_rows(n, b) if chunk_rows is None else int(chunk_rows)
+    pool = _Pool(b, k, np.float32(shortlist_slack(d)))
+    q_t = np.ascontiguousarray(queries32.T) if b > 1 else queries32[0]
+    for start in range(0, n, chunk):
+        block = keys[start : start + chunk]
+        scores = block @ q_t
+        if b == 1:
+            scores = scores[:, None]
+        if row_filter is not None:
+            row_filter.apply(scores.T, start)
+        pool.add(scores, start)
+    return pool.shortlists()
+
+
+class FlatIndex:
+    """Exact search over the memory's own keys (no extra structure)."""
+
+    name = "flat"
+
+    def __init__(self, keys: np.ndarray, *, chunk_rows: int | None = None) -> None:
+        self.keys = keys
+        self.chunk_rows = chunk_rows
+
+    def shortlists(
+        self, queries32: np.ndarray, k: int, *, row_filter: RowFilter | None = None
+    ) -> Sequence[np.ndarray]:
+        return flat_shortlists(self.keys, queries32, k, row_filter=row_filter, chunk_rows=self.chunk_rows)
+
+
+def knn(
+    keys: np.ndarray,
+    queries: np.ndarray,
+    k: int,
+    *,
+    ids: np.ndarray | None = None,
+    chunk_rows: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact top-``k`` by inner product with canonical scores, like ``faiss.knn``.
+
+    ``keys (N, d)`` and ``queries (B, d)`` should be unit rows (float32). Returns ``ids``
+    (``(B, k)`` int64; row numbers unless ``ids`` is given) and scores ``(B, k)`` float32,
+    sorted by (−score, id). The reference every approximate index is checked against.
+    """
+    keys = np.ascontiguousarray(keys, dtype=np.float32)
+    q32 = np.ascontiguousarray(queries, dtype=np.float32)
+    ids_arr = np.arange(len(keys), dtype=np.int64) if ids is None else np.asarray(ids, np.int64)
+    short = flat_shortlists(keys, q32, k, chunk_rows=chunk_rows)
+    rows, scores = canonical_topk(keys, short, np.asarray(queries, np.float64), ids_arr, k)
+    return ids_arr[rows], scores

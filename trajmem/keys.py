@@ -1,0 +1,95 @@
+"""Retrieval keys: latents ``(N, T, D)`` flattened to ``T·D`` and normalised (DESIGN.md).
+
+``"flat"``: the flattened latent divided by its L2 norm (the paper's). ``"per_token"``: each
+token divided by its norm and the whole scaled by ``1/√T``, so no token dominates. Both give
+unit-norm keys whose inner product is the cosine similarity.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+import numpy as np
+
+from ._validate import as_float_array, check_finite
+from .errors import ConfigError, ShapeError, ZeroNormError
+
+Normalization = Literal["flat", "per_token"]
+NORMALIZATIONS: tuple[str, ...] = get_args(Normalization)
+
+
+def check_normalization(value: object) -> str:
+    if value not in NORMALIZATIONS:
+        raise ConfigError(f"normalization must be one of {NORMALIZATIONS}, got {value!r}")
+    return str(value)
+
+
+def normalize(
+    latents: object,
+    normalization: str,
+    latent_shape: tuple[int, int],
+    *,
+    name: str = "latents",
+) -> np.ndarray:
+    """Keys ``(N, T·D)`` float32 of unit norm from latents ``(N, T, D)`` or ``(N, T·D)``.
+
+    Rows are normalised in float64 and rounded once to float32, so a key is a fixed function
+    of the latent and its canonical float64 score is that of two float32 vectors. Normalising
+    is idempotent: float32 rows that already are unit keys (norm, or per-token norm times √T,
+    within 2⁻²³ of 1: what rounding a unit vector to float32 leaves) are kept bit for bit, so
+    keys saved and loaded again, or passed back as queries, never move.
+
+    Norms are computed in float64. Raises :class:`ZeroNormError` for a zero-norm row (or, with
+    ``"per_token"``, a zero-norm token), naming the row.
+    """
+    check_normalization(normalization)
+    t, d = latent_shape
+    arr = as_float_array(latents, name, None)
+    if arr.ndim == 3:
+        if arr.shape[1:] != (t, d):
+            raise ShapeError(f"{name} must have shape (N, {t}, {d}), got {arr.shape}")
+    elif arr.ndim != 2 or arr.shape[1] != t * d:
+        raise ShapeError(f"{name} must have shape (N, {t}, {d}) or (N, {t * d}), got {arr.shape}")
+    n = len(arr)
+    given = arr
+    arr = arr.reshape(n, t, d)
+    out = np.empty((n, t * d), dtype=np.float32)
+    step = max(1, _CHUNK_ELEMENTS // max(t * d, 1))
+    for start in range(0, n, step):  # float64 work in bounded chunks
+        check_finite(given[start : start + step], name, offset=start)  # index as given
+        part = arr[start : start + step].astype(np.float64)
+        peak = np.abs(part).max(axis=(1, 2))
+        extreme = (peak > 1e150) | ((peak < 1e-150) & (peak > 0))
+        if extreme.any():  # squares would overflow or underflow: bring to unit scale first
+            part[extreme] /= peak[extreme, None, None]
+        if normalization == "flat":
+            norms = np.sqrt(np.einsum("ntd,ntd->n", part, part))
+            _reject_zero(norms, name, start)
+            unit = np.abs(norms - 1.0) <= _UNIT_TOL
+            part /= norms[:, None, None]
+        else:
+            norms = np.linalg.norm(part, axis=2)
+            _reject_zero(norms, name, start, per_token=True)
+            unit = (np.abs(norms * np.sqrt(t) - 1.0) <= _UNIT_TOL).all(axis=1)
+            part /= norms[:, :, None] * np.sqrt(t)
+        block = out[start : start + step]
+        block[:] = part.reshape(len(part), t * d)
+        if arr.dtype == np.float32 and unit.any():
+            block[unit] = arr[start : start + step][unit].reshape(-1, t * d)
+    return out
+
+
+_CHUNK_ELEMENTS = 1 << 22
+_UNIT_TOL = 2.0**-23
+
+
+def _reject_zero(norms: np.ndarray, name: str, offset: int, per_token: bool = False) -> None:
+    zero = norms <= np.finfo(np.float64).tiny
+    if zero.any():
+        where = np.argwhere(zero)[0]
+        row = int(where[0]) + offset
+        what = f"row {row}, token {int(where[1])}" if per_token else f"row {row}"
+        raise ZeroNormError(
+            f"{name} has {int(zero.sum())} zero-norm {'token' if per_token else 'row'}(s), "
+            f"the first at {what}: a zero vector has no direction and cannot be a key"
+        )

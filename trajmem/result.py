@@ -1,0 +1,62 @@
+"""Typed search results (never bare tuples, never ``-1`` placeholder rows)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class Candidates:
+    """The K candidates of one query: ``ids (K,)``, ``scores (K,)`` descending,
+    ``trajectories (K, T, 3)``, metadata columns ``(K,)`` and duplicate counts ``(K,)``."""
+
+    ids: np.ndarray
+    scores: np.ndarray
+    trajectories: np.ndarray
+    metadata: dict[str, np.ndarray] = field(default_factory=dict)
+    counts: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@dataclass(frozen=True, eq=False)
+class SearchResult:
+    """Top-K of a batch of B queries.
+
+    ``ids (B, K)`` int64 memory ids; ``scores (B, K)`` float32 canonical cosine, descending,
+    ties by ascending id; ``trajectories (B, K, T, 3)`` float32 candidate geometry;
+    ``metadata`` maps each memory column to ``(B, K)``; ``counts (B, K)`` the number of
+    recorded trajectories each candidate stands for (``None`` without deduplication);
+    ``rows (B, K)`` the candidates' row numbers in the memory searched; ``fingerprint`` the
+    encoder of the memory.
+    """
+
+    ids: np.ndarray
+    scores: np.ndarray
+    trajectories: np.ndarray
+    rows: np.ndarray
+    fingerprint: str
+    metadata: dict[str, np.ndarray] = field(default_factory=dict)
+    counts: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return self.ids.shape[0]
+
+    @property
+    def k(self) -> int:
+        return self.ids.shape[1]
+
+    def __getitem__(self, b: int) -> Candidates:
+        return Candidates(
+            ids=self.ids[b],
+            scores=self.scores[b],
+            trajectories=self.trajectories[b],
+            metadata={c: v[b] for c, v in self.metadata.items()},
+            counts=None if self.counts is None else self.counts[b],
+        )
+
+    def __iter__(self):
+        return (self[b] for b in range(len(self)))

@@ -1,0 +1,1 @@
+"""trajmem_models: learned query producers, scorers and gates (filled by later issues)."""
