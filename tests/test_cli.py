@@ -23,7 +23,8 @@ def test_demo_on_generated_trajectories(tmp_path, capsys):
 
 
 def test_demo_json_output(tmp_path, capsys):
-    rc = main(["demo", "--n", "500", "--queries", "10", "--k", "20", "--out", str(tmp_path), "--quiet", "--json"])
+    args = ["demo", "--n", "500", "--queries", "10", "--k", "20", "--out", str(tmp_path)]
+    rc = main([*args, "--quiet", "--json"])
     assert rc == 0
     report = json.loads(capsys.readouterr().out)
     assert report["memory_size"] == 500 and report["k"] == 20

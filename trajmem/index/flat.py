@@ -58,14 +58,15 @@ class _Pool:
 
     def prune(self) -> None:
         q, r, s = self._merged()
-        order = np.lexsort((-s, q))  # by query, best first
+        order = np.argsort(q, kind="stable")  # radix sort on the query index
         q, r, s = q[order], r[order], s[order]
-        starts = np.searchsorted(q, np.arange(self.b))
-        counts = np.bincount(q, minlength=self.b)
-        full = counts >= self.k
-        kth = np.full(self.b, np.finfo(np.float32).min, dtype=np.float32)
-        kth[full] = s[starts[full] + self.k - 1]
-        self.thr = np.maximum(self.thr, np.where(full, kth - self.slack, self.thr)).astype(np.float32)
+        bounds = np.searchsorted(q, np.arange(self.b + 1))
+        floor = np.finfo(np.float32).min
+        for i in range(self.b):
+            lo, hi = bounds[i], bounds[i + 1]
+            if hi - lo >= self.k:
+                kth = np.partition(s[lo:hi], hi - lo - self.k)[hi - lo - self.k]
+                self.thr[i] = max(self.thr[i], np.float32(kth - self.slack), floor)
         keep = s >= self.thr[q]
         self.parts = [(q[keep], r[keep], s[keep])]
         self.size = self.pruned_size = int(keep.sum())
