@@ -127,6 +127,40 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_info(args) -> int:
+    from .storage import inspect
+
+    info = inspect(args.path)
+    if args.json:
+        print(json.dumps(info.as_dict(), indent=2))
+        return 0
+    enc = info.encoder or {}
+    rows = [
+        ("path", info.path),
+        (
+            "container",
+            f"{info.container} (format version {info.format_version}, trajmem {info.trajmem_version})",
+        ),
+        ("trajectories", f"{info.n:,} x ({info.horizon}, 3)"),
+        (
+            "keys",
+            f"{info.n:,} x {info.dim:,} {info.key_dtype} (latent {info.latent_shape[0]} x "
+            f"{info.latent_shape[1]}), {info.key_bytes / 1e6:,.1f} MB",
+        ),
+        ("normalization", info.normalization),
+        ("encoder", enc.get("class", "unknown")),
+        ("fingerprint", info.fingerprint),
+        ("checkpoint", info.encoder_checkpoint or "-"),
+        ("metadata", ", ".join(info.metadata_columns) or "-"),
+        ("duplicate counts", "yes" if info.has_counts else "no"),
+        ("on disk", f"{info.bytes_on_disk / 1e6:,.1f} MB"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajmem", description="Trajectory memory for retrieval-based planners.")
     p.add_argument("--version", action="version", version=f"trajmem {__version__}")
@@ -146,6 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", action="store_true", help="print the report as JSON")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
     d.set_defaults(func=cmd_demo)
+    i = sub.add_parser("info", help="describe a saved memory from its header (no keys are read)")
+    i.add_argument("path", help="a memory file (.h5, .hdf5) or store (.zarr)")
+    i.add_argument("--json", action="store_true", help="print the header facts as JSON")
+    i.set_defaults(func=cmd_info)
     return p
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -185,6 +186,7 @@ class TrajectoryMemory:
         key_arr = normalize(raw, self._normalization, latent_shape, name="keys")
         ids_arr = np.arange(n, dtype=np.int64) if ids is None else _as_ids(ids, n)
         self._lock = threading.Lock()
+        self._origin = None  # set by save/load: where this memory lives on disk
         self._store = _Store(
             keys=_readonly(key_arr),
             trajectories=_readonly(traj),
@@ -194,6 +196,49 @@ class TrajectoryMemory:
         )
 
     # -- construction -------------------------------------------------------------------
+    @classmethod
+    def _from_trusted(
+        cls,
+        *,
+        keys: np.ndarray,
+        trajectories: np.ndarray,
+        ids: np.ndarray,
+        metadata: dict[str, np.ndarray],
+        counts: np.ndarray | None,
+        fingerprint: str,
+        latent_shape: tuple[int, int],
+        normalization: str,
+        encoder_config: Mapping[str, Any] | None,
+    ) -> TrajectoryMemory:
+        """A memory around arrays that are already canonical (read from a verified file):
+        keys are used as they are (a memory map stays a memory map)."""
+        n = len(ids)
+        if keys.shape != (n, latent_shape[0] * latent_shape[1]) or keys.dtype != np.float32:
+            raise ShapeError(
+                f"keys are {keys.dtype}{keys.shape}, "
+                f"expected float32 ({n}, {latent_shape[0] * latent_shape[1]})"
+            )
+        self = cls.__new__(cls)
+        self._normalization = check_normalization(normalization)
+        self._latent_shape = (int(latent_shape[0]), int(latent_shape[1]))
+        self._fingerprint = str(fingerprint)
+        self._encoder_config = None if encoder_config is None else dict(encoder_config)
+        self._lock = threading.Lock()
+        self._origin = None
+        traj = as_trajectories(trajectories)
+        if len(traj) != n:
+            raise ShapeError(f"{len(traj)} trajectories for {n} ids")
+        if not isinstance(keys, np.memmap):
+            keys = _readonly(np.ascontiguousarray(keys))
+        self._store = _Store(
+            keys=keys,
+            trajectories=_readonly(traj),
+            ids=_readonly(_as_ids(ids, n)),
+            metadata=_as_metadata(metadata, n),
+            counts=_as_counts(counts, n),
+        )
+        return self
+
     @classmethod
     def from_keys(
         cls,
@@ -348,6 +393,35 @@ class TrajectoryMemory:
                 metadata=merged_meta,
                 counts=None if old.counts is None else _readonly(np.concatenate([old.counts, new_counts])),
             )
+
+    # -- persistence --------------------------------------------------------------------
+    def save(self, path: str | Path, *, reserve: int | None = None) -> None:
+        """Save to ``path`` (``.h5``/``.hdf5``: HDF5; ``.zarr``: zarr v3), atomically.
+
+        Saving again to the file this memory was loaded from or saved to, after :meth:`add`,
+        appends the new rows without rewriting the existing keys. ``reserve`` (HDF5) is the
+        room, in rows, kept for such appends (sparse on disk; default ``n/4 + 1024``).
+        """
+        from .storage import save
+
+        with self._lock:
+            self._origin = save(self, path, reserve=reserve)
+
+    @classmethod
+    def load(cls, path: str | Path, *, mmap: bool | None = None, verify: bool = True) -> TrajectoryMemory:
+        """Load a memory saved by :meth:`save`, checking format, version, shapes and (unless
+        ``verify=False``) every block checksum. ``mmap`` (HDF5 only; its default) maps the keys
+        instead of reading them into memory."""
+        from .storage import load
+
+        return load(path, mmap=mmap, verify=verify)
+
+    @staticmethod
+    def inspect(path: str | Path):
+        """The header of a saved memory (:class:`trajmem.storage.Info`); no array is read."""
+        from .storage import inspect
+
+        return inspect(path)
 
     # -- properties ---------------------------------------------------------------------
     def __len__(self) -> int:

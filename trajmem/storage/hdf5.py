@@ -1,0 +1,256 @@
+"""The HDF5 container (``.h5``, ``.hdf5``).
+
+Layout: root attributes ``trajmem_format`` / ``trajmem_format_version`` (for people browsing
+the file); dataset ``header`` (2, S) uint8 holding two copies of the JSON header, each behind a
+magic, a sequence number, a length and a CRC-32C; one contiguous, unfiltered dataset per array
+(``keys``, ``trajectories``, ``ids``, ``counts``, ``meta/<name>``) with room for more rows than
+the header's ``n``, so that keys can be memory-mapped and rows appended in place.
+
+A full save writes a temporary sibling and renames it into place. An append writes the new
+rows into the reserved room with plain ``pwrite`` (HDF5's own metadata is never touched after
+the file is first closed, so the file stays valid HDF5 at every instant), then the header into
+the slot not in use, fsyncs, and then into the other slot: a crash leaves either the old
+header (old memory) or the new one (new memory) valid.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import StorageError
+from . import atomic
+from .schema import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    CorruptedFileError,
+    ForeignFileError,
+    Header,
+    TruncatedFileError,
+    block_checksums,
+    crc32c,
+)
+
+_MAGIC = b"TRJMHDR1"
+_SLOT_HEAD = struct.Struct("<8sQQI")  # magic, seq, length, crc32c of the JSON
+
+
+def _pack(header: Header, slot_bytes: int) -> np.ndarray:
+    body = header.to_json().encode()
+    raw = _SLOT_HEAD.pack(_MAGIC, header.seq, len(body), crc32c(body)) + body
+    if len(raw) > slot_bytes:
+        raise ValueError("header outgrew its slot")
+    out = np.zeros(slot_bytes, np.uint8)
+    out[: len(raw)] = np.frombuffer(raw, np.uint8)
+    return out
+
+
+def _unpack(slot: np.ndarray) -> tuple[int, bytes] | None:
+    raw = slot.tobytes()
+    if len(raw) < _SLOT_HEAD.size:
+        return None
+    magic, seq, length, crc = _SLOT_HEAD.unpack_from(raw)
+    body = raw[_SLOT_HEAD.size : _SLOT_HEAD.size + length]
+    if magic != _MAGIC or len(body) != length or crc32c(body) != crc:
+        return None
+    return seq, body
+
+
+def _open(path: Path):
+    import h5py
+
+    if not path.exists():
+        raise StorageError(f"memory file {str(path)!r} does not exist")
+    try:
+        return h5py.File(path, "r", locking=False)
+    except Exception as exc:
+        raise ForeignFileError(f"{str(path)!r} is not a readable HDF5 file ({exc})") from None
+
+
+def read_header(path: Path) -> tuple[Header, Any]:
+    """The valid header with the highest sequence number, and the open h5py file."""
+    f = _open(path)
+    try:
+        fmt = f.attrs.get("trajmem_format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode(errors="replace")
+        if fmt != FORMAT_NAME or "header" not in f:
+            raise ForeignFileError(f"{str(path)!r} is an HDF5 file but not a trajmem memory")
+        slots = f["header"][()]
+        if slots.ndim != 2 or slots.shape[0] != 2:
+            raise CorruptedFileError(f"{str(path)!r}: the header dataset has shape {slots.shape}")
+        found = [s for s in (_unpack(slots[0]), _unpack(slots[1])) if s is not None]
+        if not found:
+            raise CorruptedFileError(f"{str(path)!r}: both header copies are corrupted")
+        seq, body = max(found, key=lambda s: s[0])
+        header = Header.from_json(body, repr(str(path)))
+        if header.seq != seq:
+            raise CorruptedFileError(f"{str(path)!r}: header sequence numbers disagree")
+        header.check(repr(str(path)))
+        return header, f
+    except Exception:
+        f.close()
+        raise
+
+
+def _dataset_path(name: str) -> str:
+    return name  # "meta/<col>" makes a group "meta", as intended
+
+
+def write_new(path: Path, header: Header, arrays: dict[str, tuple[np.ndarray, str]], reserve: int) -> None:
+    """Write a complete memory file at ``path`` (a temporary sibling is renamed into place)."""
+    import h5py
+
+    atomic.remove_stale_temps(path)
+    tmp = atomic.temp_sibling(path)
+    slot = max(1 << 16, 4 * len(header.to_json()) + (1 << 14))
+    try:
+        with h5py.File(tmp, "w", libver="earliest", locking=False, track_order=True) as f:
+            f.attrs["trajmem_format"] = FORMAT_NAME
+            f.attrs["trajmem_format_version"] = FORMAT_VERSION
+            hdr = f.create_dataset("header", shape=(2, slot), dtype=np.uint8, track_times=False)
+            packed = _pack(header, slot)
+            hdr[0] = packed
+            hdr[1] = packed
+            for name, (arr, _) in arrays.items():
+                cap = len(arr) + reserve
+                dset = f.create_dataset(
+                    _dataset_path(name),
+                    shape=(cap, *arr.shape[1:]),
+                    dtype=arr.dtype,
+                    track_times=False,  # no fill value: the reserved room stays sparse
+                )
+                # contiguous, unfiltered, allocated: memory-mappable at a fixed offset
+                step = max(1, (64 << 20) // max(arr[:1].nbytes, 1))
+                for s in range(0, len(arr), step):
+                    e = min(s + step, len(arr))
+                    dset[s:e] = arr[s:e]
+        atomic.fsync_path(tmp)
+        atomic.replace(tmp, path)
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+
+
+def _offsets(f, header: Header, where: str) -> dict[str, tuple[int, int, np.dtype, tuple[int, ...]]]:
+    """(byte offset, capacity rows, dtype, row shape) of every array, checked against the header."""
+    out = {}
+    for name, spec in header.arrays.items():
+        if _dataset_path(name) not in f:
+            raise CorruptedFileError(f"{where}: array {name!r} is missing")
+        d = f[_dataset_path(name)]
+        if d.dtype != np.dtype(spec.dtype) or tuple(d.shape[1:]) != spec.row_shape or d.shape[0] < header.n:
+            raise CorruptedFileError(
+                f"{where}: array {name!r} is {d.dtype}{d.shape}, the header says "
+                f"{spec.dtype} rows of {spec.row_shape} x {header.n}"
+            )
+        if d.chunks is not None or d.compression is not None:
+            raise CorruptedFileError(f"{where}: array {name!r} is chunked or filtered")
+        off = d.id.get_offset()
+        if off is None:
+            raise CorruptedFileError(f"{where}: array {name!r} has no storage")
+        out[name] = (int(off), int(d.shape[0]), d.dtype, tuple(d.shape[1:]))
+    return out
+
+
+def read_arrays(path: Path, *, mmap: bool) -> tuple[Header, dict[str, np.ndarray]]:
+    """Header and the first ``n`` rows of every array; keys memory-mapped when asked.
+
+    The memory map is made from the very file HDF5 opened (same inode), so a writer that
+    replaces the file in between cannot hand this reader another file's bytes.
+    """
+    where = repr(str(path))
+    for _ in range(5):
+        try:
+            fh = open(path, "rb")
+        except FileNotFoundError:
+            raise StorageError(f"memory file {str(path)!r} does not exist") from None
+        try:
+            header, f = read_header(path)
+            try:
+                if os.fstat(f.id.get_vfd_handle()).st_ino != os.fstat(fh.fileno()).st_ino:
+                    continue  # replaced between the two opens: read the new file
+                return header, _read_open(f, fh, header, where, mmap)
+            finally:
+                f.close()
+        finally:
+            fh.close()
+    raise StorageError(f"{where} kept being replaced while it was read; try again")
+
+
+def _read_open(f, fh, header: Header, where: str, mmap: bool) -> dict[str, np.ndarray]:
+    try:
+        offsets = _offsets(f, header, where)
+        size = os.fstat(fh.fileno()).st_size
+        for name, (off, _cap, dt, rs) in offsets.items():
+            need = off + header.n * int(np.prod(rs, dtype=np.int64)) * dt.itemsize
+            if need > size:
+                raise TruncatedFileError(
+                    f"{where} is truncated: array {name!r} needs {need} bytes, the file has {size}"
+                )
+        arrays = {}
+        for name, (off, _cap, dt, rs) in offsets.items():
+            if name == "keys" and mmap:
+                arrays[name] = np.memmap(fh, dtype=dt, mode="r", offset=off, shape=(header.n, *rs))
+            else:
+                arrays[name] = f[_dataset_path(name)][: header.n]
+        return arrays
+    except StorageError:
+        raise
+    except Exception as exc:
+        raise CorruptedFileError(f"{where}: cannot read the arrays ({exc!r})") from None
+
+
+def append(path: Path, old: Header, new: Header, arrays: dict[str, tuple[np.ndarray, str]]) -> bool:
+    """Append rows ``old.n..`` in place. Returns False (nothing written) when the reserved room,
+    a string width or the header slot is too small, so the caller must rewrite the file."""
+    where = repr(str(path))
+    header, f = read_header(path)
+    try:
+        if header.seq != old.seq or header.lineage != old.lineage:
+            return False
+        offsets = _offsets(f, header, where)
+        slot_bytes = f["header"].shape[1]
+    finally:
+        f.close()
+    for name, (arr, _) in arrays.items():
+        if name not in offsets or offsets[name][1] < len(arr) or offsets[name][3] != arr.shape[1:]:
+            return False
+    try:
+        packed = _pack(new, slot_bytes)
+    except ValueError:
+        return False
+    fd = os.open(path, os.O_RDWR)
+    try:
+        for name, (arr, _) in arrays.items():
+            off, _, dt, rs = offsets[name]
+            row = int(np.prod(rs, dtype=np.int64)) * dt.itemsize
+            tail = np.ascontiguousarray(arr[old.n :], dtype=dt)
+            os.pwrite(fd, tail.tobytes(), off + old.n * row)
+        os.fsync(fd)
+        with _open(path) as fh:
+            hdr_off = fh["header"].id.get_offset()
+        # the slot not holding the current header first, then the other: one is always valid
+        cur = 0 if _slot_seq(path, 0) == header.seq else 1
+        for slot in (1 - cur, cur):
+            os.pwrite(fd, packed.tobytes(), hdr_off + slot * slot_bytes)
+            os.fsync(fd)
+    finally:
+        os.close(fd)
+    return True
+
+
+def _slot_seq(path: Path, slot: int) -> int | None:
+    with _open(path) as f:
+        got = _unpack(f["header"][slot])
+    return None if got is None else got[0]
+
+
+def checksums_for_append(arr: np.ndarray, old_spec, n_old: int) -> list[int]:
+    first = n_old // old_spec.block_rows
+    return list(old_spec.checksums[:first]) + block_checksums(arr, old_spec.block_rows, first)

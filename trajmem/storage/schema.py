@@ -1,0 +1,255 @@
+"""One schema for memory files, whatever the container (HDF5 or zarr v3).
+
+A memory is the arrays ``keys (N, T·D)`` float32, ``trajectories (N, T, 3)`` float32,
+``ids (N,)`` int64, optional ``counts (N,)`` int64 and metadata columns ``meta/<name> (N,)``
+(numbers, booleans, or unicode stored as ``(N, W)`` uint32 code points), plus a JSON header
+that describes them: format name and version, encoder config and fingerprint, latent shape,
+normalisation, key dtype, trajmem version, a lineage id and sequence number, and a CRC-32C
+of every block of rows of every array.
+"""
+
+from __future__ import annotations
+
+import json
+import uuid
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import StorageError
+
+FORMAT_NAME = "trajmem.memory"
+FORMAT_VERSION = 1
+CHECKSUM = "crc32c"
+#: Rows per checksum block aim at this many bytes of the widest array (the keys).
+BLOCK_BYTES = 8 << 20
+
+
+class UnsupportedVersionError(StorageError):
+    """The file was written by a newer trajmem (or a format version this one cannot read)."""
+
+
+class CorruptedFileError(StorageError):
+    """A checksum, a shape or a structure does not match what the header promises."""
+
+
+class ForeignFileError(StorageError):
+    """The path holds something that is not a trajmem memory."""
+
+
+class TruncatedFileError(CorruptedFileError):
+    """The file is shorter than its header says."""
+
+
+def crc32c(data: Any) -> int:
+    """CRC-32C of a bytes-like object or a C-contiguous array (hardware accelerated)."""
+    import google_crc32c
+
+    if isinstance(data, np.ndarray):
+        data = np.ascontiguousarray(data).reshape(-1).view(np.uint8)
+    return int(google_crc32c.value(memoryview(data)))
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """One stored array: dtype (numpy str), shape of one row, block size and block CRCs."""
+
+    dtype: str
+    row_shape: tuple[int, ...]
+    block_rows: int
+    checksums: tuple[int, ...]
+    kind: str = "array"  # "array" or "unicode" (uint32 code points)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["row_shape"] = list(self.row_shape)
+        d["checksums"] = list(self.checksums)
+        return d
+
+    @staticmethod
+    def from_json(d: Mapping[str, Any]) -> ArraySpec:
+        return ArraySpec(
+            dtype=str(d["dtype"]),
+            row_shape=tuple(int(x) for x in d["row_shape"]),
+            block_rows=int(d["block_rows"]),
+            checksums=tuple(int(x) for x in d["checksums"]),
+            kind=str(d.get("kind", "array")),
+        )
+
+
+@dataclass(frozen=True)
+class Header:
+    """What a memory file says about itself (see the module docstring)."""
+
+    n: int
+    latent_shape: tuple[int, int]
+    normalization: str
+    fingerprint: str
+    encoder_config: dict[str, Any] | None
+    arrays: dict[str, ArraySpec]
+    encoder_checkpoint: str | None = None
+    key_dtype: str = "float32"
+    format: str = FORMAT_NAME
+    version: int = FORMAT_VERSION
+    trajmem_version: str = ""
+    lineage: str = field(default_factory=lambda: uuid.uuid4().hex)
+    seq: int = 1
+
+    @property
+    def metadata_columns(self) -> list[str]:
+        return sorted(a[5:] for a in self.arrays if a.startswith("meta/"))
+
+    @property
+    def has_counts(self) -> bool:
+        return "counts" in self.arrays
+
+    @property
+    def dim(self) -> int:
+        return self.latent_shape[0] * self.latent_shape[1]
+
+    @property
+    def horizon(self) -> int:
+        return self.arrays["trajectories"].row_shape[0]
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["latent_shape"] = list(self.latent_shape)
+        d["arrays"] = {k: v.to_json() for k, v in self.arrays.items()}
+        return json.dumps(d, sort_keys=True, separators=(",", ":"))
+
+    @staticmethod
+    def from_json(text: str | bytes, where: str) -> Header:
+        try:
+            d = json.loads(text)
+        except Exception as exc:
+            raise CorruptedFileError(f"{where}: the header is not valid JSON ({exc})") from None
+        if not isinstance(d, dict) or d.get("format") != FORMAT_NAME:
+            raise ForeignFileError(
+                f"{where} is not a trajmem memory (format {d.get('format')!r})"
+                if isinstance(d, dict)
+                else f"{where} is not a trajmem memory"
+            )
+        version = d.get("version")
+        if not isinstance(version, int) or version < 1:
+            raise CorruptedFileError(f"{where}: invalid format version {version!r}")
+        if version > FORMAT_VERSION:
+            raise UnsupportedVersionError(
+                f"{where} has format version {version}, but this trajmem reads versions up to "
+                f"{FORMAT_VERSION}: upgrade trajmem to load it"
+            )
+        try:
+            return Header(
+                n=int(d["n"]),
+                latent_shape=(int(d["latent_shape"][0]), int(d["latent_shape"][1])),
+                normalization=str(d["normalization"]),
+                fingerprint=str(d["fingerprint"]),
+                encoder_config=d.get("encoder_config"),
+                arrays={k: ArraySpec.from_json(v) for k, v in d["arrays"].items()},
+                encoder_checkpoint=d.get("encoder_checkpoint"),
+                key_dtype=str(d.get("key_dtype", "float32")),
+                version=version,
+                trajmem_version=str(d.get("trajmem_version", "")),
+                lineage=str(d["lineage"]),
+                seq=int(d["seq"]),
+            )
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise CorruptedFileError(f"{where}: the header is incomplete or malformed ({exc!r})") from None
+
+    def check(self, where: str) -> None:
+        """Consistency of the header itself (shapes, required arrays, block counts)."""
+        for name in ("keys", "trajectories", "ids"):
+            if name not in self.arrays:
+                raise CorruptedFileError(f"{where}: the header lists no {name!r} array")
+        if self.n < 1:
+            raise CorruptedFileError(f"{where}: the header says the memory has {self.n} rows")
+        if self.arrays["keys"].row_shape != (self.dim,):
+            raise CorruptedFileError(
+                f"{where}: keys rows are {self.arrays['keys'].row_shape}, latent shape says ({self.dim},)"
+            )
+        for name, spec in self.arrays.items():
+            want = -(-self.n // spec.block_rows) if spec.block_rows > 0 else -1
+            if spec.block_rows < 1 or len(spec.checksums) != want:
+                raise CorruptedFileError(
+                    f"{where}: array {name!r} has {len(spec.checksums)} block checksums, "
+                    f"expected {want} for {self.n} rows"
+                )
+
+
+def block_rows_for(row_bytes: int) -> int:
+    return max(1, BLOCK_BYTES // max(row_bytes, 1))
+
+
+def block_checksums(arr: np.ndarray, block_rows: int, start_block: int = 0) -> list[int]:
+    """CRC-32C of every block of ``block_rows`` rows, from block ``start_block`` on."""
+    return [crc32c(arr[s : s + block_rows]) for s in range(start_block * block_rows, len(arr), block_rows)]
+
+
+def verify_blocks(arr: np.ndarray, spec: ArraySpec, name: str, where: str) -> None:
+    got = block_checksums(arr, spec.block_rows)
+    for i, (a, b) in enumerate(zip(got, spec.checksums)):
+        if a != b:
+            lo = i * spec.block_rows
+            raise CorruptedFileError(
+                f"{where}: array {name!r} is corrupted: the checksum of rows "
+                f"{lo}..{lo + spec.block_rows - 1} does not match (stored {b:#010x}, read {a:#010x})"
+            )
+
+
+def encode_column(col: np.ndarray) -> tuple[np.ndarray, str]:
+    """A metadata column as stored: unicode becomes ``(N, W)`` uint32 code points."""
+    if col.dtype.kind == "U":
+        width = max(1, col.dtype.itemsize // 4)
+        return np.ascontiguousarray(col.astype(f"<U{width}")).view(np.uint32).reshape(
+            len(col), width
+        ), "unicode"
+    return np.ascontiguousarray(col), "array"
+
+
+def decode_column(stored: np.ndarray, kind: str) -> np.ndarray:
+    if kind == "unicode":
+        width = stored.shape[1]
+        return np.ascontiguousarray(stored, dtype=np.uint32).view(f"<U{width}").reshape(len(stored))
+    return np.asarray(stored)
+
+
+def memory_arrays(mem) -> dict[str, tuple[np.ndarray, str]]:
+    """Every array of a memory as stored, with its kind."""
+    out: dict[str, tuple[np.ndarray, str]] = {
+        "keys": (mem.keys, "array"),
+        "trajectories": (mem.trajectories, "array"),
+        "ids": (mem.ids, "array"),
+    }
+    if mem.counts is not None:
+        out["counts"] = (mem.counts, "array")
+    for name, col in mem.metadata.items():
+        out[f"meta/{name}"] = encode_column(col)
+    return out
+
+
+def make_header(mem, arrays: Mapping[str, tuple[np.ndarray, str]], **extra: Any) -> Header:
+    from .. import __version__
+
+    specs = {}
+    for name, (arr, kind) in arrays.items():
+        row_bytes = int(np.prod(arr.shape[1:], dtype=np.int64)) * arr.dtype.itemsize
+        br = block_rows_for(row_bytes) if name == "keys" else block_rows_for(row_bytes * 16)
+        specs[name] = ArraySpec(
+            dtype=arr.dtype.str,
+            row_shape=tuple(arr.shape[1:]),
+            block_rows=br,
+            checksums=tuple(block_checksums(arr, br)),
+            kind=kind,
+        )
+    return Header(
+        n=len(mem),
+        latent_shape=mem.latent_shape,
+        normalization=mem.normalization,
+        fingerprint=mem.fingerprint,
+        encoder_config=mem.encoder_config,
+        arrays=specs,
+        encoder_checkpoint=(mem.encoder_config or {}).get("checkpoint"),
+        trajmem_version=__version__,
+        **extra,
+    )

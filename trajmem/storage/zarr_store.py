@@ -1,0 +1,264 @@
+"""The zarr v3 container (``.zarr`` directories).
+
+Layout: the root is a zarr group whose attributes name the current version
+(``{"trajmem": {"format": ..., "current": "v000002"}}``); each version is a subgroup holding
+the arrays (chunked along rows; every chunk ends in a CRC-32C codec) and the header in its
+attributes. A save writes a new version beside the old one and then replaces the root's
+``zarr.json`` atomically: a crash leaves the old version current or the new one, never
+neither. An append hard-links the old version's full chunk files into the new version (no
+existing key is rewritten) and writes only the last partial chunk and the new ones. The
+version before the current one is kept so that a reader in the middle of a load survives one
+replacement; older ones are deleted.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import StorageError
+from . import atomic
+from .schema import FORMAT_NAME, CorruptedFileError, ForeignFileError, Header, crc32c
+
+ROOT_META = "zarr.json"
+
+
+def _root_attrs(path: Path) -> dict:
+    meta = path / ROOT_META
+    if not path.exists():
+        raise StorageError(f"memory store {str(path)!r} does not exist")
+    if not path.is_dir() or not meta.exists():
+        raise ForeignFileError(f"{str(path)!r} is not a zarr v3 store (no {ROOT_META})")
+    try:
+        doc = json.loads(meta.read_text())
+    except Exception as exc:
+        raise CorruptedFileError(f"{str(path)!r}: {ROOT_META} is unreadable ({exc})") from None
+    attrs = doc.get("attributes", {}) if isinstance(doc, dict) else {}
+    tm = attrs.get("trajmem") if isinstance(attrs, dict) else None
+    if not isinstance(tm, dict) or tm.get("format") != FORMAT_NAME:
+        raise ForeignFileError(f"{str(path)!r} is a zarr store but not a trajmem memory")
+    cur = tm.get("current")
+    if not isinstance(cur, str) or not cur.startswith("v") or "/" in cur:
+        raise CorruptedFileError(f"{str(path)!r}: invalid current version {cur!r}")
+    if tm.get("crc32c") != _pointer_crc(cur, tm.get("lineage"), tm.get("seq")):
+        raise CorruptedFileError(f"{str(path)!r}: the pointer to the current version is corrupted")
+    return tm
+
+
+def _pointer_crc(current: str, lineage: object, seq: object) -> int:
+    return crc32c(json.dumps([current, lineage, seq]).encode())
+
+
+def _write_root(path: Path, current: str, header: Header) -> None:
+    pointer = {
+        "format": FORMAT_NAME,
+        "current": current,
+        "lineage": header.lineage,
+        "seq": header.seq,
+        "crc32c": _pointer_crc(current, header.lineage, header.seq),
+    }
+    doc = {"zarr_format": 3, "node_type": "group", "attributes": {"trajmem": pointer}}
+    tmp = atomic.temp_sibling(path / ROOT_META)
+    tmp.write_text(json.dumps(doc))
+    atomic.fsync_path(tmp)
+    atomic.replace(tmp, path / ROOT_META)
+
+
+def read_header(path: Path) -> tuple[Header, Path]:
+    where = repr(str(path))
+    root = _root_attrs(path)
+    cur = root["current"]
+    vdir = path / cur
+    meta = vdir / ROOT_META
+    if not meta.exists():
+        raise CorruptedFileError(f"{where}: the current version {cur!r} is missing")
+    try:
+        doc = json.loads(meta.read_text())
+        body = doc["attributes"]["trajmem_header"]
+        crc = doc["attributes"]["trajmem_header_crc32c"]
+    except Exception as exc:
+        raise CorruptedFileError(f"{where}: the header of version {cur!r} is unreadable ({exc!r})") from None
+    header = Header.from_json(json.dumps(body), where)
+    if crc != crc32c(header.to_json().encode()):
+        raise CorruptedFileError(f"{where}: the header of version {cur!r} fails its checksum")
+    if (header.lineage, header.seq) != (root.get("lineage"), root.get("seq")):
+        raise CorruptedFileError(f"{where}: version {cur!r} is not the one the store points to")
+    header.check(where)
+    return header, vdir
+
+
+def _chunk_rows(arr: np.ndarray) -> int:
+    row = max(int(np.prod(arr.shape[1:], dtype=np.int64)) * arr.dtype.itemsize, 1)
+    return max(1, min(len(arr), (16 << 20) // row))
+
+
+def _create(group, name: str, arr: np.ndarray, chunk_rows: int):
+    from zarr.codecs import Crc32cCodec
+
+    return group.create_array(
+        name,
+        shape=arr.shape,
+        dtype=arr.dtype,
+        chunks=(chunk_rows, *arr.shape[1:]),
+        compressors=[Crc32cCodec()],
+        filters=[],
+        fill_value=0,
+        overwrite=True,
+        config={"write_empty_chunks": True},  # every chunk on disk: a missing one is an error
+    )
+
+
+def _next_version(path: Path) -> str:
+    nums = (
+        [int(p.name[1:]) for p in path.iterdir() if p.is_dir() and p.name[:1] == "v" and p.name[1:].isdigit()]
+        if path.exists()
+        else []
+    )
+    return f"v{max(nums, default=0) + 1:06d}"
+
+
+def _open_group(vdir: Path, mode: str):
+    import zarr
+    from zarr.storage import LocalStore
+
+    return zarr.open_group(store=LocalStore(str(vdir)), mode=mode)
+
+
+def _gc(path: Path, keep: set[str]) -> None:
+    for p in path.iterdir():
+        if p.is_dir() and p.name[:1] == "v" and p.name[1:].isdigit() and p.name not in keep:
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def write_version(
+    path: Path,
+    header: Header,
+    arrays: dict[str, tuple[np.ndarray, str]],
+    *,
+    base: tuple[Path, Header] | None = None,
+) -> None:
+    """Write ``arrays`` as a new version and make it current. With ``base`` (the current
+    version's directory and header), full chunks of rows ``< base.n`` are hard-linked."""
+    if path.exists() and not (path / ROOT_META).exists() and any(path.iterdir()):
+        raise ForeignFileError(f"{str(path)!r} exists and is not a trajmem memory; refusing to overwrite it")
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        prev = _root_attrs(path)["current"] if (path / ROOT_META).exists() else None
+    except StorageError:
+        prev = None
+    version = _next_version(path)
+    vdir = path / version
+    try:
+        group = _open_group(vdir, "w")
+        group.attrs.update(
+            {
+                "trajmem_header": json.loads(header.to_json()),
+                "trajmem_header_crc32c": crc32c(header.to_json().encode()),
+            }
+        )
+        for name, (arr, _) in arrays.items():
+            if base is not None:
+                chunk = _linked_chunk_rows(base[0], name)
+            else:
+                chunk = _chunk_rows(arr)
+            z = _create(group, name, arr, chunk)
+            start = 0
+            if base is not None and chunk:
+                start = _link_full_chunks(base[0] / name, vdir / name, base[1].n // chunk)
+                start *= chunk
+            step = max(chunk, (64 << 20) // max(arr[:1].nbytes, 1) // chunk * chunk)
+            for s in range(start, len(arr), step):
+                z[s : s + step] = np.ascontiguousarray(arr[s : s + step])
+        atomic.fsync_tree(vdir)
+    except BaseException:
+        shutil.rmtree(vdir, ignore_errors=True)
+        raise
+    _write_root(path, version, header)
+    _gc(path, {version} | ({prev} if prev else set()))
+
+
+def _linked_chunk_rows(old_vdir: Path, name: str) -> int:
+    meta = json.loads((old_vdir / name / ROOT_META).read_text())
+    return int(meta["chunk_grid"]["configuration"]["chunk_shape"][0])
+
+
+def _link_full_chunks(old: Path, new: Path, full: int) -> int:
+    """Hard-link chunk files ``c/<i>/...`` with ``i < full`` from ``old`` into ``new``."""
+    croot = old / "c"
+    if not croot.exists():
+        return 0
+    for dirpath, _, files in os.walk(croot):
+        rel = Path(dirpath).relative_to(old)
+        parts = rel.parts
+        for fname in files:
+            idx = (parts[1:] + (fname,))[0]
+            if not idx.isdigit() or int(idx) >= full:
+                continue
+            dst = new / rel / fname
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.link(Path(dirpath) / fname, dst)
+            except OSError:  # file systems without hard links: copy
+                shutil.copy2(Path(dirpath) / fname, dst)
+    return full
+
+
+def read_arrays(path: Path) -> tuple[Header, dict[str, np.ndarray]]:
+    """Header and arrays of the current version. A writer may replace the version (and delete
+    the one before the previous) while this reads: then the read starts over on the new one."""
+    for _ in range(5):
+        before = _root_attrs(path)["current"]
+        try:
+            return _read_version(path)
+        except StorageError:
+            if _root_attrs(path)["current"] == before:
+                raise
+    raise StorageError(f"{str(path)!r} kept being replaced while it was read; try again")
+
+
+def _read_version(path: Path) -> tuple[Header, dict[str, np.ndarray]]:
+    where = repr(str(path))
+    header, vdir = read_header(path)
+    try:
+        group = _open_group(vdir, "r")
+    except Exception as exc:
+        raise CorruptedFileError(f"{where}: cannot open version {vdir.name!r} ({exc!r})") from None
+    arrays = {}
+    for name, spec in header.arrays.items():
+        try:
+            z = group[name]
+        except Exception:
+            raise CorruptedFileError(f"{where}: array {name!r} is missing") from None
+        if z.dtype != np.dtype(spec.dtype) or tuple(z.shape) != (header.n, *spec.row_shape):
+            raise CorruptedFileError(
+                f"{where}: array {name!r} is {z.dtype}{z.shape}, the header says "
+                f"{spec.dtype} {(header.n, *spec.row_shape)}"
+            )
+        _check_chunks_present(vdir / name, z, where, name)
+        try:
+            arrays[name] = z[:]
+        except Exception as exc:
+            raise CorruptedFileError(f"{where}: array {name!r} cannot be read ({exc!r})") from None
+    return header, arrays
+
+
+def _check_chunks_present(adir: Path, z, where: str, name: str) -> None:
+    """A missing chunk would read as fill values: make it an error instead."""
+    chunk = z.chunks[0]
+    want = -(-z.shape[0] // chunk)
+    tail = ("0",) * (len(z.shape) - 1)  # one chunk across the other dimensions
+    missing = [i for i in range(want) if not adir.joinpath("c", str(i), *tail).is_file()]
+    if missing:
+        raise CorruptedFileError(
+            f"{where}: array {name!r} is missing chunk(s) {missing[:5]} (rows {missing[0] * chunk}..)"
+        )
+
+
+def remove_if_empty(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        path.rmdir()
