@@ -91,26 +91,41 @@ def main(argv: list[str] | None = None) -> dict:
             t0 = time.perf_counter()
             schema.verify_blocks(m.keys, spec, "keys", str(path))
             t_ver = time.perf_counter() - t0
-            rows.append({
-                "container": "HDF5 (mmap)" if mmap else "zarr v3 (read into RAM)",
-                "save_s": t_save,
-                "open_s": t_open,
-                "inspect_ms": 1e3 * t_inspect,
-                "verify_GB/s": gb / t_ver,
-                "load+verify_s": t_verify_load,
-                "first_query_ms": 1e3 * t_first,
-                "steady_query_ms": 1e3 * t_steady,
-                "file_GB": info.bytes_on_disk / 1e9,
-                "disk_GB": disk_bytes(path) / 1e9,
-            })
+            rows.append(
+                {
+                    "container": "HDF5 (mmap)" if mmap else "zarr v3 (read into RAM)",
+                    "save_s": t_save,
+                    "open_s": t_open,
+                    "inspect_ms": 1e3 * t_inspect,
+                    "verify_GB/s": gb / t_ver,
+                    "load+verify_s": t_verify_load,
+                    "first_query_ms": 1e3 * t_first,
+                    "steady_query_ms": 1e3 * t_steady,
+                    "file_GB": info.bytes_on_disk / 1e9,
+                    "disk_GB": disk_bytes(path) / 1e9,
+                }
+            )
             del m
             shutil.rmtree(path) if path.is_dir() else path.unlink()
     finally:
         if args.dir is None:
             shutil.rmtree(work, ignore_errors=True)
     print(f"\nN = {args.n:,}, d = {args.dim:,} ({gb:.2f} GB float32 keys), k = {args.k}\n")
-    table = print_table(rows, ["container", "save_s", "open_s", "inspect_ms", "verify_GB/s", "load+verify_s",
-                               "first_query_ms", "steady_query_ms", "file_GB", "disk_GB"])
+    table = print_table(
+        rows,
+        [
+            "container",
+            "save_s",
+            "open_s",
+            "inspect_ms",
+            "verify_GB/s",
+            "load+verify_s",
+            "first_query_ms",
+            "steady_query_ms",
+            "file_GB",
+            "disk_GB",
+        ],
+    )
     payload = {"n": args.n, "dim": args.dim, "k": args.k, "rows": rows, "table": table}
     write_json("bench_persist", payload, args.out)
     return payload

@@ -52,3 +52,43 @@ def candidate_stats(
         out[f"coverage@{r:g}m"] = float((best <= r).mean())
     out["best_rank_mean"] = float(ade.argmin(1).mean() + 1)
     return out
+
+
+def nearest_by_ade(memory_trajectories: np.ndarray, queries: np.ndarray, *, chunk: int = 2048):
+    """Brute-force nearest memory row by ADE (m) for each query: ``(rows (B,), ade (B,))``.
+
+    Computed in memory-row chunks, never a full ``B × N × T`` array. Ties go to the lower row.
+    """
+    mem = np.asarray(memory_trajectories, dtype=np.float64)[..., :2]
+    q = np.asarray(queries, dtype=np.float64)[..., :2]
+    best = np.full(len(q), np.inf)
+    rows = np.zeros(len(q), dtype=np.int64)
+    for s in range(0, len(mem), chunk):
+        block = mem[s : s + chunk]
+        d = np.linalg.norm(q[:, None] - block[None], axis=-1).mean(-1)  # (B, C)
+        j = d.argmin(1)
+        v = d[np.arange(len(q)), j]
+        better = v < best
+        best[better], rows[better] = v[better], j[better] + s
+    return rows, best
+
+
+def neighbour_agreement(memory, query, ground_truth: object) -> dict[str, float]:
+    """Is a latent space fit for retrieval? For held-out queries (their ``Query`` and their
+    ground-truth trajectories ``(B, T, 3)``): how often the nearest memory entry by key cosine
+    is also the nearest by ADE (``agreement``; an ADE tie within 1 mm counts), the mean ADE (m)
+    of the cosine top-1 (``ade_cosine_top1``), the mean true minimum ADE (``ade_min``), and their
+    difference (``excess_ade``)."""
+    gt = as_trajectories(ground_truth, "ground_truth")
+    res = memory.search(query, 1)
+    if len(res) != len(gt):
+        raise ShapeError(f"{len(res)} queries but {len(gt)} ground-truth trajectories")
+    ade_cos = np.linalg.norm(res.trajectories[:, 0, :, :2] - gt[..., :2], axis=-1).mean(-1)
+    _, ade_min = nearest_by_ade(memory.trajectories, gt)
+    agree = ade_cos <= ade_min + 1e-3
+    return {
+        "agreement": float(agree.mean()),
+        "ade_cosine_top1": float(ade_cos.mean()),
+        "ade_min": float(ade_min.mean()),
+        "excess_ade": float((ade_cos - ade_min).mean()),
+    }
