@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> dict:
         t0 = time.perf_counter()
         enc.encode(traj, **kw)
         dt = time.perf_counter() - t0
-        params = sum(p.numel() for p in enc.encoder.parameters()) if isinstance(enc, TrajectoryEncoder) else 0
+        is_torch = isinstance(enc, TrajectoryEncoder)
+        params = sum(p.numel() for p in enc.encoder.parameters()) if is_torch else 0
         rows.append(
             {
                 "encoder": name,

@@ -82,7 +82,7 @@ def bf16_supported(device: str) -> bool:
 def seed_everything(seed: int) -> None:
     torch = _torch()
     random.seed(seed)
-    np.random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 - seeds code that still uses the legacy global RNG
     torch.manual_seed(seed)
 
 
