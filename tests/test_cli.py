@@ -56,3 +56,29 @@ def test_bad_sizes(tmp_path, capsys, n):
     rc = main(["demo", "--n", n, "--out", str(tmp_path), "--quiet"])
     assert rc == 2
     assert "positive integer" in capsys.readouterr().err
+
+
+def test_train_encoder_command(tmp_path, capsys):
+    pytest.importorskip("torch", reason="torch is not installed")
+    require(WINDOWS)
+    rc = main(
+        [
+            "train-encoder",
+            "--data",
+            str(WINDOWS),
+            "--epochs",
+            "1",
+            "--max-steps",
+            "3",
+            "--out",
+            str(tmp_path / "enc"),
+            "--json",
+            "--quiet",
+            "--amp",
+            "off",
+        ]
+    )
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["steps"] == 3 and (tmp_path / "enc" / "model.safetensors").exists()
+    assert {"kitti", "av2"} <= set(report["val_per_source"])

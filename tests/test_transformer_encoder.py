@@ -16,6 +16,7 @@ from trajmem.encoders import (  # noqa: E402
     reconstruction_loss,
     train_autoencoder,
 )
+from trajmem.encoders.transformer import INCREMENT_UNIT  # noqa: E402
 
 TINY = TrajectoryEncoderConfig.small(width=32, heads=4, depth=1, decoder_depth=1)
 
@@ -60,7 +61,7 @@ def test_decoder_sums_increments():
     enc = TrajectoryEncoder(TINY)
     with torch.no_grad():
         enc.decoder.head.weight.zero_()
-        enc.decoder.head.bias.copy_(torch.tensor([1.0 / 64, 0.5 / 64]))  # +1 m, +0.5 m a step
+        enc.decoder.head.bias.copy_(torch.tensor([1.0, 0.5]) / INCREMENT_UNIT)  # +1 m, +0.5 m a step
     out = enc.reconstruct(np.zeros((2, 8, 3)))
     expect = np.stack([np.arange(1, 9) * 1.0, np.arange(1, 9) * 0.5], -1)
     np.testing.assert_allclose(out[0], expect, atol=1e-5)
@@ -76,8 +77,8 @@ def test_loss_terms_on_hand_made_cases():
     total, terms = reconstruction_loss(shifted, t)
     assert abs(float(terms["xy"]) - 2.0) < 1e-3 and abs(float(terms["end"]) - 2.0) < 1e-3
     assert abs(float(terms["vel"]) - 2.0 / 8) < 1e-2  # only the first step differs (by 2 m)
-    # second differences: [2, -2, 0, ...] vs 0 -> mean over 7 of (2 + 2)/7
-    assert abs(float(terms["acc"]) - 4.0 / 7) < 1e-2
+    # second differences of the velocities: only the first one differs (by 2 m), mean over 7
+    assert abs(float(terms["acc"]) - 2.0 / 7) < 1e-2
     expect = terms["xy"] + 2.0 * terms["end"] + 0.5 * terms["vel"] + 0.2 * terms["acc"]
     assert abs(float(total) - float(expect)) < 1e-6
     end_only = t.clone()
@@ -93,11 +94,11 @@ def test_short_training_on_real_windows_lowers_validation_ade(windows, tmp_path)
         windows.future[tr],
         windows.future[te][::4],
         config=cfg,
-        train_config=TrainConfig(epochs=4, batch_size=128, amp="off"),
+        train_config=TrainConfig(epochs=6, batch_size=64, lr=2e-3, amp="off"),
         checkpoint_dir=tmp_path / "ckpt",
         progress=False,
     )
-    assert r.best_val_ade < 0.35 * r.untrained_val_ade, (r.untrained_val_ade, r.history)
+    assert r.best_val_ade < 0.3 * r.untrained_val_ade, (r.untrained_val_ade, r.history)
     assert r.history[-1]["val_ade"] < r.history[0]["val_ade"]
     back = TrajectoryEncoder.load(tmp_path / "ckpt")
     np.testing.assert_array_equal(back.encode(windows.future[:32]), r.encoder.encode(windows.future[:32]))

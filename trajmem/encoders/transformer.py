@@ -25,6 +25,10 @@ from ..trajectory import as_trajectories
 from .base import CHANNELS, fingerprint_of
 
 IMPLEMENTATION_VERSION = 1
+#: The decoder's head predicts increments in units of 2 m (about one 0.5 s step at 4 m/s). With
+#: Adam, a step moves the head's output by roughly lr·Σ|h| units: in units of 64 m (the
+#: coordinate scale) that is a metre of noise per step and the reconstruction stalls near 1 m.
+INCREMENT_UNIT = 2.0
 
 
 def _torch():
@@ -153,8 +157,8 @@ def _modules(cfg: TrajectoryEncoderConfig):
             # the head and the running sum in float32 even under bf16 autocast: bf16 carries 8
             # bits, i.e. 0.25 m at 50 m, far coarser than the reconstruction error sought
             with torch.autocast(device_type=h.device.type, enabled=False):
-                inc = self.head(h.float())  # per-step increments, in units of 1/scale metres
-                return torch.cumsum(inc, dim=1) / cfg.scale  # metres
+                inc = self.head(h.float()) * INCREMENT_UNIT  # per-step increments, metres
+                return torch.cumsum(inc, dim=1)
 
     return Encoder(), Decoder()
 
