@@ -17,11 +17,11 @@ from .canonical import canonical_topk, shortlist_slack
 
 def default_chunk_rows(n: int, batch: int) -> int:
     """Rows scored per block. One query streams the keys through gemv in large blocks; a
-    batch uses blocks of about 1,024 rows, where ``block @ queries.T`` runs at the speed of
-    FAISS's own blocked GEMM (larger blocks were measured 5–15 % slower here)."""
+    batch uses blocks of about 2,048 rows, where ``block @ queries.T`` runs at the speed of
+    FAISS's own blocked GEMM (256 rows: 10 % slower; 16,384 and more: 5–15 % slower here)."""
     if batch == 1:
         return int(min(n, 1 << 18))
-    return int(min(n, max(1024, (1 << 16) // batch)))
+    return int(min(n, max(2048, (1 << 17) // batch)))
 
 
 class _Pool:
@@ -96,9 +96,10 @@ def flat_shortlists(
     chunk = default_chunk_rows(n, b) if chunk_rows is None else int(chunk_rows)
     pool = _Pool(b, k, np.float32(shortlist_slack(d)))
     q_t = np.ascontiguousarray(queries32.T) if b > 1 else queries32[0]
+    buf = np.empty((min(chunk, n), b) if b > 1 else min(chunk, n), dtype=np.float32)
     for start in range(0, n, chunk):
         block = keys[start : start + chunk]
-        scores = block @ q_t
+        scores = np.matmul(block, q_t, out=buf[: len(block)])  # no fresh pages per block
         if b == 1:
             scores = scores[:, None]
         if row_filter is not None:
