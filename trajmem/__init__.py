@@ -10,6 +10,7 @@ from .index.flat import knn
 from .memory import TrajectoryMemory
 from .query import Query, QueryProducer
 from .result import Candidates, SearchResult
+from .select import Gate, Reranker, Selection, select
 
 __version__ = "0.1.0"
 
@@ -20,6 +21,10 @@ __all__ = [
     "SearchResult",
     "Candidates",
     "TrajmemError",
+    "select",
+    "Selection",
+    "Reranker",
+    "Gate",
     "knn",
     "data",
     "encoders",
