@@ -44,3 +44,22 @@ def test_missing_and_foreign_files(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
     with pytest.raises(DataFileError, match="cannot read"):
         load_windows(tmp_path / "junk.npz")
+
+
+def test_headings_are_unwrapped(tmp_path):
+    n = 2
+    fut = np.zeros((n, 8, 3), np.float32)
+    fut[..., 2] = np.linspace(0.5, 3.9, 8)  # a U-turn to the left ...
+    fut[..., 2] = np.angle(np.exp(1j * fut[..., 2]))  # ... stored wrapped, as in the data files
+    past = np.zeros((n, 4, 3), np.float32)
+    np.savez(
+        tmp_path / "w.npz",
+        past=past,
+        future=fut,
+        speed=np.ones(n, np.float32),
+        source=np.array(["s", "s"]),
+        log=np.array(["a", "b"]),
+        t=np.zeros(n),
+    )
+    w = load_windows(tmp_path / "w.npz")
+    np.testing.assert_allclose(w.future[0, :, 2], np.linspace(0.5, 3.9, 8), atol=1e-5)

@@ -46,7 +46,8 @@ class Windows:
 def load_windows(path: str | Path) -> Windows:
     """Load a windows file (``real_windows.npz`` schema; see ``../shared/data/README.md``).
 
-    ``history`` is ``past[1:]`` plus the origin (DESIGN.md). Raises :class:`DataFileError`
+    ``history`` is ``past[1:]`` plus the origin (DESIGN.md); headings are unwrapped from 0 at
+    t (the file wraps them to [-π, π)). Raises :class:`DataFileError`
     naming the file for a missing file, an unreadable one or missing arrays.
     """
     path = Path(path)
@@ -75,6 +76,11 @@ def load_windows(path: str | Path) -> Windows:
         if arrays[k].shape != (n,):
             raise ShapeError(f"{str(path)!r}: {k} must be ({n},), got {arrays[k].shape}")
     history = np.concatenate([past[:, 1:], np.zeros((n, 1, 3), past.dtype)], axis=1)
+    # the file wraps yaw to [-pi, pi); DESIGN's headings are unwrapped, continuous from 0 at t
+    future = future.astype(np.float64)
+    future[..., 2] = np.unwrap(np.concatenate([np.zeros((n, 1)), future[..., 2]], 1), axis=1)[:, 1:]
+    history = history.astype(np.float64)
+    history[..., 2] = np.unwrap(history[..., ::-1, 2], axis=1)[:, ::-1]
     return Windows(
         future=np.ascontiguousarray(future, dtype=np.float32),
         history=np.ascontiguousarray(history, dtype=np.float32),
@@ -117,3 +123,91 @@ def split_by_log(
         test_logs.update(rng.choice(unique, size=n_test, replace=False).tolist())
     is_test = np.isin(logs, sorted(test_logs))
     return np.flatnonzero(~is_test), np.flatnonzero(is_test)
+
+
+PAST_OFFSETS = (-2.0, -1.5, -1.0, -0.5)
+FUTURE_OFFSETS = tuple(0.5 * i for i in range(1, 9))
+
+
+def windows_from_log(
+    timestamps: object,
+    x: object,
+    y: object,
+    yaw: object,
+    *,
+    log: str = "log",
+    source: str = "user",
+    stride: float = 0.5,
+    max_gap: float = 0.3,
+) -> tuple[Windows, int]:
+    """Cut ego-frame windows out of one world-frame ego log (how users bring their own logs).
+
+    ``timestamps`` (s, strictly increasing), ``x``, ``y`` (m) and ``yaw`` (rad) are ``(M,)``.
+    Poses are interpolated linearly on the timestamps (yaw unwrapped first) at t−2.0 … t−0.5
+    (past), t and t+0.5 … t+4.0 (future), for t every ``stride`` seconds from 2 s after the
+    first pose while the future lies inside the log, exactly as ``real_windows.npz`` was made.
+    A window whose samples would bridge a hole of more than ``max_gap`` seconds between logged
+    poses is skipped and counted. Returns ``(windows, skipped)``; the speed is
+    ``|p(t+0.1) − p(t−0.1)| / 0.2``.
+    """
+    from ._validate import as_float_array
+
+    arrays = [
+        as_float_array(v, n, np.float64)
+        for v, n in ((timestamps, "timestamps"), (x, "x"), (y, "y"), (yaw, "yaw"))
+    ]
+    ts, xs, ys, yaws = arrays
+    for arr, name in zip(arrays, ("timestamps", "x", "y", "yaw")):
+        if arr.ndim != 1 or arr.shape != ts.shape:
+            raise ShapeError(f"{name} must be a 1-D array like timestamps {ts.shape}, got {arr.shape}")
+        from ._validate import check_finite
+
+        check_finite(arr, name)
+    if len(ts) < 2:
+        raise ShapeError(f"a log needs at least two poses, got {len(ts)}")
+    steps = np.diff(ts)
+    if (steps <= 0).any():
+        i = int(np.flatnonzero(steps <= 0)[0])
+        raise ConfigError(
+            f"timestamps must increase strictly: timestamps[{i + 1}] = {ts[i + 1]!r} follows "
+            f"timestamps[{i}] = {ts[i]!r}"
+        )
+    if not (stride > 0 and max_gap > 0):
+        raise ConfigError(f"stride and max_gap must be positive, got {stride!r}, {max_gap!r}")
+    yaw_u = np.unwrap(yaws)
+    t_first, t_last = ts[0], ts[-1]
+    centers = np.arange(t_first + 2.0, t_last - 4.0 + 1e-9, stride)
+    offsets = np.array([*PAST_OFFSETS, 0.0, *FUTURE_OFFSETS, -0.1, 0.1])
+    futures, pasts, speeds, times = [], [], [], []
+    skipped = 0
+    for t in centers:
+        when = t + offsets
+        hi = np.clip(np.searchsorted(ts, when, side="left"), 1, len(ts) - 1)
+        exact = np.isclose(ts[np.minimum(hi, len(ts) - 1)], when, atol=1e-9, rtol=0)
+        bridge = ts[hi] - ts[hi - 1]
+        if ((bridge > max_gap) & ~exact).any():
+            skipped += 1
+            continue
+        px, py, ph = (np.interp(when, ts, v) for v in (xs, ys, yaw_u))
+        c, s = np.cos(ph[4]), np.sin(ph[4])
+        dx, dy = px - px[4], py - py[4]
+        ex, ey, eh = c * dx + s * dy, -s * dx + c * dy, ph - ph[4]
+        pose = np.stack([ex, ey, eh], -1)
+        pasts.append(pose[:4])
+        futures.append(pose[5:13])
+        speeds.append(np.hypot(px[14] - px[13], py[14] - py[13]) / 0.2)
+        times.append(t - t_first)
+    n = len(futures)
+    past = np.array(pasts, np.float32).reshape(n, 4, 3)
+    history = np.concatenate([past[:, 1:], np.zeros((n, 1, 3), np.float32)], axis=1)
+    return (
+        Windows(
+            future=np.array(futures, np.float32).reshape(n, 8, 3),
+            history=history,
+            speed=np.array(speeds, np.float32),
+            source=np.full(n, source),
+            log=np.full(n, log),
+            t=np.array(times, np.float64),
+        ),
+        skipped,
+    )
