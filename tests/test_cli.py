@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from tests.conftest import WINDOWS, require
@@ -82,3 +83,78 @@ def test_train_encoder_command(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["steps"] == 3 and (tmp_path / "enc" / "model.safetensors").exists()
     assert {"kitti", "av2"} <= set(report["val_per_source"])
+
+
+def test_build_search_stats_end_to_end(tmp_path, capsys):
+    require(WINDOWS)
+    mem = tmp_path / "m.h5"
+    assert main(["build", str(mem), "--data", str(WINDOWS), "--quiet"]) == 0
+    assert main(["info", str(mem), "--json"]) == 0
+    capsys.readouterr()
+    rc = main(
+        [
+            "stats",
+            str(mem),
+            "--data",
+            str(WINDOWS),
+            "--producer",
+            "constant_velocity",
+            "--k",
+            "50",
+            "--limit",
+            "40",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    st = json.loads(capsys.readouterr().out)
+    assert st["minADE@50"] <= st["minADE@1"] and 0 <= st["coverage@2m"] <= 1
+    out = tmp_path / "r.npz"
+    assert (
+        main(["search", str(mem), "--data", str(WINDOWS), "--limit", "5", "--k", "7", "--out", str(out)]) == 0
+    )
+    with np.load(out) as r:
+        assert r["ids"].shape == (5, 7)
+    # the own-log exclusion on a memory that holds the scenes' logs
+    assert (
+        main(
+            [
+                "search",
+                str(mem),
+                "--data",
+                str(WINDOWS),
+                "--split",
+                "train",
+                "--limit",
+                "3",
+                "--k",
+                "5",
+                "--exclude-own-log",
+                "--json",
+            ]
+        )
+        == 0
+    )
+
+
+def test_cli_error_paths(tmp_path, capsys):
+    require(WINDOWS)
+    mem = tmp_path / "m.zarr"
+    assert main(["build", str(mem), "--data", str(WINDOWS), "--encoder", "coordinate", "--quiet"]) == 0
+    capsys.readouterr()
+    # missing file
+    assert main(["stats", str(tmp_path / "none.h5"), "--data", str(WINDOWS)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    # wrong encoder
+    assert main(["stats", str(mem), "--data", str(WINDOWS), "--encoder", "fourier", "--limit", "5"]) == 2
+    assert "re-encode" in capsys.readouterr().err
+    # corrupted file
+    chunk = next(p for p in sorted((mem / "v000001" / "keys" / "c").rglob("*")) if p.is_file())
+    data = bytearray(chunk.read_bytes())
+    data[10] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    assert main(["search", str(mem), "--data", str(WINDOWS), "--limit", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "'keys'" in err and "checksum" in err
+    # missing data file
+    assert main(["build", str(tmp_path / "x.h5"), "--data", str(tmp_path / "none.npz")]) == 2

@@ -67,3 +67,18 @@ def test_bad_logs():
         windows_from_log(t, x2, y, yaw)
     w, skipped = windows_from_log(t[:30], x[:30], y[:30], yaw[:30])  # 2.9 s: too short
     assert len(w) == 0 and w.future.shape == (0, 8, 3)
+
+
+def test_navsim_poses_and_ten_hz_vocabulary(vocab):
+    from trajmem.data import from_navsim_poses, subsample_vocabulary
+
+    poses = from_navsim_poses(vocab)
+    assert poses.shape == (8192, 8, 3) and poses.dtype == np.float32
+    np.testing.assert_allclose(poses[..., :2], vocab[..., :2])
+    ten_hz = np.repeat(vocab, 5, axis=1)  # (N, 40, 3): pose k at t + (k+1)/10 s
+    ten_hz[:, 4::5] = vocab
+    np.testing.assert_array_equal(subsample_vocabulary(ten_hz)[..., :2], vocab[..., :2])
+    with pytest.raises(ShapeError, match="40 poses"):
+        subsample_vocabulary(vocab[:, :7])
+    with pytest.raises(ShapeError, match="T = 8"):
+        from_navsim_poses(np.zeros((3, 6, 3)))

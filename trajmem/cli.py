@@ -20,7 +20,135 @@ ENCODERS = ("fourier", "coordinate")
 def _encoder(name: str):
     from .encoders import CoordinateEncoder, FourierEncoder
 
-    return FourierEncoder() if name == "fourier" else CoordinateEncoder()
+    if name == "fourier":
+        return FourierEncoder()
+    if name == "coordinate":
+        return CoordinateEncoder()
+    from .encoders import TrajectoryEncoder
+
+    return TrajectoryEncoder.load(name)  # a checkpoint directory
+
+
+def _scenes(path: str, split: str, seed: int = 42, hz: float = 10.0):
+    """Trajectories (and, for windows files, scenes with history) from a data file."""
+    from .data import Windows, from_navsim_poses, load_windows, split_by_log, subsample_vocabulary
+    from .errors import DataFileError
+
+    p = Path(path)
+    if not p.exists():
+        raise DataFileError(f"data file {path!r} does not exist")
+    if p.suffix == ".npz":
+        w = load_windows(p)
+        if split == "all":
+            return w
+        tr, te = split_by_log(w.log_keys, groups=w.source, seed=seed)
+        return w.subset(tr if split == "train" else te)
+    if p.suffix == ".npy":
+        try:
+            arr = np.load(p, allow_pickle=False)
+        except Exception as exc:
+            raise DataFileError(f"cannot read {path!r}: {exc}") from None
+        traj = (
+            from_navsim_poses(arr) if arr.ndim == 3 and arr.shape[1] == 8 else subsample_vocabulary(arr, hz)
+        )
+        n = len(traj)
+        zeros = np.zeros((n, 4, 3), np.float32)
+        return Windows(
+            future=traj,
+            history=zeros,
+            speed=np.zeros(n, np.float32),
+            source=np.full(n, p.stem),
+            log=np.array([f"{p.stem}/{i}" for i in range(n)]),
+            t=np.zeros(n),
+        )
+    raise DataFileError(f"{path!r}: expected a windows .npz or a trajectories .npy")
+
+
+PRODUCERS = ("oracle", "constant_velocity", "constant_turn_rate", "medoid", "random")
+
+
+def _producer(name: str, encoder, memory):
+    from . import query as q
+
+    return {
+        "oracle": lambda: q.OracleProducer(encoder),
+        "constant_velocity": lambda: q.ConstantVelocityProducer(encoder),
+        "constant_turn_rate": lambda: q.ConstantTurnRateProducer(encoder),
+        "medoid": lambda: q.MedoidProducer(memory),
+        "random": lambda: q.RandomProducer(memory),
+    }[name]()
+
+
+def _memory_encoder(memory, override: str | None):
+    from .encoders import from_config
+
+    if override:
+        return _encoder(override)
+    return from_config(memory.encoder_config or {})
+
+
+def cmd_build(args) -> int:
+    from .memory import TrajectoryMemory
+
+    scenes = _scenes(args.data, args.split, hz=args.hz)
+    enc = _encoder(args.encoder)
+    meta = {"source": scenes.source, "log": scenes.log_keys, "t": scenes.t}
+    mem = TrajectoryMemory.build(scenes.future, enc, metadata=meta, dedup=args.dedup, progress=not args.quiet)
+    mem.save(args.output)
+    info = {
+        "output": args.output,
+        "n": len(mem),
+        "dim": mem.dim,
+        "fingerprint": mem.fingerprint,
+        "encoder": enc.config(),
+    }
+    print(
+        json.dumps(info, indent=2)
+        if args.json
+        else f"built {args.output}: {len(mem):,} trajectories, keys {mem.dim}-d, {enc.config()['class']}"
+    )
+    return 0
+
+
+def _run_queries(args):
+    from .memory import TrajectoryMemory
+
+    mem = TrajectoryMemory.load(args.memory)
+    scenes = _scenes(args.data, args.split, hz=args.hz)
+    if args.limit and args.limit < len(scenes):
+        scenes = scenes.subset(np.arange(args.limit))
+    enc = _memory_encoder(mem, args.encoder)
+    query = _producer(args.producer, enc, mem).produce(scenes)
+    exclude = {"log": scenes.log_keys} if args.exclude_own_log and "log" in mem.metadata else None
+    return mem, scenes, mem.search(query, min(args.k, len(mem)), exclude=exclude)
+
+
+def cmd_search(args) -> int:
+    mem, scenes, res = _run_queries(args)
+    if args.out:
+        np.savez(args.out, ids=res.ids, scores=res.scores, trajectories=res.trajectories)
+    if args.json:
+        print(json.dumps({"ids": res.ids.tolist(), "scores": res.scores.tolist()}))
+        return 0
+    for b in range(min(len(res), args.show)):
+        top = ", ".join(f"{i}:{s:.4f}" for i, s in zip(res.ids[b, :5], res.scores[b, :5]))
+        print(f"query {b}: {top}{' …' if res.k > 5 else ''}")
+    print(f"{len(res)} queries, k = {res.k}" + (f"; results in {args.out}" if args.out else ""))
+    return 0
+
+
+def cmd_stats(args) -> int:
+    from .stats import candidate_stats
+
+    mem, scenes, res = _run_queries(args)
+    st = candidate_stats(res, scenes.future, ego_speed=scenes.speed)
+    if args.json:
+        print(json.dumps(st, indent=2))
+        return 0
+    print(f"{args.memory}: {len(mem):,} trajectories; {len(res)} queries ({args.producer}), k = {res.k}")
+    for key, v in st.items():
+        print(f"  {key:<22} {v:.4f}")
+    return 0
 
 
 def _demo_scenes(args):
@@ -238,6 +366,42 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("path", help="a memory file (.h5, .hdf5) or store (.zarr)")
     i.add_argument("--json", action="store_true", help="print the header facts as JSON")
     i.set_defaults(func=cmd_info)
+    b = sub.add_parser("build", help="encode trajectories and save a memory (.h5 or .zarr)")
+    b.add_argument("output", help="memory file to write (.h5, .hdf5 or .zarr)")
+    b.add_argument(
+        "--data", required=True, help="windows .npz, or trajectories .npy ((N,8,3), or (N,40,3) at 10 Hz)"
+    )
+    b.add_argument(
+        "--split",
+        choices=("train", "test", "all"),
+        default="train",
+        help="for windows files: which part of the split by log (default train)",
+    )
+    b.add_argument("--encoder", default="fourier", help="fourier, coordinate, or a checkpoint directory")
+    b.add_argument("--dedup", choices=("exact",), default=None)
+    b.add_argument("--hz", type=float, default=10.0, help="sampling rate of an (N, 40, 3) vocabulary")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=cmd_build)
+    for name, func, helptext in (
+        ("search", cmd_search, "query a saved memory and print the top-K"),
+        ("stats", cmd_stats, "candidate-set statistics of a producer on a memory"),
+    ):
+        c = sub.add_parser(name, help=helptext)
+        c.add_argument("memory", help="a saved memory (.h5, .hdf5, .zarr)")
+        c.add_argument("--data", required=True, help="scenes: a windows .npz (or trajectories .npy)")
+        c.add_argument("--split", choices=("train", "test", "all"), default="test")
+        c.add_argument("--producer", choices=PRODUCERS, default="oracle")
+        c.add_argument("--k", type=int, default=300)
+        c.add_argument("--limit", type=int, default=0, help="use only the first N scenes")
+        c.add_argument("--encoder", default=None, help="override the memory's recorded encoder")
+        c.add_argument("--exclude-own-log", action="store_true", help="never retrieve a scene's own log")
+        c.add_argument("--hz", type=float, default=10.0)
+        c.add_argument("--json", action="store_true")
+        if name == "search":
+            c.add_argument("--out", default=None, help="write ids, scores, trajectories to this .npz")
+            c.add_argument("--show", type=int, default=5, help="queries to print")
+        c.set_defaults(func=func)
     t = sub.add_parser("train-encoder", help="train the Stage-1 trajectory autoencoder (needs torch)")
     t.add_argument("--data", required=True, help="windows .npz (split by log for validation)")
     t.add_argument("--vocab", default=None, help="optional (N, 8, 3) .npy joining the training set")

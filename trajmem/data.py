@@ -211,3 +211,31 @@ def windows_from_log(
         ),
         skipped,
     )
+
+
+def from_navsim_poses(poses: object, name: str = "poses") -> np.ndarray:
+    """NAVSIM-style future poses ``(N, 8, 3)`` (x, y, heading in the rear-axle ego frame) as
+    trajmem trajectories: validated, float32, headings unwrapped from 0 at t."""
+    from .trajectory import as_trajectories
+
+    traj = as_trajectories(poses, name, horizon=HORIZON).astype(np.float64)
+    n = len(traj)
+    traj[..., 2] = np.unwrap(np.concatenate([np.zeros((n, 1)), traj[..., 2]], 1), axis=1)[:, 1:]
+    return traj.astype(np.float32)
+
+
+def subsample_vocabulary(vocab: object, hz: float = 10.0, name: str = "vocabulary") -> np.ndarray:
+    """A trajectory vocabulary recorded at ``hz`` (e.g. GTRS's ``(N, 40, 3)`` at 10 Hz, pose k at
+    t + (k+1)/hz) subsampled to the 8 poses at 0.5 s: ``vocab[:, 4::5]`` at 10 Hz."""
+    from ._validate import as_float_array
+
+    arr = as_float_array(vocab, name, np.float32)
+    step = 0.5 * hz
+    if arr.ndim != 3 or arr.shape[2] not in (2, 3) or abs(step - round(step)) > 1e-9 or step < 1:
+        raise ShapeError(
+            f"{name} must be (N, T, 3) sampled at a multiple of 2 Hz, got {arr.shape} at {hz} Hz"
+        )
+    step = int(round(step))
+    if arr.shape[1] != HORIZON * step:
+        raise ShapeError(f"{name} at {hz:g} Hz must have {HORIZON * step} poses (4 s), got shape {arr.shape}")
+    return from_navsim_poses(arr[:, step - 1 :: step], name)

@@ -37,21 +37,73 @@ def candidate_stats(
     *,
     ks: Sequence[int] = DEFAULT_KS,
     radii: Sequence[float] = COVERAGE_RADII,
+    ego_speed: object | None = None,
+    diversity_k: int = 50,
+    merge_radius: float = 0.1,
 ) -> dict[str, float]:
-    """minADE@k / minFDE@k (m, mean over scenes) for each ``k ≤ K`` in ``ks``, the share of
-    scenes with a candidate within each ADE radius (m), and the mean rank of the best one."""
+    """What a candidate set can reach, averaged over scenes (metres, m/s, m/s², rad/s).
+
+    - ``minADE@k`` / ``minFDE@k`` for each ``k ≤ K`` in ``ks``;
+    - ``coverage@Rm``: share of scenes with a candidate within ADE ``R`` (each of ``radii``);
+    - ``best_rank_mean``: mean 1-based rank of the candidate of least ADE;
+    - ``margin_top1_top2`` / ``margin_top1_topK``: retrieval-score gaps;
+    - over the first ``diversity_k`` candidates: ``pairwise_ade`` (mean ADE between two
+      candidates), ``endpoint_spread`` (mean distance of the endpoints to their centroid),
+      ``distinct`` (candidates left after greedily merging those within ``merge_radius`` ADE of
+      a better-ranked kept one) and ``duplicate_share`` (``1 − distinct / k``);
+    - candidate kinematics from 0.5 s finite differences (the origin first): mean speed,
+      mean of each candidate's peak |longitudinal acceleration|, |jerk|, |yaw rate|, and
+      ``outside_comfort``, the share of candidates breaking a comfort bound of DESIGN.md;
+    - with ``ego_speed (B,)``: ``speed_mismatch``, mean |first-step speed − ego speed|.
+    """
+    from .kinematics import COMFORT, from_poses
+
     ade = candidate_ade(result, ground_truth)
     fde = candidate_fde(result, ground_truth)
+    b, k = ade.shape
     out: dict[str, float] = {}
-    for k in ks:
-        if k <= result.k:
-            out[f"minADE@{k}"] = float(ade[:, :k].min(1).mean())
-            out[f"minFDE@{k}"] = float(fde[:, :k].min(1).mean())
+    for kk in ks:
+        if kk <= k:
+            out[f"minADE@{kk}"] = float(ade[:, :kk].min(1).mean())
+            out[f"minFDE@{kk}"] = float(fde[:, :kk].min(1).mean())
     best = ade.min(1)
     for r in radii:
         out[f"coverage@{r:g}m"] = float((best <= r).mean())
     out["best_rank_mean"] = float(ade.argmin(1).mean() + 1)
+    sc = result.scores.astype(np.float64)
+    out["margin_top1_top2"] = float((sc[:, 0] - sc[:, 1]).mean()) if k > 1 else 0.0
+    out["margin_top1_topK"] = float((sc[:, 0] - sc[:, -1]).mean())
+    dk = min(diversity_k, k)
+    cand = result.trajectories[:, :dk, :, :2].astype(np.float64)
+    pair = np.linalg.norm(cand[:, :, None] - cand[:, None], axis=-1).mean(-1)  # (B, dk, dk)
+    out["pairwise_ade"] = float(pair.sum((1, 2)).mean() / max(dk * (dk - 1), 1))
+    ends = cand[:, :, -1]
+    out["endpoint_spread"] = float(np.linalg.norm(ends - ends.mean(1, keepdims=True), axis=-1).mean())
+    distinct = np.array([_greedy_distinct(pair[i], merge_radius) for i in range(b)])
+    out["distinct"] = float(distinct.mean())
+    out["duplicate_share"] = float(1.0 - distinct.mean() / dk)
+    flat = result.trajectories.reshape(b * k, *result.trajectories.shape[2:])
+    kin = from_poses(flat, dt=0.5)
+    out["speed_mean"] = float(kin.speed.mean())
+    out["peak_lon_accel_mean"] = float(np.abs(kin.lon_accel[:, 1:]).max(1).mean())
+    out["peak_jerk_mean"] = float(np.abs(kin.jerk[:, 1:]).max(1).mean())
+    out["peak_yaw_rate_mean"] = float(np.abs(kin.yaw_rate).max(1).mean())
+    out["outside_comfort"] = float(1.0 - kin.within(COMFORT).mean())
+    if ego_speed is not None:
+        v = np.asarray(ego_speed, dtype=np.float64).reshape(-1)
+        if v.shape != (b,):
+            raise ShapeError(f"ego_speed must be ({b},), got shape {v.shape}")
+        first = np.linalg.norm(result.trajectories[:, :, 0, :2], axis=-1) / 0.5
+        out["speed_mismatch"] = float(np.abs(first - v[:, None]).mean())
     return out
+
+
+def _greedy_distinct(pair_ade: np.ndarray, radius: float) -> int:
+    kept: list[int] = []
+    for j in range(len(pair_ade)):
+        if all(pair_ade[j, i] > radius for i in kept):
+            kept.append(j)
+    return len(kept)
 
 
 def nearest_by_ade(memory_trajectories: np.ndarray, queries: np.ndarray, *, chunk: int = 2048):

@@ -35,5 +35,30 @@ __all__ = [
     "CoordinateEncoder",
     "fingerprint_of",
     "canonical_json",
+    "from_config",
     *_LAZY,
 ]
+
+
+def from_config(config: dict):
+    """Rebuild an encoder from its ``config()`` (as recorded in a memory's header): the numpy
+    encoders from their parameters, a learned one from its checkpoint."""
+    from ..errors import ConfigError
+
+    if not isinstance(config, dict) or "class" not in config:
+        raise ConfigError(f"not an encoder configuration: {config!r:.120}")
+    cls = config["class"]
+    params = {k: v for k, v in config.items() if k not in ("class", "version", "latent_dim", "checkpoint")}
+    if "channels" in params:
+        params["channels"] = tuple(params["channels"])
+    if cls == "trajmem.encoders.FourierEncoder":
+        return FourierEncoder(**params)
+    if cls == "trajmem.encoders.CoordinateEncoder":
+        return CoordinateEncoder(**params)
+    if cls == "trajmem.encoders.TrajectoryEncoder":
+        if not config.get("checkpoint"):
+            raise ConfigError("this TrajectoryEncoder was never saved: its configuration names no checkpoint")
+        from .transformer import TrajectoryEncoder
+
+        return TrajectoryEncoder.load(config["checkpoint"])
+    raise ConfigError(f"unknown encoder class {cls!r}")
