@@ -21,6 +21,7 @@ from .schema import (
     Header,
     TruncatedFileError,
     UnsupportedVersionError,
+    checksums_for_append,
     decode_column,
     make_header,
     memory_arrays,
@@ -184,7 +185,7 @@ def _append(container: str, path: Path, old: Header, mem, arrays) -> Origin | No
             row_shape=spec.row_shape,
             block_rows=spec.block_rows,
             kind=kind,
-            checksums=tuple(hdf5.checksums_for_append(arr, spec, old.n)),
+            checksums=tuple(checksums_for_append(arr, spec, old.n)),
         )
     from dataclasses import replace
 

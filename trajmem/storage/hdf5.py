@@ -31,7 +31,6 @@ from .schema import (
     ForeignFileError,
     Header,
     TruncatedFileError,
-    block_checksums,
     crc32c,
 )
 
@@ -249,8 +248,3 @@ def _slot_seq(path: Path, slot: int) -> int | None:
     with _open(path) as f:
         got = _unpack(f["header"][slot])
     return None if got is None else got[0]
-
-
-def checksums_for_append(arr: np.ndarray, old_spec, n_old: int) -> list[int]:
-    first = n_old // old_spec.block_rows
-    return list(old_spec.checksums[:first]) + block_checksums(arr, old_spec.block_rows, first)

@@ -186,6 +186,12 @@ def block_checksums(arr: np.ndarray, block_rows: int, start_block: int = 0) -> l
     return [crc32c(arr[s : s + block_rows]) for s in range(start_block * block_rows, len(arr), block_rows)]
 
 
+def checksums_for_append(arr: np.ndarray, old_spec: ArraySpec, n_old: int) -> list[int]:
+    """Block checksums after rows were appended: the full blocks below ``n_old`` keep theirs."""
+    first = n_old // old_spec.block_rows
+    return list(old_spec.checksums[:first]) + block_checksums(arr, old_spec.block_rows, first)
+
+
 def verify_blocks(arr: np.ndarray, spec: ArraySpec, name: str, where: str) -> None:
     got = block_checksums(arr, spec.block_rows)
     for i, (a, b) in enumerate(zip(got, spec.checksums)):

@@ -13,7 +13,6 @@ replacement; older ones are deleted.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
@@ -257,8 +256,3 @@ def _check_chunks_present(adir: Path, z, where: str, name: str) -> None:
         raise CorruptedFileError(
             f"{where}: array {name!r} is missing chunk(s) {missing[:5]} (rows {missing[0] * chunk}..)"
         )
-
-
-def remove_if_empty(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        path.rmdir()
