@@ -92,18 +92,29 @@ def constant_velocity(
     return out.astype(np.float32)
 
 
-class ConstantVelocityProducer:
-    """Encodes the constant-velocity extrapolation of the ego history."""
+class _ExtrapolatingProducer:
+    """Encodes a kinematic extrapolation of the ego history (``history``, ``speed``)."""
 
-    name = "constant_velocity"
+    name = ""
 
     def __init__(self, encoder: Any, horizon: int = 8) -> None:
         self.encoder = encoder
         self.horizon = horizon
 
+    @staticmethod
+    def extrapolate(history: np.ndarray, speed: np.ndarray | None, horizon: int) -> np.ndarray:
+        raise NotImplementedError
+
     def produce(self, batch: _Scenes) -> Query:
-        cv = constant_velocity(batch.history, getattr(batch, "speed", None), self.horizon)
-        return _encode_query(self.encoder, cv)
+        future = self.extrapolate(batch.history, getattr(batch, "speed", None), self.horizon)
+        return _encode_query(self.encoder, future)
+
+
+class ConstantVelocityProducer(_ExtrapolatingProducer):
+    """Encodes the constant-velocity extrapolation of the ego history."""
+
+    name = "constant_velocity"
+    extrapolate = staticmethod(lambda h, v, n: constant_velocity(h, v, n))
 
 
 def constant_turn_rate(
@@ -134,18 +145,11 @@ def constant_turn_rate(
     return np.stack([x, y, h], -1).astype(np.float32)
 
 
-class ConstantTurnRateProducer:
+class ConstantTurnRateProducer(_ExtrapolatingProducer):
     """Encodes the constant-speed, constant-yaw-rate extrapolation of the ego history."""
 
     name = "constant_turn_rate"
-
-    def __init__(self, encoder: Any, horizon: int = 8) -> None:
-        self.encoder = encoder
-        self.horizon = horizon
-
-    def produce(self, batch: _Scenes) -> Query:
-        ctrv = constant_turn_rate(batch.history, getattr(batch, "speed", None), self.horizon)
-        return _encode_query(self.encoder, ctrv)
+    extrapolate = staticmethod(lambda h, v, n: constant_turn_rate(h, v, n))
 
 
 def _batch_size(batch: Any) -> int:
