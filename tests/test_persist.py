@@ -200,6 +200,12 @@ def test_foreign_files(tmp_path):
     (tmp_path / "plain.zarr").mkdir()
     with pytest.raises(ForeignFileError, match="not a zarr v3 store"):
         trajmem.TrajectoryMemory.load(tmp_path / "plain.zarr")
+    with pytest.raises(ForeignFileError, match="refusing to overwrite"):
+        make_memory(50).save(tmp_path / "other.h5")  # the user's own HDF5 file survives
+    with h5py.File(tmp_path / "other.h5", "r") as f:
+        assert "x" in f
+    with pytest.raises(ForeignFileError, match="refusing to overwrite"):
+        make_memory(50).save(tmp_path / "text.h5")
     (tmp_path / "plain.zarr" / "precious.txt").write_text("user data")
     with pytest.raises(ForeignFileError, match="refusing to overwrite"):
         make_memory(50).save(tmp_path / "plain.zarr")

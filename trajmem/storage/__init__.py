@@ -149,6 +149,15 @@ def save(mem, path: str | Path, *, reserve: int | None = None) -> Origin:
     atomic.remove_stale_temps(path)  # siblings left by writers that died
     if container == "zarr" and path.is_dir():
         atomic.remove_stale_temps(path / zarr_store.ROOT_META)
+    if container == "hdf5" and path.exists():
+        try:
+            read_header(path)
+        except ForeignFileError:  # never replace a file that is not a memory
+            raise ForeignFileError(
+                f"{str(path)!r} exists and is not a trajmem memory; refusing to overwrite it"
+            ) from None
+        except StorageError:
+            pass  # a damaged memory may be replaced by a good one
     arrays = memory_arrays(mem)
     origin: Origin | None = getattr(mem, "_origin", None)
     if origin is not None and origin.path == path.resolve() and path.exists() and origin.n <= len(mem):
