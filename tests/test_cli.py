@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,3 +159,44 @@ def test_cli_error_paths(tmp_path, capsys):
     assert "'keys'" in err and "checksum" in err
     # missing data file
     assert main(["build", str(tmp_path / "x.h5"), "--data", str(tmp_path / "none.npz")]) == 2
+
+
+def test_construction_commands(tmp_path, capsys):
+    require(WINDOWS)
+    d, v, a = tmp_path / "d.npz", tmp_path / "v.npz", tmp_path / "a.npz"
+    assert main(["dedup", str(WINDOWS), str(d), "--tolerance", "0.5", "--json", "--quiet"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["kept"] < rep["input"] == 4460
+    with np.load(d) as z:
+        assert z["counts"].sum() == 4460 and len(z["trajectories"]) == rep["kept"]
+    assert main(["vocab", str(WINDOWS), str(v), "--k", "32", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["k"] == 32
+    assert main(["vocab", str(WINDOWS), str(tmp_path / "big.npz"), "--k", "500"]) == 2
+    assert "39 per centre" in capsys.readouterr().err
+    assert main(["augment", str(d), str(a), "--include-original", "--json"]) == 0
+    capsys.readouterr()
+    mem = tmp_path / "m.h5"
+    assert main(["build", str(mem), "--data", str(v), "--quiet"]) == 0  # a trajectory set builds too
+    capsys.readouterr()
+    png = tmp_path / "cov.png"
+    rc = main(
+        [
+            "coverage",
+            str(d),
+            str(v),
+            str(a),
+            str(mem),
+            "--queries",
+            str(WINDOWS),
+            "--plot",
+            str(png),
+            "--json",
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    rows = json.loads(capsys.readouterr().out)
+    cov = {Path(r["memory"]).name: r["coverage@1m"] for r in rows}
+    assert cov["v.npz"] == cov["m.h5"] and cov["a.npz"] >= cov["d.npz"]
+    assert png.stat().st_size > 1000
+    assert main(["dedup", str(WINDOWS), str(tmp_path / "x.txt")]) == 2  # outputs are .npz sets

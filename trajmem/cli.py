@@ -37,6 +37,18 @@ def _scenes(path: str, split: str, seed: int = 42, hz: float = 10.0):
     p = Path(path)
     if not p.exists():
         raise DataFileError(f"data file {path!r} does not exist")
+    if p.suffix == ".npz" and _is_trajectory_set(p):
+        with np.load(p, allow_pickle=False) as z:
+            traj = from_navsim_poses(z["trajectories"])
+        n = len(traj)
+        return Windows(
+            future=traj,
+            history=np.zeros((n, 4, 3), np.float32),
+            speed=np.zeros(n, np.float32),
+            source=np.full(n, p.stem),
+            log=np.array([f"{p.stem}/{i}" for i in range(n)]),
+            t=np.zeros(n),
+        )
     if p.suffix == ".npz":
         w = load_windows(p)
         if split == "all":
@@ -62,6 +74,124 @@ def _scenes(path: str, split: str, seed: int = 42, hz: float = 10.0):
             t=np.zeros(n),
         )
     raise DataFileError(f"{path!r}: expected a windows .npz or a trajectories .npy")
+
+
+def _is_trajectory_set(p: Path) -> bool:
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return "trajectories" in z.files and "past" not in z.files
+    except Exception:
+        return False
+
+
+def _memory_trajectories(path: str, split: str) -> np.ndarray:
+    """Trajectories of a memory given as a saved memory, a trajectory set or a windows file."""
+    if Path(path).suffix in (".h5", ".hdf5", ".zarr"):
+        from .memory import TrajectoryMemory
+
+        return np.asarray(TrajectoryMemory.load(path).trajectories)
+    return _scenes(path, split).future
+
+
+def _write_set(out: str, trajectories: np.ndarray, **provenance: np.ndarray) -> None:
+    from .errors import ConfigError
+    from .storage import atomic
+
+    path = Path(out)
+    if path.suffix != ".npz":
+        raise ConfigError(f"the output must be an .npz trajectory set, got {out!r}")
+    tmp = atomic.temp_sibling(path)
+    with open(tmp, "wb") as fh:
+        np.savez(fh, trajectories=trajectories, **provenance)
+    atomic.replace(tmp, path)
+
+
+def cmd_dedup(args) -> int:
+    from .construct import merge_near_duplicates
+
+    traj = _scenes(args.input, args.split).future
+    m = merge_near_duplicates(traj, args.tolerance, progress=not args.quiet)
+    _write_set(args.output, traj[m.keep], source_rows=m.keep, counts=m.counts)
+    rep = {"input": len(traj), "kept": len(m.keep), "tolerance_m": args.tolerance, "output": args.output}
+    print(
+        json.dumps(rep)
+        if args.json
+        else f"kept {len(m.keep):,} of {len(traj):,} trajectories "
+        f"(merged within {args.tolerance:g} m ADE) -> {args.output}"
+    )
+    return 0
+
+
+def cmd_vocab(args) -> int:
+    from .construct import kmeans_vocabulary
+
+    traj = _scenes(args.input, args.split).future
+    enc = _encoder(args.encoder) if args.space == "key" else None
+    v = kmeans_vocabulary(traj, args.k, seed=args.seed, space=args.space, encoder=enc)
+    _write_set(args.output, v.centres, cluster_size=v.sizes)
+    rep = {
+        "input": len(traj),
+        "k": args.k,
+        "backend": v.backend,
+        "output": args.output,
+        "smallest_cluster": int(v.sizes.min()),
+        "largest_cluster": int(v.sizes.max()),
+    }
+    print(
+        json.dumps(rep)
+        if args.json
+        else f"{args.k} k-means centres ({v.backend}, {args.space} space, "
+        f"clusters of {v.sizes.min()}..{v.sizes.max()}) of {len(traj):,} trajectories -> {args.output}"
+    )
+    return 0
+
+
+def cmd_augment(args) -> int:
+    from .construct import augment
+
+    traj = _scenes(args.input, args.split).future
+    a = augment(traj)
+    both = np.concatenate([traj, a.trajectories]) if args.include_original else a.trajectories
+    _write_set(args.output, both, source_rows=a.source, transform=a.transform, parameter=a.parameter)
+    rep = {"input": len(traj), "augmented": len(a.trajectories), "written": len(both), "output": args.output}
+    print(
+        json.dumps(rep)
+        if args.json
+        else f"{len(a.trajectories):,} augmented trajectories inside the "
+        f"comfort bounds from {len(traj):,} ({len(both):,} written) -> {args.output}"
+    )
+    return 0
+
+
+def cmd_coverage(args) -> int:
+    from tqdm.auto import tqdm
+
+    from .coverage import coverage_report
+
+    queries = _scenes(args.queries, args.split).future
+    rows = []
+    for m in tqdm(args.memories, desc="coverage", disable=args.quiet or args.json, leave=False):
+        traj = _memory_trajectories(m, "train")
+        rows.append({"memory": m, **coverage_report(traj, queries)})
+    if args.plot:
+        from .plots import plot_coverage_vs_size
+
+        plot_coverage_vs_size(
+            {Path(r["memory"]).name: ([r["size"]], [r["coverage@1m"]]) for r in rows}, args.plot
+        )
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    cols = ["size", "ade_mean", "ade_median", "fde_mean", "coverage@0.5m", "coverage@1m", "coverage@2m"]
+    print(f"{len(queries):,} queries from {args.queries} ({args.split})")
+    print("| memory | " + " | ".join(cols) + " |\n" + "|---" * (len(cols) + 1) + "|")
+    for r in rows:
+        print(
+            f"| {r['memory']} | "
+            + " | ".join(f"{r[c]:.3f}" if c != "size" else f"{int(r[c]):,}" for c in cols)
+            + " |"
+        )
+    return 0
 
 
 PRODUCERS = ("oracle", "constant_velocity", "constant_turn_rate", "medoid", "random")
@@ -402,6 +532,35 @@ def build_parser() -> argparse.ArgumentParser:
             c.add_argument("--out", default=None, help="write ids, scores, trajectories to this .npz")
             c.add_argument("--show", type=int, default=5, help="queries to print")
         c.set_defaults(func=func)
+    for name, func, helptext in (
+        ("dedup", cmd_dedup, "merge near-duplicate trajectories (exact, ADE tolerance in metres)"),
+        ("vocab", cmd_vocab, "a k-means vocabulary of trajectories (FAISS or scikit-learn)"),
+        ("augment", cmd_augment, "kinematic augmentation inside the comfort bounds"),
+    ):
+        c = sub.add_parser(name, help=helptext)
+        c.add_argument("input", help="windows .npz, trajectory set .npz or trajectories .npy")
+        c.add_argument("output", help="trajectory set to write (.npz, with provenance)")
+        c.add_argument("--split", choices=("train", "test", "all"), default="train")
+        c.add_argument("--json", action="store_true")
+        c.add_argument("--quiet", action="store_true")
+        if name == "dedup":
+            c.add_argument("--tolerance", type=float, default=0.1, help="ADE in metres (default 0.1)")
+        if name == "vocab":
+            c.add_argument("--k", type=int, required=True)
+            c.add_argument("--space", choices=("trajectory", "key"), default="trajectory")
+            c.add_argument("--encoder", default="fourier", help="for --space key")
+            c.add_argument("--seed", type=int, default=42)
+        if name == "augment":
+            c.add_argument("--include-original", action="store_true")
+        c.set_defaults(func=func)
+    cv = sub.add_parser("coverage", help="nearest-memory ADE/FDE and coverage of held-out queries")
+    cv.add_argument("memories", nargs="+", help="memories: .h5/.zarr, trajectory sets, windows (train split)")
+    cv.add_argument("--queries", required=True, help="windows .npz of the queries")
+    cv.add_argument("--split", choices=("train", "test", "all"), default="test")
+    cv.add_argument("--plot", default=None, help="write coverage@1m against memory size to this PNG")
+    cv.add_argument("--json", action="store_true")
+    cv.add_argument("--quiet", action="store_true")
+    cv.set_defaults(func=cmd_coverage)
     t = sub.add_parser("train-encoder", help="train the Stage-1 trajectory autoencoder (needs torch)")
     t.add_argument("--data", required=True, help="windows .npz (split by log for validation)")
     t.add_argument("--vocab", default=None, help="optional (N, 8, 3) .npy joining the training set")

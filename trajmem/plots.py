@@ -76,3 +76,30 @@ def plot_candidates_bev(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_coverage_vs_size(
+    series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+    path: str | Path,
+    *,
+    radius: float = 1.0,
+    title: str = "",
+) -> Path:
+    """Coverage at ``radius`` (share of held-out queries) against memory size (log axis), one
+    line or point set per kind of memory."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for name, (sizes, cov) in series.items():
+        ax.plot(sizes, cov, marker="o", label=name)
+    ax.set_xscale("log")
+    ax.set_xlabel("memory size (trajectories)")
+    ax.set_ylabel(f"coverage @ {radius:g} m ADE")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title or "Which memory covers held-out driving")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
