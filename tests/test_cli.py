@@ -178,6 +178,12 @@ def test_construction_commands(tmp_path, capsys):
     mem = tmp_path / "m.h5"
     assert main(["build", str(mem), "--data", str(v), "--quiet"]) == 0  # a trajectory set builds too
     capsys.readouterr()
+    import trajmem
+
+    assert "cluster_size" in trajmem.TrajectoryMemory.load(mem).metadata  # provenance travels
+    assert main(["build", str(tmp_path / "d.h5"), "--data", str(d), "--quiet"]) == 0
+    assert trajmem.TrajectoryMemory.load(tmp_path / "d.h5").counts.sum() == 4460
+    capsys.readouterr()
     png = tmp_path / "cov.png"
     rc = main(
         [

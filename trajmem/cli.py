@@ -223,7 +223,28 @@ def cmd_build(args) -> int:
     scenes = _scenes(args.data, args.split, hz=args.hz)
     enc = _encoder(args.encoder)
     meta = {"source": scenes.source, "log": scenes.log_keys, "t": scenes.t}
-    mem = TrajectoryMemory.build(scenes.future, enc, metadata=meta, dedup=args.dedup, progress=not args.quiet)
+    counts = None
+    if Path(args.data).suffix == ".npz" and _is_trajectory_set(Path(args.data)):
+        # provenance of dedup / vocab / augment sets travels as metadata (counts as counts)
+        with np.load(args.data, allow_pickle=False) as z:
+            n = len(scenes.future)
+            extra = {k: z[k] for k in z.files if k != "trajectories" and z[k].shape == (n,)}
+        counts = extra.pop("counts", None)
+        meta = {"source": scenes.source, **extra}
+    if counts is not None and args.dedup is None:
+        mem = TrajectoryMemory.from_keys(
+            enc.encode(scenes.future),
+            scenes.future,
+            fingerprint=enc.fingerprint,
+            normalization=enc.normalization,
+            metadata=meta,
+            counts=counts,
+            encoder_config=enc.config(),
+        )
+    else:
+        mem = TrajectoryMemory.build(
+            scenes.future, enc, metadata=meta, dedup=args.dedup, progress=not args.quiet
+        )
     mem.save(args.output)
     info = {
         "output": args.output,
