@@ -187,6 +187,7 @@ class TrajectoryMemory:
         ids_arr = np.arange(n, dtype=np.int64) if ids is None else _as_ids(ids, n)
         self._lock = threading.Lock()
         self._origin = None  # set by save/load: where this memory lives on disk
+        self._indexes: dict[str, tuple[Any, int]] = {}
         self._store = _Store(
             keys=_readonly(key_arr),
             trajectories=_readonly(traj),
@@ -225,6 +226,7 @@ class TrajectoryMemory:
         self._encoder_config = None if encoder_config is None else dict(encoder_config)
         self._lock = threading.Lock()
         self._origin = None
+        self._indexes = {}
         traj = as_trajectories(trajectories)
         if len(traj) != n:
             raise ShapeError(f"{len(traj)} trajectories for {n} ids")
@@ -478,6 +480,44 @@ class TrajectoryMemory:
     def counts(self) -> np.ndarray | None:
         return self._store.counts
 
+    # -- indexes ------------------------------------------------------------------------
+    def add_index(self, spec: str, **params: Any):
+        """Build an index over the current keys and attach it under ``spec``: ``"reduced"``
+        (PCA projection; ``dim=``, ``alpha=``) or ``"faiss:<factory string>"`` (``alpha=``).
+        Search with ``mem.search(q, k, index=spec)``; results are re-scored canonically."""
+        store = self._store
+        if spec == "reduced":
+            from .index.reduced import ReducedIndex
+
+            idx = ReducedIndex.build(store.keys, **params)
+        elif isinstance(spec, str) and spec.startswith("faiss:"):
+            from .index.faiss_index import FaissIndex
+
+            idx = FaissIndex.build(store.keys, spec[len("faiss:") :], **params)
+        else:
+            raise ConfigError(f"unknown index {spec!r}: use 'flat', 'reduced' or 'faiss:<factory string>'")
+        self._indexes[spec] = (idx, len(store.ids))
+        return idx
+
+    @property
+    def indexes(self) -> list[str]:
+        return ["flat", *self._indexes]
+
+    def _index(self, name: str, store: _Store, chunk_rows: int | None):
+        if name == "flat":
+            return FlatIndex(store.keys, chunk_rows=chunk_rows)
+        if name not in self._indexes:
+            raise ConfigError(
+                f"no index {name!r} on this memory (have {self.indexes}); add it with add_index"
+            )
+        idx, n = self._indexes[name]
+        if n != len(store.ids):
+            raise ConfigError(
+                f"index {name!r} was built over {n} rows but the memory now has {len(store.ids)}: "
+                "it is stale, rebuild it with add_index"
+            )
+        return idx
+
     # -- search -------------------------------------------------------------------------
     def query_keys(
         self, query: Query | object, *, fingerprint: str | None = None, unchecked: bool = False
@@ -521,6 +561,8 @@ class TrajectoryMemory:
         fingerprint: str | None = None,
         unchecked: bool = False,
         chunk_rows: int | None = None,
+        index: str = "flat",
+        params: Mapping[str, Any] | None = None,
     ) -> SearchResult:
         """Exact top-``k`` candidates of each query by cosine, canonical scores.
 
@@ -529,7 +571,9 @@ class TrajectoryMemory:
         (one array for all, or a sequence of B arrays), and a metadata column to a value
         (one for all, or ``(B,)``) whose rows a query may not return: ``{"log": query_logs}``
         keeps every scene from retrieving its own log. ``k`` must be in ``1..available``.
-        ``chunk_rows`` bounds the rows scored at once (results never depend on it).
+        ``chunk_rows`` bounds the rows scored at once (results never depend on it). ``index``
+        names an index added with :meth:`add_index` (default ``"flat"``, exact); ``params`` are
+        its per-call parameters (``alpha``, ``nprobe``, ``ef_search``).
         """
         store = self._store
         q32 = self.query_keys(query, fingerprint=fingerprint, unchecked=unchecked)
@@ -552,8 +596,8 @@ class TrajectoryMemory:
             isinstance(chunk_rows, bool) or not isinstance(chunk_rows, (int, np.integer)) or chunk_rows < 1
         ):
             raise ConfigError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
-        index = FlatIndex(store.keys, chunk_rows=chunk_rows)
-        shortlists = index.shortlists(q32, k, row_filter=row_filter)
+        idx = self._index(index, store, chunk_rows)
+        shortlists = idx.shortlists(q32, k, row_filter=row_filter, **dict(params or {}))
         rows, scores = canonical_topk(store.keys, shortlists, q32.astype(np.float64), store.ids, k)
         return SearchResult(
             ids=store.ids[rows],
