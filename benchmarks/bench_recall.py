@@ -6,7 +6,7 @@ velocity, medoid) and two encoders (Fourier; the trained Stage-1 encoder from th
 
 Queries are the held-out logs of real_windows.npz (split by log, seed 42), never memory rows.
 The Stage-1 encoder is read from $TRAJMEM_CACHE/encoders/stage1-small (regenerate it with
-`python benchmarks/bench_stage1.py --epochs 120 --lr 1e-3`); without it, that encoder's rows
+`python benchmarks/bench_stage1.py --epochs 200 --lr 1e-3`); without it, that encoder's rows
 are skipped with a note. Writes benchmarks/results/bench_recall.json and two plots beside it.
 """
 
