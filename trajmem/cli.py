@@ -29,9 +29,24 @@ def _encoder(name: str):
     return TrajectoryEncoder.load(name)  # a checkpoint directory
 
 
+def _trajectory_scenes(traj: np.ndarray, name: str):
+    """Scenes of a bare trajectory set: no history or speed; each row its own log."""
+    from .data import Windows
+
+    n = len(traj)
+    return Windows(
+        future=traj,
+        history=np.zeros((n, 4, 3), np.float32),
+        speed=np.zeros(n, np.float32),
+        source=np.full(n, name),
+        log=np.array([f"{name}/{i}" for i in range(n)]),
+        t=np.zeros(n),
+    )
+
+
 def _scenes(path: str, split: str, seed: int = 42, hz: float = 10.0):
     """Trajectories (and, for windows files, scenes with history) from a data file."""
-    from .data import Windows, from_navsim_poses, load_windows, split_by_log, subsample_vocabulary
+    from .data import from_navsim_poses, load_windows, split_by_log, subsample_vocabulary
     from .errors import DataFileError
 
     p = Path(path)
@@ -39,16 +54,7 @@ def _scenes(path: str, split: str, seed: int = 42, hz: float = 10.0):
         raise DataFileError(f"data file {path!r} does not exist")
     if p.suffix == ".npz" and _is_trajectory_set(p):
         with np.load(p, allow_pickle=False) as z:
-            traj = from_navsim_poses(z["trajectories"])
-        n = len(traj)
-        return Windows(
-            future=traj,
-            history=np.zeros((n, 4, 3), np.float32),
-            speed=np.zeros(n, np.float32),
-            source=np.full(n, p.stem),
-            log=np.array([f"{p.stem}/{i}" for i in range(n)]),
-            t=np.zeros(n),
-        )
+            return _trajectory_scenes(from_navsim_poses(z["trajectories"]), p.stem)
     if p.suffix == ".npz":
         w = load_windows(p)
         if split == "all":
@@ -63,16 +69,7 @@ def _scenes(path: str, split: str, seed: int = 42, hz: float = 10.0):
         traj = (
             from_navsim_poses(arr) if arr.ndim == 3 and arr.shape[1] == 8 else subsample_vocabulary(arr, hz)
         )
-        n = len(traj)
-        zeros = np.zeros((n, 4, 3), np.float32)
-        return Windows(
-            future=traj,
-            history=zeros,
-            speed=np.zeros(n, np.float32),
-            source=np.full(n, p.stem),
-            log=np.array([f"{p.stem}/{i}" for i in range(n)]),
-            t=np.zeros(n),
-        )
+        return _trajectory_scenes(traj, p.stem)
     raise DataFileError(f"{path!r}: expected a windows .npz or a trajectories .npy")
 
 
