@@ -75,3 +75,115 @@ def test_index_errors(real, synth_set):
             5,
             index="reduced",
         )
+
+
+def test_reduced_index_chooses_dim_and_alpha_from_a_target_recall(real):
+    mem, q, exact = real
+    idx = mem.add_index("reduced", name="tuned", target_recall=0.999, k=300)
+    assert {t["dim"] for t in idx.tuning} >= {16, 64}
+    chosen = [t for t in idx.tuning if t["dim"] == idx.z.shape[1]][0]
+    assert chosen["recall"] >= 0.999 and idx.alpha >= chosen["alpha"]
+    res = mem.search(q, 300, index="tuned")
+    assert recall_at_k(res.ids, exact.ids) >= 0.999
+    with pytest.raises(ConfigError, match="no projection"):
+        mem.add_index("reduced", name="impossible", dim=2, target_recall=1.0, max_alpha=1.0)
+
+
+def test_recall_at_k_is_the_share_of_exact_ids_found():
+    exact = np.array([[1, 2, 3, 4], [5, 6, 7, 8]])
+    approx = np.array([[4, 3, 2, 1], [5, 6, 9, 10]])
+    assert trajmem.eval.recall_at_k(approx, exact) == 0.75
+    with pytest.raises(ConfigError, match="one shape"):
+        trajmem.eval.recall_at_k(approx[:, :3], exact)
+
+
+def _mem_on_disk(tmp_path, synth_set, n=600):
+    mem = trajmem.TrajectoryMemory.build(synth_set.future[:n], FourierEncoder(), progress=False)
+    path = tmp_path / "m.h5"
+    mem.save(path)
+    return trajmem.TrajectoryMemory.load(path), path
+
+
+def test_index_files_live_beside_the_memory_and_are_reused(tmp_path, synth_set, monkeypatch):
+    pytest.importorskip("faiss")
+    mem, path = _mem_on_disk(tmp_path, synth_set)
+    q = trajmem.Query(FourierEncoder().encode(synth_set.future[700:710]), mem.fingerprint)
+    a = mem.add_index("faiss:IVF16,Flat")
+    mem.add_index("reduced", dim=16, alpha=4.0)
+    folder = tmp_path / "m.h5.indexes"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "faiss_IVF16_Flat.faiss",
+        "faiss_IVF16_Flat.json",
+        "reduced.json",
+        "reduced.npz",
+    ]
+    again = trajmem.TrajectoryMemory.load(path)
+
+    def no_build(*a, **k):
+        raise AssertionError("a fresh index file must be loaded, not rebuilt")
+
+    monkeypatch.setattr(type(again), "_build_index", no_build)
+    b = again.add_index("faiss:IVF16,Flat")
+    red = again.add_index("reduced", dim=16, alpha=4.0)
+    assert b.index.ntotal == a.index.ntotal and red.z.shape == (600, 16)
+    r1 = mem.search(q, 20, index="faiss:IVF16,Flat", params={"nprobe": 4})
+    r2 = again.search(q, 20, index="faiss:IVF16,Flat", params={"nprobe": 4})
+    np.testing.assert_array_equal(r1.ids, r2.ids)
+    with pytest.raises(AssertionError, match="rebuilt"):  # other parameters: not the saved index
+        again.add_index("reduced", dim=8, alpha=4.0)
+
+
+def test_stale_or_damaged_index_files_are_rebuilt(tmp_path, synth_set):
+    pytest.importorskip("faiss")
+    mem, path = _mem_on_disk(tmp_path, synth_set)
+    mem.add_index("faiss:IVF16,Flat")
+    side = tmp_path / "m.h5.indexes" / "faiss_IVF16_Flat.json"
+    import json
+
+    old = json.loads(side.read_text())["keys_digest"]
+    mem.add(synth_set.future[600:650], FourierEncoder(), progress=False)
+    mem.save(path)
+    grown = trajmem.TrajectoryMemory.load(path)
+    idx = grown.add_index("faiss:IVF16,Flat")  # the keys changed: the saved index is stale
+    assert idx.index.ntotal == 650 and json.loads(side.read_text())["keys_digest"] != old
+    data = tmp_path / "m.h5.indexes" / "faiss_IVF16_Flat.faiss"
+    raw = bytearray(data.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    data.write_bytes(bytes(raw))
+    with pytest.warns(UserWarning, match="damaged"):
+        idx = trajmem.TrajectoryMemory.load(path).add_index("faiss:IVF16,Flat")
+    assert idx.index.ntotal == 650
+
+
+def test_cli_bench_reports_every_index(tmp_path, synth_set, capsys):
+    import json
+
+    from trajmem.cli import main
+
+    _, path = _mem_on_disk(tmp_path, synth_set, n=800)
+    rc = main(
+        [
+            "bench",
+            str(path),
+            "--index",
+            "flat",
+            "--index",
+            "reduced",
+            "--k",
+            "20",
+            "--n-queries",
+            "8",
+            "--batch",
+            "1",
+            "--batch",
+            "4",
+            "--repeat",
+            "1",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["index"] for r in out] == ["flat", "reduced"]
+    assert out[0]["recall"] == 1.0 and out[0]["identical"] == 1.0
+    assert set(out[1]["latency_ms"]) == {"1", "4"} and out[1]["index_bytes"] < out[0]["index_bytes"]

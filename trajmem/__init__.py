@@ -4,7 +4,7 @@ Encode recorded trajectories, keep them with their unit keys in a :class:`Trajec
 search it exactly (canonical, bit-reproducible scores) and measure the candidate sets.
 """
 
-from . import data, encoders, index, kinematics, stats, synth
+from . import data, encoders, eval, index, kinematics, stats, synth
 from .errors import TrajmemError
 from .index.flat import knn
 from .memory import TrajectoryMemory
@@ -28,6 +28,7 @@ __all__ = [
     "knn",
     "data",
     "encoders",
+    "eval",
     "index",
     "kinematics",
     "stats",

@@ -481,27 +481,95 @@ class TrajectoryMemory:
         return self._store.counts
 
     # -- indexes ------------------------------------------------------------------------
-    def add_index(self, spec: str, **params: Any):
-        """Build an index over the current keys and attach it under ``spec``: ``"reduced"``
-        (PCA projection; ``dim=``, ``alpha=``) or ``"faiss:<factory string>"`` (``alpha=``).
-        Search with ``mem.search(q, k, index=spec)``; results are re-scored canonically."""
+    def add_index(
+        self, spec: str, *, name: str | None = None, directory: str | Path | bool | None = None, **params: Any
+    ):
+        """Build an index over the current keys and attach it under ``name`` (default ``spec``).
+
+        ``spec``: ``"reduced"`` (PCA projection; ``dim=``/``alpha=`` or chosen from
+        ``target_recall=`` at build time, see :meth:`ReducedIndex.build`), ``"faiss:<factory
+        string>"`` (``alpha=``), or ``"torch"`` (``device=``, ``precision="float32"|"bfloat16"``,
+        ``alpha=``, ``reduced=True`` or a dict of reduced-index parameters). Search with
+        ``mem.search(q, k, index=name)``; results are re-scored canonically.
+
+        Reduced and FAISS indexes are saved beside the memory's file (``<file>.indexes/``,
+        or ``directory=``; ``directory=False``: never), bound to the checksum of the keys: a
+        saved index built over the same keys with the same parameters is loaded instead of
+        rebuilt, and a stale one is rebuilt and replaced.
+        """
         store = self._store
+        name = spec if name is None else str(name)
+        if name == "flat":
+            raise ConfigError("'flat' is the built-in exact index; give the new index another name")
+        folder = self._index_directory(directory, spec)
+        digest = None
+        idx = None
+        if folder is not None:
+            from .index.files import keys_digest, load_index
+
+            digest = keys_digest(store.keys)
+            idx = load_index(folder, spec, digest, params)
+        if idx is None:
+            idx = self._build_index(spec, store, params)
+            if folder is not None:
+                from .index.files import save_index
+
+                save_index(folder, spec, idx, digest, params)
+        self._indexes[name] = (idx, len(store.ids))
+        return idx
+
+    def _index_directory(self, directory: str | Path | bool | None, spec: str) -> Path | None:
+        if directory is False or spec == "torch" or spec.startswith("torch:"):
+            return None
+        if directory is None or directory is True:
+            if self._origin is None:
+                if directory is True:
+                    raise ConfigError("this memory has no file yet: save it first or pass directory=PATH")
+                return None
+            from .index.files import default_directory
+
+            return default_directory(self._origin.path)
+        return Path(directory)
+
+    def _build_index(self, spec: str, store: _Store, params: dict[str, Any]):
         if spec == "reduced":
             from .index.reduced import ReducedIndex
 
-            idx = ReducedIndex.build(store.keys, **params)
-        elif isinstance(spec, str) and spec.startswith("faiss:"):
+            return ReducedIndex.build(store.keys, **params)
+        if isinstance(spec, str) and spec.startswith("faiss:"):
             from .index.faiss_index import FaissIndex
 
-            idx = FaissIndex.build(store.keys, spec[len("faiss:") :], **params)
-        else:
-            raise ConfigError(f"unknown index {spec!r}: use 'flat', 'reduced' or 'faiss:<factory string>'")
-        self._indexes[spec] = (idx, len(store.ids))
-        return idx
+            return FaissIndex.build(store.keys, spec[len("faiss:") :], **params)
+        if spec == "torch":
+            from .index.reduced import ReducedIndex
+            from .index.torch_index import TorchIndex
+
+            params = dict(params)
+            red = params.pop("reduced", None)
+            if red is not None and red is not False:
+                red = ReducedIndex.build(store.keys, **({} if red is True else dict(red)))
+            else:
+                red = None
+            return TorchIndex(
+                store.keys,
+                store.ids,
+                reduced=red,
+                fingerprint=self._fingerprint,
+                normalization=self._normalization,
+                latent_shape=self._latent_shape,
+                **params,
+            )
+        raise ConfigError(
+            f"unknown index {spec!r}: use 'flat', 'reduced', 'torch' or 'faiss:<factory string>'"
+        )
 
     @property
     def indexes(self) -> list[str]:
         return ["flat", *self._indexes]
+
+    def index(self, name: str):
+        """The index attached under ``name`` (see :meth:`add_index`)."""
+        return self._index(name, self._store, None)
 
     def _index(self, name: str, store: _Store, chunk_rows: int | None):
         if name == "flat":

@@ -16,15 +16,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError
+from ..eval import recall_at_k  # noqa: F401  (re-exported)
 from .base import RowFilter
 
-
-def recall_at_k(approx_ids: np.ndarray, exact_ids: np.ndarray) -> float:
-    """Mean share of the exact top-K ids that the approximate top-K holds, ``(B, K)`` each."""
-    a, e = np.asarray(approx_ids), np.asarray(exact_ids)
-    if a.shape != e.shape:
-        raise ConfigError(f"approx {a.shape} and exact {e.shape} ids must have one shape")
-    return float(np.mean([len(np.intersect1d(x, y)) / e.shape[1] for x, y in zip(a, e)]))
+#: Projection dimensions tried when the dimension is chosen from a target recall.
+TUNE_DIMS = (16, 32, 64, 128, 256)
 
 
 @dataclass
@@ -38,18 +34,50 @@ class ReducedIndex:
     alpha: float
     name: str = "reduced"
 
+    tuning: tuple[dict, ...] = ()
+
     @classmethod
     def build(
-        cls, keys: np.ndarray, *, dim: int = 128, alpha: float = 2.0, sample: int = 20000, seed: int = 42
+        cls,
+        keys: np.ndarray,
+        *,
+        dim: int | None = None,
+        alpha: float | None = None,
+        target_recall: float = 0.999,
+        k: int = 300,
+        queries: np.ndarray | None = None,
+        holdout: int = 256,
+        max_alpha: float = 8.0,
+        headroom: float = 1.25,
+        sample: int = 20000,
+        seed: int = 42,
     ) -> ReducedIndex:
-        """Fit the projection on up to ``sample`` rows (seeded) and project every key."""
+        """Fit the projection on up to ``sample`` rows (seeded) and project every key.
+
+        With ``dim`` and ``alpha`` both given they are used as they are. Otherwise they are
+        chosen from ``target_recall`` of the top-``k`` measured on held-out queries: ``queries
+        (Q, d)`` unit float32 keys if given, else ``holdout`` memory rows (seeded), each
+        searching the memory without itself. Of the dimensions in :data:`TUNE_DIMS` (or the
+        one given) and the smallest α ≤ ``max_alpha`` reaching the target with each, the pair
+        that touches the fewest bytes per query (``N·dim`` projected floats + ``α·k·d`` re-scored
+        floats) wins, and its α is multiplied by ``headroom`` (the tuning queries are a sample,
+        and holdout rows are not the user's queries); ``tuning`` records every measured pair.
+        """
         from sklearn.decomposition import PCA
 
         n, d = keys.shape
-        if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or not 1 <= dim <= min(d, n):
+        if dim is not None and (
+            isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or not 1 <= dim <= min(d, n)
+        ):
             raise ConfigError(f"dim must be in 1..{min(d, n)}, got {dim!r}")
-        if not (isinstance(alpha, (int, float)) and alpha >= 1):
-            raise ConfigError(f"alpha must be a number >= 1, got {alpha!r}")
+        for name, v in (("alpha", alpha), ("max_alpha", max_alpha)):
+            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 1):
+                raise ConfigError(f"{name} must be a number >= 1, got {v!r}")
+        if not (isinstance(target_recall, (int, float)) and 0 < target_recall <= 1):
+            raise ConfigError(f"target_recall must be in (0, 1], got {target_recall!r}")
+        tune = dim is None or alpha is None
+        dims = [int(dim)] if dim is not None else [x for x in TUNE_DIMS if x <= min(d, n)] or [min(d, n)]
+        top = max(dims)
         rng = np.random.default_rng(seed)
         rows = np.sort(rng.choice(n, size=min(sample, n), replace=False))
         mean = np.zeros(d)
@@ -57,17 +85,37 @@ class ReducedIndex:
             mean += keys[s : s + 16384].sum(0, dtype=np.float64)
         mean /= n
         pca = PCA(
-            n_components=int(dim),
-            svd_solver="randomized" if dim < min(d, len(rows)) // 2 else "full",
+            n_components=top,
+            svd_solver="randomized" if top < min(d, len(rows)) // 2 else "full",
             random_state=seed,
         )
         pca.fit(np.asarray(keys[rows], dtype=np.float64) - mean)
         comp = pca.components_.astype(np.float32)
-        z = np.empty((n, int(dim)), np.float32)
+        z = np.empty((n, top), np.float32)
         mean32 = mean.astype(np.float32)
         for s in range(0, n, 16384):
             z[s : s + 16384] = (keys[s : s + 16384] - mean32) @ comp.T
-        return cls(mean=mean, components=comp, z=z, alpha=float(alpha))
+        tuning: tuple[dict, ...] = ()
+        if tune:
+            tuning = _tune(keys, comp, z, dims, k, queries, holdout, target_recall, max_alpha, alpha, seed)
+            feasible = [t for t in tuning if t["alpha"] is not None]
+            if not feasible:
+                best = max(tuning, key=lambda t: t["recall"])
+                raise ConfigError(
+                    f"no projection of {dims} reaches recall@{k} = {target_recall} with alpha <= "
+                    f"{max_alpha} (best: {best['recall']:.4f} at dim {best['dim']}); raise max_alpha "
+                    "or lower target_recall"
+                )
+            pick = min(feasible, key=lambda t: t["bytes_per_query"])
+            dim, alpha = pick["dim"], pick["alpha"] if alpha is not None else pick["alpha"] * headroom
+        dim = int(dim)
+        return cls(
+            mean=mean,
+            components=np.ascontiguousarray(comp[:dim]),
+            z=np.ascontiguousarray(z[:, :dim]),
+            alpha=float(alpha),
+            tuning=tuning,
+        )
 
     def shortlists(
         self,
@@ -92,3 +140,56 @@ class ReducedIndex:
     @property
     def nbytes(self) -> int:
         return self.z.nbytes + self.components.nbytes + self.mean.nbytes
+
+
+def _tune(keys, comp, z, dims, k, queries, holdout, target, max_alpha, alpha, seed) -> tuple[dict, ...]:
+    """Measure, for each projection dimension, the smallest shortlist factor reaching ``target``."""
+    from .canonical import canonical_topk
+    from .flat import flat_shortlists
+
+    n, d = keys.shape
+    if queries is None:
+        rng = np.random.default_rng(seed + 1)
+        qrows = np.sort(rng.choice(n, size=min(holdout, n), replace=False))
+        q = np.asarray(keys[qrows], np.float32)
+        excl = RowFilter(rows=tuple(np.array([r]) for r in qrows))
+    else:
+        q = np.ascontiguousarray(queries, dtype=np.float32)
+        if q.ndim != 2 or q.shape[1] != d:
+            raise ConfigError(f"tuning queries must have shape (Q, {d}), got {q.shape}")
+        qrows, excl = None, None
+    k = int(min(k, n - (1 if qrows is not None else 0)))
+    short = flat_shortlists(keys, q, k, row_filter=excl)
+    exact, _ = canonical_topk(keys, short, q.astype(np.float64), np.arange(n), k)
+    pq = q @ comp.T
+    out = []
+    for dim in dims:
+        approx = pq[:, :dim] @ z[:, :dim].T  # (Q, N)
+        if qrows is not None:
+            approx[np.arange(len(q)), qrows] = -np.inf
+        # rank of every exact top-k row among the approximate scores (0 = first)
+        srt = np.sort(approx, axis=1)
+        ranks = np.stack(
+            [n - np.searchsorted(srt[i], approx[i, exact[i]], side="left") - 1 for i in range(len(q))]
+        )
+        need = np.sort(ranks.ravel())
+        # the shortlist of m rows holds every exact row of rank < m: recall(m) = share of ranks < m
+        m_needed = int(need[min(len(need) - 1, int(np.ceil(target * len(need))) - 1)]) + 1
+        a_needed = max(1.0, float(np.ceil(100 * m_needed / k) / 100))
+        if alpha is not None:
+            a_use = float(alpha)
+        else:
+            a_use = a_needed if a_needed <= max_alpha else None
+        m = int(np.ceil((a_use if a_use is not None else max_alpha) * k))
+        out.append(
+            {
+                "dim": int(dim),
+                "alpha": a_use,
+                "recall": float((ranks < m).mean()),
+                "alpha_needed": a_needed,
+                "bytes_per_query": int(4 * (n * dim + m * d)),
+            }
+        )
+    if alpha is not None:
+        out = [t if t["recall"] >= target else {**t, "alpha": None} for t in out]
+    return tuple(out)

@@ -1,0 +1,107 @@
+"""The torch backend of the exact and reduced indexes: bit-identical to numpy, tensors in and
+out, bf16 as an opt-in shortlist stage, clear device and dtype errors."""
+
+import numpy as np
+import pytest
+
+import trajmem
+from trajmem.encoders import FourierEncoder
+from trajmem.errors import ConfigError, FingerprintMismatchError, MissingFingerprintError, ZeroNormError
+
+torch = pytest.importorskip("torch", reason="the torch backend needs the torch extra")
+
+
+@pytest.fixture(scope="module")
+def real(windows):
+    tr, te = trajmem.data.split_by_log(windows.log_keys, groups=windows.source)
+    enc = FourierEncoder()
+    ids = np.random.default_rng(42).permutation(len(tr)) * 7 + 5
+    mem = trajmem.TrajectoryMemory.build(
+        windows.future[tr], enc, ids=ids, metadata={"log": windows.log_keys[tr]}, progress=False
+    )
+    q = trajmem.Query(enc.encode(windows.future[te]), enc.fingerprint)
+    return mem, q, mem.search(q, 300)
+
+
+def test_torch_float32_is_bit_identical_to_numpy(real):
+    mem, q, exact = real
+    idx = mem.add_index("torch", name="torch32")
+    res = mem.search(q, 300, index="torch32")
+    np.testing.assert_array_equal(res.ids, exact.ids)
+    np.testing.assert_array_equal(res.scores, exact.scores)
+    out = idx.search(torch.from_numpy(q.latents), 300, fingerprint=q.fingerprint)
+    assert isinstance(out.ids, torch.Tensor) and out.ids.dtype == torch.int64
+    assert out.scores.dtype == torch.float32 and out.ids.device.type == "cpu"
+    np.testing.assert_array_equal(out.ids.numpy(), exact.ids)
+    np.testing.assert_array_equal(out.scores.numpy(), exact.scores)
+    # keys as queries (already unit) give the same answer as latents
+    keys = torch.from_numpy(mem.query_keys(q))
+    np.testing.assert_array_equal(idx.search(keys, 300, unchecked=True).ids.numpy(), exact.ids)
+
+
+def test_torch_exclusions_match_numpy(real, windows):
+    mem, q, _ = real
+    _, te = trajmem.data.split_by_log(windows.log_keys, groups=windows.source)
+    logs = np.array(mem.metadata["log"][: len(te)])  # query b excludes one training log
+    mem.add_index("torch", name="torch-ex")
+    a = mem.search(q, 50, exclude={"log": logs, "ids": mem.ids[:3]})
+    b = mem.search(q, 50, exclude={"log": logs, "ids": mem.ids[:3]}, index="torch-ex")
+    np.testing.assert_array_equal(a.ids, b.ids)
+    np.testing.assert_array_equal(a.scores, b.scores)
+
+
+def test_torch_reduced_matches_numpy_reduced(real):
+    mem, q, exact = real
+    red = mem.add_index("reduced", name="red", dim=64, alpha=4.0)
+    from trajmem.index.torch_index import TorchIndex
+
+    tidx = TorchIndex(
+        mem.keys, mem.ids, reduced=red, fingerprint=mem.fingerprint, latent_shape=mem.latent_shape
+    )
+    a = mem.search(q, 300, index="red")
+    b = tidx.search(torch.from_numpy(q.latents), 300, fingerprint=q.fingerprint)
+    assert trajmem.eval.recall_at_k(b.ids.numpy(), exact.ids) >= 0.999
+    same = [np.array_equal(x, y) for x, y in zip(a.ids, b.ids.numpy())]
+    assert np.mean(same) >= 0.99
+
+
+def test_bf16_shortlist_then_canonical_rescore(real):
+    mem, q, exact = real
+    idx = mem.add_index("torch", name="bf16", precision="bfloat16", alpha=2.0)
+    assert idx.nbytes == len(mem) * (mem.dim + 32) * 2  # bf16, plus the offset column (padded)
+    res = mem.search(q, 300, index="bf16")
+    assert trajmem.eval.recall_at_k(res.ids, exact.ids) >= 0.999
+    qk = mem.query_keys(q).astype(np.float64)
+    expect = np.einsum("bkd,bd->bk", mem.keys[res.rows].astype(np.float64), qk).astype(np.float32)
+    np.testing.assert_array_equal(res.scores, expect)  # scores are canonical, never bf16
+
+
+def test_device_dtype_and_query_errors(real):
+    mem, q, _ = real
+    with pytest.raises(ConfigError, match="precision"):
+        mem.add_index("torch", name="x", precision="float16")
+    with pytest.raises(ConfigError, match="unknown device|not supported"):
+        mem.add_index("torch", name="x", device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no CUDA"):
+            mem.add_index("torch", name="x", device="cuda")
+    idx = mem.add_index("torch", name="t")
+    lat = torch.from_numpy(q.latents)
+    with pytest.raises(ConfigError, match="torch tensor"):
+        idx.search(q.latents, 5, fingerprint=q.fingerprint)
+    with pytest.raises(MissingFingerprintError):
+        idx.search(lat, 5)
+    with pytest.raises(FingerprintMismatchError):
+        idx.search(lat, 5, fingerprint="0" * 64)
+    with pytest.raises(ZeroNormError, match="zero norm"):
+        idx.search(torch.zeros(2, mem.dim), 5, unchecked=True)
+    bad = lat.clone()
+    bad[1, 0, 0] = float("nan")
+    with pytest.raises(trajmem.errors.NonFiniteError, match="rows \\[1\\]"):
+        idx.search(bad, 5, unchecked=True)
+    with pytest.raises(trajmem.errors.ShapeError):
+        idx.search(torch.ones(2, 7), 5, unchecked=True)
+    with pytest.raises(trajmem.errors.InvalidKError):
+        idx.search(lat, len(mem) + 1, unchecked=True)
+    with pytest.raises(ConfigError, match="floating"):
+        idx.search(torch.ones(2, mem.dim, dtype=torch.int64), 5, unchecked=True)

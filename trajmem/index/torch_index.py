@@ -1,0 +1,342 @@
+"""The torch backend of the exact and reduced indexes (the ``torch`` extra).
+
+Keys live as a torch tensor on a chosen device (``cpu``, ``cuda``); :meth:`TorchIndex.search`
+takes torch tensors and returns torch tensors on that device, with no numpy round trip.
+
+Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
+
+- ``precision="float32"``: exact, as the flat index: every row within :func:`shortlist_slack`
+  of the K-th float32 score is kept, so results are bit-identical to numpy's.
+- ``precision="bfloat16"`` (opt-in): centred keys ``k − μ`` in bf16 (the term ``q·μ`` is the
+  same for every row and is dropped), so the rounding error scales with ``‖k − μ‖`` instead of
+  ``‖k‖``. bf16 matmuls round their output to bf16 too (8 significant bits); to keep that error
+  small where it matters, each query carries one extra column ``−c_q`` against a column of
+  ones in the keys, with ``c_q`` an estimate of its K-th centred score from a seeded sample of
+  rows, so the products near the K-th score come out near zero, where bf16 is fine-grained.
+  The ``ceil(α·K)`` best rows go to the re-score: exact whenever they hold the true top-K.
+- ``reduced=``: the projected keys of a :class:`ReducedIndex` as a tensor (float32).
+
+On the CPU the re-score runs the numpy canonical code on zero-copy views, so ids and scores
+are bit-identical to the numpy backends; on CUDA it gathers the shortlisted rows on the device
+and sums in float64 there (the float32 rounding of a float64 sum can differ from the CPU's in
+the last bit, roughly once in 10⁵ scores).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from ..errors import ConfigError, InvalidKError, NonFiniteError, ShapeError, ZeroNormError
+from .base import RowFilter
+from .canonical import canonical_topk, shortlist_slack
+
+Precision = Literal["float32", "bfloat16"]
+_PAD = 32  # bf16 keys get 32 extra columns (the offset column, then zeros): AMX tiles stay whole
+_SAMPLE = 4096
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError:
+        raise ConfigError("the torch backend needs the 'torch' extra: pip install trajmem[torch]") from None
+    return torch
+
+
+def _device(torch, device: object):
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ConfigError(f"unknown device {device!r}: use 'cpu' or 'cuda[:n]' ({exc})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} was asked for but torch sees no CUDA device here")
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device {device!r} is not supported: use 'cpu' or 'cuda[:n]'")
+    return dev
+
+
+@dataclass(frozen=True)
+class TorchResult:
+    """Torch tensors on the index's device: ``ids (B, K)`` int64 memory ids, ``scores (B, K)``
+    float32 canonical scores (descending), ``rows (B, K)`` int64 row numbers."""
+
+    ids: Any
+    scores: Any
+    rows: Any
+
+
+class TorchIndex:
+    """Keys ``(N, d)`` as a torch tensor on ``device``; see the module docstring."""
+
+    def __init__(
+        self,
+        keys: np.ndarray,
+        ids: np.ndarray,
+        *,
+        device: str = "cpu",
+        precision: Precision = "float32",
+        alpha: float | None = None,
+        reduced: Any = None,
+        fingerprint: str | None = None,
+        normalization: str = "flat",
+        latent_shape: tuple[int, int] | None = None,
+        seed: int = 42,
+    ) -> None:
+        torch = _torch()
+        if precision not in ("float32", "bfloat16"):
+            raise ConfigError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
+        if alpha is not None and not (
+            isinstance(alpha, (int, float)) and not isinstance(alpha, bool) and alpha >= 1
+        ):
+            raise ConfigError(f"alpha must be a number >= 1, got {alpha!r}")
+        if reduced is not None and precision != "float32":
+            raise ConfigError("the reduced torch index runs in float32; drop precision= or reduced=")
+        self.device = _device(torch, device)
+        self.precision = precision
+        self.alpha = float(reduced.alpha if reduced is not None and alpha is None else alpha or 2.0)
+        self.fingerprint = fingerprint
+        self.normalization = normalization
+        self.latent_shape = latent_shape or (1, keys.shape[1])
+        self.n, self.d = keys.shape
+        self._keys_np = keys  # the canonical re-score reads these float32 keys
+        self._ids_np = np.asarray(ids, np.int64)
+        self.ids = torch.tensor(self._ids_np, device=self.device)
+        self.reduced = reduced
+        cpu = self.device.type == "cpu"
+        # float32 keys on the device: on the CPU a zero-copy view of the memory's keys
+        with warnings.catch_warnings():  # the keys are read-only; torch is never asked to write
+            warnings.simplefilter("ignore", UserWarning)
+            self.keys = (
+                torch.from_numpy(np.asarray(keys))
+                if cpu
+                else torch.as_tensor(np.asarray(keys), device=self.device)
+            )
+        self.scan = None
+        if reduced is not None:
+            self.components = torch.as_tensor(reduced.components, device=self.device)
+            self.scan = torch.as_tensor(reduced.z, device=self.device)
+        elif precision == "bfloat16":
+            mean = np.asarray(keys, np.float64).mean(0) if self.n <= 16384 else _chunked_mean(keys)
+            self.mean = torch.as_tensor(mean.astype(np.float32), device=self.device)
+            scan = torch.zeros((self.n, self.d + _PAD), dtype=torch.bfloat16, device=self.device)
+            for s in range(0, self.n, 16384):
+                blk = torch.as_tensor(np.asarray(keys[s : s + 16384]), device=self.device)
+                scan[s : s + len(blk), : self.d] = (blk - self.mean).to(torch.bfloat16)
+            scan[:, self.d] = 1.0
+            self.scan = scan
+            rng = np.random.default_rng(seed)
+            self._sample = torch.as_tensor(
+                np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)), device=self.device
+            )
+        self.name = (
+            "torch"
+            if reduced is None and precision == "float32"
+            else ("torch:reduced" if reduced is not None else "torch:bfloat16")
+        )
+
+    # -- bytes -----------------------------------------------------------------------------
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the scan structure (the float32 keys themselves for the exact index)."""
+        if self.scan is None:
+            return int(self.keys.numel() * 4)
+        extra = self.components.numel() * 4 if self.reduced is not None else 0
+        return int(self.scan.numel() * self.scan.element_size() + extra)
+
+    # -- queries ---------------------------------------------------------------------------
+    def query_keys(self, query: Any, *, fingerprint: str | None = None, unchecked: bool = False):
+        """Unit float32 query keys ``(B, d)`` on the device from latents ``(B, T, D)``/``(T, D)``
+        or keys ``(B, d)``/``(d,)`` (a torch tensor), after the fingerprint check."""
+        from ..errors import FingerprintMismatchError, MissingFingerprintError
+
+        torch = _torch()
+        if not isinstance(query, torch.Tensor):
+            raise ConfigError(f"TorchIndex.search takes a torch tensor, got {type(query).__name__}")
+        if fingerprint is None and not unchecked:
+            raise MissingFingerprintError(
+                "a tensor query needs fingerprint=<the encoder's fingerprint> (or unchecked=True)"
+            )
+        if fingerprint is not None and self.fingerprint is not None and fingerprint != self.fingerprint:
+            raise FingerprintMismatchError(
+                f"the query was made by encoder {fingerprint} but the memory was built by {self.fingerprint}"
+            )
+        if query.device != self.device:
+            raise ConfigError(f"the query is on {query.device} but the index is on {self.device}")
+        if not (query.is_floating_point()):
+            raise ConfigError(f"query must be a floating-point tensor, got {query.dtype}")
+        t, dd = self.latent_shape
+        q = query
+        if q.dim() == 1 or (q.dim() == 2 and tuple(q.shape) == (t, dd) and q.shape[1] != self.d):
+            q = q.reshape(1, -1)
+        q = q.reshape(q.shape[0], -1)
+        if q.shape[1] != self.d or q.shape[0] == 0:
+            raise ShapeError(
+                f"query must have shape (B, {self.d}) or (B, {t}, {dd}), got {tuple(query.shape)}"
+            )
+        if not torch.isfinite(q).all():
+            bad = torch.nonzero(~torch.isfinite(q).all(1))[:, 0].tolist()
+            raise NonFiniteError(f"the query holds NaN or infinite values (rows {bad[:5]})")
+        return _normalize(q, query, self.normalization, (t, dd))
+
+    # -- shortlists ------------------------------------------------------------------------
+    def _approx(self, q):
+        torch = _torch()
+        if self.reduced is not None:
+            return (q @ self.components.T) @ self.scan.T
+        if self.precision == "float32":
+            return q @ self.keys.T
+        qb = torch.zeros((len(q), self.d + _PAD), dtype=torch.bfloat16, device=self.device)
+        qb[:, : self.d] = q.to(torch.bfloat16)
+        return qb @ self.scan.T  # first pass: plain centred scores (offset column × 0)
+
+    def _torch_shortlists(self, q, k: int, alpha: float, row_filter: RowFilter | None):
+        """Per query, a 1-D int64 tensor of candidate rows (device)."""
+        torch = _torch()
+        b = len(q)
+        step = max(1, min(256, (1 << 28) // (4 * max(self.n, 1))))
+        out = []
+        for s in range(0, b, step):
+            qq = q[s : s + step]
+            if self.precision == "bfloat16" and self.reduced is None:
+                scores = self._bf16_scores(qq, k)
+            else:
+                scores = self._approx(qq)
+            if row_filter is not None:
+                scores = scores.float() if scores.dtype != torch.float32 else scores
+                _apply_filter(row_filter, scores, s)
+            finite = torch.isfinite(scores).sum(1)
+            if (finite < k).any():
+                raise InvalidKError(f"k={k} exceeds the rows left after exclusions ({int(finite.min())})")
+            if self.precision == "float32" and self.reduced is None:
+                kth = torch.topk(scores, k, dim=1, sorted=False).values.min(1).values
+                keep = scores >= (kth - np.float32(shortlist_slack(self.d)))[:, None]
+                out.extend(torch.nonzero(row)[:, 0] for row in keep)
+            else:
+                m = int(min(self.n, np.ceil(alpha * k)))
+                top = torch.topk(scores, m, dim=1, sorted=False)
+                out.extend(r[torch.isfinite(v)] for r, v in zip(top.indices, top.values))
+        return out
+
+    def _bf16_scores(self, qq, k: int):
+        torch = _torch()
+        qb = torch.zeros((len(qq), self.d + _PAD), dtype=torch.bfloat16, device=self.device)
+        qb[:, : self.d] = qq.to(torch.bfloat16)
+        est = qb @ self.scan[self._sample].T  # (b, S): centred scores of a seeded sample
+        j = int(min(est.shape[1] - 1, max(0, np.ceil(k * est.shape[1] / self.n) - 1)))
+        c = torch.topk(est.float(), j + 1, dim=1).values[:, j]
+        qb[:, self.d] = (-c).to(torch.bfloat16)
+        return qb @ self.scan.T
+
+    def shortlists(
+        self,
+        queries32: np.ndarray,
+        k: int,
+        *,
+        row_filter: RowFilter | None = None,
+        alpha: float | None = None,
+    ) -> Sequence[np.ndarray]:
+        """The :class:`Index` protocol for ``TrajectoryMemory.search``: numpy in and out."""
+        torch = _torch()
+        q = torch.as_tensor(np.ascontiguousarray(queries32), device=self.device)
+        rows = self._torch_shortlists(q, k, self.alpha if alpha is None else float(alpha), row_filter)
+        return [r.cpu().numpy().astype(np.int64) for r in rows]
+
+    # -- search ----------------------------------------------------------------------------
+    def search(
+        self,
+        query: Any,
+        k: int,
+        *,
+        fingerprint: str | None = None,
+        unchecked: bool = False,
+        alpha: float | None = None,
+    ) -> TorchResult:
+        """Top-``k`` with canonical scores, torch in and out (on the index's device)."""
+        torch = _torch()
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= self.n:
+            raise InvalidKError(f"k={k!r} is outside 1..len(memory) = 1..{self.n}")
+        q = self.query_keys(query, fingerprint=fingerprint, unchecked=unchecked)
+        short = self._torch_shortlists(q, int(k), self.alpha if alpha is None else float(alpha), None)
+        if self.device.type == "cpu":
+            rows, scores = canonical_topk(
+                self._keys_np, [r.numpy() for r in short], q.numpy().astype(np.float64), self._ids_np, int(k)
+            )
+            rows_t, scores_t = torch.from_numpy(rows), torch.from_numpy(scores)
+        else:
+            rows_t, scores_t = _device_canonical(self.keys, short, q, self.ids, int(k))
+        return TorchResult(ids=self.ids[rows_t], scores=scores_t, rows=rows_t)
+
+
+def _normalize(q, given, normalization: str, latent_shape: tuple[int, int]):
+    """Unit float32 keys ``(B, T·D)`` exactly as :func:`trajmem.keys.normalize` makes them:
+    float64 norms, one rounding to float32, unit float32 rows kept bit for bit."""
+    torch = _torch()
+    t, d = latent_shape
+    part = q.to(torch.float64).reshape(len(q), t, d)
+    peak = part.abs().amax(dim=(1, 2))
+    extreme = (peak > 1e150) | ((peak < 1e-150) & (peak > 0))
+    if bool(extreme.any()):
+        part[extreme] /= peak[extreme, None, None]
+    tol = 2.0**-23
+    if normalization == "flat":
+        norms = torch.sqrt(torch.einsum("ntd,ntd->n", part, part))
+        zero = norms <= np.finfo(np.float64).tiny
+        unit = (norms - 1.0).abs() <= tol
+        denom = norms[:, None, None]
+    else:
+        norms = torch.linalg.vector_norm(part, dim=2)
+        zero = (norms <= np.finfo(np.float64).tiny).any(1)
+        unit = ((norms * np.sqrt(t) - 1.0).abs() <= tol).all(1)
+        denom = norms[:, :, None] * np.sqrt(t)
+    if bool(zero.any()):
+        raise ZeroNormError(
+            f"query rows {torch.nonzero(zero)[:, 0].tolist()[:5]} have zero norm: a zero vector "
+            "has no direction and cannot be a key"
+        )
+    out = (part / denom).reshape(len(q), t * d).to(torch.float32)
+    if q.dtype == torch.float32 and bool(unit.any()):
+        out[unit] = q.reshape(len(q), t * d)[unit]
+    return out.contiguous()
+
+
+def _chunked_mean(keys: np.ndarray) -> np.ndarray:
+    mean = np.zeros(keys.shape[1])
+    for s in range(0, len(keys), 16384):
+        mean += keys[s : s + 16384].sum(0, dtype=np.float64)
+    return mean / len(keys)
+
+
+def _apply_filter(row_filter: RowFilter, scores, start: int) -> None:
+    """Apply a per-query row filter to a ``(b, N)`` torch score block of queries ``start..``."""
+    torch = _torch()
+    b = scores.shape[0]
+    for codes, qcodes in row_filter.columns:
+        c = torch.as_tensor(codes, device=scores.device)
+        qc = torch.as_tensor(qcodes[start : start + b], device=scores.device)
+        scores[c[None, :] == qc[:, None]] = -float("inf")
+    if row_filter.rows is not None:
+        for i in range(b):
+            rows = row_filter.rows[start + i]
+            if rows is not None and len(rows):
+                scores[i, torch.as_tensor(rows, device=scores.device)] = -float("inf")
+
+
+def _device_canonical(keys, shortlists, q, ids, k: int):
+    """The canonical re-score on the device: float64 sums, float32 rounding, (−score, id)."""
+    torch = _torch()
+    rows_out, scores_out = [], []
+    q64 = q.to(torch.float64)
+    for i, r in enumerate(shortlists):
+        r = torch.sort(r).values
+        s32 = (keys[r].to(torch.float64) @ q64[i]).to(torch.float32)
+        # (−score, id) order: stable sort by id, then stable sort by −score
+        o = torch.argsort(ids[r], stable=True)
+        o = o[torch.argsort(-s32[o], stable=True)][:k]
+        rows_out.append(r[o])
+        scores_out.append(s32[o])
+    return torch.stack(rows_out), torch.stack(scores_out)
