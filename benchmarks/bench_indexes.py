@@ -10,8 +10,9 @@ trajmem's flat, reduced, torch float32 and torch bf16 indexes, trajmem's FAISS b
 
 The memory and queries are those of ``benchmarks/paper_memory.py`` (110,335 keys of 8,192
 dimensions from the trained paper-width Stage-1 encoder; held-out real windows with 0.10 m of
-waypoint noise as oracle queries). Bytes touched per query count the scan and the canonical
-re-score (``rerank``) separately. Writes benchmarks/results/bench_indexes.json.
+waypoint noise as oracle queries). The reduced index chooses its dimension and α for recall@300
+>= 0.999 on the held-out queries that the timings do not use. Bytes touched per query count
+the scan and the canonical re-score (``rerank``) separately. Writes benchmarks/results/bench_indexes.json.
 """
 
 from __future__ import annotations
@@ -65,7 +66,10 @@ def main(argv: list[str] | None = None) -> dict:
     d = keys.shape[1]
     q = pm.query_keys[: args.queries]
     qs = {b: q[np.arange(b) % len(q)] for b in BATCHES}
-    print(f"memory {n:,} x {d:,} ({keys.nbytes / 1e9:.2f} GB, loaded in {load_s:.1f} s); {len(q)} queries")
+    print(
+        f"memory {n:,} x {d:,} ({keys.nbytes / 1e9:.2f} GB, loaded in {load_s:.1f} s); {len(q)} queries",
+        flush=True,
+    )
 
     exact = mem.search(q, K, unchecked=True)
     rows: list[dict] = []
@@ -119,7 +123,8 @@ def main(argv: list[str] | None = None) -> dict:
     )
 
     t0 = time.perf_counter()
-    red = mem.add_index("reduced", target_recall=0.999, k=K, directory=False)
+    tune_q = pm.query_keys[args.queries :] if len(pm.query_keys) > args.queries + 32 else None
+    red = mem.add_index("reduced", target_recall=0.999, k=K, queries=tune_q, directory=False)
     red_s = time.perf_counter() - t0
     dim, alpha = red.z.shape[1], red.alpha
     record(
@@ -145,15 +150,15 @@ def main(argv: list[str] | None = None) -> dict:
     )
     mem._indexes.pop("torch32")
     t0 = time.perf_counter()
-    bf = mem.add_index("torch", name="torch-bf16", precision="bfloat16", alpha=2.0)
+    bf = mem.add_index("torch", name="torch-bf16", precision="bfloat16")
     record(
         "torch bf16",
         via_mem("torch-bf16"),
         build_s=time.perf_counter() - t0,
         scan_bytes=bf.nbytes,
         touched=bf.nbytes,
-        rerank=2 * K * d * 4,
-        note="alpha 2, canonical re-score",
+        rerank=int(np.ceil(bf.alpha * K)) * d * 4,
+        note=f"alpha {bf.alpha}, canonical re-score",
     )
     tb_rows = {}
     for b in (64, 256):
@@ -168,7 +173,8 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     pca = faiss.index_factory(d, "PCA128,Flat", faiss.METRIC_INNER_PRODUCT)
     rng = np.random.default_rng(42)
-    pca.train(np.ascontiguousarray(keys[np.sort(rng.choice(n, size=min(n, 20000), replace=False))]))
+    # FAISS's PCAMatrix eigendecomposes the n×n Gram matrix when n < d: 4,096 rows keep it to seconds
+    pca.train(np.ascontiguousarray(keys[np.sort(rng.choice(n, size=min(n, 4096), replace=False))]))
     refine = faiss.IndexRefineFlat(pca)
     refine.add(keys)
     pca_s = time.perf_counter() - t0

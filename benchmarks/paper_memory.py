@@ -91,7 +91,7 @@ def _encoder(data: Path, seconds: float, retrain: bool):
 def load(data: Path = DATA, *, train_seconds: float = 900.0, retrain: bool = False) -> PaperMemory:
     """Build what is missing, then return the cached paper-scale memory (keys memory-mapped)."""
     enc, info = _encoder(data, train_seconds, retrain)
-    out = cache_dir("bench", f"paper-memory-{enc.fingerprint[:16]}")
+    out = cache_dir("bench", f"paper-memory-{enc.fingerprint.split(':')[-1][:16]}")
     files = {n: out / f"{n}.npy" for n in ("keys", "trajectories", "query_keys", "query_future")}
     if not all(f.exists() for f in files.values()):
         mem_traj, held = trajectories(data)

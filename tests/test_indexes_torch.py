@@ -68,7 +68,7 @@ def test_torch_reduced_matches_numpy_reduced(real):
 def test_bf16_shortlist_then_canonical_rescore(real):
     mem, q, exact = real
     idx = mem.add_index("torch", name="bf16", precision="bfloat16", alpha=2.0)
-    assert idx.nbytes == len(mem) * (mem.dim + 32) * 2  # bf16, plus the offset column (padded)
+    assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (mem.dim + 32) * 2  # bf16 + sample rows
     res = mem.search(q, 300, index="bf16")
     assert trajmem.eval.recall_at_k(res.ids, exact.ids) >= 0.999
     qk = mem.query_keys(q).astype(np.float64)

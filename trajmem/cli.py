@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import TrajmemError
+from .errors import ConfigError, TrajmemError
 
 ENCODERS = ("fourier", "coordinate")
 
@@ -214,11 +214,63 @@ def _memory_encoder(memory, override: str | None):
     return from_config(memory.encoder_config or {})
 
 
+def _dask_client(address: str):
+    """A ``dask.distributed.Client`` for a scheduler address, or ``local:N`` for a LocalCluster
+    of N worker processes on this machine."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise ConfigError("--dask needs the 'dask' extra: pip install trajmem[dask]") from None
+    if address.startswith("local:"):
+        n = int(address.split(":", 1)[1] or 2)
+        return Client(
+            LocalCluster(n_workers=n, threads_per_worker=1, dashboard_address=None, silence_logs=40)
+        )
+    return Client(address)
+
+
+def cmd_build_sharded(args, scenes, enc) -> int:
+    import zarr
+
+    from .sharded import build_sharded
+
+    root = Path(args.output)
+    root.mkdir(parents=True, exist_ok=True)
+    src = root / "source.zarr"
+    if not src.exists():  # the chunked trajectory array the workers read
+        arr = zarr.create_array(
+            str(src),
+            shape=scenes.future.shape,
+            chunks=(args.shard_rows, *scenes.future.shape[1:]),
+            dtype="float32",
+        )
+        arr[:] = scenes.future
+    with _dask_client(args.dask) as client:
+        rep = build_sharded(src, enc, root, shard_rows=args.shard_rows, client=client)
+    info = {
+        "output": str(root),
+        "n": rep.rows,
+        "shards": rep.shards,
+        "built": rep.built,
+        "skipped": rep.skipped,
+        "fingerprint": enc.fingerprint,
+    }
+    print(
+        json.dumps(info, indent=2)
+        if args.json
+        else f"built {root}: {rep.rows:,} trajectories in {rep.shards} "
+        f"shards ({rep.built} built, {rep.skipped} already there)"
+    )
+    return 0
+
+
 def cmd_build(args) -> int:
     from .memory import TrajectoryMemory
 
     scenes = _scenes(args.data, args.split, hz=args.hz)
     enc = _encoder(args.encoder)
+    if args.dask:
+        return cmd_build_sharded(args, scenes, enc)
     meta = {"source": scenes.source, "log": scenes.log_keys, "t": scenes.t}
     counts = None
     if Path(args.data).suffix == ".npz" and _is_trajectory_set(Path(args.data)):
@@ -261,10 +313,25 @@ def cmd_build(args) -> int:
 def _run_queries(args):
     from .memory import TrajectoryMemory
 
-    mem = TrajectoryMemory.load(args.memory)
     scenes = _scenes(args.data, args.split, hz=args.hz)
     if args.limit and args.limit < len(scenes):
         scenes = scenes.subset(np.arange(args.limit))
+    if getattr(args, "dask", None) or (Path(args.memory) / "manifest.json").exists():
+        from .encoders import from_config
+        from .sharded import ShardedMemory
+
+        if args.producer in ("medoid", "random"):
+            raise ConfigError(f"the {args.producer} producer needs a single memory, not a sharded one")
+        client = _dask_client(args.dask) if getattr(args, "dask", None) else None
+        try:
+            sm = ShardedMemory.open(args.memory, client=client)
+            enc = _encoder(args.encoder) if args.encoder else from_config(sm.manifest["encoder"])
+            query = _producer(args.producer, enc, None).produce(scenes)
+            return sm, scenes, sm.search(query, min(args.k, len(sm)))
+        finally:
+            if client is not None:
+                client.close()
+    mem = TrajectoryMemory.load(args.memory)
     enc = _memory_encoder(mem, args.encoder)
     query = _producer(args.producer, enc, mem).produce(scenes)
     exclude = {"log": scenes.log_keys} if args.exclude_own_log and "log" in mem.metadata else None
@@ -592,6 +659,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--encoder", default="fourier", help="fourier, coordinate, or a checkpoint directory")
     b.add_argument("--dedup", choices=("exact",), default=None)
+    b.add_argument(
+        "--dask",
+        default=None,
+        help="build a sharded memory (OUTPUT is a directory) on this Dask "
+        "scheduler address, or local:N for N local worker processes",
+    )
+    b.add_argument("--shard-rows", type=int, default=100_000, help="rows per shard with --dask")
     b.add_argument("--hz", type=float, default=10.0, help="sampling rate of an (N, 40, 3) vocabulary")
     b.add_argument("--json", action="store_true")
     b.add_argument("--quiet", action="store_true")
@@ -609,6 +683,9 @@ def build_parser() -> argparse.ArgumentParser:
         c.add_argument("--limit", type=int, default=0, help="use only the first N scenes")
         c.add_argument("--encoder", default=None, help="override the memory's recorded encoder")
         c.add_argument("--exclude-own-log", action="store_true", help="never retrieve a scene's own log")
+        c.add_argument(
+            "--dask", default=None, help="search a sharded memory on this Dask scheduler (or local:N)"
+        )
         c.add_argument("--hz", type=float, default=10.0)
         c.add_argument("--json", action="store_true")
         if name == "search":

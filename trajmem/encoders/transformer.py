@@ -334,6 +334,22 @@ class TrajectoryEncoder:
         return directory
 
     @classmethod
+    def from_weights(
+        cls, config: TrajectoryEncoderConfig, weights: dict[str, np.ndarray], *, device: str = "cpu"
+    ) -> TrajectoryEncoder:
+        """An encoder from its config and encoder weights (as :meth:`encoder_weights` gives
+        them): how a learned encoder travels to distributed workers. The decoder stays at its
+        initialisation; it plays no part in encoding or in the fingerprint."""
+        torch = _torch()
+        enc = cls(config, device=device)
+        try:
+            enc.encoder.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights.items()})
+        except Exception as exc:
+            raise ConfigError(f"the weights do not fit the config ({exc})") from None
+        enc.invalidate_fingerprint()
+        return enc
+
+    @classmethod
     def load(cls, directory: str | Path, *, device: str = "cpu") -> TrajectoryEncoder:
         """Load a checkpoint written by :meth:`save`; the stored fingerprint must match."""
         torch = _torch()

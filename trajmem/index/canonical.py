@@ -78,8 +78,39 @@ def rescore(keys: np.ndarray, rows: np.ndarray, query: np.ndarray, block_bytes: 
     return out
 
 
+def _gather_dot32(
+    keys: np.ndarray, rows: np.ndarray, q32: np.ndarray, block_bytes: int = 1 << 20
+) -> np.ndarray:
+    d = keys.shape[1]
+    step = max(1, block_bytes // (4 * d))
+    out = np.empty(len(rows), np.float32)
+    buf = np.empty((min(step, len(rows)), d), dtype=keys.dtype)
+    for i in range(0, len(rows), step):
+        r = rows[i : i + step]
+        np.take(keys, r, axis=0, out=buf[: len(r)])
+        np.dot(buf[: len(r)], q32, out=out[i : i + len(r)])
+    return out
+
+
+def _prefilter(
+    keys: np.ndarray, rows: np.ndarray, query: np.ndarray, k: int, block_bytes: int = 1 << 20
+) -> np.ndarray:
+    """The rows of a long shortlist whose float32 score may still place them in the top ``k``.
+
+    A float32 pass over the gathered rows (half the bytes of the float64 one, no widening)
+    keeps every row within :func:`shortlist_slack` of the K-th float32 score, the same bound
+    the exact flat index relies on, so the canonical top-K is unchanged.
+    """
+    d = keys.shape[1]
+    s32 = _gather_dot32(keys, rows, query.astype(np.float32), block_bytes)
+    kth = np.partition(s32, len(s32) - k)[len(s32) - k]
+    return rows[s32 >= kth - np.float32(shortlist_slack(d))]
+
+
 def _one(keys, rows, query, ids, k):
     rows = np.sort(np.asarray(rows, dtype=np.int64))
+    if len(rows) > k + max(64, k // 4):
+        rows = _prefilter(keys, rows, query, k)
     s32 = rescore(keys, rows, query).astype(np.float32)
     order = np.lexsort((ids[rows], -s32))[:k]
     return rows[order], s32[order]

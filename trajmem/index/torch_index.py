@@ -13,7 +13,10 @@ Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
   small where it matters, each query carries one extra column ``−c_q`` against a column of
   ones in the keys, with ``c_q`` an estimate of its K-th centred score from a seeded sample of
   rows, so the products near the K-th score come out near zero, where bf16 is fine-grained.
-  The ``ceil(α·K)`` best rows go to the re-score: exact whenever they hold the true top-K.
+  The ``ceil(α·K)`` best rows (α = 1.25 by default), and every row within a 6σ bound of the
+  bf16 rounding error below the last of them, go to the re-score: exact whenever they hold the
+  true top-K (the bound matters where scores are denser than bf16 resolves: standstill queries
+  among thousands of near-standstill rows).
 - ``reduced=``: the projected keys of a :class:`ReducedIndex` as a tensor (float32).
 
 On the CPU the re-score runs the numpy canonical code on zero-copy views, so ids and scores
@@ -98,7 +101,8 @@ class TorchIndex:
             raise ConfigError("the reduced torch index runs in float32; drop precision= or reduced=")
         self.device = _device(torch, device)
         self.precision = precision
-        self.alpha = float(reduced.alpha if reduced is not None and alpha is None else alpha or 2.0)
+        default = reduced.alpha if reduced is not None else 1.25 if precision == "bfloat16" else 2.0
+        self.alpha = float(default if alpha is None else alpha)
         self.fingerprint = fingerprint
         self.normalization = normalization
         self.latent_shape = latent_shape or (1, keys.shape[1])
@@ -129,10 +133,14 @@ class TorchIndex:
                 scan[s : s + len(blk), : self.d] = (blk - self.mean).to(torch.bfloat16)
             scan[:, self.d] = 1.0
             self.scan = scan
+            var = np.zeros(self.d)
+            for st in range(0, self.n, 16384):
+                blk = np.asarray(keys[st : st + 16384], np.float64) - mean
+                var += (blk * blk).sum(0)
+            self._var = torch.as_tensor((var / self.n).astype(np.float32), device=self.device)
             rng = np.random.default_rng(seed)
-            self._sample = torch.as_tensor(
-                np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)), device=self.device
-            )
+            sample = torch.as_tensor(np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)))
+            self._sample_scan = scan[sample.to(self.device)].contiguous()  # for the offset estimate
         self.name = (
             "torch"
             if reduced is None and precision == "float32"
@@ -145,6 +153,8 @@ class TorchIndex:
         """Bytes of the scan structure (the float32 keys themselves for the exact index)."""
         if self.scan is None:
             return int(self.keys.numel() * 4)
+        if self.reduced is None:
+            return int((self.scan.numel() + self._sample_scan.numel()) * 2)
         extra = self.components.numel() * 4 if self.reduced is not None else 0
         return int(self.scan.numel() * self.scan.element_size() + extra)
 
@@ -202,35 +212,58 @@ class TorchIndex:
         out = []
         for s in range(0, b, step):
             qq = q[s : s + step]
+            cutoff = None
+            m = int(min(self.n, np.ceil(alpha * k)))
             if self.precision == "bfloat16" and self.reduced is None:
-                scores = self._bf16_scores(qq, k)
+                scores, cutoff = self._bf16_scores(qq, k, m)
             else:
                 scores = self._approx(qq)
             if row_filter is not None:
                 scores = scores.float() if scores.dtype != torch.float32 else scores
                 _apply_filter(row_filter, scores, s)
-            finite = torch.isfinite(scores).sum(1)
-            if (finite < k).any():
-                raise InvalidKError(f"k={k} exceeds the rows left after exclusions ({int(finite.min())})")
+            if row_filter is not None:
+                finite = torch.isfinite(scores).sum(1)
+                if (finite < k).any():
+                    raise InvalidKError(f"k={k} exceeds the rows left after exclusions ({int(finite.min())})")
             if self.precision == "float32" and self.reduced is None:
                 kth = torch.topk(scores, k, dim=1, sorted=False).values.min(1).values
                 keep = scores >= (kth - np.float32(shortlist_slack(self.d)))[:, None]
                 out.extend(torch.nonzero(row)[:, 0] for row in keep)
+            elif cutoff is not None and row_filter is None:
+                out.extend(_top_above(scores, cutoff, m, self._margin(qq)))
             else:
-                m = int(min(self.n, np.ceil(alpha * k)))
                 top = torch.topk(scores, m, dim=1, sorted=False)
                 out.extend(r[torch.isfinite(v)] for r, v in zip(top.indices, top.values))
         return out
 
-    def _bf16_scores(self, qq, k: int):
+    def _bf16_scores(self, qq, k: int, m: int):
+        """bf16 scores ``(b, N)`` offset by each query's estimated K-th centred score, and a
+        cutoff ``(b,)`` above which about 4·m rows are expected (from the same sample)."""
         torch = _torch()
         qb = torch.zeros((len(qq), self.d + _PAD), dtype=torch.bfloat16, device=self.device)
         qb[:, : self.d] = qq.to(torch.bfloat16)
-        est = qb @ self.scan[self._sample].T  # (b, S): centred scores of a seeded sample
-        j = int(min(est.shape[1] - 1, max(0, np.ceil(k * est.shape[1] / self.n) - 1)))
-        c = torch.topk(est.float(), j + 1, dim=1).values[:, j]
-        qb[:, self.d] = (-c).to(torch.bfloat16)
-        return qb @ self.scan.T
+        est = (qb @ self._sample_scan.T).float()  # (b, S): centred scores of a seeded sample
+        n_s = est.shape[1]
+
+        def rank(x: int) -> int:
+            return int(min(n_s - 1, max(0, np.ceil(x * n_s / self.n) - 1)))
+
+        srt = torch.topk(est, rank(4 * m) + 1, dim=1).values
+        c = srt[:, rank(k)]
+        c_b = c.to(torch.bfloat16)
+        qb[:, self.d] = -c_b
+        # (N, d) @ (d, b) runs ~15 % faster than (b, d) @ (d, N) here; use its transpose view
+        return (self.scan @ qb.T).T, (srt[:, -1] - c_b.float()) - 1e-3
+
+    def _margin(self, qq):
+        """Per query, 6σ of the bf16 rounding error of a centred score under the independent
+        rounding model: keys and query both rounded to 8 significant bits (u = 2⁻⁸), error
+        variance u²/3 · Σ qᵢ² E[cᵢ²] for each. Rows this close below the shortlist's edge join it:
+        where scores are denser than bf16 can resolve (a standstill query among thousands of
+        near-standstill rows) the shortlist grows instead of losing rows."""
+        torch = _torch()
+        u = 2.0**-8
+        return 6.0 * u * np.sqrt(2.0 / 3.0) * torch.sqrt((qq.float() ** 2) @ self._var)
 
     def shortlists(
         self,
@@ -302,6 +335,32 @@ def _normalize(q, given, normalization: str, latent_shape: tuple[int, int]):
     if q.dtype == torch.float32 and bool(unit.any()):
         out[unit] = q.reshape(len(q), t * d)[unit]
     return out.contiguous()
+
+
+def _top_above(scores, cutoff, m: int, margin) -> list:
+    """Per row, the ``m`` best entries of ``scores (b, N)`` and every entry within ``margin
+    (b,)`` below the m-th (near-ties bf16 cannot order, duplicated keys): all go to the
+    re-score. Only entries above ``cutoff (b,)`` are examined where at least ``m`` lie above it
+    and the margin stays above it."""
+    torch = _torch()
+    low = cutoff.to(scores.dtype)
+    low = torch.where(low.float() > cutoff, torch.nextafter(low, torch.full_like(low, -1.0)), low)
+    mask = (scores >= low[:, None]).contiguous()  # low <= cutoff: never fewer rows than the cutoff keeps
+    hit = torch.nonzero(mask)
+    bounds = torch.searchsorted(hit[:, 0].contiguous(), torch.arange(len(scores) + 1, device=scores.device))
+    bounds = bounds.tolist()
+    out = []
+    for i in range(len(scores)):
+        idx = hit[bounds[i] : bounds[i + 1], 1]
+        vals = scores[i, idx].float()
+        if len(idx) >= m:
+            edge = torch.topk(vals, m, sorted=False).values.min() - margin[i]
+        if len(idx) < m or edge < low[i].float():  # the subset is not enough: the whole row
+            idx = torch.arange(scores.shape[1], device=scores.device)
+            vals = scores[i].float()
+            edge = torch.topk(vals, m, sorted=False).values.min() - margin[i]
+        out.append(idx[vals >= edge])
+    return out
 
 
 def _chunked_mean(keys: np.ndarray) -> np.ndarray:

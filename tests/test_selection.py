@@ -1,0 +1,175 @@
+"""The scene scorer, the feasibility gate, their losses, and the retrieval planner."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="trajmem_models needs torch")
+pytest.importorskip("shapely")
+
+import torch.nn.functional as F  # noqa: E402
+
+import trajmem  # noqa: E402
+from trajmem.errors import ConfigError, ShapeError  # noqa: E402
+from trajmem_models.planner import RetrievalPlanner  # noqa: E402
+from trajmem_models.selection import (  # noqa: E402
+    FeasibilityGate,
+    SceneScorer,
+    ScorerConfig,
+    SelectionContext,
+    SelectionData,
+    SelectionTrainConfig,
+    gate_loss,
+    kinematic_features,
+    ranking_loss,
+    scorer_loss,
+    train_gate,
+    train_scorer,
+    two_phase,
+)
+
+from .conftest import DATA_DIR  # noqa: E402
+
+
+def test_ranking_loss_on_known_inputs():
+    pdms = torch.tensor([[1.0, 0.99, 0.5]])
+    logits = torch.tensor([[2.0, 1.0, -1.0]])
+    p = torch.sigmoid(logits) / 0.05
+    logp = F.log_softmax(p, dim=1)
+    expect = -(0.5 * logp[0, 0] + 0.5 * logp[0, 1])  # both within 0.02 of the best
+    torch.testing.assert_close(ranking_loss(logits, pdms), expect)
+    assert ranking_loss(torch.tensor([[-1.0, -1.0, 3.0]]), pdms) > ranking_loss(logits, pdms)
+
+
+def test_gate_loss_on_known_inputs():
+    fail = torch.tensor([[1.0, 0.0, 0.0]])
+    separated = torch.tensor([[3.0, -1.0, -2.0]])  # failing candidate above both by > margin
+    total, parts = gate_loss(separated, fail)
+    assert parts["rank"] == 0.0
+    bce = F.binary_cross_entropy_with_logits(separated, fail, pos_weight=torch.tensor(8.0))
+    torch.testing.assert_close(total, bce)
+    inverted = torch.tensor([[-1.0, 0.5, 0.0]])
+    _, parts = gate_loss(inverted, fail)
+    # hinge: max(0, 1 - (-1 - 0.5)) = 2.5 and max(0, 1 - (-1 - 0)) = 2.0
+    assert parts["rank"] == pytest.approx(2.25)
+
+
+def test_scorer_loss_weighs_comfort_failures_and_checks_shapes():
+    logits = torch.zeros(1, 2, 6)
+    labels = {h: torch.ones(1, 2) for h in ("nc", "dac", "ttc", "ep", "pdms")}
+    labels["c"] = torch.tensor([[1.0, 0.0]])
+    _, parts = scorer_loss(logits, labels)
+    ln2 = float(np.log(2))
+    # five unit-weight heads + the aggregate at log 2 each; C: (1·log2 + 5·log2) / 2
+    assert parts["comp"] == pytest.approx(5 * ln2 + 3 * ln2, rel=1e-5)
+    with pytest.raises(ShapeError):
+        scorer_loss(torch.zeros(1, 2, 5), labels)
+
+
+def test_kinematic_features_and_schedule():
+    traj = torch.zeros(1, 1, 8, 3)
+    traj[0, 0, :, 0] = torch.arange(1, 9) * 5.0  # 10 m/s
+    f = kinematic_features(traj, torch.tensor([8.0]))[0, 0] * 10
+    torch.testing.assert_close(f, torch.tensor([8.0, 10.0, 10.0, 2.0, 2.0, 4.0, 0.0]))
+    assert two_phase(0, 100, 0.6) < 1 and two_phase(30, 100, 0.6) == 1.0
+    assert two_phase(99, 100, 0.6) == pytest.approx(0.1, abs=0.01)
+
+
+@pytest.fixture(scope="module")
+def real_setup():
+    scenes_dir = DATA_DIR / "scenes_nuscenes_mini"
+    if not scenes_dir.exists():
+        pytest.skip(f"nuScenes scenes not found at {scenes_dir}")
+    from trajmem.query import ConstantVelocityProducer
+    from trajmem_models.labels import PDMEvaluator, load_scene
+    from trajmem_models.labels.job import SceneWindows
+    from trajmem_models.vector_scene import VectorSceneConfig, VectorSceneEncoder
+
+    sc = load_scene(scenes_dir / "scene-0103.npz")
+    enc = trajmem.encoders.FourierEncoder()
+    vocab = np.load(DATA_DIR / "vocab_nuplan_8192.npy").astype(np.float32)
+    mem = trajmem.TrajectoryMemory.build(vocab[:3000], enc, progress=False)
+    times = sc.eligible_times()[::12]
+    win = SceneWindows(sc, times)
+    vec = VectorSceneEncoder(VectorSceneConfig(width=16, max_agents=8, max_lanes=8))
+    with torch.no_grad():
+        tok = vec.tokens(vec.featurize(sc, times))
+    producer = ConstantVelocityProducer(enc)
+    res = mem.search(producer.produce(win), 40)
+    ev = PDMEvaluator([sc])
+    labs = [ev.label_one(sc, int(t), res.trajectories[i]) for i, t in enumerate(times)]
+    labels = {
+        f: torch.as_tensor(np.stack([x[f] for x in labs]), dtype=torch.float32)
+        for f in ("nc", "dac", "ttc", "c", "ep", "pdms")
+    }
+    data = SelectionData(
+        traj=torch.as_tensor(res.trajectories),
+        labels=labels,
+        speed=torch.as_tensor(win.speed),
+        command=torch.as_tensor(win.command),
+        scene=tok,
+    )
+    return sc, mem, producer, win, tok, data
+
+
+def test_planner_end_to_end_on_a_real_scene(real_setup):
+    sc, mem, producer, win, tok, data = real_setup
+    half = len(data) // 2
+    tr = SelectionData(
+        data.traj[:half],
+        {k: v[:half] for k, v in data.labels.items()},
+        data.speed[:half],
+        data.command[:half],
+        data.scene[:half],
+    )
+    va = SelectionData(
+        data.traj[half:],
+        {k: v[half:] for k, v in data.labels.items()},
+        data.speed[half:],
+        data.command[half:],
+        data.scene[half:],
+    )
+    tc = SelectionTrainConfig(steps=6, batch_size=4, eval_every=3)
+    scorer, info = train_scorer(
+        tr, va, ScorerConfig(scene_dim=16, width=16, depth=1, heads=2), tc, progress=False
+    )
+    assert info["val_selected_pdms"] >= info["initial"]
+    gate, _ = train_gate(scorer, tr, va, tc=tc, progress=False)
+    assert isinstance(scorer, trajmem.Reranker) and isinstance(gate, trajmem.Gate)
+    ctx = SelectionContext(speed=win.speed, command=win.command, scene=tok)
+    plan = RetrievalPlanner(producer, mem, k=40, scorer=scorer, gate=gate, tau=0.2).plan(win, ctx)
+    b = len(win.speed)
+    assert plan.trajectory.shape == (b, 8, 3) and plan.scores.shape == (b, 40)
+    assert ((plan.failure_probabilities >= 0) & (plan.failure_probabilities <= 1)).all()
+    np.testing.assert_array_equal(plan.trajectory, plan.candidates.trajectories[np.arange(b), plan.rank])
+    strict = RetrievalPlanner(producer, mem, k=40, scorer=scorer, gate=gate, tau=0.0).plan(win, ctx)
+    if (strict.failure_probabilities > 0).all():
+        assert strict.fell_back.all()  # every candidate gated out: the ungated ranking decides
+        np.testing.assert_array_equal(strict.rank, plan.scores.argmax(1))
+    plain = RetrievalPlanner(producer, mem, k=5).plan(win)
+    assert (plain.rank == 0).all()  # without a scorer the retrieval ranking decides
+
+
+def test_planner_bad_inputs(real_setup):
+    sc, mem, producer, win, tok, data = real_setup
+    scorer = SceneScorer(ScorerConfig(scene_dim=16, width=16, depth=1, heads=2))
+    with pytest.raises(ConfigError, match="k must be"):
+        RetrievalPlanner(producer, mem, k=len(mem) + 1)
+    with pytest.raises(ConfigError, match="tau"):
+        RetrievalPlanner(producer, mem, tau=1.5)
+    with pytest.raises(ConfigError, match="producer"):
+        RetrievalPlanner(object(), mem)
+    with pytest.raises(ConfigError, match="scorer"):
+        RetrievalPlanner(producer, mem, scorer=object())
+    with pytest.raises(ConfigError, match="context"):
+        RetrievalPlanner(producer, mem, k=5, scorer=scorer).plan(win)
+    with pytest.raises(ConfigError):
+        FeasibilityGate(scorer).failure_probability(
+            trajmem.SearchResult(
+                ids=np.zeros((1, 2), np.int64),
+                scores=np.zeros((1, 2), np.float32),
+                trajectories=np.zeros((1, 2, 8, 3), np.float32),
+                rows=np.zeros((1, 2), np.int64),
+                fingerprint="x",
+            ),
+            SelectionContext(speed=np.zeros(1), command=np.array([7]), scene=np.zeros((1, 3, 16))),
+        )

@@ -1,0 +1,180 @@
+"""Sharded memories on a Dask LocalCluster of two worker processes."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed", reason="the dask extra is not installed")
+zarr = pytest.importorskip("zarr")
+
+import trajmem  # noqa: E402
+from trajmem.encoders import CoordinateEncoder, FourierEncoder  # noqa: E402
+from trajmem.errors import FingerprintMismatchError, StorageError  # noqa: E402
+from trajmem.sharded import ShardedMemory, build_sharded  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from distributed import Client, LocalCluster
+
+    with (
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
+        ) as lc,
+        Client(lc) as client,
+    ):
+        yield client
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory, synth_set):
+    path = tmp_path_factory.mktemp("src") / "traj.zarr"
+    arr = zarr.create_array(
+        str(path), shape=synth_set.future[:1500].shape, chunks=(256, 8, 3), dtype="float32"
+    )
+    arr[:] = synth_set.future[:1500]
+    return str(path), synth_set.future[:1500]
+
+
+def _queries(synth_set):
+    enc = FourierEncoder()
+    return trajmem.Query(enc.encode(synth_set.future[1600:1620]), enc.fingerprint)
+
+
+def test_sharded_build_and_search_equal_one_memory(cluster, source, synth_set, tmp_path):
+    src, traj = source
+    enc = FourierEncoder()
+    report = build_sharded(src, enc, tmp_path / "m", shard_rows=400, client=cluster)
+    assert (report.shards, report.built, report.rows) == (4, 4, 1500)
+    sharded = ShardedMemory.open(tmp_path / "m", client=cluster)
+    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False)
+    q = _queries(synth_set)
+    a, b = sharded.search(q, 50), single.search(q, 50)
+    np.testing.assert_array_equal(a.ids, b.ids)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    np.testing.assert_array_equal(a.trajectories, b.trajectories)
+    excl = sharded.search(q, 20, exclude={"ids": b.ids[0, :5]})
+    ref = single.search(q, 20, exclude={"ids": b.ids[0, :5]})
+    np.testing.assert_array_equal(excl.ids, ref.ids)
+    local = ShardedMemory.open(tmp_path / "m").search(q, 50)  # no client: the same answer
+    np.testing.assert_array_equal(local.ids, b.ids)
+    # building again is idempotent: every shard is kept, nothing is duplicated
+    again = build_sharded(src, enc, tmp_path / "m", shard_rows=400, client=cluster)
+    assert (again.built, again.skipped) == (0, 4)
+
+
+def test_a_killed_worker_and_an_interrupted_build_resume_to_the_same_memory(
+    cluster, source, synth_set, tmp_path
+):
+    src, traj = source
+    enc = FourierEncoder()
+    root = tmp_path / "m"
+    # an interrupted build: some shards written, no manifest yet
+    build_sharded(src, enc, root, shard_rows=300, client=None)
+    (root / "manifest.json").unlink()
+    shutil.rmtree(root / "shard-00003.zarr")
+    shutil.rmtree(root / "shard-00001.zarr")
+    with pytest.raises(StorageError, match="did not finish"):
+        ShardedMemory.open(root)
+    # resume on the cluster, killing a worker while it runs
+    import threading
+
+    def kill():
+        workers = list(cluster.scheduler_info()["workers"])
+        cluster.run(os._exit, 1, workers=workers[:1], on_error="ignore")
+
+    threading.Timer(0.5, kill).start()
+    report = build_sharded(src, enc, root, shard_rows=300, client=cluster)
+    assert report.rows == 1500 and report.skipped >= 3
+    sharded = ShardedMemory.open(root, client=cluster)
+    q = _queries(synth_set)
+    res = sharded.search(q, len(traj))  # every row exactly once
+    assert sorted(res.ids[0].tolist()) == list(range(1500))
+    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False).search(q, 40)
+    np.testing.assert_array_equal(sharded.search(q, 40).scores, single.scores)
+
+
+def test_missing_corrupted_and_foreign_shards_are_named(source, synth_set, tmp_path):
+    src, traj = source
+    enc = FourierEncoder()
+    root = tmp_path / "m"
+    build_sharded(src, enc, root, shard_rows=500)
+    q = _queries(synth_set)
+    # a shard built with another encoder
+    other = trajmem.TrajectoryMemory.build(
+        traj[500:1000], CoordinateEncoder(), ids=np.arange(500, 1000), progress=False
+    )
+    shutil.rmtree(root / "shard-00001.zarr")
+    other.save(root / "shard-00001.zarr")
+    with pytest.raises(FingerprintMismatchError, match="shard-00001"):
+        ShardedMemory.open(root).search(q, 5)
+    # a missing shard
+    shutil.rmtree(root / "shard-00001.zarr")
+    with pytest.raises(StorageError, match="shard-00001.zarr.*missing"):
+        ShardedMemory.open(root)
+    # a corrupted shard
+    build_sharded(src, enc, root, shard_rows=500)
+    chunks = [
+        p
+        for p in (root / "shard-00002.zarr").rglob("*")
+        if p.is_file() and "keys" in str(p) and p.name not in ("zarr.json",)
+    ]
+    victim = max(chunks, key=lambda p: p.stat().st_size)
+    raw = bytearray(victim.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    victim.write_bytes(bytes(raw))
+    with pytest.raises(StorageError, match="shard-00002"):
+        ShardedMemory.open(root).search(q, 5)
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["format"] == "trajmem-sharded" and len(manifest["shards"]) == 3
+
+
+def test_cli_build_and_search_on_dask(tmp_path, synth_set, capsys):
+    from trajmem.cli import main
+
+    np.save(tmp_path / "traj.npy", synth_set.future[:900])
+    rc = main(
+        [
+            "build",
+            str(tmp_path / "sharded"),
+            "--data",
+            str(tmp_path / "traj.npy"),
+            "--split",
+            "all",
+            "--dask",
+            "local:2",
+            "--shard-rows",
+            "300",
+            "--json",
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["shards"] == 3 and info["n"] == 900
+    np.save(tmp_path / "q.npy", synth_set.future[1600:1605])
+    rc = main(
+        [
+            "search",
+            str(tmp_path / "sharded"),
+            "--data",
+            str(tmp_path / "q.npy"),
+            "--split",
+            "all",
+            "--k",
+            "7",
+            "--dask",
+            "local:2",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    single = trajmem.TrajectoryMemory.build(synth_set.future[:900], FourierEncoder(), progress=False)
+    ref = single.search(
+        trajmem.Query(FourierEncoder().encode(synth_set.future[1600:1605]), FourierEncoder().fingerprint), 7
+    )
+    np.testing.assert_array_equal(np.array(out["ids"]), ref.ids)

@@ -1,0 +1,201 @@
+"""The ``trajmem-models`` command: feature caches and intent-predictor training.
+
+    trajmem-models features --frames ../shared/data/kitti_frames --out kitti.h5
+    trajmem-models train-intent --frames ../shared/data/kitti_frames --features kitti.h5 \\
+        --encoder ~/.cache/trajmem/encoders/stage1-small --out ckpt/
+    torchrun --nproc_per_node 2 -m trajmem_models.cli train-intent ...   # DDP, gloo on the CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import warnings
+
+import numpy as np
+
+from trajmem.errors import TrajmemError
+
+
+def _backbone(name: str):
+    from transformers import VJEPA2Config
+
+    from .backbones import VJEPA2Backbone
+
+    if name == "small":
+        return VJEPA2Backbone.from_config(
+            VJEPA2Config(
+                hidden_size=256,
+                num_hidden_layers=4,
+                num_attention_heads=4,
+                crop_size=256,
+                frames_per_clip=4,
+                pred_hidden_size=64,
+                pred_num_hidden_layers=1,
+                pred_num_attention_heads=4,
+            ),
+            name="vjepa2-small-random",
+        )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        bb = VJEPA2Backbone.from_pretrained(name)
+    for w in caught:
+        print(f"WARNING: {w.message}", file=sys.stderr)
+    return bb
+
+
+def cmd_features(a) -> int:
+    from .backbones import preprocess_frames
+    from .feature_cache import AugmentConfig, build_feature_cache
+    from .kitti import load_kitti_frames
+
+    s = load_kitti_frames(a.frames)
+    bb = _backbone(a.backbone)
+    px = preprocess_frames(s.frames, crop_size=bb.crop_size)
+    build_feature_cache(
+        a.out, bb, s.ids, lambda i: px[i], augment=AugmentConfig(n_augmented=a.views), progress=not a.quiet
+    )
+    print(
+        f"{len(s.ids)} samples x {a.views + 1} views -> {a.out} "
+        f"(backbone {bb.name}, pretrained {bb.pretrained})"
+    )
+    return 0
+
+
+def cmd_train_intent(a) -> int:
+    import torch.distributed as dist
+
+    from trajmem.encoders import TrajectoryEncoder
+
+    from .feature_cache import FeatureCache
+    from .intent import IntentConfig
+    from .kitti import load_kitti_frames
+    from .training import IntentSamples, IntentTrainConfig, train_intent
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("gloo")
+    s = load_kitti_frames(a.frames)
+    enc = TrajectoryEncoder.load(a.encoder)
+    cache = FeatureCache(a.features)
+    tr = np.where(s.sequence == a.train_seq)[0]
+    va = np.where(s.sequence != a.train_seq)[0]
+    cfg = (
+        IntentConfig.small(
+            scene_dim=cache.tokens.shape[-1], latent_dim=enc.latent_dim, use_images=not a.no_images
+        )
+        if a.size == "small"
+        else IntentConfig(
+            scene_dim=cache.tokens.shape[-1], latent_dim=enc.latent_dim, use_images=not a.no_images
+        )
+    )
+    r = train_intent(
+        IntentSamples(ids=s.ids, history=s.history, command=s.command, future=s.future),
+        tr,
+        va,
+        trajectory_encoder=enc,
+        cache=cache,
+        config=cfg,
+        train_config=IntentTrainConfig(lr=a.lr, steps=a.steps, batch_size=a.batch_size, amp=a.amp),
+        progress=not a.quiet,
+    )
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    if rank == 0:
+        r.predictor.save(a.out)
+        print(json.dumps({**r.summary(), "checkpoint": str(a.out), "backbone_pretrained": cache.pretrained}))
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
+
+
+def default_memory():
+    """The memory the label job uses by default: the nuPlan vocabulary and every real window of
+    ../shared/data, Fourier keys (no nuScenes log is in it)."""
+    from pathlib import Path
+
+    import trajmem
+
+    data = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    w = trajmem.data.load_windows(data / "real_windows.npz")
+    vocab = np.load(data / "vocab_nuplan_8192.npy", allow_pickle=False).astype(np.float32)
+    enc = trajmem.encoders.FourierEncoder()
+    traj = np.concatenate([vocab, w.future])
+    return trajmem.TrajectoryMemory.build(traj, enc, progress=False), enc
+
+
+def cmd_label(a) -> int:
+    import trajmem
+    from trajmem.query import ConstantVelocityProducer, OracleProducer
+
+    from .labels import load_scenes
+    from .labels.job import label_scenes
+
+    scenes = load_scenes(a.scenes)
+    if a.memory:
+        mem = trajmem.TrajectoryMemory.load(a.memory)
+        enc = trajmem.encoders.from_config(mem.encoder_config)
+    else:
+        mem, enc = default_memory()
+    producer = {"cv": ConstantVelocityProducer, "oracle": OracleProducer}[a.producer](enc)
+    labels, timing = label_scenes(
+        scenes, mem, producer, k=a.k, stride=a.stride, progress=not a.quiet, producer_name=a.producer
+    )
+    labels.save(a.out)
+    print(json.dumps({"out": a.out, "scene_times": len(labels.t), **timing}))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="trajmem-models", description="trajmem's learned components")
+    sub = p.add_subparsers(dest="command", required=True)
+    f = sub.add_parser(
+        "features", help="cache frozen-backbone tokens of camera samples (clean + augmented views)"
+    )
+    f.add_argument("--frames", required=True, help="a kitti_frames directory")
+    f.add_argument(
+        "--backbone", default="small", help="'small' (random) or a V-JEPA 2 checkpoint name / path"
+    )
+    f.add_argument("--views", type=int, default=4, help="augmented views per sample (default 4)")
+    f.add_argument("--out", required=True)
+    f.add_argument("--quiet", action="store_true")
+    f.set_defaults(func=cmd_features)
+    t = sub.add_parser("train-intent", help="train the intent predictor (runs under torchrun too)")
+    t.add_argument("--frames", required=True)
+    t.add_argument("--features", required=True)
+    t.add_argument("--encoder", required=True, help="a Stage-1 checkpoint directory")
+    t.add_argument("--out", required=True)
+    t.add_argument("--train-seq", default="06", help="KITTI sequence to train on; the other validates")
+    t.add_argument("--size", choices=("small", "paper"), default="small")
+    t.add_argument("--no-images", action="store_true")
+    t.add_argument("--steps", type=int, default=300)
+    t.add_argument("--lr", type=float, default=1e-5)
+    t.add_argument("--batch-size", type=int, default=16)
+    t.add_argument("--amp", choices=("auto", "bf16", "off"), default="auto")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train_intent)
+    lb = sub.add_parser("label", help="label the top-K candidates of every eligible scene time (PDM-style)")
+    lb.add_argument("--scenes", required=True, help="a directory of scene-*.npz files")
+    lb.add_argument(
+        "--memory", default=None, help="a saved memory; default: nuPlan vocabulary + real windows"
+    )
+    lb.add_argument("--producer", choices=("cv", "oracle"), default="cv")
+    lb.add_argument("--k", type=int, default=300)
+    lb.add_argument("--stride", type=int, default=1, help="label every STRIDE-th eligible time")
+    lb.add_argument("--out", required=True)
+    lb.add_argument("--quiet", action="store_true")
+    lb.set_defaults(func=cmd_label)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except TrajmemError as exc:
+        print(f"trajmem-models {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

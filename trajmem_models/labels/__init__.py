@@ -1,0 +1,39 @@
+"""Candidate labels: would each retrieved candidate collide, leave the road, come too close, be
+uncomfortable, make progress?
+
+- :class:`LabelProvider`: ``label(scene_time, candidates) -> Labels`` with sub-scores ``(B, K)``;
+- :class:`~.pdm.PDMEvaluator`: the built-in evaluator for scenes of agent boxes and road
+  geometry (:mod:`.scene`), tracking each candidate first (:mod:`.tracker`);
+- :class:`~.navsim.NavsimLabelProvider`: NAVSIM's own PDM scorer, where NAVSIM is installed;
+- :mod:`.store`: labels on disk (HDF5) with their provenance.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol, runtime_checkable
+
+from .pdm import FIELDS, VERSION, Labels, PDMEvaluator, pdm_score
+from .scene import Scene, load_scene, load_scenes
+
+
+@runtime_checkable
+class LabelProvider(Protocol):
+    """Sub-scores of the candidates ``(B, K, 8, 3)`` of B scene times."""
+
+    version: str
+
+    def label(self, scene_time: Sequence[Any], candidates: Any) -> Labels: ...
+
+
+__all__ = [
+    "FIELDS",
+    "VERSION",
+    "LabelProvider",
+    "Labels",
+    "PDMEvaluator",
+    "Scene",
+    "load_scene",
+    "load_scenes",
+    "pdm_score",
+]

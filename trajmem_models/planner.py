@@ -1,0 +1,90 @@
+"""The retrieval planner: query → search (excluding the scene's own log) → score → gate → select.
+
+``RetrievalPlanner(producer, memory, k=300, scorer=None, gate=None, tau=0.2)``; ``plan(batch,
+context)`` returns the chosen trajectory of every scene with its diagnostics. Without a scorer
+the retrieval ranking decides; without a gate nothing is masked (DESIGN.md's ``select``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+import trajmem
+from trajmem.errors import ConfigError
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """``trajectory (B, 8, 3)`` chosen; ``id``, ``rank`` (0 = the retrieval's best), ``score``
+    and ``failure_probability`` of the chosen candidate ``(B,)``; ``fell_back (B,)``: every
+    candidate was gated out and the ungated ranking decided; ``candidates`` the search result,
+    ``scores`` and ``failure_probabilities`` ``(B, K)`` of all candidates."""
+
+    trajectory: np.ndarray
+    id: np.ndarray
+    rank: np.ndarray
+    score: np.ndarray
+    failure_probability: np.ndarray
+    fell_back: np.ndarray
+    candidates: trajmem.SearchResult
+    scores: np.ndarray
+    failure_probabilities: np.ndarray
+
+
+class RetrievalPlanner:
+    def __init__(
+        self,
+        producer: Any,
+        memory: trajmem.TrajectoryMemory,
+        k: int = 300,
+        scorer: Any = None,
+        gate: Any = None,
+        tau: float = 0.2,
+        exclude_column: str | None = "log",
+    ) -> None:
+        if not isinstance(producer, trajmem.QueryProducer):
+            raise ConfigError(
+                f"producer must implement produce(batch) -> Query, got {type(producer).__name__}"
+            )
+        if scorer is not None and not isinstance(scorer, trajmem.Reranker):
+            raise ConfigError(
+                f"scorer must implement score(candidates, context), got {type(scorer).__name__}"
+            )
+        if gate is not None and not isinstance(gate, trajmem.Gate):
+            raise ConfigError(
+                f"gate must implement failure_probability(candidates, context), got {type(gate).__name__}"
+            )
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= len(memory):
+            raise ConfigError(f"k must be in 1..{len(memory)}, got {k!r}")
+        if not (isinstance(tau, (int, float)) and 0.0 <= tau <= 1.0):
+            raise ConfigError(f"tau must be a probability in [0, 1], got {tau!r}")
+        self.producer, self.memory, self.k = producer, memory, int(k)
+        self.scorer, self.gate, self.tau = scorer, gate, float(tau)
+        self.exclude_column = exclude_column
+
+    def plan(self, batch: Any, context: Any = None) -> Plan:
+        query = self.producer.produce(batch)
+        exclude = None
+        col = self.exclude_column
+        if col is not None and col in self.memory.metadata and getattr(batch, col, None) is not None:
+            exclude = {col: np.asarray(getattr(batch, col))}
+        res = self.memory.search(query, self.k, exclude=exclude)
+        if (self.scorer is not None or self.gate is not None) and context is None:
+            raise ConfigError("a planner with a scorer or a gate needs the scene context")
+        scores = res.scores.astype(np.float64) if self.scorer is None else self.scorer.score(res, context)
+        probs = None if self.gate is None else self.gate.failure_probability(res, context)
+        sel = trajmem.select(res, scores=scores, failure_probability=probs, tau=self.tau)
+        return Plan(
+            trajectory=sel.trajectories,
+            id=sel.ids,
+            rank=sel.index,
+            score=sel.score,
+            failure_probability=sel.failure_probability,
+            fell_back=sel.fell_back,
+            candidates=res,
+            scores=np.asarray(scores),
+            failure_probabilities=np.full(res.ids.shape, np.nan) if probs is None else probs,
+        )
