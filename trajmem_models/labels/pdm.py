@@ -7,8 +7,9 @@ For each candidate of a scene time: track it from the current ego state at 10 Hz
 - **NC** (no at-fault collision): ego and agent boxes (separating-axis test, exact for
   rectangles), judged at the first step they touch. A collision is not at fault when the ego
   is stopped (< 5e-3 m/s) or the agent hits it from behind (agent centre behind the ego's
-  rear edge); agents already overlapping the ego at t = 0 are ignored (annotation overlap). An at-fault collision with a vehicle,
-  pedestrian or cyclist gives 0, with a static object (cone, barrier) 0.5.
+  rear edge); agents already overlapping the ego at t = 0 are ignored (annotation overlap).
+  An at-fault collision with a vehicle, pedestrian or cyclist gives 0, with a static object
+  (cone, barrier) 0.5.
 - **DAC**: every corner of the ego footprint inside the drivable area at every step
   (shapely, prepared, vectorised ``contains_xy``).
 - **TTC**: at every step, the ego box moved ahead at its current velocity for 0.1 … 1.0 s
