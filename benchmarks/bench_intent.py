@@ -52,8 +52,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument(
         "--backbone", default="small", help="'small' (random, hidden 256) or a V-JEPA 2 name/path"
     )
-    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--lr", type=float, default=3e-4, help="paper: 1e-5 (for 24 blocks on NAVSIM)")
+    ap.add_argument(
+        "--amp",
+        default="off",
+        help="bf16 autocast: 'off' (default: with autocast this "
+        "small model took ~2 s per step on this CPU), 'auto' or 'bf16'",
+    )
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     torch.manual_seed(42)
@@ -116,7 +122,9 @@ def main(argv: list[str] | None = None) -> dict:
                 trajectory_encoder=enc,
                 cache=cache,
                 config=cfg,
-                train_config=IntentTrainConfig(lr=a.lr, steps=a.steps, batch_size=16, eval_every=25),
+                train_config=IntentTrainConfig(
+                    lr=a.lr, steps=a.steps, batch_size=16, eval_every=25, amp=a.amp
+                ),
             )
             cosines[name].append(r.best_val_cos)
             train_info[f"{name} (train {train_seq})"] = r.summary()

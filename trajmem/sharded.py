@@ -145,7 +145,7 @@ def build_sharded(
     if client is None:
         results = [build_shard(*a) for a in args]
     else:
-        spec_f = client.scatter(spec, broadcast=True)
+        spec_f = client.scatter(spec, broadcast=True, hash=False)
         futures = [
             client.submit(
                 build_shard,
@@ -313,7 +313,7 @@ class ShardedMemory:
             parts = [search_shard(*a) for a in args]
         else:
             workers = list(self.client.scheduler_info()["workers"])
-            qf = self.client.scatter(q32, broadcast=True)
+            qf = self.client.scatter(q32, broadcast=True, hash=False)
             futs = [
                 self.client.submit(
                     search_shard,

@@ -252,8 +252,10 @@ class TorchIndex:
         c = srt[:, rank(k)]
         c_b = c.to(torch.bfloat16)
         qb[:, self.d] = -c_b
-        # (N, d) @ (d, b) runs ~15 % faster than (b, d) @ (d, N) here; use its transpose view
-        return (self.scan @ qb.T).T, (srt[:, -1] - c_b.float()) - 1e-3
+        # small batches: (N, d) @ (d, b) runs ~15 % faster than (b, d) @ (d, N) here (its
+        # transpose is used as a view); from ~128 queries on the other order is faster
+        scores = (self.scan @ qb.T).T if len(qq) < 128 else qb @ self.scan.T
+        return scores, (srt[:, -1] - c_b.float()) - 1e-3
 
     def _margin(self, qq):
         """Per query, 6σ of the bf16 rounding error of a centred score under the independent

@@ -1,0 +1,62 @@
+"""The torch bf16 index against ``faiss.knn`` at batches 64 and 256 on the paper-scale memory of
+``benchmarks/paper_memory.py`` (a focused re-run of two rows of bench_indexes.py).
+
+    python benchmarks/bench_bf16.py
+
+Writes benchmarks/results/bench_bf16.json.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import median_time, print_table, write_json  # noqa: E402
+from paper_memory import load  # noqa: E402
+
+import trajmem  # noqa: E402
+
+K = 300
+
+
+def main() -> dict:
+    import faiss
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    threads = torch.get_num_threads()
+    faiss.omp_set_num_threads(threads)
+    threadpool_limits(threads)
+    pm = load()
+    mem = trajmem.TrajectoryMemory.from_keys(pm.keys, pm.trajectories, fingerprint=pm.fingerprint)
+    mem.add_index("torch", name="bf16", precision="bfloat16")
+    rows = []
+    for b in (64, 256):
+        q = pm.query_keys[np.arange(b) % len(pm.query_keys)]
+        exact = mem.search(q, K, unchecked=True)
+        res = mem.search(q, K, unchecked=True, index="bf16")
+        same = float(np.mean([np.array_equal(x, y) for x, y in zip(res.ids, exact.ids)]))
+        t_knn = median_time(
+            lambda q=q: faiss.knn(q, mem.keys, K, metric=faiss.METRIC_INNER_PRODUCT), repeat=3
+        )
+        t_bf = median_time(lambda q=q: mem.search(q, K, unchecked=True, index="bf16"), repeat=3)
+        rows.append(
+            {
+                "batch": b,
+                "faiss.knn_ms": 1e3 * t_knn,
+                "torch_bf16_ms": 1e3 * t_bf,
+                "speedup": t_knn / t_bf,
+                "identical_top300": same,
+            }
+        )
+    table = print_table(rows, ["batch", "faiss.knn_ms", "torch_bf16_ms", "speedup", "identical_top300"])
+    payload = {"rows": rows, "table": table, "threads": threads, "n": len(mem)}
+    write_json("bench_bf16", payload)
+    return payload
+
+
+if __name__ == "__main__":
+    main()
