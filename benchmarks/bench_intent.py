@@ -9,6 +9,7 @@ the trained small Stage-1 encoder of ``$TRAJMEM_CACHE/encoders/stage1-small`` (r
 with ``python benchmarks/bench_stage1.py --epochs 200 --lr 1e-3``). Split by KITTI sequence:
 train on 06, validate on 01, and the other way round; every number is pooled over both folds.
 
+Predictor: width 64, 2 blocks, 4 heads (a CPU size), AdamW at ``--lr``, ``--steps`` steps of 16.
 Reported: validation cosine to the target latents; minADE@K (K = 1, 10, 50, 300) of retrieval
 from a real memory (every window of real_windows.npz except the two KITTI sequences the
 samples come from), for the predictor with images, the same predictor without images (history
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument(
         "--backbone", default="small", help="'small' (random, hidden 256) or a V-JEPA 2 name/path"
     )
-    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=120)
     ap.add_argument("--lr", type=float, default=3e-4, help="paper: 1e-5 (for 24 blocks on NAVSIM)")
     ap.add_argument(
         "--amp",
@@ -114,7 +115,9 @@ def main(argv: list[str] | None = None) -> dict:
         }
         for use_images in (True, False):
             name = "images" if use_images else "no images"
-            cfg = IntentConfig.small(scene_dim=bb.token_dim, latent_dim=enc.latent_dim, use_images=use_images)
+            cfg = IntentConfig.small(
+                scene_dim=bb.token_dim, latent_dim=enc.latent_dim, use_images=use_images, width=64, depth=2
+            )
             r = train_intent(
                 samples,
                 tr,

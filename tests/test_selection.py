@@ -173,3 +173,47 @@ def test_planner_bad_inputs(real_setup):
             ),
             SelectionContext(speed=np.zeros(1), command=np.array([7]), scene=np.zeros((1, 3, 16))),
         )
+
+
+def test_train_selection_command_and_checkpoints(real_setup, tmp_path, capsys):
+    import json
+
+    from trajmem_models.cli import main
+    from trajmem_models.labels import load_scenes
+    from trajmem_models.labels.job import label_scenes
+    from trajmem_models.selection import load_gate, load_scorer
+
+    scenes_dir = DATA_DIR / "scenes_nuscenes_mini"
+    d = tmp_path / "scenes"
+    d.mkdir()
+    for name in ("scene-0103.npz", "scene-0553.npz"):
+        (d / name).symlink_to(scenes_dir / name)
+    sc, mem, producer, *_ = real_setup
+    labels, _ = label_scenes(load_scenes(d), mem, producer, k=10, stride=40, progress=False)
+    labels.save(tmp_path / "labels.h5")
+    rc = main(
+        [
+            "train-selection",
+            "--scenes",
+            str(d),
+            "--labels",
+            str(tmp_path / "labels.h5"),
+            "--steps",
+            "3",
+            "--width",
+            "16",
+            "--out",
+            str(tmp_path / "sel"),
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["out"] == str(tmp_path / "sel")
+    scorer = load_scorer(tmp_path / "sel" / "scorer")
+    gate = load_gate(tmp_path / "sel" / "gate", scorer)
+    assert isinstance(gate, FeasibilityGate)
+    meta = json.loads((tmp_path / "sel" / "scorer" / "config.json").read_text())
+    assert meta["val_scene"] == "scene-0553" and meta["label_provenance"]["k"] == 10
+    with pytest.raises(ConfigError, match="not a gate checkpoint"):
+        load_gate(tmp_path / "nope", scorer)

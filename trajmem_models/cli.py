@@ -146,6 +146,82 @@ def cmd_label(a) -> int:
     return 0
 
 
+def cmd_train_selection(a) -> int:
+    """Train the scene scorer and the feasibility gate from a label file and the scenes it was
+    made from; checkpoints go to $TRAJMEM_CACHE/selection/<name> (or --out)."""
+    from pathlib import Path
+
+    import torch
+
+    from trajmem.cache import cache_dir
+
+    from .labels import load_scenes
+    from .labels.job import SceneWindows
+    from .labels.store import LabelSet
+    from .selection import (
+        ScorerConfig,
+        SelectionData,
+        SelectionTrainConfig,
+        save_module,
+        train_gate,
+        train_scorer,
+    )
+    from .vector_scene import VectorSceneConfig, VectorSceneEncoder
+
+    scenes = {s.name: s for s in load_scenes(a.scenes)}
+    labels = LabelSet.load(a.labels)
+    vec = VectorSceneEncoder(VectorSceneConfig(width=a.width))
+    names = sorted(set(labels.scene.tolist()))
+    val_scene = a.val_scene or names[-1]
+    if val_scene not in names:
+        raise TrajmemError(f"--val-scene {val_scene!r} has no labels; have {names}")
+
+    def data(sel: np.ndarray) -> SelectionData:
+        toks, speed, cmd = [], [], []
+        for name in np.unique(labels.scene[sel]):
+            rows = np.where(sel & (labels.scene == name))[0]
+            with torch.no_grad():
+                toks.append(vec.tokens(vec.featurize(scenes[name], labels.t[rows])))
+            w = SceneWindows(scenes[name], labels.t[rows])
+            speed.append(w.speed)
+            cmd.append(w.command)
+        order = np.concatenate([np.where(sel & (labels.scene == n))[0] for n in np.unique(labels.scene[sel])])
+        return SelectionData(
+            traj=torch.as_tensor(labels.candidates[order]),
+            labels={k: torch.as_tensor(v[order]) for k, v in labels.scores.items()},
+            speed=torch.as_tensor(np.concatenate(speed)),
+            command=torch.as_tensor(np.concatenate(cmd)),
+            scene=torch.cat(toks),
+        )
+
+    val = labels.scene == val_scene
+    tr, va = data(~val), data(val)
+    tc = SelectionTrainConfig(steps=a.steps, batch_size=8)
+    cfg = ScorerConfig(scene_dim=vec.token_dim, width=a.width)
+    scorer, s_info = train_scorer(tr, va, cfg, tc, progress=not a.quiet)
+    gate, g_info = train_gate(
+        scorer,
+        tr,
+        va,
+        tc=SelectionTrainConfig(steps=a.steps, batch_size=8, lr=3e-4, weight_decay=1e-3),
+        progress=not a.quiet,
+    )
+    out = Path(a.out) if a.out else cache_dir("selection", Path(a.labels).stem)
+    prov = {
+        "labels": str(a.labels),
+        "label_provenance": labels.provenance,
+        "val_scene": val_scene,
+        "vector_encoder": vec.identity,
+        "vector_encoder_fingerprint": vec.fingerprint,
+    }
+    from dataclasses import asdict
+
+    save_module(scorer, out / "scorer", {"config": asdict(cfg), "training": s_info, **prov})
+    save_module(gate, out / "gate", {"hidden": 256, "training": g_info, **prov})
+    print(json.dumps({"out": str(out), "scorer": s_info, "gate": g_info}, default=str))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajmem-models", description="trajmem's learned components")
     sub = p.add_subparsers(dest="command", required=True)
@@ -185,6 +261,17 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--out", required=True)
     lb.add_argument("--quiet", action="store_true")
     lb.set_defaults(func=cmd_label)
+    ts = sub.add_parser("train-selection", help="train the scene scorer and the feasibility gate from labels")
+    ts.add_argument("--scenes", required=True, help="the scene-*.npz directory the labels were made from")
+    ts.add_argument("--labels", required=True, help="a label file written by `trajmem-models label`")
+    ts.add_argument(
+        "--val-scene", default=None, help="scene that chooses the checkpoints (default: the last)"
+    )
+    ts.add_argument("--steps", type=int, default=400)
+    ts.add_argument("--width", type=int, default=64)
+    ts.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/selection/<labels name>")
+    ts.add_argument("--quiet", action="store_true")
+    ts.set_defaults(func=cmd_train_selection)
     return p
 
 

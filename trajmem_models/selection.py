@@ -396,3 +396,16 @@ def load_scorer(directory: str | Path) -> SceneScorer:
     model = SceneScorer(ScorerConfig(**meta["config"]))
     model.load_state_dict(load_file(str(d / "model.safetensors")))
     return model
+
+
+def load_gate(directory: str | Path, scorer: SceneScorer) -> FeasibilityGate:
+    """A gate saved by :func:`save_module` on top of ``scorer`` (its frozen features)."""
+    from safetensors.torch import load_file
+
+    d = Path(directory)
+    if not (d / "config.json").exists() or not (d / "model.safetensors").exists():
+        raise ConfigError(f"{str(d)!r} is not a gate checkpoint (config.json + model.safetensors)")
+    meta = json.loads((d / "config.json").read_text())
+    gate = FeasibilityGate(scorer, hidden=int(meta.get("hidden", 256)))
+    gate.load_state_dict(load_file(str(d / "model.safetensors")))
+    return gate
