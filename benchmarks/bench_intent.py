@@ -40,7 +40,6 @@ KS = (1, 10, 50, 300)
 
 def main(argv: list[str] | None = None) -> dict:
     import torch
-    from transformers import VJEPA2Config
 
     from trajmem_models.backbones import VJEPA2Backbone, preprocess_frames
     from trajmem_models.feature_cache import FeatureCache, build_feature_cache
@@ -68,19 +67,7 @@ def main(argv: list[str] | None = None) -> dict:
     s = load_kitti_frames(data / "kitti_frames")
     enc = trajmem.encoders.TrajectoryEncoder.load(cache_dir("encoders", "stage1-small"))
     if a.backbone == "small":
-        bb = VJEPA2Backbone.from_config(
-            VJEPA2Config(
-                hidden_size=256,
-                num_hidden_layers=4,
-                num_attention_heads=4,
-                crop_size=256,
-                frames_per_clip=4,
-                pred_hidden_size=64,
-                pred_num_hidden_layers=1,
-                pred_num_attention_heads=4,
-            ),
-            name="vjepa2-small-random",
-        )
+        bb = VJEPA2Backbone.small()
     else:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

@@ -170,6 +170,25 @@ class VJEPA2Backbone:
         torch.manual_seed(seed)
         return cls(VJEPA2Model(config), name=name, pretrained=False, source=f"random init (seed {seed})")
 
+    @classmethod
+    def small(cls, *, seed: int = 42) -> VJEPA2Backbone:
+        """A CPU-sized random ``VJEPA2Model`` (hidden 256, 4 blocks, 4 heads, 256² crops, 512
+        tokens for 4 frames): the default of the commands and benchmarks here, where no real
+        weights are reachable."""
+        from transformers import VJEPA2Config
+
+        cfg = VJEPA2Config(
+            hidden_size=256,
+            num_hidden_layers=4,
+            num_attention_heads=4,
+            crop_size=256,
+            frames_per_clip=4,
+            pred_hidden_size=64,
+            pred_num_hidden_layers=1,
+            pred_num_attention_heads=4,
+        )
+        return cls.from_config(cfg, seed=seed, name="vjepa2-small-random")
+
     @property
     def fingerprint(self) -> str:
         """``sha256:`` of the identity and every weight (computed once)."""

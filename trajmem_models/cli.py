@@ -20,24 +20,11 @@ from trajmem.errors import TrajmemError
 
 
 def _backbone(name: str):
-    from transformers import VJEPA2Config
 
     from .backbones import VJEPA2Backbone
 
     if name == "small":
-        return VJEPA2Backbone.from_config(
-            VJEPA2Config(
-                hidden_size=256,
-                num_hidden_layers=4,
-                num_attention_heads=4,
-                crop_size=256,
-                frames_per_clip=4,
-                pred_hidden_size=64,
-                pred_num_hidden_layers=1,
-                pred_num_attention_heads=4,
-            ),
-            name="vjepa2-small-random",
-        )
+        return VJEPA2Backbone.small()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         bb = VJEPA2Backbone.from_pretrained(name)
