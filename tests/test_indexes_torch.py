@@ -105,3 +105,15 @@ def test_device_dtype_and_query_errors(real):
         idx.search(lat, len(mem) + 1, unchecked=True)
     with pytest.raises(ConfigError, match="floating"):
         idx.search(torch.ones(2, mem.dim, dtype=torch.int64), 5, unchecked=True)
+
+
+def test_bf16_with_exclusions_matches_exact(real, windows):
+    mem, q, _ = real
+    _, te = trajmem.data.split_by_log(windows.log_keys, groups=windows.source)
+    logs = np.array(mem.metadata["log"][: len(te)])
+    mem.add_index("torch", name="bf16-ex", precision="bfloat16")
+    excl = {"log": logs, "ids": mem.ids[:3]}
+    a = mem.search(q, 100, exclude=excl)
+    b = mem.search(q, 100, exclude=excl, index="bf16-ex")
+    assert trajmem.eval.recall_at_k(b.ids, a.ids) >= 0.999
+    np.testing.assert_array_equal(b.scores[b.ids == a.ids], a.scores[b.ids == a.ids])

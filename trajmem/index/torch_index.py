@@ -231,6 +231,10 @@ class TorchIndex:
                 out.extend(torch.nonzero(row)[:, 0] for row in keep)
             elif cutoff is not None and row_filter is None:
                 out.extend(_top_above(scores, cutoff, m, self._margin(qq)))
+            elif cutoff is not None:  # bf16 with exclusions: the same error margin, whole rows
+                edge = torch.topk(scores, m, dim=1, sorted=False).values.min(1).values - self._margin(qq)
+                keep = (scores >= edge[:, None]) & torch.isfinite(scores)
+                out.extend(torch.nonzero(row)[:, 0] for row in keep)
             else:
                 top = torch.topk(scores, m, dim=1, sorted=False)
                 out.extend(r[torch.isfinite(v)] for r, v in zip(top.indices, top.values))
