@@ -282,7 +282,6 @@ def train_scorer(
         weight_decay=tc.weight_decay,
     )
     base = [g["lr"] for g in opt.param_groups]
-    rng = np.random.default_rng(tc.seed)
 
     def evaluate() -> float:
         model.eval()
@@ -290,33 +289,70 @@ def train_scorer(
             logits, _ = model(val.traj, val.ctx(slice(None)))
         return selected_pdms(torch.sigmoid(logits[..., -1]).numpy(), val.labels["pdms"].numpy())
 
-    best, best_state, best_step = evaluate(), {k: v.clone() for k, v in model.state_dict().items()}, 0
-    init = best
-    t0 = time.perf_counter()
-    for step in tqdm(range(tc.steps), desc="train-scorer", disable=not progress):
+    def batch_loss(idx):
+        logits, _ = model(train.traj[idx], train.ctx(idx))
+        return scorer_loss(logits, {k: v[idx] for k, v in train.labels.items()})[0]
+
+    def schedule(step: int) -> None:
         for g, lr in zip(opt.param_groups, base):
             g["lr"] = lr * two_phase(step, tc.steps, tc.warm_fraction)
-        model.train()
-        idx = torch.as_tensor(rng.choice(len(train), size=min(tc.batch_size, len(train)), replace=False))
-        logits, _ = model(train.traj[idx], train.ctx(idx))
-        loss, _ = scorer_loss(logits, {k: v[idx] for k, v in train.labels.items()})
+
+    fit = _fit(
+        model,
+        list(model.parameters()),
+        opt,
+        batch_loss,
+        evaluate,
+        len(train),
+        tc,
+        "train-scorer",
+        progress,
+        schedule,
+    )
+    return model, {
+        "val_selected_pdms": fit["best"],
+        "initial": fit["initial"],
+        "best_step": fit["best_step"],
+        "seconds": fit["seconds"],
+        **asdict(tc),
+    }
+
+
+def _fit(
+    module: nn.Module,
+    params: list,
+    opt,
+    batch_loss,
+    evaluate,
+    n_train: int,
+    tc: SelectionTrainConfig,
+    desc: str,
+    progress: bool,
+    schedule=None,
+) -> dict[str, Any]:
+    """The loop both selection models share: seeded batches, clipping, periodic validation, and
+    the state of best validation score restored at the end."""
+    rng = np.random.default_rng(tc.seed)
+    best = init = evaluate()
+    best_state, best_step = {k: v.clone() for k, v in module.state_dict().items()}, 0
+    t0 = time.perf_counter()
+    for step in tqdm(range(tc.steps), desc=desc, disable=not progress):
+        if schedule is not None:
+            schedule(step)
+        module.train()
+        idx = torch.as_tensor(rng.choice(n_train, size=min(tc.batch_size, n_train), replace=False))
+        loss = batch_loss(idx)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.clip)
+        torch.nn.utils.clip_grad_norm_(params, tc.clip)
         opt.step()
         if (step + 1) % tc.eval_every == 0 or step + 1 == tc.steps:
             v = evaluate()
             if v > best:
                 best, best_step = v, step + 1
-                best_state = {k: t.clone() for k, t in model.state_dict().items()}
-    model.load_state_dict(best_state)
-    return model, {
-        "val_selected_pdms": best,
-        "initial": init,
-        "best_step": best_step,
-        "seconds": time.perf_counter() - t0,
-        **asdict(tc),
-    }
+                best_state = {k: t.clone() for k, t in module.state_dict().items()}
+    module.load_state_dict(best_state)
+    return {"best": best, "initial": init, "best_step": best_step, "seconds": time.perf_counter() - t0}
 
 
 def failures(labels: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -338,7 +374,6 @@ def train_gate(
     gate = FeasibilityGate(scorer)
     params = [p for p in gate.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
-    rng = np.random.default_rng(tc.seed)
     fv = failures(val.labels).numpy()
 
     def evaluate() -> float:
@@ -351,27 +386,15 @@ def train_gate(
         utility = (val.labels["pdms"].numpy() * kept).sum() / max(1, kept.sum())
         return float(recall + utility)
 
-    best, best_state, best_step = evaluate(), {k: v.clone() for k, v in gate.state_dict().items()}, 0
-    t0 = time.perf_counter()
-    for step in tqdm(range(tc.steps), desc="train-gate", disable=not progress):
-        gate.train()
-        idx = torch.as_tensor(rng.choice(len(train), size=min(tc.batch_size, len(train)), replace=False))
+    def batch_loss(idx):
         logits = gate(train.traj[idx], train.ctx(idx))
-        loss, _ = gate_loss(logits, failures({k: v[idx] for k, v in train.labels.items()}))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, tc.clip)
-        opt.step()
-        if (step + 1) % tc.eval_every == 0 or step + 1 == tc.steps:
-            v = evaluate()
-            if v > best:
-                best, best_step = v, step + 1
-                best_state = {k: t.clone() for k, t in gate.state_dict().items()}
-    gate.load_state_dict(best_state)
+        return gate_loss(logits, failures({k: v[idx] for k, v in train.labels.items()}))[0]
+
+    fit = _fit(gate, params, opt, batch_loss, evaluate, len(train), tc, "train-gate", progress)
     return gate, {
-        "val_recall_plus_utility": best,
-        "best_step": best_step,
-        "seconds": time.perf_counter() - t0,
+        "val_recall_plus_utility": fit["best"],
+        "best_step": fit["best_step"],
+        "seconds": fit["seconds"],
     }
 
 
