@@ -195,32 +195,40 @@ class PDMEvaluator:
 
     # -- terms ------------------------------------------------------------------------------
     @staticmethod
-    def _at_fault(world, speed, ag_xy, agh, ego_len) -> np.ndarray:
+    def _at_fault(world, speed, ag_xy, ego_len) -> np.ndarray:
         """At fault unless the ego is stopped or the agent is behind the ego's rear edge."""
         d = ag_xy - world[..., None, :2]
         lon = d[..., 0] * np.cos(world[..., None, 2]) + d[..., 1] * np.sin(world[..., None, 2])
         return (speed[..., None] >= STOPPED) & (lon > -0.5 * ego_len)
 
-    def _collisions(self, world, speed, el, ew, ag, static):
-        n, s = world.shape[:2]
-        if len(ag) == 0:
-            return np.ones(n), np.zeros((n, s, 0), bool)
+    @staticmethod
+    def _box_hits(ego_xy, ego_h, el, ew, ag) -> tuple[np.ndarray, np.ndarray]:
+        """``(hit (N, S, A), agent centres (S, A, 2))``: ego boxes at ``ego_xy (N, S, 2)``,
+        ``ego_h (N, S)`` against the agents ``ag (A, S, 7)``; a centre-distance test first, the
+        separating-axis test only for the pairs it leaves."""
         valid = np.isfinite(ag[:, :, 0]).T  # (S, A)
         axy = np.nan_to_num(ag[:, :, :2]).transpose(1, 0, 2)  # (S, A, 2)
         ah, al, aw = (np.nan_to_num(ag[:, :, c]).T for c in (2, 5, 6))
         reach = np.hypot(el, ew) / 2 + np.hypot(al, aw) / 2  # (S, A)
-        dist = np.linalg.norm(world[:, :, None, :2] - axy[None], axis=-1)  # (N, S, A)
+        dist = np.linalg.norm(ego_xy[:, :, None] - axy[None], axis=-1)  # (N, S, A)
         cand = (dist < reach[None]) & valid[None]
         hit = np.zeros_like(cand)
         if cand.any():
             i, j, a = np.nonzero(cand)
             hit[i, j, a] = boxes_overlap(
-                world[i, j, :2], world[i, j, 2], el, ew, axy[j, a], ah[j, a], al[j, a], aw[j, a]
+                ego_xy[i, j], ego_h[i, j], el, ew, axy[j, a], ah[j, a], al[j, a], aw[j, a]
             )
+        return hit, axy
+
+    def _collisions(self, world, speed, el, ew, ag, static):
+        n, s = world.shape[:2]
+        if len(ag) == 0:
+            return np.ones(n), np.zeros((n, s, 0), bool)
+        hit, axy = self._box_hits(world[..., :2], world[..., 2], el, ew, ag)
         # as NAVSIM, a collision is judged once, at the first step the boxes touch: an agent of
         # the non-reactive replay that drives on through the ego does not turn it into a new one
         first = hit & (np.cumsum(hit, axis=1) == 1)
-        fault = first & self._at_fault(world, speed, axy[None], ah, el)
+        fault = first & self._at_fault(world, speed, axy[None], el)
         moving_hit = (fault & ~static[None, None]).any((1, 2))
         static_hit = (fault & static[None, None]).any((1, 2))
         nc = np.where(moving_hit, 0.0, np.where(static_hit, 0.5, 1.0))
@@ -231,27 +239,12 @@ class PDMEvaluator:
         if len(ag) == 0:
             return np.ones(n)
         bad = coll.any((1, 2))
+        heading = np.stack([np.cos(world[..., 2]), np.sin(world[..., 2])], -1)
         for step in range(1, int(round(TTC_HORIZON * HZ)) + 1):
-            delta = step * DT
-            idx = np.minimum(np.arange(s) + step, s - 1)
-            fut = ag[:, idx]  # (A, S, 7): agents at t + δ
-            axy = np.nan_to_num(fut[:, :, :2]).transpose(1, 0, 2)  # (S, A, 2)
-            ah, al, aw = (np.nan_to_num(fut[:, :, c]).T for c in (2, 5, 6))
-            valid = np.isfinite(fut[:, :, 0]).T
-            moved = world[..., :2] + (speed * delta)[..., None] * np.stack(
-                [np.cos(world[..., 2]), np.sin(world[..., 2])], -1
-            )
-            reach = np.hypot(el, ew) / 2 + np.hypot(al, aw) / 2
-            dist = np.linalg.norm(moved[:, :, None] - axy[None], axis=-1)
-            cand = (dist < reach[None]) & valid[None] & (speed[..., None] >= STOPPED)
-            if not cand.any():
-                continue
-            i, j, a = np.nonzero(cand)
-            hit = boxes_overlap(moved[i, j], world[i, j, 2], el, ew, axy[j, a], ah[j, a], al[j, a], aw[j, a])
-            d = axy[j, a] - world[i, j, :2]
-            lon = d[:, 0] * np.cos(world[i, j, 2]) + d[:, 1] * np.sin(world[i, j, 2])
-            hit &= lon > -0.5 * el
-            bad[np.unique(i[hit])] = True
+            fut = ag[:, np.minimum(np.arange(s) + step, s - 1)]  # (A, S, 7): agents at t + δ
+            moved = world[..., :2] + (speed * step * DT)[..., None] * heading
+            hit, axy = self._box_hits(moved, world[..., 2], el, ew, fut)
+            bad |= (hit & self._at_fault(world, speed, axy[None], el)).any((1, 2))
         return np.where(bad, 0.0, 1.0)
 
     @staticmethod
