@@ -23,7 +23,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, print_table, write_json  # noqa: E402
 
-import trajmem  # noqa: E402
 from trajmem.cache import cache_dir  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -37,6 +36,7 @@ def main(argv: list[str] | None = None) -> dict:
     import matplotlib.pyplot as plt
 
     from trajmem.query import ConstantVelocityProducer
+    from trajmem_models.cli import default_memory
     from trajmem_models.labels import load_scenes
     from trajmem_models.labels.job import label_scenes
 
@@ -48,10 +48,7 @@ def main(argv: list[str] | None = None) -> dict:
     a = ap.parse_args(argv)
     data = Path(a.data)
     scenes = load_scenes(data / "scenes_nuscenes_mini")
-    w = trajmem.data.load_windows(data / "real_windows.npz")
-    vocab = np.load(data / "vocab_nuplan_8192.npy", allow_pickle=False).astype(np.float32)
-    enc = trajmem.encoders.FourierEncoder()
-    mem = trajmem.TrajectoryMemory.build(np.concatenate([vocab, w.future]), enc, progress=False)
+    mem, enc = default_memory(data)
     labels, timing = label_scenes(
         scenes, mem, ConstantVelocityProducer(enc), k=a.k, stride=a.stride, producer_name="constant_velocity"
     )

@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     from trajmem.query import ConstantVelocityProducer, MedoidProducer
+    from trajmem_models.cli import default_memory
     from trajmem_models.feature_cache import FeatureCache
     from trajmem_models.intent import IntentBatch, IntentConfig
     from trajmem_models.labels import PDMEvaluator, load_scenes
@@ -64,10 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
     data = Path(a.data)
     scenes = load_scenes(data / "scenes_nuscenes_mini")
     ev = PDMEvaluator(scenes)
-    w = trajmem.data.load_windows(data / "real_windows.npz")
-    vocab = np.load(data / "vocab_nuplan_8192.npy", allow_pickle=False).astype(np.float32)
-    enc = trajmem.encoders.FourierEncoder()
-    mem = trajmem.TrajectoryMemory.build(np.concatenate([vocab, w.future]), enc, progress=False)
+    mem, enc = default_memory(data)
     vec = VectorSceneEncoder(VectorSceneConfig(width=64, max_agents=16, max_lanes=24))
     cv, medoid = ConstantVelocityProducer(enc), MedoidProducer(mem)
     K = a.k

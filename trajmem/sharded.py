@@ -32,7 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, FingerprintMismatchError, InvalidKError, StorageError
+from .errors import (
+    ConfigError,
+    FingerprintMismatchError,
+    InvalidKError,
+    MissingFingerprintError,
+    StorageError,
+)
 from .query import Query
 from .result import SearchResult
 
@@ -289,7 +295,7 @@ class ShardedMemory:
             fp, lat = query.fingerprint, query.latents
         else:
             if fingerprint is None and not unchecked:
-                raise FingerprintMismatchError("a bare array query needs fingerprint= (or unchecked=True)")
+                raise MissingFingerprintError("a bare array query needs fingerprint= (or unchecked=True)")
             fp, lat = fingerprint, np.asarray(query)
         if fp is not None and fp != self.fingerprint:
             raise FingerprintMismatchError(

@@ -96,14 +96,14 @@ def cmd_train_intent(a) -> int:
     return 0
 
 
-def default_memory():
+def default_memory(data=None):
     """The memory the label job uses by default: the nuPlan vocabulary and every real window of
-    ../shared/data, Fourier keys (no nuScenes log is in it)."""
+    ``data`` (default ../shared/data), Fourier keys (no nuScenes log is in it). ``(memory, encoder)``."""
     from pathlib import Path
 
     import trajmem
 
-    data = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    data = Path(__file__).resolve().parents[1].parent / "shared" / "data" if data is None else Path(data)
     w = trajmem.data.load_windows(data / "real_windows.npz")
     vocab = np.load(data / "vocab_nuplan_8192.npy", allow_pickle=False).astype(np.float32)
     enc = trajmem.encoders.FourierEncoder()
