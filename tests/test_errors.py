@@ -144,3 +144,13 @@ def test_add_errors(mem):
         trajmem.TrajectoryMemory.build(TRAJ, ENC, dedup="fuzzy", progress=False)
     with pytest.raises(E.ConfigError, match="batch_size"):
         trajmem.TrajectoryMemory.build(TRAJ, ENC, batch_size=0, progress=False)
+
+
+@pytest.mark.parametrize("bad_row", [-1, 50])
+def test_canonical_rescore_refuses_rows_outside_the_memory(mem, bad_row):
+    from trajmem.index import canonical_topk
+
+    keys = mem.keys
+    shortlist = np.array([0, 1, 2, bad_row])
+    with pytest.raises(E.ConfigError, match=f"row {bad_row}, outside the memory's 50 rows"):
+        canonical_topk(keys, [shortlist], keys[:1].astype(np.float64), np.arange(50), 3)

@@ -17,6 +17,8 @@ from threading import Lock
 
 import numpy as np
 
+from ..errors import ConfigError
+
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = Lock()
 
@@ -57,11 +59,11 @@ def shortlist_slack(dim: int) -> float:
     return 2 * float32_error_bound(dim) + 2.0**-23
 
 
-def rescore(keys: np.ndarray, rows: np.ndarray, query: np.ndarray, block_bytes: int = 1 << 19) -> np.ndarray:
+def rescore(keys: np.ndarray, rows: np.ndarray, query: np.ndarray, block_bytes: int = 1 << 20) -> np.ndarray:
     """float64 scores ``(len(rows),)`` of ``keys[rows]`` against one float64 ``query (d,)``.
 
     Rows are gathered and widened in blocks of about ``block_bytes`` so that no float64 copy of
-    more than a block ever exists.
+    more than a block ever exists. ``rows`` must be valid row numbers (they come from an index).
     """
     d = keys.shape[1]
     query = np.ascontiguousarray(query, dtype=np.float64)
@@ -72,7 +74,9 @@ def rescore(keys: np.ndarray, rows: np.ndarray, query: np.ndarray, block_bytes: 
     for i in range(0, len(rows), step):
         r = rows[i : i + step]
         m = len(r)
-        np.take(keys, r, axis=0, out=buf32[:m])
+        # mode="raise" with out= gathers into a hidden copy of out first (as costly as the
+        # gather itself); the rows come from an index, so "clip" never changes one.
+        np.take(keys, r, axis=0, out=buf32[:m], mode="clip")
         np.copyto(buf64[:m], buf32[:m])
         np.dot(buf64[:m], query, out=out[i : i + m])
     return out
@@ -87,7 +91,7 @@ def _gather_dot32(
     buf = np.empty((min(step, len(rows)), d), dtype=keys.dtype)
     for i in range(0, len(rows), step):
         r = rows[i : i + step]
-        np.take(keys, r, axis=0, out=buf[: len(r)])
+        np.take(keys, r, axis=0, out=buf[: len(r)], mode="clip")
         np.dot(buf[: len(r)], q32, out=out[i : i + len(r)])
     return out
 
@@ -109,6 +113,9 @@ def _prefilter(
 
 def _one(keys, rows, query, ids, k):
     rows = np.sort(np.asarray(rows, dtype=np.int64))
+    if len(rows) and (rows[0] < 0 or rows[-1] >= len(keys)):
+        bad = rows[0] if rows[0] < 0 else rows[-1]
+        raise ConfigError(f"an index returned row {bad}, outside the memory's {len(keys)} rows")
     if len(rows) > k + max(64, k // 4):
         rows = _prefilter(keys, rows, query, k)
     s32 = rescore(keys, rows, query).astype(np.float32)
