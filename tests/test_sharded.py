@@ -139,7 +139,7 @@ def test_cli_build_and_search_on_dask(tmp_path, synth_set, capsys):
     rc = main(
         [
             "build",
-            str(tmp_path / "sharded"),
+            f"file://{tmp_path}/sharded",  # built through fsspec, searched below by its path
             "--data",
             str(tmp_path / "traj.npy"),
             "--split",
@@ -178,3 +178,48 @@ def test_cli_build_and_search_on_dask(tmp_path, synth_set, capsys):
         trajmem.Query(FourierEncoder().encode(synth_set.future[1600:1605]), FourierEncoder().fingerprint), 7
     )
     np.testing.assert_array_equal(np.array(out["ids"]), ref.ids)
+
+
+def _url_source(url, traj):
+    from trajmem.storage.fsspec_store import options
+
+    arr = zarr.create_array(
+        url, shape=traj.shape, chunks=(256, 8, 3), dtype="float32", storage_options=options(url)
+    )
+    arr[:] = traj
+    return url
+
+
+@pytest.mark.parametrize("scheme", ["file", "memory"])
+def test_shards_and_manifest_on_fsspec_urls(cluster, source, synth_set, tmp_path, scheme):
+    """file:// on the two worker processes; memory:// (one process's file system) without one."""
+    import fsspec
+
+    _, traj = source
+    base = f"file://{tmp_path}" if scheme == "file" else f"memory://trajmem-sharded/{tmp_path.name}"
+    client = cluster if scheme == "file" else None
+    src = _url_source(f"{base}/traj.zarr", traj)
+    enc = FourierEncoder()
+    root = f"{base}/m"
+    report = build_sharded(src, enc, root, shard_rows=400, client=client)
+    assert (report.shards, report.built, report.rows) == (4, 4, 1500)
+    fs, path = fsspec.core.url_to_fs(root)
+    names = sorted(p.rsplit("/", 1)[-1] for p in fs.ls(path, detail=False))
+    assert names == ["manifest.json"] + [f"shard-{i:05d}.zarr" for i in range(4)]  # no temporaries left
+    q = _queries(synth_set)
+    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False).search(q, 50)
+    res = ShardedMemory.open(root, client=client).search(q, 50)
+    np.testing.assert_array_equal(res.ids, single.ids)
+    np.testing.assert_array_equal(res.scores, single.scores)
+    # idempotent and resumable: without its manifest there is no memory; a rerun completes it
+    fs.rm(f"{path}/manifest.json")
+    fs.rm(f"{path}/shard-00002.zarr", recursive=True)
+    with pytest.raises(StorageError, match="did not finish"):
+        ShardedMemory.open(root)
+    again = build_sharded(src, enc, root, shard_rows=400, client=client)
+    assert (again.built, again.skipped) == (1, 3)
+    np.testing.assert_array_equal(ShardedMemory.open(root, client=client).search(q, 50).ids, single.ids)
+    # a missing shard is named
+    fs.rm(f"{path}/shard-00001.zarr", recursive=True)
+    with pytest.raises(StorageError, match="shard-00001.zarr.*missing"):
+        ShardedMemory.open(root)

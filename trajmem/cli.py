@@ -232,14 +232,18 @@ def _dask_client(address: str):
 def cmd_build_sharded(args, scenes, enc) -> int:
     import zarr
 
-    from .sharded import build_sharded
+    from .sharded import build_sharded, exists, is_url, join
 
-    root = Path(args.output)
-    root.mkdir(parents=True, exist_ok=True)
-    src = root / "source.zarr"
-    if not src.exists():  # the chunked trajectory array the workers read
+    root = args.output  # a directory or an fsspec URL
+    if not is_url(root):
+        Path(root).mkdir(parents=True, exist_ok=True)
+    src = join(root, "source.zarr")
+    if not exists(src):  # the chunked trajectory array the workers read
+        from .storage.fsspec_store import options
+
         arr = zarr.create_array(
-            str(src),
+            src,
+            storage_options=options(src) if is_url(src) else None,
             shape=scenes.future.shape,
             chunks=(args.shard_rows, *scenes.future.shape[1:]),
             dtype="float32",
@@ -248,7 +252,7 @@ def cmd_build_sharded(args, scenes, enc) -> int:
     with _dask_client(args.dask) as client:
         rep = build_sharded(src, enc, root, shard_rows=args.shard_rows, client=client)
     info = {
-        "output": str(root),
+        "output": root,
         "n": rep.rows,
         "shards": rep.shards,
         "built": rep.built,
@@ -316,7 +320,9 @@ def _run_queries(args):
     scenes = _scenes(args.data, args.split, hz=args.hz)
     if args.limit and args.limit < len(scenes):
         scenes = scenes.subset(np.arange(args.limit))
-    if getattr(args, "dask", None) or (Path(args.memory) / "manifest.json").exists():
+    from .sharded import is_sharded
+
+    if getattr(args, "dask", None) or is_sharded(args.memory):
         from .encoders import from_config
         from .sharded import ShardedMemory
 
@@ -662,8 +668,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--dask",
         default=None,
-        help="build a sharded memory (OUTPUT is a directory) on this Dask "
-        "scheduler address, or local:N for N local worker processes",
+        help="build a sharded memory (OUTPUT is a directory or an fsspec URL such as "
+        "s3://bucket/m) on this Dask scheduler address, or local:N for N local worker processes",
     )
     b.add_argument("--shard-rows", type=int, default=100_000, help="rows per shard with --dask")
     b.add_argument("--hz", type=float, default=10.0, help="sampling rate of an (N, 40, 3) vocabulary")
@@ -675,7 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("stats", cmd_stats, "candidate-set statistics of a producer on a memory"),
     ):
         c = sub.add_parser(name, help=helptext)
-        c.add_argument("memory", help="a saved memory (.h5, .hdf5, .zarr)")
+        c.add_argument("memory", help="a saved memory (.h5, .hdf5, .zarr; .zarr and sharded: also a URL)")
         c.add_argument("--data", required=True, help="scenes: a windows .npz (or trajectories .npy)")
         c.add_argument("--split", choices=("train", "test", "all"), default="test")
         c.add_argument("--producer", choices=PRODUCERS, default="oracle")

@@ -397,33 +397,44 @@ class TrajectoryMemory:
             )
 
     # -- persistence --------------------------------------------------------------------
-    def save(self, path: str | Path, *, reserve: int | None = None) -> None:
+    def save(
+        self, path: str | Path, *, reserve: int | None = None, storage_options: dict[str, Any] | None = None
+    ) -> None:
         """Save to ``path`` (``.h5``/``.hdf5``: HDF5; ``.zarr``: zarr v3), atomically.
 
         Saving again to the file this memory was loaded from or saved to, after :meth:`add`,
         appends the new rows without rewriting the existing keys. ``reserve`` (HDF5) is the
         room, in rows, kept for such appends (sparse on disk; default ``n/4 + 1024``).
+        ``path`` may also be an fsspec URL of a zarr store (``memory://…/m.zarr``,
+        ``s3://bucket/m.zarr``; ``storage_options`` go to fsspec), always written whole.
         """
         from .storage import save
 
         with self._lock:
-            self._origin = save(self, path, reserve=reserve)
+            self._origin = save(self, path, reserve=reserve, storage_options=storage_options)
 
     @classmethod
-    def load(cls, path: str | Path, *, mmap: bool | None = None, verify: bool = True) -> TrajectoryMemory:
+    def load(
+        cls,
+        path: str | Path,
+        *,
+        mmap: bool | None = None,
+        verify: bool = True,
+        storage_options: dict[str, Any] | None = None,
+    ) -> TrajectoryMemory:
         """Load a memory saved by :meth:`save`, checking format, version, shapes and (unless
         ``verify=False``) every block checksum. ``mmap`` (HDF5 only; its default) maps the keys
-        instead of reading them into memory."""
+        instead of reading them into memory. ``path`` may be an fsspec URL of a zarr store."""
         from .storage import load
 
-        return load(path, mmap=mmap, verify=verify)
+        return load(path, mmap=mmap, verify=verify, storage_options=storage_options)
 
     @staticmethod
-    def inspect(path: str | Path):
+    def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None):
         """The header of a saved memory (:class:`trajmem.storage.Info`); no array is read."""
         from .storage import inspect
 
-        return inspect(path)
+        return inspect(path, storage_options=storage_options)
 
     # -- properties ---------------------------------------------------------------------
     def __len__(self) -> int:

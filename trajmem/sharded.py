@@ -17,8 +17,13 @@ workers and cached there); the client merges them by (−score, id), the order o
 memory. Scores are canonical (float64 re-score of the stored keys), so the merged result equals
 the single-memory result exactly, ids and scores.
 
-Shard paths are local (or network-mounted) file-system paths: the zarr container's atomic
-save relies on rename and hard links, which object stores do not offer.
+The root, the shards and the source array may live on any fsspec file system: a local or
+network path, or a URL (``file://``, ``memory://``, ``s3://``, ``gs://`` …, with
+``storage_options`` for fsspec). On a URL, shards are saved by :mod:`trajmem.storage.fsspec_store`
+(a complete version, then its pointer moved into place) and the manifest is written under a
+temporary key and moved onto ``manifest.json``: a single-object operation on object stores, a
+rename on disks. Every worker must reach the URL (``memory://`` is per process: use it only
+without a client or with a threads-only cluster).
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from .errors import (
 )
 from .query import Query
 from .result import SearchResult
+from .storage.fsspec_store import is_url
 
 FORMAT = "trajmem-sharded"
 VERSION = 1
@@ -82,31 +88,97 @@ def _shard_name(i: int) -> str:
     return f"shard-{i:05d}.zarr"
 
 
+# -- locations: local paths or fsspec URLs ----------------------------------------------------
+def join(root: str | Path, name: str) -> str:
+    """``root/name`` for a local path or a URL."""
+    return f"{str(root).rstrip('/')}/{name}" if is_url(str(root)) else str(Path(root) / name)
+
+
+def _fs(url: str, storage_options: dict | None):
+    import fsspec
+
+    return fsspec.core.url_to_fs(url, **(storage_options or {}))
+
+
+def exists(path: str | Path, storage_options: dict | None = None) -> bool:
+    if is_url(str(path)):
+        fs, p = _fs(str(path), storage_options)
+        return bool(fs.exists(p))
+    return Path(path).exists()
+
+
+def _read_text(path: str, storage_options: dict | None) -> str:
+    if is_url(path):
+        fs, p = _fs(path, storage_options)
+        return fs.cat_file(p).decode()
+    return Path(path).read_text()
+
+
+def _write_atomic(path: str, text: str, storage_options: dict | None) -> None:
+    """Put ``text`` at ``path`` so that a reader sees the old content or the new, never a part."""
+    if is_url(path):
+        import uuid
+
+        fs, p = _fs(path, storage_options)
+        parent = p.rstrip("/").rsplit("/", 1)[0]
+        fs.makedirs(parent, exist_ok=True)
+        tmp = f"{parent}/.{MANIFEST}.tmp-{uuid.uuid4().hex}"
+        fs.pipe_file(tmp, text.encode())
+        fs.mv(tmp, p)
+        return
+    target = Path(path)
+    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+    tmp.write_text(text)
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, target)
+
+
+def is_sharded(root: str | Path, storage_options: dict | None = None) -> bool:
+    """Whether ``root`` holds a sharded memory (its manifest)."""
+    return exists(join(root, MANIFEST), storage_options)
+
+
+def _open_source(source: str, component: str | None, storage_options: dict | None):
+    import zarr
+
+    kw: dict[str, Any] = {"mode": "r"}
+    if component:
+        kw["path"] = component
+    if is_url(source) and storage_options:
+        kw["storage_options"] = storage_options
+    return zarr.open_array(source, **kw)
+
+
 # -- build -------------------------------------------------------------------------------------
-def build_shard(source: str, component: str | None, start: int, stop: int, spec: dict, out: str) -> dict:
+def build_shard(
+    source: str,
+    component: str | None,
+    start: int,
+    stop: int,
+    spec: dict,
+    out: str,
+    storage_options: dict | None = None,
+) -> dict:
     """Encode rows ``start:stop`` of the zarr array ``source`` and save them as shard ``out``
     (idempotent: an existing complete shard of the same rows and encoder is kept)."""
     from .memory import TrajectoryMemory
     from .storage import inspect
 
-    path = Path(out)
-    if path.exists():
+    name = out.rstrip("/").rsplit("/", 1)[-1]
+    if exists(out, storage_options):
         try:
-            info = inspect(path)
+            info = inspect(out, storage_options=storage_options)
             if info.n == stop - start and info.fingerprint == spec["fingerprint"]:
-                return {"path": path.name, "start": start, "stop": stop, "n": info.n, "skipped": True}
+                return {"path": name, "start": start, "stop": stop, "n": info.n, "skipped": True}
         except Exception:  # noqa: BLE001 - a damaged or foreign shard is rebuilt below
             pass
-    import zarr
-
-    arr = (
-        zarr.open_array(source, mode="r", path=component) if component else zarr.open_array(source, mode="r")
-    )
+    arr = _open_source(source, component, storage_options)
     traj = np.asarray(arr[start:stop], dtype=np.float32)
     enc = encoder_from_spec(spec)
     mem = TrajectoryMemory.build(traj, enc, ids=np.arange(start, stop, dtype=np.int64), progress=False)
-    mem.save(path)  # atomic: a crash leaves no shard or a complete one
-    return {"path": path.name, "start": start, "stop": stop, "n": stop - start, "skipped": False}
+    mem.save(out, storage_options=storage_options)  # atomic: no shard or a complete one
+    return {"path": name, "start": start, "stop": stop, "n": stop - start, "skipped": False}
 
 
 @dataclass(frozen=True)
@@ -125,31 +197,26 @@ def build_sharded(
     shard_rows: int = 100_000,
     client: Any = None,
     component: str | None = None,
+    storage_options: dict | None = None,
 ) -> BuildReport:
     """Build a sharded memory in ``root`` from the zarr array ``source`` (``(N, T, 2|3)``,
     optionally ``component`` inside a group), ``shard_rows`` rows per shard, on ``client``
-    (a ``dask.distributed.Client``) or in this process. Ids are the global row numbers."""
-    import zarr
-
+    (a ``dask.distributed.Client``) or in this process. Ids are the global row numbers.
+    ``source`` and ``root`` are local paths or fsspec URLs (``storage_options`` for both)."""
     if isinstance(shard_rows, bool) or not isinstance(shard_rows, int) or shard_rows < 1:
         raise ConfigError(f"shard_rows must be a positive integer, got {shard_rows!r}")
-    arr = (
-        zarr.open_array(str(source), mode="r", path=component)
-        if component
-        else zarr.open_array(str(source), mode="r")
-    )
+    source, root = str(source), str(root)
+    arr = _open_source(source, component, storage_options)
     if arr.ndim != 3 or arr.shape[2] not in (2, 3):
-        raise ConfigError(f"{str(source)!r} must hold trajectories (N, T, 2|3), got shape {arr.shape}")
+        raise ConfigError(f"{source!r} must hold trajectories (N, T, 2|3), got shape {arr.shape}")
     n = int(arr.shape[0])
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    if not is_url(root):
+        Path(root).mkdir(parents=True, exist_ok=True)
     spec = encoder_spec(encoder)
     ranges = [(s, min(n, s + shard_rows)) for s in range(0, n, shard_rows)]
-    args = [
-        (str(source), component, s, e, spec, str(root / _shard_name(i))) for i, (s, e) in enumerate(ranges)
-    ]
+    args = [(source, component, s, e, spec, join(root, _shard_name(i))) for i, (s, e) in enumerate(ranges)]
     if client is None:
-        results = [build_shard(*a) for a in args]
+        results = [build_shard(*a, storage_options) for a in args]
     else:
         spec_f = client.scatter(spec, broadcast=True, hash=False)
         futures = [
@@ -161,6 +228,7 @@ def build_sharded(
                 a[3],
                 spec_f,
                 a[5],
+                storage_options,
                 key=f"trajmem-shard-{a[5]}-{a[2]}",
                 retries=2,
                 pure=False,
@@ -176,45 +244,58 @@ def build_sharded(
         "n": n,
         "shards": [{"path": r["path"], "start": r["start"], "stop": r["stop"]} for r in results],
     }
-    tmp = root / f".{MANIFEST}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, root / MANIFEST)  # written last: the memory exists from this instant
+    # written last: the memory exists from this instant
+    _write_atomic(join(root, MANIFEST), json.dumps(manifest, indent=1), storage_options)
     built = sum(not r["skipped"] for r in results)
     return BuildReport(shards=len(results), built=built, skipped=len(results) - built, rows=n)
 
 
 # -- search ------------------------------------------------------------------------------------
-_WORKER_CACHE: dict[tuple[str, float], Any] = {}
+_WORKER_CACHE: dict[tuple, Any] = {}
 
 
-def _load_shard(path: str, fingerprint: str):
-    """A shard, loaded once per worker process (keyed by path and modification time)."""
+def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None):
+    """A shard, loaded once per worker process (keyed by its location and the version its
+    pointer names, so a rebuilt shard is loaded again)."""
     from .memory import TrajectoryMemory
+    from .storage import inspect
 
-    p = Path(path)
-    if not p.exists():
-        raise StorageError(f"shard {p.name} of {p.parent} is missing")
-    key = (str(p), (p / "zarr.json").stat().st_mtime if (p / "zarr.json").exists() else 0.0)
-    mem = _WORKER_CACHE.get(key)
-    if mem is None:
-        try:
-            mem = TrajectoryMemory.load(p)
-        except StorageError as exc:
-            raise StorageError(f"shard {p.name} of {p.parent} cannot be used: {exc}") from None
-        _WORKER_CACHE[key] = mem
+    name, parent = path.rstrip("/").rsplit("/", 1)[-1], path.rstrip("/").rsplit("/", 1)[0]
+    if not exists(path, storage_options):
+        raise StorageError(f"shard {name} of {parent} is missing")
+    try:
+        info = inspect(path, storage_options=storage_options)
+        key = (path, info.fingerprint, info.n, _pointer_of(path, storage_options))
+        mem = _WORKER_CACHE.get(key)
+        if mem is None:
+            mem = TrajectoryMemory.load(path, storage_options=storage_options)
+            _WORKER_CACHE[key] = mem
+    except StorageError as exc:
+        raise StorageError(f"shard {name} of {parent} cannot be used: {exc}") from None
     if mem.fingerprint != fingerprint:
         raise FingerprintMismatchError(
-            f"shard {p.name} of {p.parent} was built by encoder {mem.fingerprint}, but the manifest "
+            f"shard {name} of {parent} was built by encoder {mem.fingerprint}, but the manifest "
             f"names {fingerprint}: rebuild that shard with the memory's encoder"
         )
     return mem
 
 
-def search_shard(path: str, fingerprint: str, start: int, q32: np.ndarray, k: int, exclude_ids: Any) -> tuple:
+def _pointer_of(path: str, storage_options: dict | None) -> str:
+    """The shard's root ``zarr.json`` (names the current version and its sequence number)."""
+    return _read_text(join(path, "zarr.json"), storage_options)
+
+
+def search_shard(
+    path: str,
+    fingerprint: str,
+    start: int,
+    q32: np.ndarray,
+    k: int,
+    exclude_ids: Any,
+    storage_options: dict | None = None,
+) -> tuple:
     """One shard's exact top-``min(k, n)``: ``(ids, scores, trajectories, global rows)``."""
-    mem = _load_shard(path, fingerprint)
+    mem = _load_shard(path, fingerprint, storage_options)
     excl = None
     avail = len(mem)
     if exclude_ids is not None:
@@ -237,8 +318,15 @@ def search_shard(path: str, fingerprint: str, start: int, q32: np.ndarray, k: in
 class ShardedMemory:
     """The search side of a sharded memory; the same ``search`` API as a single memory."""
 
-    def __init__(self, root: str | Path, manifest: dict[str, Any], client: Any = None) -> None:
-        self.root = Path(root)
+    def __init__(
+        self,
+        root: str | Path,
+        manifest: dict[str, Any],
+        client: Any = None,
+        storage_options: dict | None = None,
+    ) -> None:
+        self.root = str(root)
+        self.storage_options = storage_options
         self.manifest = manifest
         self.client = client
         self.fingerprint = manifest["fingerprint"]
@@ -246,26 +334,29 @@ class ShardedMemory:
         self._latent = None
 
     @classmethod
-    def open(cls, root: str | Path, *, client: Any = None) -> ShardedMemory:
-        root = Path(root)
-        mpath = root / MANIFEST
-        if not mpath.exists():
+    def open(
+        cls, root: str | Path, *, client: Any = None, storage_options: dict | None = None
+    ) -> ShardedMemory:
+        """Open the sharded memory at ``root`` (a local path or an fsspec URL)."""
+        root = str(root) if is_url(str(root)) else str(Path(root))
+        mpath = join(root, MANIFEST)
+        if not exists(mpath, storage_options):
             raise StorageError(
-                f"{str(root)!r} has no {MANIFEST}: it is not a sharded memory, or its build did not "
+                f"{root!r} has no {MANIFEST}: it is not a sharded memory, or its build did not "
                 "finish (run the build again: it resumes where it stopped)"
             )
         try:
-            manifest = json.loads(mpath.read_text())
+            manifest = json.loads(_read_text(mpath, storage_options))
         except ValueError as exc:
-            raise StorageError(f"{str(mpath)!r} is not valid JSON ({exc})") from None
+            raise StorageError(f"{mpath!r} is not valid JSON ({exc})") from None
         if manifest.get("format") != FORMAT:
             raise StorageError(f"{str(mpath)!r} is not a trajmem sharded-memory manifest")
         if int(manifest.get("version", -1)) != VERSION:
             raise StorageError(f"{str(mpath)!r}: manifest version {manifest.get('version')} is not {VERSION}")
         for s in manifest["shards"]:
-            if not (root / s["path"]).exists():
-                raise StorageError(f"shard {s['path']} named by {str(mpath)!r} is missing")
-        return cls(root, manifest, client)
+            if not exists(join(root, s["path"]), storage_options):
+                raise StorageError(f"shard {s['path']} named by {mpath!r} is missing")
+        return cls(root, manifest, client, storage_options)
 
     def __len__(self) -> int:
         return int(self.manifest["n"])
@@ -274,7 +365,7 @@ class ShardedMemory:
         if self._latent is None:
             from .storage import inspect
 
-            info = inspect(self.root / self.shards[0]["path"])
+            info = inspect(join(self.root, self.shards[0]["path"]), storage_options=self.storage_options)
             self._latent = (info.latent_shape, info.normalization)
         return self._latent
 
@@ -312,11 +403,11 @@ class ShardedMemory:
             lat = lat[None]
         q32 = normalize(lat, norm, tuple(latent_shape), name="query")
         args = [
-            (str(self.root / s["path"]), self.fingerprint, int(s["start"]), q32, int(k), excl_ids)
+            (join(self.root, s["path"]), self.fingerprint, int(s["start"]), q32, int(k), excl_ids)
             for s in self.shards
         ]
         if self.client is None:
-            parts = [search_shard(*a) for a in args]
+            parts = [search_shard(*a, self.storage_options) for a in args]
         else:
             workers = list(self.client.scheduler_info()["workers"])
             qf = self.client.scatter(q32, broadcast=True, hash=False)
@@ -329,6 +420,7 @@ class ShardedMemory:
                     qf,
                     a[4],
                     a[5],
+                    self.storage_options,
                     pure=False,
                     workers=[workers[i % len(workers)]],
                     allow_other_workers=True,

@@ -14,7 +14,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ..errors import ConfigError, StorageError
-from . import hdf5, zarr_store
+from . import fsspec_store, hdf5, zarr_store
 from .schema import (
     CorruptedFileError,
     ForeignFileError,
@@ -44,7 +44,11 @@ __all__ = [
 
 
 def container_of(path: str | Path) -> Container:
-    suffix = Path(path).suffix.lower()
+    suffix = Path(str(path).rstrip("/")).suffix.lower()
+    if fsspec_store.is_url(path):
+        if suffix != ".zarr":
+            raise ConfigError(f"a memory at a URL is a zarr store: name it <name>.zarr, not {str(path)!r}")
+        return "zarr"
     if suffix in (".h5", ".hdf5"):
         return "hdf5"
     if suffix == ".zarr":
@@ -111,10 +115,17 @@ def read_header(path: Path) -> Header:
     return zarr_store.read_header(path)[0]
 
 
-def inspect(path: str | Path) -> Info:
-    """Header facts of a saved memory (count, dims, encoder, normalisation, sizes, version)."""
-    path = Path(path)
-    h = read_header(path)
+def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) -> Info:
+    """Header facts of a saved memory (count, dims, encoder, normalisation, sizes, version).
+    ``path`` may be an fsspec URL (``storage_options`` go to fsspec)."""
+    if fsspec_store.is_url(path):
+        container_of(path)
+        h = fsspec_store.read_header(path, storage_options)
+        nbytes = fsspec_store.size(path, storage_options)
+    else:
+        path = Path(path)
+        h = read_header(path)
+        nbytes = _size(path)
     return Info(
         path=str(path),
         container=container_of(path),
@@ -131,17 +142,26 @@ def inspect(path: str | Path) -> Info:
         has_counts=h.has_counts,
         format_version=h.version,
         trajmem_version=h.trajmem_version,
-        bytes_on_disk=_size(path),
+        bytes_on_disk=nbytes,
         key_bytes=h.n * h.dim * 4,
     )
 
 
-def save(mem, path: str | Path, *, reserve: int | None = None) -> Origin:
+def save(
+    mem, path: str | Path, *, reserve: int | None = None, storage_options: dict[str, Any] | None = None
+) -> Origin | None:
     """Save ``mem`` at ``path`` atomically; append in place when ``path`` holds the memory this
     one was loaded from or last saved to, and only rows were added since.
 
     ``reserve`` (HDF5): rows of room kept for appends; sparse on disk. Default ``n/4 + 1024``.
+    ``path`` may be an fsspec URL of a ``.zarr`` store (:mod:`.fsspec_store`; always written
+    whole, returns no origin to append to).
     """
+    if fsspec_store.is_url(path):
+        container_of(path)
+        arrays = memory_arrays(mem)
+        fsspec_store.write(path, make_header(mem, arrays), arrays, storage_options)
+        return None
     path = Path(path)
     container = container_of(path)
     from . import atomic
@@ -208,16 +228,28 @@ def _append(container: str, path: Path, old: Header, mem, arrays) -> Origin | No
     return Origin(path.resolve(), new.lineage, new.seq, new.n)
 
 
-def load(path: str | Path, *, mmap: bool | None = None, verify: bool = True):
+def load(
+    path: str | Path,
+    *,
+    mmap: bool | None = None,
+    verify: bool = True,
+    storage_options: dict[str, Any] | None = None,
+):
     """Load a memory. ``mmap`` (default: HDF5 yes, zarr no) memory-maps the HDF5 keys;
-    ``verify`` checks every block checksum (turn it off only for speed)."""
+    ``verify`` checks every block checksum (turn it off only for speed). ``path`` may be an
+    fsspec URL of a ``.zarr`` store."""
     from ..memory import TrajectoryMemory
 
-    path = Path(path)
+    url = fsspec_store.is_url(path)
+    path = path if url else Path(path)
     where = repr(str(path))
     container = container_of(path)
     try:
-        if container == "hdf5":
+        if url:
+            if mmap:
+                raise ConfigError("a memory at a URL cannot be memory-mapped; load it with mmap=False")
+            header, arrays = fsspec_store.read_arrays(path, storage_options)
+        elif container == "hdf5":
             header, arrays = hdf5.read_arrays(path, mmap=True if mmap is None else mmap)
         else:
             if mmap:
@@ -251,5 +283,5 @@ def load(path: str | Path, *, mmap: bool | None = None, verify: bool = True):
         raise
     except Exception as exc:
         raise CorruptedFileError(f"{where}: the arrays are inconsistent ({exc})") from None
-    mem._origin = Origin(path.resolve(), header.lineage, header.seq, header.n)
+    mem._origin = None if url else Origin(path.resolve(), header.lineage, header.seq, header.n)
     return mem

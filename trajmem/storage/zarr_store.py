@@ -33,19 +33,25 @@ def _root_attrs(path: Path) -> dict:
         raise StorageError(f"memory store {str(path)!r} does not exist")
     if not path.is_dir() or not meta.exists():
         raise ForeignFileError(f"{str(path)!r} is not a zarr v3 store (no {ROOT_META})")
+    return parse_pointer(meta.read_bytes(), repr(str(path)))
+
+
+def parse_pointer(text: bytes | str, where: str) -> dict:
+    """The ``trajmem`` attributes of a store's root ``zarr.json``, checked (format, version
+    name, pointer checksum)."""
     try:
-        doc = json.loads(meta.read_text())
+        doc = json.loads(text)
     except Exception as exc:
-        raise CorruptedFileError(f"{str(path)!r}: {ROOT_META} is unreadable ({exc})") from None
+        raise CorruptedFileError(f"{where}: {ROOT_META} is unreadable ({exc})") from None
     attrs = doc.get("attributes", {}) if isinstance(doc, dict) else {}
     tm = attrs.get("trajmem") if isinstance(attrs, dict) else None
     if not isinstance(tm, dict) or tm.get("format") != FORMAT_NAME:
-        raise ForeignFileError(f"{str(path)!r} is a zarr store but not a trajmem memory")
+        raise ForeignFileError(f"{where} is a zarr store but not a trajmem memory")
     cur = tm.get("current")
     if not isinstance(cur, str) or not cur.startswith("v") or "/" in cur:
-        raise CorruptedFileError(f"{str(path)!r}: invalid current version {cur!r}")
+        raise CorruptedFileError(f"{where}: invalid current version {cur!r}")
     if tm.get("crc32c") != _pointer_crc(cur, tm.get("lineage"), tm.get("seq")):
-        raise CorruptedFileError(f"{str(path)!r}: the pointer to the current version is corrupted")
+        raise CorruptedFileError(f"{where}: the pointer to the current version is corrupted")
     return tm
 
 
@@ -53,7 +59,8 @@ def _pointer_crc(current: str, lineage: object, seq: object) -> int:
     return crc32c(json.dumps([current, lineage, seq]).encode())
 
 
-def _write_root(path: Path, current: str, header: Header) -> None:
+def pointer_doc(current: str, header: Header) -> bytes:
+    """The root ``zarr.json`` that makes version ``current`` the store's memory."""
     pointer = {
         "format": FORMAT_NAME,
         "current": current,
@@ -61,9 +68,12 @@ def _write_root(path: Path, current: str, header: Header) -> None:
         "seq": header.seq,
         "crc32c": _pointer_crc(current, header.lineage, header.seq),
     }
-    doc = {"zarr_format": 3, "node_type": "group", "attributes": {"trajmem": pointer}}
+    return json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {"trajmem": pointer}}).encode()
+
+
+def _write_root(path: Path, current: str, header: Header) -> None:
     tmp = atomic.temp_sibling(path / ROOT_META)
-    tmp.write_text(json.dumps(doc))
+    tmp.write_bytes(pointer_doc(current, header))
     atomic.fsync_path(tmp)
     atomic.replace(tmp, path / ROOT_META)
 
@@ -76,8 +86,14 @@ def read_header(path: Path) -> tuple[Header, Path]:
     meta = vdir / ROOT_META
     if not meta.exists():
         raise CorruptedFileError(f"{where}: the current version {cur!r} is missing")
+    return parse_version_header(meta.read_bytes(), root, where), vdir
+
+
+def parse_version_header(text: bytes | str, root: dict, where: str) -> Header:
+    """The header in a version's ``zarr.json``, checked against its checksum and the pointer."""
+    cur = root["current"]
     try:
-        doc = json.loads(meta.read_text())
+        doc = json.loads(text)
         body = doc["attributes"]["trajmem_header"]
         crc = doc["attributes"]["trajmem_header_crc32c"]
     except Exception as exc:
@@ -88,7 +104,7 @@ def read_header(path: Path) -> tuple[Header, Path]:
     if (header.lineage, header.seq) != (root.get("lineage"), root.get("seq")):
         raise CorruptedFileError(f"{where}: version {cur!r} is not the one the store points to")
     header.check(where)
-    return header, vdir
+    return header
 
 
 def _chunk_rows(arr: np.ndarray) -> int:
@@ -112,13 +128,29 @@ def _create(group, name: str, arr: np.ndarray, chunk_rows: int):
     )
 
 
-def _next_version(path: Path) -> str:
-    nums = (
-        [int(p.name[1:]) for p in path.iterdir() if p.is_dir() and p.name[:1] == "v" and p.name[1:].isdigit()]
-        if path.exists()
-        else []
-    )
+def header_attrs(header: Header) -> dict:
+    """The attributes of a version group: the header and its checksum."""
+    return {
+        "trajmem_header": json.loads(header.to_json()),
+        "trajmem_header_crc32c": crc32c(header.to_json().encode()),
+    }
+
+
+def write_rows(z, arr: np.ndarray, start: int, chunk: int) -> None:
+    """Write rows ``start:`` of ``arr`` into the zarr array ``z`` in slabs of about 64 MB."""
+    step = max(chunk, (64 << 20) // max(arr[:1].nbytes, 1) // chunk * chunk)
+    for s in range(start, len(arr), step):
+        z[s : s + step] = np.ascontiguousarray(arr[s : s + step])
+
+
+def next_version(names) -> str:
+    """The name after the highest ``vNNNNNN`` among ``names``."""
+    nums = [int(n[1:]) for n in names if n[:1] == "v" and n[1:].isdigit()]
     return f"v{max(nums, default=0) + 1:06d}"
+
+
+def _next_version(path: Path) -> str:
+    return next_version([p.name for p in path.iterdir() if p.is_dir()] if path.exists() else [])
 
 
 def _open_group(vdir: Path, mode: str):
@@ -154,12 +186,7 @@ def write_version(
     vdir = path / version
     try:
         group = _open_group(vdir, "w")
-        group.attrs.update(
-            {
-                "trajmem_header": json.loads(header.to_json()),
-                "trajmem_header_crc32c": crc32c(header.to_json().encode()),
-            }
-        )
+        group.attrs.update(header_attrs(header))
         for name, (arr, _) in arrays.items():
             if base is not None:
                 chunk = _linked_chunk_rows(base[0], name)
@@ -170,9 +197,7 @@ def write_version(
             if base is not None and chunk:
                 start = _link_full_chunks(base[0] / name, vdir / name, base[1].n // chunk)
                 start *= chunk
-            step = max(chunk, (64 << 20) // max(arr[:1].nbytes, 1) // chunk * chunk)
-            for s in range(start, len(arr), step):
-                z[s : s + step] = np.ascontiguousarray(arr[s : s + step])
+            write_rows(z, arr, start, chunk)
         atomic.fsync_tree(vdir)
     except BaseException:
         shutil.rmtree(vdir, ignore_errors=True)
@@ -227,6 +252,12 @@ def _read_version(path: Path) -> tuple[Header, dict[str, np.ndarray]]:
         group = _open_group(vdir, "r")
     except Exception as exc:
         raise CorruptedFileError(f"{where}: cannot open version {vdir.name!r} ({exc!r})") from None
+    return header, read_group(group, header, where, lambda name, z: _missing_chunks(vdir / name, z))
+
+
+def read_group(group, header: Header, where: str, missing_chunks) -> dict[str, np.ndarray]:
+    """Every array the header names, read from ``group`` after checking dtype, shape and that
+    no chunk is missing (``missing_chunks(name, z)`` lists the absent chunk numbers)."""
     arrays = {}
     for name, spec in header.arrays.items():
         try:
@@ -238,21 +269,26 @@ def _read_version(path: Path) -> tuple[Header, dict[str, np.ndarray]]:
                 f"{where}: array {name!r} is {z.dtype}{z.shape}, the header says "
                 f"{spec.dtype} {(header.n, *spec.row_shape)}"
             )
-        _check_chunks_present(vdir / name, z, where, name)
+        missing = missing_chunks(name, z)
+        if missing:
+            raise CorruptedFileError(
+                f"{where}: array {name!r} is missing chunk(s) {missing[:5]} "
+                f"(rows {missing[0] * z.chunks[0]}..)"
+            )
         try:
             arrays[name] = z[:]
         except Exception as exc:
             raise CorruptedFileError(f"{where}: array {name!r} cannot be read ({exc!r})") from None
-    return header, arrays
+    return arrays
 
 
-def _check_chunks_present(adir: Path, z, where: str, name: str) -> None:
-    """A missing chunk would read as fill values: make it an error instead."""
-    chunk = z.chunks[0]
-    want = -(-z.shape[0] // chunk)
+def chunk_keys(z) -> list[tuple[str, ...]]:
+    """The chunk keys (``c/<i>/0…``) a complete array of rows ``z.shape[0]`` must have."""
+    want = -(-z.shape[0] // z.chunks[0])
     tail = ("0",) * (len(z.shape) - 1)  # one chunk across the other dimensions
-    missing = [i for i in range(want) if not adir.joinpath("c", str(i), *tail).is_file()]
-    if missing:
-        raise CorruptedFileError(
-            f"{where}: array {name!r} is missing chunk(s) {missing[:5]} (rows {missing[0] * chunk}..)"
-        )
+    return [("c", str(i), *tail) for i in range(want)]
+
+
+def _missing_chunks(adir: Path, z) -> list[int]:
+    """A missing chunk would read as fill values: list them, to make that an error instead."""
+    return [i for i, key in enumerate(chunk_keys(z)) if not adir.joinpath(*key).is_file()]
