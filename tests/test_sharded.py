@@ -223,3 +223,30 @@ def test_shards_and_manifest_on_fsspec_urls(cluster, source, synth_set, tmp_path
     fs.rm(f"{path}/shard-00001.zarr", recursive=True)
     with pytest.raises(StorageError, match="shard-00001.zarr.*missing"):
         ShardedMemory.open(root)
+
+
+def test_sharded_exclusions_are_those_of_one_memory(source, synth_set, tmp_path):
+    from trajmem.errors import InvalidKError, MetadataError
+
+    src, traj = source
+    enc = FourierEncoder()
+    build_sharded(src, enc, tmp_path / "m", shard_rows=400)
+    sharded = ShardedMemory.open(tmp_path / "m")
+    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False)
+    q = _queries(synth_set)
+    top = single.search(q, 30).ids
+    # one id list per query, each removing that query's own best 25 (most from one shard)
+    per_query = [row[:25] for row in top]
+    for excl in ({"ids": per_query}, {"ids": top[0, :7]}):
+        a, b = sharded.search(q, 30, exclude=excl), single.search(q, 30, exclude=excl)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.scores, b.scores)
+    # a shard left with fewer rows than k for some queries still contributes what it has
+    whole_shard = [np.arange(0, 400) if i % 2 else np.arange(400, 1390) for i in range(len(top))]
+    a = sharded.search(q, 200, exclude={"ids": whole_shard})
+    b = single.search(q, 200, exclude={"ids": whole_shard})
+    np.testing.assert_array_equal(a.ids, b.ids)
+    with pytest.raises(InvalidKError, match="after exclusions query 0 can return only 510"):
+        sharded.search(q, 600, exclude={"ids": whole_shard})
+    with pytest.raises(MetadataError, match="'log'"):
+        sharded.search(q, 5, exclude={"log": "a"})

@@ -675,6 +675,20 @@ class TrajectoryMemory:
             isinstance(chunk_rows, bool) or not isinstance(chunk_rows, (int, np.integer)) or chunk_rows < 1
         ):
             raise ConfigError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
+        return self._search_keys(store, q32, k, row_filter, index, chunk_rows, params)
+
+    def _search_keys(
+        self,
+        store: _Store,
+        q32: np.ndarray,
+        k: int,
+        row_filter: RowFilter | None,
+        index: str = "flat",
+        chunk_rows: int | None = None,
+        params: Mapping[str, Any] | None = None,
+    ) -> SearchResult:
+        """The search proper, on validated unit queries ``(B, d)`` and a ``k`` every query can
+        reach after ``row_filter``."""
         idx = self._index(index, store, chunk_rows)
         shortlists = idx.shortlists(q32, k, row_filter=row_filter, **dict(params or {}))
         rows, scores = canonical_topk(store.keys, shortlists, q32.astype(np.float64), store.ids, k)
@@ -687,6 +701,41 @@ class TrajectoryMemory:
             metadata={c: v[rows] for c, v in store.metadata.items()},
             counts=None if store.counts is None else store.counts[rows],
         )
+
+    def _search_padded(
+        self, q32: np.ndarray, k: int, exclude: Mapping[str, Any] | None = None
+    ) -> tuple[SearchResult, np.ndarray]:
+        """Each query's top-``min(k, available)`` for unit keys ``q32 (B, d)`` (no fingerprint
+        check: for callers that checked it, such as the shards of a sharded memory).
+
+        Returns the result padded to ``max_b kk_b`` columns (padding: id −1, score −inf,
+        row −1, zero trajectory) and ``kk (B,)``, the number of real candidates per query.
+        """
+        store = self._store
+        q32 = np.ascontiguousarray(q32, dtype=np.float32)
+        b, n = len(q32), len(store.ids)
+        row_filter = self._row_filter(store, exclude, b)
+        avail = np.full(b, n) if row_filter is None else row_filter.available(n, b)
+        kk = np.minimum(int(k), avail).astype(np.int64)
+        width = int(kk.max(initial=0))
+        t = store.trajectories.shape[1]
+        ids = np.full((b, width), -1, np.int64)
+        scores = np.full((b, width), -np.inf, np.float32)
+        rows = np.full((b, width), -1, np.int64)
+        traj = np.zeros((b, width, t, 3), np.float32)
+        for v in np.unique(kk[kk > 0]):
+            sel = np.flatnonzero(kk == v)
+            sub = None if row_filter is None else row_filter.subset(sel)
+            res = self._search_keys(store, q32[sel], int(v), sub)
+            ids[sel, :v], scores[sel, :v], rows[sel, :v], traj[sel, :v] = (
+                res.ids,
+                res.scores,
+                res.rows,
+                res.trajectories,
+            )
+        return SearchResult(
+            ids=ids, scores=scores, trajectories=traj, rows=rows, fingerprint=self._fingerprint
+        ), kk
 
     def _row_filter(self, store: _Store, exclude: Mapping[str, Any] | None, b: int) -> RowFilter | None:
         if exclude is None or len(exclude) == 0:

@@ -291,28 +291,15 @@ def search_shard(
     start: int,
     q32: np.ndarray,
     k: int,
-    exclude_ids: Any,
+    exclude: dict[str, Any] | None,
     storage_options: dict | None = None,
 ) -> tuple:
-    """One shard's exact top-``min(k, n)``: ``(ids, scores, trajectories, global rows)``."""
+    """One shard's exact top-``min(k, available)`` per query, padded (id −1, score −inf):
+    ``(ids, scores, trajectories, global rows, kk)``."""
     mem = _load_shard(path, fingerprint, storage_options)
-    excl = None
-    avail = len(mem)
-    if exclude_ids is not None:
-        excl = {"ids": exclude_ids}
-        avail -= int(np.isin(mem.ids, exclude_ids).sum())
-    kk = min(k, avail)
-    if kk == 0:
-        b = len(q32)
-        t = mem.horizon
-        return (
-            np.empty((b, 0), np.int64),
-            np.empty((b, 0), np.float32),
-            np.empty((b, 0, t, 3), np.float32),
-            np.empty((b, 0), np.int64),
-        )
-    res = mem.search(q32, kk, unchecked=True, exclude=excl)
-    return res.ids, res.scores, res.trajectories, res.rows + start
+    res, kk = mem._search_padded(q32, k, exclude)
+    rows = np.where(res.rows >= 0, res.rows + start, -1)
+    return res.ids, res.scores, res.trajectories, rows, kk
 
 
 class ShardedMemory:
@@ -378,8 +365,9 @@ class ShardedMemory:
         fingerprint: str | None = None,
         unchecked: bool = False,
     ) -> SearchResult:
-        """Exact top-``k`` over every shard, merged by (−score, id). ``exclude`` supports
-        ``{"ids": ...}`` (one array for all queries)."""
+        """Exact top-``k`` over every shard, merged by (−score, id). ``exclude`` as for a single
+        memory: ``"ids"`` (one array for all queries, or one per query) and metadata columns the
+        shards hold (one value, or one per query)."""
         from .keys import normalize
 
         if isinstance(query, Query):
@@ -394,16 +382,15 @@ class ShardedMemory:
             )
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= len(self):
             raise InvalidKError(f"k={k!r} is outside 1..len(memory) = 1..{len(self)}")
-        if exclude is not None and set(exclude) - {"ids"}:
-            raise ConfigError(f"a sharded memory excludes by 'ids' only, got {sorted(exclude)}")
-        excl_ids = None if exclude is None else np.asarray(exclude["ids"], np.int64)
+        if exclude is not None and not isinstance(exclude, dict):
+            raise ConfigError(f"exclude must be a mapping, got {type(exclude).__name__}")
         latent_shape, norm = self._shape_of_queries()
         lat = np.asarray(lat, np.float32)
         if lat.ndim == 1 or (lat.ndim == 2 and lat.shape == tuple(latent_shape)):
             lat = lat[None]
         q32 = normalize(lat, norm, tuple(latent_shape), name="query")
         args = [
-            (join(self.root, s["path"]), self.fingerprint, int(s["start"]), q32, int(k), excl_ids)
+            (join(self.root, s["path"]), self.fingerprint, int(s["start"]), q32, int(k), exclude)
             for s in self.shards
         ]
         if self.client is None:
@@ -432,15 +419,28 @@ class ShardedMemory:
 
 
 def merge_topk(parts: Sequence[tuple], k: int, fingerprint: str) -> SearchResult:
-    """Merge per-shard top-K lists ``(ids, scores, trajectories, rows)`` into the global top-K
-    by (−score, id), as one memory orders them."""
+    """Merge per-shard top-K lists ``(ids, scores, trajectories, rows[, kk])`` into the global
+    top-K by (−score, id), as one memory orders them. Padding entries (score −inf, id −1)
+    never enter the result: too few real candidates for a query is an error."""
     ids = np.concatenate([p[0] for p in parts], axis=1)
     scores = np.concatenate([p[1] for p in parts], axis=1)
     traj = np.concatenate([p[2] for p in parts], axis=1)
     rows = np.concatenate([p[3] for p in parts], axis=1)
-    if ids.shape[1] < k:
-        raise InvalidKError(f"only {ids.shape[1]} candidates remain after exclusions, fewer than k={k}")
-    order = np.lexsort((ids, -scores.astype(np.float64)), axis=1)[:, :k]
+    real = (
+        np.sum([p[4] for p in parts], axis=0)
+        if all(len(p) > 4 for p in parts)
+        else np.full(len(ids), ids.shape[1])
+    )
+    if len(real) and real.min() < k:
+        worst = int(real.argmin())
+        raise InvalidKError(
+            f"k={k} is outside 1..{int(real[worst])}: after exclusions query {worst} can return only "
+            f"{int(real[worst])} rows"
+        )
+    pad = scores == -np.inf
+    order = np.lexsort((np.where(pad, np.iinfo(np.int64).max, ids), pad, -scores.astype(np.float64)), axis=1)[
+        :, :k
+    ]
     b = np.arange(len(ids))[:, None]
     return SearchResult(
         ids=ids[b, order],

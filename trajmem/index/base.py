@@ -34,6 +34,12 @@ class RowFilter:
                 lo, hi = np.searchsorted(rows, [start, stop])
                 scores[b, rows[lo:hi] - start] = -np.inf
 
+    def subset(self, queries: np.ndarray) -> RowFilter:
+        """The filter of the queries ``queries`` (indices into this batch), in that order."""
+        cols = tuple((codes, qcodes[queries]) for codes, qcodes in self.columns)
+        rows = None if self.rows is None else tuple(self.rows[int(i)] for i in queries)
+        return RowFilter(columns=cols, rows=rows)
+
     def excluded_mask(self, b: int, n: int) -> np.ndarray:
         """``(n,)`` bool: the rows query ``b`` excludes."""
         mask = np.zeros(n, dtype=bool)
