@@ -250,3 +250,19 @@ def test_sharded_exclusions_are_those_of_one_memory(source, synth_set, tmp_path)
         sharded.search(q, 600, exclude={"ids": whole_shard})
     with pytest.raises(MetadataError, match="'log'"):
         sharded.search(q, 5, exclude={"log": "a"})
+
+
+def test_sharded_search_with_the_reduced_index_on_each_shard(cluster, source, synth_set, tmp_path):
+    src, traj = source
+    enc = FourierEncoder()
+    build_sharded(src, enc, tmp_path / "m", shard_rows=500, client=cluster)
+    sharded = ShardedMemory.open(tmp_path / "m", client=cluster)
+    q = _queries(synth_set)
+    exact = sharded.search(q, 50)
+    red = sharded.search(q, 50, index="reduced", index_params={"dim": 64, "alpha": 4.0})
+    recall = np.mean([len(np.intersect1d(a, b)) / 50 for a, b in zip(red.ids, exact.ids)])
+    assert recall >= 0.99
+    # canonical scores: wherever the reduced result holds the exact top-K it is the exact result
+    same = [np.array_equal(a, b) for a, b in zip(red.ids, exact.ids)]
+    np.testing.assert_array_equal(red.scores[same], exact.scores[same])
+    assert sorted(p.name for p in (tmp_path / "m").iterdir() if p.name.endswith(".indexes"))  # saved beside

@@ -703,7 +703,12 @@ class TrajectoryMemory:
         )
 
     def _search_padded(
-        self, q32: np.ndarray, k: int, exclude: Mapping[str, Any] | None = None
+        self,
+        q32: np.ndarray,
+        k: int,
+        exclude: Mapping[str, Any] | None = None,
+        index: str = "flat",
+        params: Mapping[str, Any] | None = None,
     ) -> tuple[SearchResult, np.ndarray]:
         """Each query's top-``min(k, available)`` for unit keys ``q32 (B, d)`` (no fingerprint
         check: for callers that checked it, such as the shards of a sharded memory).
@@ -726,7 +731,7 @@ class TrajectoryMemory:
         for v in np.unique(kk[kk > 0]):
             sel = np.flatnonzero(kk == v)
             sub = None if row_filter is None else row_filter.subset(sel)
-            res = self._search_keys(store, q32[sel], int(v), sub)
+            res = self._search_keys(store, q32[sel], int(v), sub, index=index, params=params)
             ids[sel, :v], scores[sel, :v], rows[sel, :v], traj[sel, :v] = (
                 res.ids,
                 res.scores,

@@ -293,11 +293,18 @@ def search_shard(
     k: int,
     exclude: dict[str, Any] | None,
     storage_options: dict | None = None,
+    index: str = "flat",
+    index_params: dict | None = None,
+    params: dict | None = None,
 ) -> tuple:
-    """One shard's exact top-``min(k, available)`` per query, padded (id −1, score −inf):
-    ``(ids, scores, trajectories, global rows, kk)``."""
+    """One shard's top-``min(k, available)`` per query, padded (id −1, score −inf):
+    ``(ids, scores, trajectories, global rows, kk)``. ``index`` other than ``"flat"`` is added
+    to the shard on first use (``index_params`` for :meth:`TrajectoryMemory.add_index`; saved
+    beside a shard on a local path, kept in the worker's memory for a URL)."""
     mem = _load_shard(path, fingerprint, storage_options)
-    res, kk = mem._search_padded(q32, k, exclude)
+    if index != "flat" and index not in mem.indexes:
+        mem.add_index(index, directory=False if is_url(path) else None, **(index_params or {}))
+    res, kk = mem._search_padded(q32, k, exclude, index=index, params=params)
     rows = np.where(res.rows >= 0, res.rows + start, -1)
     return res.ids, res.scores, res.trajectories, rows, kk
 
@@ -364,10 +371,15 @@ class ShardedMemory:
         exclude: dict[str, Any] | None = None,
         fingerprint: str | None = None,
         unchecked: bool = False,
+        index: str = "flat",
+        index_params: dict | None = None,
+        params: dict | None = None,
     ) -> SearchResult:
-        """Exact top-``k`` over every shard, merged by (−score, id). ``exclude`` as for a single
+        """Top-``k`` over every shard, merged by (−score, id). ``exclude`` as for a single
         memory: ``"ids"`` (one array for all queries, or one per query) and metadata columns the
-        shards hold (one value, or one per query)."""
+        shards hold (one value, or one per query). ``index="flat"`` is exact; another index
+        spec (``"reduced"``, ``"faiss:…"``) is built on each shard where it is first searched
+        (``index_params`` for its build, ``params`` per call); scores stay canonical."""
         from .keys import normalize
 
         if isinstance(query, Query):
@@ -393,8 +405,9 @@ class ShardedMemory:
             (join(self.root, s["path"]), self.fingerprint, int(s["start"]), q32, int(k), exclude)
             for s in self.shards
         ]
+        extra = (self.storage_options, index, index_params, params)
         if self.client is None:
-            parts = [search_shard(*a, self.storage_options) for a in args]
+            parts = [search_shard(*a, *extra) for a in args]
         else:
             workers = list(self.client.scheduler_info()["workers"])
             qf = self.client.scatter(q32, broadcast=True, hash=False)
@@ -407,7 +420,7 @@ class ShardedMemory:
                     qf,
                     a[4],
                     a[5],
-                    self.storage_options,
+                    *extra,
                     pure=False,
                     workers=[workers[i % len(workers)]],
                     allow_other_workers=True,
