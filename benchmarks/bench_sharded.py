@@ -5,7 +5,8 @@ against one process without Dask, on this machine (2 cores).
     python benchmarks/bench_sharded.py --n 50000         # a quick look
 
 Trajectories: ``trajmem.synth`` (seed 42) in a chunked zarr array; Fourier keys (8 × 32 =
-256-d); shards of ``--shard-rows`` rows. Search: 64 queries, k = 300, exact. Every sharded
+256-d); shards of ``--shard-rows`` rows. Search: 64 queries, k = 300, exact, and with the
+reduced index (dim 128, alpha 4, built per shard on first use; recall@300 against exact). Every exact sharded
 result is checked against the single in-process memory (ids and scores identical). Also
 prints the measured constants of the cost model in README.md. Writes
 benchmarks/results/bench_sharded.json.
@@ -27,6 +28,15 @@ from _common import median_time, print_table, write_json  # noqa: E402
 
 import trajmem  # noqa: E402
 from trajmem.sharded import ShardedMemory, build_sharded  # noqa: E402
+
+# Fourier keys of 256 dimensions do not compress like the paper's 8,192-d learned keys (no
+# projection reaches recall 0.999 at alpha <= 8 here), so the reduced index gets fixed
+# parameters: this row measures the sharded code path and its cost, not the index's quality.
+REDUCED = {"dim": 128, "alpha": 4.0}
+
+
+def _recall(got: np.ndarray, want: np.ndarray) -> float:
+    return float(np.mean([len(np.intersect1d(a, b)) / len(b) for a, b in zip(got, want)]))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -53,6 +63,9 @@ def main(argv: list[str] | None = None) -> dict:
         build_single = time.perf_counter() - t0
         ref = single.search(q, 300)
         search_single = median_time(lambda: single.search(q, 300), repeat=5)
+        single.add_index("reduced", directory=False, **REDUCED)
+        red = single.search(q, 300, index="reduced")
+        red_single = median_time(lambda: single.search(q, 300, index="reduced"), repeat=5)
         rows.append(
             {
                 "setup": "one process, one memory",
@@ -62,6 +75,8 @@ def main(argv: list[str] | None = None) -> dict:
                 "search_ms": 1e3 * search_single,
                 "queries_per_s": len(q) / search_single,
                 "identical": True,
+                "reduced_ms": 1e3 * red_single,
+                "reduced_recall": _recall(red.ids, ref.ids),
             }
         )
         for workers in (1, 2):
@@ -79,6 +94,9 @@ def main(argv: list[str] | None = None) -> dict:
                 res = sm.search(q, 300)  # warm: every worker loads its shards
                 same = bool(np.array_equal(res.ids, ref.ids) and np.array_equal(res.scores, ref.scores))
                 ss = median_time(lambda sm=sm: sm.search(q, 300), repeat=5)
+                kw = {"index": "reduced", "index_params": REDUCED}
+                red = sm.search(q, 300, **kw)  # warm: every shard builds its index
+                rs = median_time(lambda sm=sm: sm.search(q, 300, **kw), repeat=5)
             rows.append(
                 {
                     "setup": f"Dask, {workers} worker process(es), {rep.shards} shards",
@@ -88,6 +106,8 @@ def main(argv: list[str] | None = None) -> dict:
                     "search_ms": 1e3 * ss,
                     "queries_per_s": len(q) / ss,
                     "identical": same,
+                    "reduced_ms": 1e3 * rs,
+                    "reduced_recall": _recall(red.ids, ref.ids),
                 }
             )
         shard_bytes = a.shard_rows * (256 * 4 + 8 * 3 * 4 + 8)
@@ -97,7 +117,17 @@ def main(argv: list[str] | None = None) -> dict:
         )
         table = print_table(
             rows,
-            ["setup", "workers", "build_s", "build_rows_per_s", "search_ms", "queries_per_s", "identical"],
+            [
+                "setup",
+                "workers",
+                "build_s",
+                "build_rows_per_s",
+                "search_ms",
+                "queries_per_s",
+                "identical",
+                "reduced_ms",
+                "reduced_recall",
+            ],
         )
         payload = {"n": a.n, "shard_rows": a.shard_rows, "rows": rows, "table": table}
         write_json("bench_sharded", payload, a.out)
