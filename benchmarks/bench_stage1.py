@@ -3,6 +3,8 @@ and neighbour agreement against the Fourier encoder and a randomly initialised e
 
     python benchmarks/bench_stage1.py                      # small variant, trained (or cached)
     python benchmarks/bench_stage1.py --paper-seconds 600  # + the paper-size encoder, briefly
+    python benchmarks/bench_stage1.py --epochs 200 --lr 1e-3 --batch-size 128 --amp off \
+        --name stage1-small-b128                           # another recipe, its own checkpoint
 
 Training data: the training logs of ../shared/data/real_windows.npz (split by log, seed 42),
 the nuPlan vocabulary, and the mirror images (y, heading -> -y, -heading) of both. Validation:
@@ -59,6 +61,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--batch-size", type=int, default=256)
+    ap.add_argument("--amp", choices=("auto", "bf16", "off"), default="auto")
+    ap.add_argument("--name", default="stage1-small", help="checkpoint directory in the cache")
     ap.add_argument("--retrain", action="store_true")
     ap.add_argument("--paper-seconds", type=float, default=0.0)
     ap.add_argument("--out", default=None)
@@ -70,12 +75,13 @@ def main(argv: list[str] | None = None) -> dict:
     train = training_set(w, tr, vocab)
     val = w.subset(te)
     cfg = TrajectoryEncoderConfig.small()
-    tc = TrainConfig(epochs=args.epochs, lr=args.lr, amp="auto")
-    ckpt = cache_dir("encoders", "stage1-small")
+    tc = TrainConfig(epochs=args.epochs, lr=args.lr, amp=args.amp, batch_size=args.batch_size)
+    ckpt = cache_dir("encoders", args.name)
     recipe_keys = ("epochs", "lr", "batch_size", "seed")
     recipe = {
         "config": cfg.to_json(),
-        "train": {k: getattr(tc, k) for k in recipe_keys},
+        # amp joins the recipe only when chosen, so checkpoints of the default recipe stay valid
+        "train": {k: getattr(tc, k) for k in recipe_keys + (("amp",) if tc.amp != "auto" else ())},
         "n_train": len(train),
     }
     meta = ckpt / "config.json"
