@@ -255,20 +255,23 @@ _WORKER_CACHE: dict[tuple, Any] = {}
 
 
 def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None):
-    """A shard, loaded once per worker process (keyed by its location and the version its
-    pointer names, so a rebuilt shard is loaded again)."""
+    """A shard, loaded once per worker process (keyed by its location and its root pointer,
+    which names the current version: a rebuilt shard is loaded again)."""
     from .memory import TrajectoryMemory
-    from .storage import inspect
 
     name, parent = path.rstrip("/").rsplit("/", 1)[-1], path.rstrip("/").rsplit("/", 1)[0]
     if not exists(path, storage_options):
         raise StorageError(f"shard {name} of {parent} is missing")
     try:
-        info = inspect(path, storage_options=storage_options)
-        key = (path, info.fingerprint, info.n, _pointer_of(path, storage_options))
-        mem = _WORKER_CACHE.get(key)
+        try:
+            key = (path, _pointer_of(path, storage_options))
+        except (OSError, UnicodeDecodeError):
+            key = (path, None)  # no readable pointer: the load below names the problem
+        mem = _WORKER_CACHE.get(key) if key[1] is not None else None
         if mem is None:
             mem = TrajectoryMemory.load(path, storage_options=storage_options)
+            for old in [k for k in _WORKER_CACHE if k[0] == path]:
+                del _WORKER_CACHE[old]  # a rebuilt shard replaces its stale copy
             _WORKER_CACHE[key] = mem
     except StorageError as exc:
         raise StorageError(f"shard {name} of {parent} cannot be used: {exc}") from None
