@@ -84,3 +84,15 @@ def test_search_while_adding(memory_and_queries):
     for r in results:  # each search saw one consistent snapshot: before, between or after
         assert (r.scores[:, -1] <= full.scores[:, -1]).all()
         assert (r.scores[:, -1] >= expected_before.scores[:, -1]).all()
+
+
+def test_canonical_rescore_refuses_short_or_foreign_shortlists():
+    from trajmem.errors import ConfigError
+    from trajmem.index import canonical_topk
+
+    keys = np.eye(8, dtype=np.float32)
+    q = keys[:3].astype(np.float64)
+    with pytest.raises(ConfigError, match="3 distinct rows for query 1, fewer than k=4"):
+        canonical_topk(keys, [np.arange(6), np.array([0, 1, 2, 2]), np.arange(6)], q, np.arange(8), 4)
+    with pytest.raises(ConfigError, match="row 8, outside the memory's 8 rows"):
+        canonical_topk(keys, [np.arange(6), np.arange(3, 9), np.arange(6)], q, np.arange(8), 4)

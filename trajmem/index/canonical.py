@@ -111,11 +111,13 @@ def _prefilter(
     return rows[s32 >= kth - np.float32(shortlist_slack(d))]
 
 
-def _one(keys, rows, query, ids, k):
-    rows = np.sort(np.asarray(rows, dtype=np.int64))
+def _one(keys, rows, query, ids, k, i=0):
+    rows = np.unique(np.asarray(rows, dtype=np.int64))  # sorted; a row listed twice counts once
     if len(rows) and (rows[0] < 0 or rows[-1] >= len(keys)):
         bad = rows[0] if rows[0] < 0 else rows[-1]
         raise ConfigError(f"an index returned row {bad}, outside the memory's {len(keys)} rows")
+    if len(rows) < k:
+        raise ConfigError(f"an index returned {len(rows)} distinct rows for query {i}, fewer than k={k}")
     if len(rows) > k + max(64, k // 4):
         rows = _prefilter(keys, rows, query, k)
     s32 = rescore(keys, rows, query).astype(np.float32)
@@ -143,7 +145,7 @@ def canonical_topk(
     out_scores = np.empty((b, k), dtype=np.float32)
 
     def work(i: int) -> None:
-        out_rows[i], out_scores[i] = _one(keys, shortlists[i], queries64[i], ids, k)
+        out_rows[i], out_scores[i] = _one(keys, shortlists[i], queries64[i], ids, k, i)
 
     n_threads = min(b, (os.cpu_count() or 1) if threads is None else max(1, threads))
     if n_threads <= 1:
