@@ -29,7 +29,6 @@ without a client or with a threads-only cluster).
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +45,8 @@ from .errors import (
 )
 from .query import Query
 from .result import SearchResult
-from .storage.fsspec_store import is_url
+from .storage import atomic
+from .storage.fsspec_store import filesystem, is_url, put
 
 FORMAT = "trajmem-sharded"
 VERSION = 1
@@ -94,22 +94,16 @@ def join(root: str | Path, name: str) -> str:
     return f"{str(root).rstrip('/')}/{name}" if is_url(str(root)) else str(Path(root) / name)
 
 
-def _fs(url: str, storage_options: dict | None):
-    import fsspec
-
-    return fsspec.core.url_to_fs(url, **(storage_options or {}))
-
-
 def exists(path: str | Path, storage_options: dict | None = None) -> bool:
     if is_url(str(path)):
-        fs, p = _fs(str(path), storage_options)
+        fs, p = filesystem(str(path), storage_options)
         return bool(fs.exists(p))
     return Path(path).exists()
 
 
 def _read_text(path: str, storage_options: dict | None) -> str:
     if is_url(path):
-        fs, p = _fs(path, storage_options)
+        fs, p = filesystem(path, storage_options)
         return fs.cat_file(p).decode()
     return Path(path).read_text()
 
@@ -117,21 +111,13 @@ def _read_text(path: str, storage_options: dict | None) -> str:
 def _write_atomic(path: str, text: str, storage_options: dict | None) -> None:
     """Put ``text`` at ``path`` so that a reader sees the old content or the new, never a part."""
     if is_url(path):
-        import uuid
-
-        fs, p = _fs(path, storage_options)
-        parent = p.rstrip("/").rsplit("/", 1)[0]
-        fs.makedirs(parent, exist_ok=True)
-        tmp = f"{parent}/.{MANIFEST}.tmp-{uuid.uuid4().hex}"
-        fs.pipe_file(tmp, text.encode())
-        fs.mv(tmp, p)
+        put(path, text.encode(), storage_options)
         return
     target = Path(path)
-    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+    tmp = atomic.temp_sibling(target)
     tmp.write_text(text)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, target)
+    atomic.fsync_path(tmp)
+    atomic.replace(tmp, target)
 
 
 def is_sharded(root: str | Path, storage_options: dict | None = None) -> bool:

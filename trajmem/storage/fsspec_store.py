@@ -45,7 +45,8 @@ def options(url: str, storage_options: dict[str, Any] | None = None) -> dict[str
     return opts
 
 
-def _fs(url: str, storage_options: dict[str, Any] | None):
+def filesystem(url: str, storage_options: dict[str, Any] | None = None):
+    """``(fs, path)``: the fsspec file system of ``url`` and the path inside it."""
     try:
         import fsspec
     except ImportError:
@@ -80,7 +81,7 @@ def _pointer(fs, root: str, where: str) -> dict:
 
 def read_header(url: str, storage_options: dict[str, Any] | None = None) -> Header:
     """The header of the current version of the store at ``url``."""
-    fs, root = _fs(url, storage_options)
+    fs, root = filesystem(url, storage_options)
     where = repr(url)
     return _header_at(fs, root, _pointer(fs, root, where), where)
 
@@ -95,7 +96,7 @@ def _header_at(fs, root: str, ptr: dict, where: str) -> Header:
 
 def size(url: str, storage_options: dict[str, Any] | None = None) -> int:
     """Bytes stored under ``url`` (every version)."""
-    fs, root = _fs(url, storage_options)
+    fs, root = filesystem(url, storage_options)
     return int(fs.du(root))
 
 
@@ -108,7 +109,7 @@ def write(
     """Write ``arrays`` as a new version of the store at ``url`` and make it current."""
     import zarr
 
-    fs, root = _fs(url, storage_options)
+    fs, root = filesystem(url, storage_options)
     where = repr(url)
     prev = None
     if fs.exists(f"{root}/{ROOT_META}"):
@@ -135,14 +136,26 @@ def write(
     except BaseException:
         _remove(fs, f"{root}/{version}")
         raise
-    fs.makedirs(root, exist_ok=True)
-    tmp = f"{root}/.{ROOT_META}.tmp-{uuid.uuid4().hex}"
-    fs.pipe_file(tmp, zarr_store.pointer_doc(version, header))
-    fs.mv(tmp, f"{root}/{ROOT_META}")  # the new version is the memory from this instant
+    _put(fs, f"{root}/{ROOT_META}", zarr_store.pointer_doc(version, header))  # current from here
     keep = {version} | ({prev} if prev else set())
     for name in names:
         if name[:1] == "v" and name[1:].isdigit() and name not in keep:
             _remove(fs, f"{root}/{name}")
+
+
+def put(url: str, data: bytes, storage_options: dict[str, Any] | None = None) -> None:
+    """Put ``data`` at ``url`` so that a reader sees the old object or the new, never a part:
+    written under a temporary key beside it, then moved onto it."""
+    fs, path = filesystem(url, storage_options)
+    _put(fs, path, data)
+
+
+def _put(fs, path: str, data: bytes) -> None:
+    parent, name = path.rstrip("/").rsplit("/", 1)
+    fs.makedirs(parent, exist_ok=True)
+    tmp = f"{parent}/.{name}.tmp-{uuid.uuid4().hex}"
+    fs.pipe_file(tmp, data)
+    fs.mv(tmp, path)
 
 
 def _remove(fs, path: str) -> None:
@@ -158,7 +171,7 @@ def read_arrays(
     """Header and arrays of the current version, after the checks of :mod:`.zarr_store`."""
     import zarr
 
-    fs, root = _fs(url, storage_options)
+    fs, root = filesystem(url, storage_options)
     where = repr(url)
     for _ in range(5):  # a writer may replace the version while this reads: start over
         ptr = _pointer(fs, root, where)
