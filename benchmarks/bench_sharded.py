@@ -35,6 +35,22 @@ from trajmem.sharded import ShardedMemory, build_sharded  # noqa: E402
 REDUCED = {"dim": 128, "alpha": 4.0}
 
 
+def _row(
+    setup: str, workers: int, n: int, build_s: float, search_s: float, nq: int, same: bool, reduced_s: float
+) -> dict:
+    """One table row: build and search throughput (exact and reduced) of one setup."""
+    return {
+        "setup": setup,
+        "workers": workers,
+        "build_s": build_s,
+        "build_rows_per_s": n / build_s,
+        "search_ms": 1e3 * search_s,
+        "queries_per_s": nq / search_s,
+        "identical": same,
+        "reduced_ms": 1e3 * reduced_s,
+    }
+
+
 def _recall(got: np.ndarray, want: np.ndarray) -> float:
     return float(np.mean([len(np.intersect1d(a, b)) / len(b) for a, b in zip(got, want)]))
 
@@ -67,17 +83,8 @@ def main(argv: list[str] | None = None) -> dict:
         red = single.search(q, 300, index="reduced")
         red_single = median_time(lambda: single.search(q, 300, index="reduced"), repeat=5)
         rows.append(
-            {
-                "setup": "one process, one memory",
-                "workers": 1,
-                "build_s": build_single,
-                "build_rows_per_s": a.n / build_single,
-                "search_ms": 1e3 * search_single,
-                "queries_per_s": len(q) / search_single,
-                "identical": True,
-                "reduced_ms": 1e3 * red_single,
-                "reduced_recall": _recall(red.ids, ref.ids),
-            }
+            _row("one process, one memory", 1, a.n, build_single, search_single, len(q), True, red_single)
+            | {"reduced_recall": _recall(red.ids, ref.ids)}
         )
         for workers in (1, 2):
             root = tmp / f"sharded-{workers}"
@@ -97,18 +104,10 @@ def main(argv: list[str] | None = None) -> dict:
                 kw = {"index": "reduced", "index_params": REDUCED}
                 red = sm.search(q, 300, **kw)  # warm: every shard builds its index
                 rs = median_time(lambda sm=sm: sm.search(q, 300, **kw), repeat=5)
+            setup = f"Dask, {workers} worker process(es), {rep.shards} shards"
             rows.append(
-                {
-                    "setup": f"Dask, {workers} worker process(es), {rep.shards} shards",
-                    "workers": workers,
-                    "build_s": bs,
-                    "build_rows_per_s": a.n / bs,
-                    "search_ms": 1e3 * ss,
-                    "queries_per_s": len(q) / ss,
-                    "identical": same,
-                    "reduced_ms": 1e3 * rs,
-                    "reduced_recall": _recall(red.ids, ref.ids),
-                }
+                _row(setup, workers, a.n, bs, ss, len(q), same, rs)
+                | {"reduced_recall": _recall(red.ids, ref.ids)}
             )
         shard_bytes = a.shard_rows * (256 * 4 + 8 * 3 * 4 + 8)
         print(

@@ -246,13 +246,15 @@ def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None
     from .memory import TrajectoryMemory
 
     name, parent = path.rstrip("/").rsplit("/", 1)[-1], path.rstrip("/").rsplit("/", 1)[0]
-    if not exists(path, storage_options):
-        raise StorageError(f"shard {name} of {parent} is missing")
     try:
-        try:
-            key = (path, _pointer_of(path, storage_options))
-        except (OSError, UnicodeDecodeError):
-            key = (path, None)  # no readable pointer: the load below names the problem
+        key = (path, _pointer_of(path, storage_options))
+    except FileNotFoundError:
+        if not exists(path, storage_options):
+            raise StorageError(f"shard {name} of {parent} is missing") from None
+        key = (path, None)
+    except (OSError, UnicodeDecodeError):
+        key = (path, None)  # no readable pointer: the load below names the problem
+    try:
         mem = _WORKER_CACHE.get(key) if key[1] is not None else None
         if mem is None:
             mem = TrajectoryMemory.load(path, storage_options=storage_options)
