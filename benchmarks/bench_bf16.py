@@ -1,5 +1,7 @@
 """The torch bf16 index against ``faiss.knn`` at batches 64 and 256 on the paper-scale memory of
-``benchmarks/paper_memory.py`` (a focused re-run of two rows of bench_indexes.py).
+``benchmarks/paper_memory.py`` (a focused re-run of two rows of bench_indexes.py), with the
+time of its two stages (the bf16 shortlist, the canonical re-score), the (query, row) pairs the
+re-score reads and how many of them the bf16 stage marked likely.
 
     python benchmarks/bench_bf16.py
 
@@ -18,6 +20,7 @@ from _common import median_time, print_table, write_json  # noqa: E402
 from paper_memory import load  # noqa: E402
 
 import trajmem  # noqa: E402
+from trajmem.index import canonical_topk  # noqa: E402
 
 K = 300
 
@@ -33,6 +36,7 @@ def main() -> dict:
     pm = load()
     mem = trajmem.TrajectoryMemory.from_keys(pm.keys, pm.trajectories, fingerprint=pm.fingerprint)
     mem.add_index("torch", name="bf16", precision="bfloat16")
+    idx, ids = mem.index("bf16"), mem.ids
     rows = []
     for b in (64, 256):
         q = pm.query_keys[np.arange(b) % len(pm.query_keys)]
@@ -43,6 +47,11 @@ def main() -> dict:
             lambda q=q: faiss.knn(q, mem.keys, K, metric=faiss.METRIC_INNER_PRODUCT), repeat=3
         )
         t_bf = median_time(lambda q=q: mem.search(q, K, unchecked=True, index="bf16"), repeat=3)
+        # the two stages of that search on their own: the bf16 shortlist, the canonical re-score
+        short = idx.shortlists(q, K)
+        t_short = median_time(lambda q=q: idx.shortlists(q, K), repeat=3)
+        q64 = q.astype(np.float64)
+        t_re = median_time(lambda: canonical_topk(mem.keys, short, q64, ids, K), repeat=3)
         rows.append(
             {
                 "batch": b,
@@ -50,9 +59,14 @@ def main() -> dict:
                 "torch_bf16_ms": 1e3 * t_bf,
                 "speedup": t_knn / t_bf,
                 "identical_top300": same,
+                "shortlist_ms": 1e3 * t_short,
+                "rescore_ms": 1e3 * t_re,
+                "pairs": int(sum(len(r) for r in short)),
+                "likely": int(sum(int(h.sum()) for h in short.likely)),
             }
         )
-    table = print_table(rows, ["batch", "faiss.knn_ms", "torch_bf16_ms", "speedup", "identical_top300"])
+    cols = ["batch", "faiss.knn_ms", "torch_bf16_ms", "speedup", "identical_top300"]
+    table = print_table(rows, cols + ["shortlist_ms", "rescore_ms", "pairs", "likely"])
     payload = {"rows": rows, "table": table, "threads": threads, "n": len(mem)}
     write_json("bench_bf16", payload)
     return payload

@@ -5,6 +5,8 @@ and neighbour agreement against the Fourier encoder and a randomly initialised e
     python benchmarks/bench_stage1.py --paper-seconds 600  # + the paper-size encoder, briefly
     python benchmarks/bench_stage1.py --epochs 200 --lr 1e-3 --batch-size 128 --amp off \
         --name stage1-small-b128                           # another recipe, its own checkpoint
+    python benchmarks/bench_stage1.py --epochs 160 --lr 1e-3 --batch-size 128 --amp off \
+        --dropout 0 --name stage1-small-d0                 # the same without dropout
 
 Training data: the training logs of ../shared/data/real_windows.npz (split by log, seed 42),
 the nuPlan vocabulary, and the mirror images (y, heading -> -y, -heading) of both. Validation:
@@ -63,6 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--lr", type=float, default=5e-4)
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--amp", choices=("auto", "bf16", "off"), default="auto")
+    ap.add_argument("--dropout", type=float, default=None, help="the small variant's (default 0.1)")
     ap.add_argument("--name", default="stage1-small", help="checkpoint directory in the cache")
     ap.add_argument("--retrain", action="store_true")
     ap.add_argument("--paper-seconds", type=float, default=0.0)
@@ -74,7 +77,7 @@ def main(argv: list[str] | None = None) -> dict:
     tr, te = trajmem.data.split_by_log(w.log_keys, groups=w.source, seed=42)
     train = training_set(w, tr, vocab)
     val = w.subset(te)
-    cfg = TrajectoryEncoderConfig.small()
+    cfg = TrajectoryEncoderConfig.small(**({} if args.dropout is None else {"dropout": args.dropout}))
     tc = TrainConfig(epochs=args.epochs, lr=args.lr, amp=args.amp, batch_size=args.batch_size)
     ckpt = cache_dir("encoders", args.name)
     recipe_keys = ("epochs", "lr", "batch_size", "seed")

@@ -55,6 +55,15 @@ class RowFilter:
         return np.array([n - int(self.excluded_mask(b, n).sum()) for b in range(batch)])
 
 
+class Shortlists(list):
+    """Per-query candidate rows (a list of int64 arrays), as :meth:`Index.shortlists` returns
+    them, optionally with ``likely``: per query a bool array marking the rows the index expects
+    in the top-K. The canonical re-score scores those in float64 at once instead of passing
+    them through its float32 prefilter first; a wrong hint costs time, never a result."""
+
+    likely: list[np.ndarray] | None = None
+
+
 class Index(Protocol):
     """A structure that finds, for each query, a shortlist containing its exact top-K."""
 

@@ -96,33 +96,87 @@ def _gather_dot32(
     return out
 
 
-def _prefilter(
-    keys: np.ndarray, rows: np.ndarray, query: np.ndarray, k: int, block_bytes: int = 1 << 20
-) -> np.ndarray:
-    """The rows of a long shortlist whose float32 score may still place them in the top ``k``.
+def _distinct(rows: np.ndarray, likely: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Sorted distinct rows; a row is likely if any of its copies is."""
+    rows = np.asarray(rows, dtype=np.int64)
+    if likely is None:
+        return np.unique(rows), None
+    order = np.argsort(rows, kind="stable")
+    r = rows[order]
+    first = np.flatnonzero(np.r_[True, r[1:] != r[:-1]]) if len(r) else np.zeros(0, np.int64)
+    lk = np.logical_or.reduceat(np.asarray(likely, bool)[order], first) if len(r) else np.zeros(0, bool)
+    return r[first], lk
 
-    A float32 pass over the gathered rows (half the bytes of the float64 one, no widening)
-    keeps every row within :func:`shortlist_slack` of the K-th float32 score, the same bound
-    the exact flat index relies on, so the canonical top-K is unchanged.
+
+def _long(n: int, k: int) -> bool:
+    """Whether a shortlist of ``n`` rows is long enough for the float32 prefilter to pay."""
+    return n > k + max(64, k // 4)
+
+
+def _one(keys, rows, query, ids, k, i=0, likely=None, s32=None):
+    """Top-``k`` rows and canonical scores of one query from its distinct sorted ``rows``.
+
+    Long shortlists are narrowed first: rows marked ``likely`` (a hint of the index) go
+    straight to the float64 pass; the others get a float32 score (``s32`` where the caller
+    computed it already) and only those within :func:`shortlist_slack` of the K-th of all
+    scores follow. A float32 score is within the error bound of the canonical one, so every
+    row that can tie or beat the canonical K-th is kept whatever the hint was.
     """
-    d = keys.shape[1]
-    s32 = _gather_dot32(keys, rows, query.astype(np.float32), block_bytes)
-    kth = np.partition(s32, len(s32) - k)[len(s32) - k]
-    return rows[s32 >= kth - np.float32(shortlist_slack(d))]
-
-
-def _one(keys, rows, query, ids, k, i=0):
-    rows = np.unique(np.asarray(rows, dtype=np.int64))  # sorted; a row listed twice counts once
     if len(rows) and (rows[0] < 0 or rows[-1] >= len(keys)):
         bad = rows[0] if rows[0] < 0 else rows[-1]
         raise ConfigError(f"an index returned row {bad}, outside the memory's {len(keys)} rows")
     if len(rows) < k:
         raise ConfigError(f"an index returned {len(rows)} distinct rows for query {i}, fewer than k={k}")
-    if len(rows) > k + max(64, k // 4):
-        rows = _prefilter(keys, rows, query, k)
-    s32 = rescore(keys, rows, query).astype(np.float32)
+    if not _long(len(rows), k):
+        scores = rescore(keys, rows, query)
+    else:
+        sure = np.zeros(len(rows), bool) if likely is None else likely
+        rest = ~sure
+        if s32 is None:
+            s32 = np.zeros(len(rows), np.float32)
+            s32[rest] = _gather_dot32(keys, rows[rest], query.astype(np.float32))
+        s_sure = rescore(keys, rows[sure], query)
+        mixed = np.concatenate([s_sure, s32[rest].astype(np.float64)])
+        kth = np.partition(mixed, len(mixed) - k)[len(mixed) - k]
+        rest[rest] = s32[rest] >= kth - shortlist_slack(keys.shape[1])
+        rows = np.concatenate([rows[sure], rows[rest]])
+        scores = np.concatenate([s_sure, rescore(keys, rows[len(s_sure) :], query)])
+    s32 = scores.astype(np.float32)
     order = np.lexsort((ids[rows], -s32))[:k]
     return rows[order], s32[order]
+
+
+#: A shortlist this long goes through a float32 prefilter shared with the other long ones of
+#: its batch when their rows overlap (standstill queries all shortlist the same near-standstill
+#: rows, thousands each): each row is then read once for all of them.
+SHARED_MIN_ROWS = 2048
+
+
+def _shared_scores(
+    keys: np.ndarray, rows: list[np.ndarray], queries: np.ndarray, n_threads: int, block: int = 32
+) -> list[np.ndarray] | None:
+    """float32 scores of each ``rows[j]`` against ``queries[j]``, reading every distinct row of
+    the union once (``None`` when the union is not at least twice smaller than the sum)."""
+    union = np.unique(np.concatenate(rows))
+    if 2 * len(union) > sum(len(r) for r in rows):
+        return None
+    q32 = np.ascontiguousarray(queries, dtype=np.float32)
+    table = np.empty((len(union), len(q32)), np.float32)
+
+    def work(span: range) -> None:
+        buf = np.empty((block, keys.shape[1]), keys.dtype)
+        for s in span:
+            r = union[s : s + block]
+            np.take(keys, r, axis=0, out=buf[: len(r)], mode="clip")
+            np.matmul(buf[: len(r)], q32.T, out=table[s : s + len(r)])
+
+    starts = np.arange(0, len(union), block)
+    parts = [range(int(a[0]), int(a[-1]) + 1, block) for a in np.array_split(starts, n_threads) if len(a)]
+    if len(parts) > 1:
+        list(thread_pool().map(work, parts))
+    else:
+        work(parts[0])
+    return [table[np.searchsorted(union, r), j] for j, r in enumerate(rows)]
 
 
 def canonical_topk(
@@ -133,21 +187,38 @@ def canonical_topk(
     k: int,
     *,
     threads: int | None = None,
+    likely: Sequence[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Top-``k`` rows ``(B, k)`` int64 and canonical scores ``(B, k)`` float32 per shortlist.
 
     ``shortlists[b]`` are row numbers of ``keys`` that must contain the true top-``k`` of
     query ``b`` (and every row tying with the K-th); ``ids`` are the memory ids that break
-    ties. Queries are processed on the shared pool when there are several.
+    ties. ``likely[b]`` (optional, bool, aligned with ``shortlists[b]``) marks the rows the
+    index expects in the top-``k``: a hint for speed that never changes the result. Queries
+    are processed on the shared pool when there are several.
     """
     b = len(shortlists)
+    if likely is None:
+        likely = getattr(shortlists, "likely", None)
     out_rows = np.empty((b, k), dtype=np.int64)
     out_scores = np.empty((b, k), dtype=np.float32)
+    n_threads = min(b, (os.cpu_count() or 1) if threads is None else max(1, threads))
+    dist = [_distinct(shortlists[i], None if likely is None else likely[i]) for i in range(b)]
+    pre: dict[int, np.ndarray] = {}
+    dense = [i for i, (r, lk) in enumerate(dist) if len(r) >= SHARED_MIN_ROWS]
+    if len(dense) > 1:
+        rest = [(r if lk is None else r[~lk]) for r, lk in (dist[i] for i in dense)]
+        shared = _shared_scores(keys, rest, queries64[dense], max(1, n_threads))
+        for j, i in enumerate(dense if shared is not None else []):
+            r, lk = dist[i]
+            s = np.zeros(len(r), np.float32)
+            s[slice(None) if lk is None else ~lk] = shared[j]
+            pre[i] = s
 
     def work(i: int) -> None:
-        out_rows[i], out_scores[i] = _one(keys, shortlists[i], queries64[i], ids, k, i)
+        r, lk = dist[i]
+        out_rows[i], out_scores[i] = _one(keys, r, queries64[i], ids, k, i, lk, pre.get(i))
 
-    n_threads = min(b, (os.cpu_count() or 1) if threads is None else max(1, threads))
     if n_threads <= 1:
         for i in range(b):
             work(i)

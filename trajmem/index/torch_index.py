@@ -16,7 +16,9 @@ Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
   The ``ceil(α·K)`` best rows (α = 1.25 by default), and every row within a 6σ bound of the
   bf16 rounding error below the last of them, go to the re-score: exact whenever they hold the
   true top-K (the bound matters where scores are denser than bf16 resolves: standstill queries
-  among thousands of near-standstill rows).
+  among thousands of near-standstill rows). The K best by bf16 are passed on as ``likely``
+  (:class:`~trajmem.index.base.Shortlists`): the re-score takes them to float64 at once and
+  sends only the rest through its float32 prefilter.
 - ``reduced=``: the projected keys of a :class:`ReducedIndex` as a tensor (float32).
 
 On the CPU the re-score runs the numpy canonical code on zero-copy views, so ids and scores
@@ -35,7 +37,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError, NonFiniteError, ShapeError, ZeroNormError
-from .base import RowFilter
+from .base import RowFilter, Shortlists
 from .canonical import canonical_topk, shortlist_slack
 
 Precision = Literal["float32", "bfloat16"]
@@ -205,11 +207,14 @@ class TorchIndex:
         return qb @ self.scan.T  # first pass: plain centred scores (offset column × 0)
 
     def _torch_shortlists(self, q, k: int, alpha: float, row_filter: RowFilter | None):
-        """Per query, a 1-D int64 tensor of candidate rows (device)."""
+        """Per query, a 1-D int64 tensor of candidate rows (device), and for the bf16 stage a
+        bool tensor of the same length marking the rows among its K best (``None`` else): the
+        hint :func:`canonical_topk` uses to skip its float32 prefilter for them."""
         torch = _torch()
         b = len(q)
         step = max(1, min(256, (1 << 28) // (4 * max(self.n, 1))))
         out = []
+        likely: list | None = [] if self.precision == "bfloat16" and row_filter is None else None
         for s in range(0, b, step):
             qq = q[s : s + step]
             cutoff = None
@@ -230,7 +235,9 @@ class TorchIndex:
                 keep = scores >= (kth - np.float32(shortlist_slack(self.d)))[:, None]
                 out.extend(torch.nonzero(row)[:, 0] for row in keep)
             elif cutoff is not None and row_filter is None:
-                out.extend(_top_above(scores, cutoff, m, self._margin(qq)))
+                for rows, hint in _top_above(scores, cutoff, m, self._margin(qq), k):
+                    out.append(rows)
+                    likely.append(hint)
             elif cutoff is not None:  # bf16 with exclusions: the same error margin, whole rows
                 edge = torch.topk(scores, m, dim=1, sorted=False).values.min(1).values - self._margin(qq)
                 keep = (scores >= edge[:, None]) & torch.isfinite(scores)
@@ -238,7 +245,7 @@ class TorchIndex:
             else:
                 top = torch.topk(scores, m, dim=1, sorted=False)
                 out.extend(r[torch.isfinite(v)] for r, v in zip(top.indices, top.values))
-        return out
+        return out, likely
 
     def _bf16_scores(self, qq, k: int, m: int):
         """bf16 scores ``(b, N)`` offset by each query's estimated K-th centred score, and a
@@ -282,8 +289,11 @@ class TorchIndex:
         """The :class:`Index` protocol for ``TrajectoryMemory.search``: numpy in and out."""
         torch = _torch()
         q = torch.as_tensor(np.ascontiguousarray(queries32), device=self.device)
-        rows = self._torch_shortlists(q, k, self.alpha if alpha is None else float(alpha), row_filter)
-        return [r.cpu().numpy().astype(np.int64) for r in rows]
+        rows, likely = self._torch_shortlists(q, k, self.alpha if alpha is None else float(alpha), row_filter)
+        out = Shortlists(r.cpu().numpy().astype(np.int64) for r in rows)
+        if likely is not None:
+            out.likely = [h.cpu().numpy() for h in likely]
+        return out
 
     # -- search ----------------------------------------------------------------------------
     def search(
@@ -300,10 +310,15 @@ class TorchIndex:
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= self.n:
             raise InvalidKError(f"k={k!r} is outside 1..len(memory) = 1..{self.n}")
         q = self.query_keys(query, fingerprint=fingerprint, unchecked=unchecked)
-        short = self._torch_shortlists(q, int(k), self.alpha if alpha is None else float(alpha), None)
+        short, likely = self._torch_shortlists(q, int(k), self.alpha if alpha is None else float(alpha), None)
         if self.device.type == "cpu":
             rows, scores = canonical_topk(
-                self._keys_np, [r.numpy() for r in short], q.numpy().astype(np.float64), self._ids_np, int(k)
+                self._keys_np,
+                [r.numpy() for r in short],
+                q.numpy().astype(np.float64),
+                self._ids_np,
+                int(k),
+                likely=None if likely is None else [h.numpy() for h in likely],
             )
             rows_t, scores_t = torch.from_numpy(rows), torch.from_numpy(scores)
         else:
@@ -343,11 +358,12 @@ def _normalize(q, given, normalization: str, latent_shape: tuple[int, int]):
     return out.contiguous()
 
 
-def _top_above(scores, cutoff, m: int, margin) -> list:
+def _top_above(scores, cutoff, m: int, margin, k: int) -> list:
     """Per row, the ``m`` best entries of ``scores (b, N)`` and every entry within ``margin
     (b,)`` below the m-th (near-ties bf16 cannot order, duplicated keys): all go to the
-    re-score. Only entries above ``cutoff (b,)`` are examined where at least ``m`` lie above it
-    and the margin stays above it."""
+    re-score, with a mask of the ``k`` best among them (all false where more than ``4·m``
+    candidates came). Only entries above ``cutoff (b,)`` are examined where at least ``m`` lie
+    above it and the margin stays above it."""
     torch = _torch()
     low = cutoff.to(scores.dtype)
     low = torch.where(low.float() > cutoff, torch.nextafter(low, torch.full_like(low, -1.0)), low)
@@ -365,7 +381,12 @@ def _top_above(scores, cutoff, m: int, margin) -> list:
             idx = torch.arange(scores.shape[1], device=scores.device)
             vals = scores[i].float()
             edge = torch.topk(vals, m, sorted=False).values.min() - margin[i]
-        out.append(idx[vals >= edge])
+        keep = vals >= edge
+        idx, vals = idx[keep], vals[keep]
+        hint = torch.zeros(len(idx), dtype=torch.bool, device=scores.device)
+        if len(idx) <= 4 * m:  # where bf16 cannot order the candidates its K best say nothing
+            hint[torch.topk(vals, min(k, len(vals)), sorted=False).indices] = True
+        out.append((idx, hint))
     return out
 
 

@@ -1,0 +1,75 @@
+"""The canonical re-score on its own: any shortlist holding the exact top-K, any hint, the
+shared prefilter of long overlapping shortlists — always the exact result."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from trajmem.index import canonical_topk
+from trajmem.index.canonical import SHARED_MIN_ROWS
+
+
+def _exact(keys, q64, ids, k):
+    s = (keys.astype(np.float64) @ q64.T).astype(np.float32).T  # (B, N)
+    rows = np.stack([np.lexsort((ids, -r))[:k] for r in s])
+    return rows, np.take_along_axis(s, rows, 1)
+
+
+def _unit(rng, n, d):
+    x = rng.standard_normal((n, d))
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    k=st.integers(1, 40),
+    extra=st.integers(0, 300),
+    p_hint=st.floats(0.0, 1.0),
+    dup=st.sampled_from(["none", "exact", "near"]),
+)
+def test_hints_never_change_the_result(seed, k, extra, p_hint, dup):
+    rng = np.random.default_rng(seed)
+    n, d, b = 600, 24, 4
+    keys = _unit(rng, n, d)
+    q = _unit(rng, b, d)
+    if dup == "exact":  # tied scores: exact copies of a few rows, broken by id
+        keys[rng.integers(0, n, 50)] = keys[0]
+    elif dup == "near":  # near-ties finer than float32 resolves, right at the K-th score
+        near = q[0] + 1e-6 * rng.standard_normal((200, d))
+        keys[:200] = near / np.linalg.norm(near, axis=1, keepdims=True)
+    q64 = q.astype(np.float64)
+    ids = rng.permutation(n).astype(np.int64) * 3
+    rows, scores = _exact(keys, q64, ids, k)
+    # every row tying with the K-th joins, then random others (some listed twice)
+    short = []
+    for i in range(b):
+        s = (keys.astype(np.float64) @ q64[i]).astype(np.float32)
+        tie = np.flatnonzero(s >= scores[i, -1])
+        short.append(rng.permutation(np.r_[tie, rng.integers(0, n, extra)]))
+    hints = [rng.random(len(r)) < p_hint for r in short]
+    a = canonical_topk(keys, short, q64, ids, k)
+    h = canonical_topk(keys, short, q64, ids, k, likely=hints)
+    np.testing.assert_array_equal(a[0], rows)
+    np.testing.assert_array_equal(a[1], scores)
+    np.testing.assert_array_equal(h[0], rows)
+    np.testing.assert_array_equal(h[1], scores)
+
+
+def test_long_overlapping_shortlists_share_one_prefilter_and_stay_exact():
+    """Five queries shortlisting the same thousands of rows, as standstill queries do (the
+    shared float32 pass reads each row once for all five), next to three ordinary ones."""
+    rng = np.random.default_rng(42)
+    n, d, k = 8000, 32, 50
+    keys = _unit(rng, n, d)
+    q = _unit(rng, 8, d)
+    q64 = q.astype(np.float64)
+    ids = np.arange(n, dtype=np.int64)
+    rows, scores = _exact(keys, q64, ids, k)
+    common = rng.choice(n, SHARED_MIN_ROWS + 500, replace=False)
+    short = [np.union1d(common, rows[i]) for i in range(5)] + [rows[i] for i in range(5, 8)]
+    hints = [np.isin(r, rows[i][: k // 2]) for i, r in enumerate(short)]
+    for kw in ({}, {"likely": hints}, {"threads": 1}):
+        got = canonical_topk(keys, short, q64, ids, k, **kw)
+        np.testing.assert_array_equal(got[0], rows)
+        np.testing.assert_array_equal(got[1], scores)
