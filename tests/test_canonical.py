@@ -63,10 +63,13 @@ def test_long_overlapping_shortlists_share_one_prefilter_and_stay_exact():
     n, d, k = 8000, 32, 50
     keys = _unit(rng, n, d)
     q = _unit(rng, 8, d)
+    # 100 near-copies of each of the five: their top-K ties finer than float32 resolves
+    near = np.repeat(q[:5], 100, axis=0) + 1e-6 * rng.standard_normal((500, d))
+    keys[:500] = near / np.linalg.norm(near, axis=1, keepdims=True)
     q64 = q.astype(np.float64)
     ids = np.arange(n, dtype=np.int64)
     rows, scores = _exact(keys, q64, ids, k)
-    common = rng.choice(n, SHARED_MIN_ROWS + 500, replace=False)
+    common = np.union1d(np.arange(500), rng.choice(n, SHARED_MIN_ROWS, replace=False))
     short = [np.union1d(common, rows[i]) for i in range(5)] + [rows[i] for i in range(5, 8)]
     hints = [np.isin(r, rows[i][: k // 2]) for i, r in enumerate(short)]
     for kw in ({}, {"likely": hints}, {"threads": 1}):

@@ -113,70 +113,100 @@ def _long(n: int, k: int) -> bool:
     return n > k + max(64, k // 4)
 
 
-def _one(keys, rows, query, ids, k, i=0, likely=None, s32=None):
-    """Top-``k`` rows and canonical scores of one query from its distinct sorted ``rows``.
-
-    Long shortlists are narrowed first: rows marked ``likely`` (a hint of the index) go
-    straight to the float64 pass; the others get a float32 score (``s32`` where the caller
-    computed it already) and only those within :func:`shortlist_slack` of the K-th of all
-    scores follow. A float32 score is within the error bound of the canonical one, so every
-    row that can tie or beat the canonical K-th is kept whatever the hint was.
-    """
+def _check(keys: np.ndarray, rows: np.ndarray, k: int, i: int) -> None:
+    """Refuse a shortlist (distinct, sorted) with rows outside the memory or fewer than ``k``."""
     if len(rows) and (rows[0] < 0 or rows[-1] >= len(keys)):
         bad = rows[0] if rows[0] < 0 else rows[-1]
         raise ConfigError(f"an index returned row {bad}, outside the memory's {len(keys)} rows")
     if len(rows) < k:
         raise ConfigError(f"an index returned {len(rows)} distinct rows for query {i}, fewer than k={k}")
-    if not _long(len(rows), k):
-        scores = rescore(keys, rows, query)
-    else:
-        sure = np.zeros(len(rows), bool) if likely is None else likely
-        rest = ~sure
-        if s32 is None:
-            s32 = np.zeros(len(rows), np.float32)
-            s32[rest] = _gather_dot32(keys, rows[rest], query.astype(np.float32))
-        s_sure = rescore(keys, rows[sure], query)
-        mixed = np.concatenate([s_sure, s32[rest].astype(np.float64)])
-        kth = np.partition(mixed, len(mixed) - k)[len(mixed) - k]
-        rest[rest] = s32[rest] >= kth - shortlist_slack(keys.shape[1])
-        rows = np.concatenate([rows[sure], rows[rest]])
-        scores = np.concatenate([s_sure, rescore(keys, rows[len(s_sure) :], query)])
-    s32 = scores.astype(np.float32)
+
+
+def _top(rows: np.ndarray, scores64: np.ndarray, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    s32 = scores64.astype(np.float32)
     order = np.lexsort((ids[rows], -s32))[:k]
     return rows[order], s32[order]
 
 
-#: A shortlist this long goes through a float32 prefilter shared with the other long ones of
-#: its batch when their rows overlap (standstill queries all shortlist the same near-standstill
-#: rows, thousands each): each row is then read once for all of them.
+def _one(keys, rows, query, ids, k, likely=None):
+    """Top-``k`` rows and canonical scores of one query from its distinct sorted ``rows``.
+
+    Long shortlists are narrowed first: rows marked ``likely`` (a hint of the index) go
+    straight to the float64 pass; the others get a float32 score and only those within
+    :func:`shortlist_slack` of the K-th of all scores follow. A float32 score is within the
+    error bound of the canonical one, so every row that can tie or beat the canonical K-th is
+    kept whatever the hint was.
+    """
+    if not _long(len(rows), k):
+        return _top(rows, rescore(keys, rows, query), ids, k)
+    sure = np.zeros(len(rows), bool) if likely is None else likely
+    rest = ~sure
+    s32 = _gather_dot32(keys, rows[rest], query.astype(np.float32))
+    s_sure = rescore(keys, rows[sure], query)
+    mixed = np.concatenate([s_sure, s32.astype(np.float64)])
+    kth = np.partition(mixed, len(mixed) - k)[len(mixed) - k]
+    rest[rest] = s32 >= kth - shortlist_slack(keys.shape[1])
+    rows = np.concatenate([rows[sure], rows[rest]])
+    return _top(rows, np.concatenate([s_sure, rescore(keys, rows[len(s_sure) :], query)]), ids, k)
+
+
+#: Shortlists at least this long are re-scored together with the other long ones of their batch
+#: when their rows overlap: standstill queries all shortlist the same few thousand
+#: near-standstill rows, so closely scored that most of them survive the float32 prefilter;
+#: each row is then read and widened once for all of those queries instead of once per query.
 SHARED_MIN_ROWS = 2048
 
 
-def _shared_scores(
-    keys: np.ndarray, rows: list[np.ndarray], queries: np.ndarray, n_threads: int, block: int = 32
-) -> list[np.ndarray] | None:
-    """float32 scores of each ``rows[j]`` against ``queries[j]``, reading every distinct row of
-    the union once (``None`` when the union is not at least twice smaller than the sum)."""
+def _shared_dots(
+    keys: np.ndarray, rows: list[np.ndarray], queries: np.ndarray, n_threads: int
+) -> list[np.ndarray]:
+    """Scores of each ``rows[j]`` against ``queries[j]`` in the queries' dtype (float32, or
+    float64 from widened keys), reading every distinct row of the union once."""
     union = np.unique(np.concatenate(rows))
-    if 2 * len(union) > sum(len(r) for r in rows):
-        return None
-    q32 = np.ascontiguousarray(queries, dtype=np.float32)
-    table = np.empty((len(union), len(q32)), np.float32)
+    wide = queries.dtype == np.float64
+    q = np.ascontiguousarray(queries)
+    table = np.empty((len(q), len(union)), q.dtype)
+    d = keys.shape[1]
+    block = max(1, (1 << 20) // ((8 if wide else 4) * d))
 
     def work(span: range) -> None:
-        buf = np.empty((block, keys.shape[1]), keys.dtype)
+        buf = np.empty((block, d), keys.dtype)
+        buf64 = np.empty((block, d), np.float64) if wide else buf
         for s in span:
             r = union[s : s + block]
-            np.take(keys, r, axis=0, out=buf[: len(r)], mode="clip")
-            np.matmul(buf[: len(r)], q32.T, out=table[s : s + len(r)])
+            m = len(r)
+            np.take(keys, r, axis=0, out=buf[:m], mode="clip")
+            if wide:
+                np.copyto(buf64[:m], buf[:m])
+            # one matrix-vector product per query: OpenBLAS's gemm with a handful of columns
+            # ran 2× slower per row here and did not scale across threads
+            for j in range(len(q)):
+                np.dot(buf64[:m], q[j], out=table[j, s : s + m])
 
     starts = np.arange(0, len(union), block)
     parts = [range(int(a[0]), int(a[-1]) + 1, block) for a in np.array_split(starts, n_threads) if len(a)]
     if len(parts) > 1:
         list(thread_pool().map(work, parts))
-    else:
+    elif parts:
         work(parts[0])
-    return [table[np.searchsorted(union, r), j] for j, r in enumerate(rows)]
+    return [table[j, np.searchsorted(union, r)] for j, r in enumerate(rows)]
+
+
+def _shared_topk(
+    keys: np.ndarray, rows: list[np.ndarray], queries64: np.ndarray, ids: np.ndarray, k: int, n_threads: int
+) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """:func:`_one` for a group of long shortlists at once (hints unused: bf16 cannot order
+    such rows), or ``None`` where the union of their rows is not at least half smaller."""
+    if 2 * len(np.unique(np.concatenate(rows))) > sum(len(r) for r in rows):
+        return None
+    s32 = _shared_dots(keys, rows, queries64.astype(np.float32), n_threads)
+    slack = shortlist_slack(keys.shape[1])
+    kept = []
+    for r, s in zip(rows, s32):
+        kth = np.partition(s, len(s) - k)[len(s) - k]
+        kept.append(r[s >= kth - slack])
+    s64 = _shared_dots(keys, kept, queries64, n_threads)
+    return [_top(r, s, ids, k) for r, s in zip(kept, s64)]
 
 
 def canonical_topk(
@@ -195,7 +225,8 @@ def canonical_topk(
     query ``b`` (and every row tying with the K-th); ``ids`` are the memory ids that break
     ties. ``likely[b]`` (optional, bool, aligned with ``shortlists[b]``) marks the rows the
     index expects in the top-``k``: a hint for speed that never changes the result. Queries
-    are processed on the shared pool when there are several.
+    are processed on the shared pool when there are several, each worker taking the next
+    query as it finishes one (shortlist lengths differ by 20× within a batch).
     """
     b = len(shortlists)
     if likely is None:
@@ -204,26 +235,33 @@ def canonical_topk(
     out_scores = np.empty((b, k), dtype=np.float32)
     n_threads = min(b, (os.cpu_count() or 1) if threads is None else max(1, threads))
     dist = [_distinct(shortlists[i], None if likely is None else likely[i]) for i in range(b)]
-    pre: dict[int, np.ndarray] = {}
-    dense = [i for i, (r, lk) in enumerate(dist) if len(r) >= SHARED_MIN_ROWS]
+    for i, (r, _) in enumerate(dist):
+        _check(keys, r, k, i)
+    todo = list(range(b))
+    dense = [i for i in todo if len(dist[i][0]) >= SHARED_MIN_ROWS]
     if len(dense) > 1:
-        rest = [(r if lk is None else r[~lk]) for r, lk in (dist[i] for i in dense)]
-        shared = _shared_scores(keys, rest, queries64[dense], max(1, n_threads))
-        for j, i in enumerate(dense if shared is not None else []):
-            r, lk = dist[i]
-            s = np.zeros(len(r), np.float32)
-            s[slice(None) if lk is None else ~lk] = shared[j]
-            pre[i] = s
+        done = _shared_topk(keys, [dist[i][0] for i in dense], queries64[dense], ids, k, n_threads)
+        for i, (r, s) in zip(dense if done is not None else [], done or []):
+            out_rows[i], out_scores[i] = r, s
+        todo = todo if done is None else sorted(set(todo) - set(dense))
 
     def work(i: int) -> None:
-        r, lk = dist[i]
-        out_rows[i], out_scores[i] = _one(keys, r, queries64[i], ids, k, i, lk, pre.get(i))
+        out_rows[i], out_scores[i] = _one(keys, dist[i][0], queries64[i], ids, k, dist[i][1])
 
-    if n_threads <= 1:
-        for i in range(b):
+    if n_threads <= 1 or len(todo) <= 1:
+        for i in todo:
             work(i)
-    else:  # one task per worker, each a contiguous range of queries
-        bounds = np.linspace(0, b, n_threads + 1).astype(int)
-        ranges = [range(bounds[j], bounds[j + 1]) for j in range(n_threads)]
-        list(thread_pool().map(lambda rg: [work(i) for i in rg], ranges))
+    else:  # n_threads workers, each taking the next query from a shared queue
+        queue = iter(todo)
+        lock = Lock()
+
+        def worker(_: int) -> None:
+            while True:
+                with lock:
+                    i = next(queue, None)
+                if i is None:
+                    return
+                work(i)
+
+        list(thread_pool().map(worker, range(n_threads)))
     return out_rows, out_scores
