@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import trajmem
 from tests.conftest import WINDOWS, require
 from trajmem.cli import main
 
@@ -78,11 +79,25 @@ def test_train_encoder_command(tmp_path, capsys):
             "--quiet",
             "--amp",
             "off",
+            "--dropout",
+            "0",
+            "--lr",
+            "1e-3",
+            "--batch-size",
+            "64",
+            "--mirror",
         ]
     )
     assert rc == 0
     report = json.loads(capsys.readouterr().out)
     assert report["steps"] == 3 and (tmp_path / "enc" / "model.safetensors").exists()
+    saved = json.loads((tmp_path / "enc" / "config.json").read_text())
+    assert saved["config"]["dropout"] == 0.0
+    assert saved["training"]["train_config"]["lr"] == 1e-3
+    assert saved["training"]["train_config"]["batch_size"] == 64
+    w = trajmem.data.load_windows(WINDOWS)
+    train_idx, _ = trajmem.data.split_by_log(w.log_keys, groups=w.source, seed=42)
+    assert report["n_train"] == 2 * len(train_idx)  # --mirror
     assert {"kitti", "av2"} <= set(report["val_per_source"])
 
 

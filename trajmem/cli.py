@@ -522,8 +522,15 @@ def cmd_train_encoder(args) -> int:
     if args.vocab:
         vocab = np.load(args.vocab, allow_pickle=False)
         train = np.concatenate([train, vocab.astype(np.float32)])
-    cfg = TrajectoryEncoderConfig.small() if args.size == "small" else TrajectoryEncoderConfig()
+    if args.mirror:  # mirror images: y and heading negated
+        mirror = train.copy()
+        mirror[..., 1:] *= -1
+        train = np.concatenate([train, mirror])
+    sizes = {} if args.dropout is None else {"dropout": args.dropout}
+    cfg = TrajectoryEncoderConfig.small(**sizes) if args.size == "small" else TrajectoryEncoderConfig(**sizes)
+    recipe = {"lr": args.lr, "batch_size": args.batch_size}
     tc = TrainConfig(
+        **{k: v for k, v in recipe.items() if v is not None},
         epochs=args.epochs,
         amp=args.amp,
         max_steps=args.max_steps,
@@ -735,6 +742,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-steps", type=int, default=None)
     t.add_argument("--max-seconds", type=float, default=None)
     t.add_argument("--amp", choices=("auto", "bf16", "off"), default="auto")
+    t.add_argument("--lr", type=float, default=None, help="AdamW learning rate (default 2e-4)")
+    t.add_argument("--batch-size", type=int, default=None, help="default 256")
+    t.add_argument("--dropout", type=float, default=None, help="default 0.1")
+    t.add_argument("--mirror", action="store_true", help="add the mirror image of every trajectory")
     t.add_argument("--seed", type=int, default=42)
     t.add_argument(
         "--out", default=None, help="checkpoint directory (default: $TRAJMEM_CACHE/encoders/stage1-SIZE)"
