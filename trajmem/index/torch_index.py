@@ -290,7 +290,7 @@ class TorchIndex:
         torch = _torch()
         q = torch.as_tensor(np.ascontiguousarray(queries32), device=self.device)
         rows, likely = self._torch_shortlists(q, k, self.alpha if alpha is None else float(alpha), row_filter)
-        out = Shortlists(r.cpu().numpy().astype(np.int64) for r in rows)
+        out = Shortlists(r.cpu().numpy().astype(np.int64, copy=False) for r in rows)
         if likely is not None:
             out.likely = [h.cpu().numpy() for h in likely]
         return out
