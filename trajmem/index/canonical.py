@@ -158,11 +158,16 @@ SHARED_MIN_ROWS = 2048
 
 
 def _shared_dots(
-    keys: np.ndarray, rows: list[np.ndarray], queries: np.ndarray, n_threads: int
+    keys: np.ndarray,
+    rows: list[np.ndarray],
+    queries: np.ndarray,
+    n_threads: int,
+    union: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """Scores of each ``rows[j]`` against ``queries[j]`` in the queries' dtype (float32, or
-    float64 from widened keys), reading every distinct row of the union once."""
-    union = np.unique(np.concatenate(rows))
+    float64 from widened keys), reading every distinct row of the union once (``union``: the
+    sorted distinct rows of ``rows``, where the caller has them)."""
+    union = np.unique(np.concatenate(rows)) if union is None else union
     wide = queries.dtype == np.float64
     q = np.ascontiguousarray(queries)
     table = np.empty((len(q), len(union)), q.dtype)
@@ -197,9 +202,10 @@ def _shared_topk(
 ) -> list[tuple[np.ndarray, np.ndarray]] | None:
     """:func:`_one` for a group of long shortlists at once (hints unused: bf16 cannot order
     such rows), or ``None`` where the union of their rows is not at least half smaller."""
-    if 2 * len(np.unique(np.concatenate(rows))) > sum(len(r) for r in rows):
+    union = np.unique(np.concatenate(rows))
+    if 2 * len(union) > sum(len(r) for r in rows):
         return None
-    s32 = _shared_dots(keys, rows, queries64.astype(np.float32), n_threads)
+    s32 = _shared_dots(keys, rows, queries64.astype(np.float32), n_threads, union)
     slack = shortlist_slack(keys.shape[1])
     kept = []
     for r, s in zip(rows, s32):
