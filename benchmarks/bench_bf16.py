@@ -1,7 +1,9 @@
 """The torch bf16 index against ``faiss.knn`` at batches 64 and 256 on the paper-scale memory of
 ``benchmarks/paper_memory.py`` (a focused re-run of two rows of bench_indexes.py), with the
 time of its two stages (the bf16 shortlist, the canonical re-score), the (query, row) pairs the
-re-score reads and how many of them the bf16 stage marked likely.
+re-score reads and how many of them the bf16 stage marked likely. The two are timed in turns,
+five calls each: ``speedup`` is the ratio of their medians, ``speedup_min`` the smallest ratio of
+one turn.
 
     python benchmarks/bench_bf16.py
 
@@ -11,6 +13,7 @@ Writes benchmarks/results/bench_bf16.json.
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +26,20 @@ import trajmem  # noqa: E402
 from trajmem.index import canonical_topk  # noqa: E402
 
 K = 300
+REPEAT = 5
+
+
+def interleaved(a, b, repeat: int) -> tuple[list[float], list[float]]:
+    """Seconds of ``repeat`` calls of ``a`` and of ``b``, taken in turns (after one warm-up
+    call of each)."""
+    a(), b()
+    ta, tb = [], []
+    for _ in range(repeat):
+        for fn, out in ((a, ta), (b, tb)):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    return ta, tb
 
 
 def main() -> dict:
@@ -43,10 +60,13 @@ def main() -> dict:
         exact = mem.search(q, K, unchecked=True)
         res = mem.search(q, K, unchecked=True, index="bf16")
         same = float(np.mean([np.array_equal(x, y) for x, y in zip(res.ids, exact.ids)]))
-        t_knn = median_time(
-            lambda q=q: faiss.knn(q, mem.keys, K, metric=faiss.METRIC_INNER_PRODUCT), repeat=3
+        # the two contenders alternate, so that a slower moment of this shared machine (its
+        # memory bandwidth varies by tens of percent within minutes) falls on both alike
+        t_knn, t_bf = interleaved(
+            lambda q=q: faiss.knn(q, mem.keys, K, metric=faiss.METRIC_INNER_PRODUCT),
+            lambda q=q: mem.search(q, K, unchecked=True, index="bf16"),
+            repeat=REPEAT,
         )
-        t_bf = median_time(lambda q=q: mem.search(q, K, unchecked=True, index="bf16"), repeat=3)
         # the two stages of that search on their own: the bf16 shortlist, the canonical re-score
         short = idx.shortlists(q, K)
         t_short = median_time(lambda q=q: idx.shortlists(q, K), repeat=3)
@@ -55,9 +75,12 @@ def main() -> dict:
         rows.append(
             {
                 "batch": b,
-                "faiss.knn_ms": 1e3 * t_knn,
-                "torch_bf16_ms": 1e3 * t_bf,
-                "speedup": t_knn / t_bf,
+                "faiss.knn_ms": 1e3 * float(np.median(t_knn)),
+                "torch_bf16_ms": 1e3 * float(np.median(t_bf)),
+                "speedup": float(np.median(t_knn) / np.median(t_bf)),
+                "speedup_min": float(np.min(np.asarray(t_knn) / np.asarray(t_bf))),
+                "faiss.knn_turns_ms": [1e3 * t for t in t_knn],
+                "torch_bf16_turns_ms": [1e3 * t for t in t_bf],
                 "identical_top300": same,
                 "shortlist_ms": 1e3 * t_short,
                 "rescore_ms": 1e3 * t_re,
@@ -65,7 +88,7 @@ def main() -> dict:
                 "likely": int(sum(int(h.sum()) for h in short.likely)),
             }
         )
-    cols = ["batch", "faiss.knn_ms", "torch_bf16_ms", "speedup", "identical_top300"]
+    cols = ["batch", "faiss.knn_ms", "torch_bf16_ms", "speedup", "speedup_min", "identical_top300"]
     table = print_table(rows, cols + ["shortlist_ms", "rescore_ms", "pairs", "likely"])
     payload = {"rows": rows, "table": table, "threads": threads, "n": len(mem)}
     write_json("bench_bf16", payload)

@@ -139,6 +139,8 @@ def _one(keys, rows, query, ids, k, likely=None):
     """
     if not _long(len(rows), k):
         return _top(rows, rescore(keys, rows, query), ids, k)
+    if len(rows) >= SHARED_MIN_ROWS:  # near-ties bf16 could not order: hints say nothing there
+        return _centred_topk(keys, [rows], query[None], ids, k, 1)[0]
     sure = np.zeros(len(rows), bool) if likely is None else likely
     rest = ~sure
     s32 = _gather_dot32(keys, rows[rest], query.astype(np.float32))
@@ -150,27 +152,36 @@ def _one(keys, rows, query, ids, k, likely=None):
     return _top(rows, np.concatenate([s_sure, rescore(keys, rows[len(s_sure) :], query)]), ids, k)
 
 
-#: Shortlists at least this long are re-scored together with the other long ones of their batch
-#: when their rows overlap: standstill queries all shortlist the same few thousand
-#: near-standstill rows, so closely scored that most of them survive the float32 prefilter;
-#: each row is then read and widened once for all of those queries instead of once per query.
+#: Shortlists at least this long get the centred float32 prefilter of :func:`_centred_topk`,
+#: together with the other long ones of their batch when their rows overlap: standstill queries
+#: all shortlist the same few thousand near-standstill rows, so closely scored that most of
+#: them would survive a plain float32 prefilter; each row is then read once for all of them.
 SHARED_MIN_ROWS = 2048
+
+
+def _row_sumsq(x: np.ndarray, out: np.ndarray) -> None:
+    """``out[i] = Σⱼ x[i, j]²`` in x's dtype (np.vecdot where numpy has it: 1.5× einsum here)."""
+    if hasattr(np, "vecdot"):
+        np.vecdot(x, x, out=out)
+    else:  # numpy < 2
+        np.einsum("ij,ij->i", x, x, out=out)
 
 
 def _shared_dots(
     keys: np.ndarray,
-    rows: list[np.ndarray],
+    union: np.ndarray,
     queries: np.ndarray,
     n_threads: int,
-    union: np.ndarray | None = None,
-) -> list[np.ndarray]:
-    """Scores of each ``rows[j]`` against ``queries[j]`` in the queries' dtype (float32, or
-    float64 from widened keys), reading every distinct row of the union once (``union``: the
-    sorted distinct rows of ``rows``, where the caller has them)."""
-    union = np.unique(np.concatenate(rows)) if union is None else union
+    centre: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Scores ``(len(queries), len(union))`` of the sorted distinct rows ``union`` against every
+    query, each row read once: float64 from widened keys (the canonical score) when the queries
+    are float64; float32 when they are float32, then of ``keys[r] − centre`` with the float32
+    norms ``(len(union),)`` of those differences as second output (``None`` otherwise)."""
     wide = queries.dtype == np.float64
     q = np.ascontiguousarray(queries)
     table = np.empty((len(q), len(union)), q.dtype)
+    norms2 = np.empty(len(union), np.float32) if centre is not None else None
     d = keys.shape[1]
     block = max(1, (1 << 20) // ((8 if wide else 4) * d))
 
@@ -183,6 +194,9 @@ def _shared_dots(
             np.take(keys, r, axis=0, out=buf[:m], mode="clip")
             if wide:
                 np.copyto(buf64[:m], buf[:m])
+            elif centre is not None:
+                np.subtract(buf[:m], centre, out=buf[:m])
+                _row_sumsq(buf[:m], norms2[s : s + m])
             # one matrix-vector product per query: OpenBLAS's gemm with a handful of columns
             # ran 2× slower per row here and did not scale across threads
             for j in range(len(q)):
@@ -194,25 +208,62 @@ def _shared_dots(
         list(thread_pool().map(work, parts))
     elif parts:
         work(parts[0])
-    return [table[j, np.searchsorted(union, r)] for j, r in enumerate(rows)]
+    return table, None if norms2 is None else np.sqrt(norms2)
 
 
-def _shared_topk(
-    keys: np.ndarray, rows: list[np.ndarray], queries64: np.ndarray, ids: np.ndarray, k: int, n_threads: int
-) -> list[tuple[np.ndarray, np.ndarray]] | None:
-    """:func:`_one` for a group of long shortlists at once (hints unused: bf16 cannot order
-    such rows), or ``None`` where the union of their rows is not at least half smaller."""
-    union = np.unique(np.concatenate(rows))
-    if 2 * len(union) > sum(len(r) for r in rows):
-        return None
-    s32 = _shared_dots(keys, rows, queries64.astype(np.float32), n_threads, union)
-    slack = shortlist_slack(keys.shape[1])
+def _centred_bounds(norms: np.ndarray, qnorm: float, cnorm: float, dim: int) -> np.ndarray:
+    """Bound on |est − q·k| for est = fl32((k − c)·q) + (c·q in float64), per row, from the
+    float32 norms of the differences ``D = fl32(k − c)``: the float32 dot (as
+    :func:`float32_error_bound`, relative to Σ|Dⱼqⱼ| ≤ ‖D‖‖q‖), the subtraction's own rounding
+    (u relative to each |kⱼ − cⱼ|), the float32 sum of squares behind ‖D‖ (any order, Higham's
+    γ_d), and the float64 terms (d·2⁻⁵³ relative, and the final addition)."""
+    u = 2.0**-24
+    worst = dim * u / (1 - dim * u)
+    d_norm = norms.astype(np.float64) / np.sqrt(1 - worst) * (1 + 4 * u)
+    rel = (float32_error_bound(dim) + u / (1 - u)) * (1 + 1e-6)
+    return rel * d_norm * qnorm + dim * 2.0**-52 * (cnorm * qnorm + 1.0)
+
+
+def _centred_topk(
+    keys: np.ndarray,
+    rows: list[np.ndarray],
+    queries64: np.ndarray,
+    ids: np.ndarray,
+    k: int,
+    n_threads: int,
+    union: np.ndarray | None = None,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`_one` for long shortlists (hints unused: bf16 cannot order such rows), several
+    at once where their rows overlap: each distinct row of ``union`` (the sorted distinct rows
+    of ``rows``, where the caller has them) is read once for all of them.
+
+    Such shortlists are long because their rows are near-copies of one another (standstill
+    keys): scores closer together than a float32 error bound of a unit key. The float32 pass
+    scores ``k − c`` instead, ``c`` a centre of the rows, so each row's error bound shrinks with
+    ``‖k − c‖`` (~10⁻³ for standstill keys) and only rows that can still reach the K-th go on to
+    the float64 pass."""
+    union = np.unique(np.concatenate(rows)) if union is None else union
+    d = keys.shape[1]
+    sample = union[np.linspace(0, len(union) - 1, min(256, len(union))).astype(np.int64)]
+    centre = np.asarray(keys[sample], np.float64).mean(0).astype(keys.dtype)
+    c64 = centre.astype(np.float64)
+    s32, norms = _shared_dots(keys, union, queries64.astype(np.float32), n_threads, centre)
     kept = []
-    for r, s in zip(rows, s32):
-        kth = np.partition(s, len(s) - k)[len(s) - k]
-        kept.append(r[s >= kth - slack])
-    s64 = _shared_dots(keys, kept, queries64, n_threads)
-    return [_top(r, s, ids, k) for r, s in zip(kept, s64)]
+    for j, r in enumerate(rows):
+        at = np.searchsorted(union, r)
+        q = queries64[j]
+        q_off = float(np.linalg.norm(q.astype(np.float32) - q))  # 0 for float32 queries
+        est = s32[j, at].astype(np.float64) + float(c64 @ q)
+        err = _centred_bounds(norms[at], float(np.linalg.norm(q)), float(np.linalg.norm(c64)), d)
+        err += norms[at].astype(np.float64) * (1 + 1e-3) * q_off
+        low = est - err
+        kth = np.partition(low, len(low) - k)[len(low) - k]
+        # a row ties or beats the canonical K-th only if its score can reach within a float32
+        # ulp of 1.0 below the K-th lower bound
+        kept.append(r[est + err >= kth - 2.0**-23])
+    union_kept = np.unique(np.concatenate(kept))
+    s64, _ = _shared_dots(keys, union_kept, queries64, n_threads)
+    return [_top(r, s64[j, np.searchsorted(union_kept, r)], ids, k) for j, r in enumerate(kept)]
 
 
 def canonical_topk(
@@ -239,17 +290,27 @@ def canonical_topk(
         likely = getattr(shortlists, "likely", None)
     out_rows = np.empty((b, k), dtype=np.int64)
     out_scores = np.empty((b, k), dtype=np.float32)
-    n_threads = min(b, (os.cpu_count() or 1) if threads is None else max(1, threads))
+    pool_threads = (os.cpu_count() or 1) if threads is None else max(1, threads)
+    n_threads = min(b, pool_threads)
     dist = [_distinct(shortlists[i], None if likely is None else likely[i]) for i in range(b)]
     for i, (r, _) in enumerate(dist):
         _check(keys, r, k, i)
     todo = list(range(b))
     dense = [i for i in todo if len(dist[i][0]) >= SHARED_MIN_ROWS]
-    if len(dense) > 1:
-        done = _shared_topk(keys, [dist[i][0] for i in dense], queries64[dense], ids, k, n_threads)
-        for i, (r, s) in zip(dense if done is not None else [], done or []):
-            out_rows[i], out_scores[i] = r, s
-        todo = todo if done is None else sorted(set(todo) - set(dense))
+    if len(dense) > 1:  # read together where that reads each row at most half as often
+        rows = [dist[i][0] for i in dense]
+        union = np.unique(np.concatenate(rows))
+        if 2 * len(union) <= sum(len(r) for r in rows):
+            done = _centred_topk(keys, rows, queries64[dense], ids, k, n_threads, union)
+            for i, (r, s) in zip(dense, done):
+                out_rows[i], out_scores[i] = r, s
+            todo = sorted(set(todo) - set(dense))
+
+    if len(todo) == 1 and len(dist[todo[0]][0]) >= SHARED_MIN_ROWS:  # its rows across the pool
+        i = todo[0]
+        done = _centred_topk(keys, [dist[i][0]], queries64[i : i + 1], ids, k, pool_threads)
+        out_rows[i], out_scores[i] = done[0]
+        todo = []
 
     def work(i: int) -> None:
         out_rows[i], out_scores[i] = _one(keys, dist[i][0], queries64[i], ids, k, dist[i][1])
