@@ -102,6 +102,10 @@ def test_near_copies_scored_against_their_centre_stay_exact():
         got = canonical_topk(keys, short, q64, ids, k, **kw)
         np.testing.assert_array_equal(got[0], rows)
         np.testing.assert_array_equal(got[1], scores)
+    halves = [np.union1d(np.arange(3000) + 3000 * i, rows[i]) for i in range(2)]
+    got = canonical_topk(keys, halves, q64[:2], ids, k)  # long but apart: each on its own
+    np.testing.assert_array_equal(got[0], rows[:2])
+    np.testing.assert_array_equal(got[1], scores[:2])
     for i in range(4):  # one at a time: the same centred prefilter, for a single shortlist
         got = canonical_topk(keys, short[i : i + 1], q64[i : i + 1], ids, k)
         np.testing.assert_array_equal(got[0], rows[i : i + 1])
