@@ -6,6 +6,7 @@ import pytest
 import trajmem
 from trajmem.encoders import FourierEncoder
 from trajmem.errors import ConfigError, InvalidKError
+from trajmem.index import canonical_topk
 from trajmem.index.reduced import recall_at_k
 
 
@@ -27,6 +28,11 @@ def test_reduced_index_recall_and_exactness(real):
     assert recall_at_k(res.ids, exact.ids) >= 0.999
     assert idx.nbytes < mem.keys.nbytes / 3
     short = idx.shortlists(mem.query_keys(q), 300)
+    # the index marks its K best by projection as likely: a hint that never changes a result
+    assert all(len(h) == len(r) and h.sum() >= 300 for r, h in zip(short, short.likely))
+    plain = canonical_topk(mem.keys, list(short), mem.query_keys(q).astype(np.float64), mem.ids, 300)
+    np.testing.assert_array_equal(plain[0], res.rows)
+    np.testing.assert_array_equal(plain[1], res.scores)
     for b in range(len(res)):
         if set(exact.rows[b]) <= set(short[b].tolist()):  # the true top-K is in the shortlist
             np.testing.assert_array_equal(res.ids[b], exact.ids[b])

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError
-from .base import RowFilter
+from .base import RowFilter, Shortlists
 
 
 def _faiss():
@@ -81,7 +81,8 @@ class FaissIndex:
             ef_search = max(m, 64)  # HNSW returns at most efSearch rows
         params = self._params(nprobe, ef_search)
         _, rows = self.index.search(np.ascontiguousarray(queries32), m, params=params)
-        out = []
+        out = Shortlists()
+        out.likely = []
         for i, r in enumerate(rows):
             r = r[r >= 0]
             if len(r) < k:
@@ -90,6 +91,7 @@ class FaissIndex:
                     "nprobe/efSearch or lower k"
                 )
             out.append(r.astype(np.int64))
+            out.likely.append(np.arange(len(r)) < k)  # FAISS's own K best come first
         return out
 
     @property

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import ConfigError, InvalidKError
 from ..eval import recall_at_k  # noqa: F401  (re-exported)
-from .base import RowFilter
+from .base import RowFilter, Shortlists
 
 #: Projection dimensions tried when the dimension is chosen from a target recall.
 TUNE_DIMS = (16, 32, 64, 128, 256)
@@ -142,12 +142,17 @@ class ReducedIndex:
             if (finite < k).any():
                 raise InvalidKError(f"k={k} exceeds the rows left after exclusions ({int(finite.min())})")
         part = np.argpartition(approx, n - m, axis=1)[:, n - m :]
-        out = []
+        out = Shortlists()
+        out.likely = []
         for i, p in enumerate(part):
             # every row tying with the m-th (duplicated keys) joins: ties are broken by id later
             edge = approx[i, p].min()
             p = np.flatnonzero(approx[i] >= edge - TIE_SLACK * max(1.0, abs(float(edge))))
-            out.append(p[np.isfinite(approx[i, p])] if row_filter is not None else p)
+            p = p[np.isfinite(approx[i, p])] if row_filter is not None else p
+            # the K best by projection: the re-score takes them to float64 at once
+            v = approx[i, p]
+            out.append(p)
+            out.likely.append(v >= np.partition(v, len(v) - k)[len(v) - k])
         return out
 
     @property
