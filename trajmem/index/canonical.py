@@ -128,8 +128,10 @@ def _top(rows: np.ndarray, scores64: np.ndarray, ids: np.ndarray, k: int) -> tup
     return rows[order], s32[order]
 
 
-def _one(keys, rows, query, ids, k, likely=None):
-    """Top-``k`` rows and canonical scores of one query from its distinct sorted ``rows``.
+def _one(keys, rows, query, ids, k, likely=None, n_threads=1):
+    """Top-``k`` rows and canonical scores of one query from its distinct sorted ``rows``
+    (a long shortlist's rows split across ``n_threads`` of the pool: only for a caller that is
+    not a pool worker).
 
     Long shortlists are narrowed first: rows marked ``likely`` (a hint of the index) go
     straight to the float64 pass; the others get a float32 score and only those within
@@ -140,7 +142,7 @@ def _one(keys, rows, query, ids, k, likely=None):
     if not _long(len(rows), k):
         return _top(rows, rescore(keys, rows, query), ids, k)
     if len(rows) >= SHARED_MIN_ROWS:  # near-ties bf16 could not order: hints say nothing there
-        return _centred_topk(keys, [rows], query[None], ids, k, 1)[0]
+        return _centred_topk(keys, [rows], query[None], ids, k, n_threads)[0]
     sure = np.zeros(len(rows), bool) if likely is None else likely
     rest = ~sure
     s32 = _gather_dot32(keys, rows[rest], query.astype(np.float32))
@@ -247,6 +249,7 @@ def _centred_topk(
     sample = union[np.linspace(0, len(union) - 1, min(256, len(union))).astype(np.int64)]
     centre = np.asarray(keys[sample], np.float64).mean(0).astype(keys.dtype)
     c64 = centre.astype(np.float64)
+    c_norm = float(np.linalg.norm(c64))
     s32, norms = _shared_dots(keys, union, queries64.astype(np.float32), n_threads, centre)
     kept = []
     for j, r in enumerate(rows):
@@ -254,7 +257,7 @@ def _centred_topk(
         q = queries64[j]
         q_off = float(np.linalg.norm(q.astype(np.float32) - q))  # 0 for float32 queries
         est = s32[j, at].astype(np.float64) + float(c64 @ q)
-        err = _centred_bounds(norms[at], float(np.linalg.norm(q)), float(np.linalg.norm(c64)), d)
+        err = _centred_bounds(norms[at], float(np.linalg.norm(q)), c_norm, d)
         err += norms[at].astype(np.float64) * (1 + 1e-3) * q_off
         low = est - err
         kth = np.partition(low, len(low) - k)[len(low) - k]
@@ -306,10 +309,9 @@ def canonical_topk(
                 out_rows[i], out_scores[i] = r, s
             todo = sorted(set(todo) - set(dense))
 
-    if len(todo) == 1 and len(dist[todo[0]][0]) >= SHARED_MIN_ROWS:  # its rows across the pool
+    if len(todo) == 1:  # a lone query: a long shortlist's rows across the pool
         i = todo[0]
-        done = _centred_topk(keys, [dist[i][0]], queries64[i : i + 1], ids, k, pool_threads)
-        out_rows[i], out_scores[i] = done[0]
+        out_rows[i], out_scores[i] = _one(keys, dist[i][0], queries64[i], ids, k, dist[i][1], pool_threads)
         todo = []
 
     def work(i: int) -> None:
