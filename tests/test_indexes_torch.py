@@ -3,6 +3,8 @@ out, bf16 as an opt-in shortlist stage, clear device and dtype errors."""
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import trajmem
 from trajmem.encoders import FourierEncoder
@@ -67,10 +69,14 @@ def test_torch_reduced_matches_numpy_reduced(real):
 
 def test_bf16_shortlist_then_canonical_rescore(real):
     mem, q, exact = real
-    idx = mem.add_index("torch", name="bf16", precision="bfloat16", alpha=2.0)
-    assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (mem.dim + 32) * 2  # bf16 + sample rows
+    idx = mem.add_index("torch", name="bf16", precision="bfloat16")
+    # bf16 rows and sample rows, and one float32 norm per row
+    assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (mem.dim + 32) * 2 + len(mem) * 4
     res = mem.search(q, 300, index="bf16")
-    assert trajmem.eval.recall_at_k(res.ids, exact.ids) >= 0.999
+    np.testing.assert_array_equal(res.ids, exact.ids)  # its certificate keeps the true top-K
+    np.testing.assert_array_equal(res.scores, exact.scores)
+    wide = mem.search(q, 300, index="bf16", params={"alpha": 2.0})
+    np.testing.assert_array_equal(wide.ids, exact.ids)
     qk = mem.query_keys(q).astype(np.float64)
     expect = np.einsum("bkd,bd->bk", mem.keys[res.rows].astype(np.float64), qk).astype(np.float32)
     np.testing.assert_array_equal(res.scores, expect)  # scores are canonical, never bf16
@@ -117,3 +123,45 @@ def test_bf16_with_exclusions_matches_exact(real, windows):
     b = mem.search(q, 100, exclude=excl, index="bf16-ex")
     assert trajmem.eval.recall_at_k(b.ids, a.ids) >= 0.999
     np.testing.assert_array_equal(b.scores[b.ids == a.ids], a.scores[b.ids == a.ids])
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(
+    n=st.integers(20, 200),
+    k=st.integers(1, 20),
+    spread=st.sampled_from([1e-6, 1e-4, 1e-2, 1.0]),
+    offset=st.sampled_from([0.0, 0.3, -0.7]),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_bf16_certificate_keeps_every_row_that_can_reach_the_kth(n, k, spread, offset, seed):
+    """Whatever the true scores are within each row's error bound, and however the bf16 output
+    rounded them, every row scoring at least the true K-th is kept (ties included)."""
+    from trajmem.index.torch_index import _kept
+
+    rng = np.random.default_rng(seed)
+    k = min(k, n)
+    # an offset far above the spread: the output's rounding to bf16 is then the larger error
+    true = (offset + rng.normal(0.0, spread, n)).astype(np.float32)
+    err = np.float32(spread) * rng.uniform(0.01, 2.0, n).astype(np.float32)
+    # errors pushed to their extremes: either end of the interval, or anywhere in it
+    push = rng.choice([-1.0, 1.0], n) * np.where(rng.random(n) < 0.7, 1.0, rng.random(n))
+    x = (true + push * err).astype(np.float32)
+    v = torch.from_numpy(x).to(torch.bfloat16).float()  # the output's own rounding
+    keep, _ = _kept(v, torch.from_numpy(err), k, k)
+    kth = np.sort(true)[::-1][k - 1]
+    missed = (true >= kth) & ~keep.numpy()
+    assert not missed.any(), f"rows {np.flatnonzero(missed)} reach the K-th but were dropped"
+
+
+def test_bf16_certificate_allows_for_the_outputs_rounding():
+    """Two scores 1e-6 apart, each within 2e-6 of what the matmul summed, fall on either side
+    of a bf16 rounding boundary (0.2998046875): the better row comes out one bf16 step lower
+    (2⁻⁹) and must still be kept."""
+    from trajmem.index.torch_index import _kept
+
+    mid = 0.2998046875
+    x = torch.tensor([mid - 1e-6, mid + 2e-6], dtype=torch.float32)  # sums behind true 0.2998056, 0.2998047
+    v = x.to(torch.bfloat16).float()
+    assert v[0] < v[1]
+    keep, _ = _kept(v, torch.full((2,), 2e-6), 1, 1)
+    assert keep.all()

@@ -13,10 +13,13 @@ Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
   small where it matters, each query carries one extra column ``−c_q`` against a column of
   ones in the keys, with ``c_q`` an estimate of its K-th centred score from a seeded sample of
   rows, so the products near the K-th score come out near zero, where bf16 is fine-grained.
-  The ``ceil(α·K)`` best rows (α = 1.25 by default), and every row within a 6σ bound of the
-  bf16 rounding error below the last of them, go to the re-score: exact whenever they hold the
-  true top-K (the bound matters where scores are denser than bf16 resolves: standstill queries
-  among thousands of near-standstill rows). The K best by bf16 are passed on as ``likely``
+  Every row whose bf16 score can still tie or beat the true K-th score, given a bound on the
+  bf16 error (:func:`_sound_edge`), goes to the re-score, and the ``ceil(α·K)`` best rows in
+  any case (α = 1 by default): so the re-score sees the true top-K, and the result is exact,
+  whenever each score's error is within its bound (a 6σ bound of the keys' and the query's
+  rounding to bf16, plus worst cases for the float32 sums and the output's rounding). Where
+  scores are denser than bf16 resolves (standstill queries among thousands of near-standstill
+  rows) the shortlist grows instead of losing rows. The K best by bf16 are passed on as ``likely``
   (:class:`~trajmem.index.base.Shortlists`): the re-score takes them to float64 at once and
   sends only the rest through its float32 prefilter.
 - ``reduced=``: the projected keys of a :class:`ReducedIndex` as a tensor (float32).
@@ -38,7 +41,7 @@ import numpy as np
 
 from ..errors import ConfigError, InvalidKError, NonFiniteError, ShapeError, ZeroNormError
 from .base import RowFilter, Shortlists
-from .canonical import canonical_topk, shortlist_slack
+from .canonical import canonical_topk, float32_error_bound, shortlist_slack
 
 Precision = Literal["float32", "bfloat16"]
 _PAD = 32  # bf16 keys get 32 extra columns (the offset column, then zeros): AMX tiles stay whole
@@ -103,7 +106,7 @@ class TorchIndex:
             raise ConfigError("the reduced torch index runs in float32; drop precision= or reduced=")
         self.device = _device(torch, device)
         self.precision = precision
-        default = reduced.alpha if reduced is not None else 1.25 if precision == "bfloat16" else 2.0
+        default = reduced.alpha if reduced is not None else 1.0 if precision == "bfloat16" else 2.0
         self.alpha = float(default if alpha is None else alpha)
         self.fingerprint = fingerprint
         self.normalization = normalization
@@ -130,15 +133,21 @@ class TorchIndex:
             mean = np.asarray(keys, np.float64).mean(0) if self.n <= 16384 else _chunked_mean(keys)
             self.mean = torch.as_tensor(mean.astype(np.float32), device=self.device)
             scan = torch.zeros((self.n, self.d + _PAD), dtype=torch.bfloat16, device=self.device)
-            for s in range(0, self.n, 16384):
-                blk = torch.as_tensor(np.asarray(keys[s : s + 16384]), device=self.device)
-                scan[s : s + len(blk), : self.d] = (blk - self.mean).to(torch.bfloat16)
+            var = np.zeros(self.d)
+            norms = torch.empty(self.n, dtype=torch.float32, device=self.device)
+            for s in range(0, self.n, 4096):
+                blk = np.asarray(keys[s : s + 4096], np.float64) - mean
+                var += (blk * blk).sum(0)
+                b16 = (torch.as_tensor(np.asarray(keys[s : s + 4096]), device=self.device) - self.mean).to(
+                    torch.bfloat16
+                )
+                scan[s : s + len(b16), : self.d] = b16
+                norms[s : s + len(b16)] = torch.linalg.vector_norm(b16.float(), dim=1)
             scan[:, self.d] = 1.0
             self.scan = scan
-            var = np.zeros(self.d)
-            for st in range(0, self.n, 16384):
-                blk = np.asarray(keys[st : st + 16384], np.float64) - mean
-                var += (blk * blk).sum(0)
+            # norms of the stored centred rows: they bound each row's error from AMX's float32 sums
+            self._norms = norms * (1 + self.d * 2.0**-24)  # room for the float32 sums of squares
+            self._rmax = float(self._norms.max())
             self._var = torch.as_tensor((var / self.n).astype(np.float32), device=self.device)
             rng = np.random.default_rng(seed)
             sample = torch.as_tensor(np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)))
@@ -156,7 +165,7 @@ class TorchIndex:
         if self.scan is None:
             return int(self.keys.numel() * 4)
         if self.reduced is None:
-            return int((self.scan.numel() + self._sample_scan.numel()) * 2)
+            return int((self.scan.numel() + self._sample_scan.numel()) * 2 + self._norms.numel() * 4)
         extra = self.components.numel() * 4 if self.reduced is not None else 0
         return int(self.scan.numel() * self.scan.element_size() + extra)
 
@@ -220,7 +229,7 @@ class TorchIndex:
             cutoff = None
             m = int(min(self.n, np.ceil(alpha * k)))
             if self.precision == "bfloat16" and self.reduced is None:
-                scores, cutoff = self._bf16_scores(qq, k, m)
+                scores, cutoff, err = self._bf16_scores(qq, k, m)
             else:
                 scores = self._approx(qq)
             if row_filter is not None:
@@ -235,12 +244,12 @@ class TorchIndex:
                 keep = scores >= (kth - np.float32(shortlist_slack(self.d)))[:, None]
                 out.extend(torch.nonzero(row)[:, 0] for row in keep)
             elif cutoff is not None and row_filter is None:
-                for rows, hint in _top_above(scores, cutoff, m, self._margin(qq), k):
+                for rows, hint in _top_above(scores, cutoff, m, err, self._norms, k):
                     out.append(rows)
                     likely.append(hint)
-            elif cutoff is not None:  # bf16 with exclusions: the same error margin, whole rows
-                edge = torch.topk(scores, m, dim=1, sorted=False).values.min(1).values - self._margin(qq)
-                keep = (scores >= edge[:, None]) & torch.isfinite(scores)
+            elif cutoff is not None:  # bf16 with exclusions: the same certificate, whole rows
+                e = err[0][:, None] + err[1][:, None] * self._norms[None, :]
+                keep = _kept(scores, e, k, m)[0] & torch.isfinite(scores)
                 out.extend(torch.nonzero(row)[:, 0] for row in keep)
             else:
                 top = torch.topk(scores, m, dim=1, sorted=False)
@@ -248,8 +257,12 @@ class TorchIndex:
         return out, likely
 
     def _bf16_scores(self, qq, k: int, m: int):
-        """bf16 scores ``(b, N)`` offset by each query's estimated K-th centred score, and a
-        cutoff ``(b,)`` above which about 4·m rows are expected (from the same sample)."""
+        """bf16 scores ``(b, N)`` offset by each query's estimated K-th centred score, a cutoff
+        ``(b,)`` above which about 4·m rows are expected (from the same sample), and per query
+        the bound on a score's error before its rounding to bf16 as ``(base (b,), slope (b,))``:
+        ``base + slope·‖row‖`` for a stored row of norm ``‖row‖`` (:func:`_kept`). It covers the
+        keys' and the query's rounding to bf16 (:meth:`_margin`), AMX's float32 sums and the
+        float32 ``k − μ`` behind the stored keys."""
         torch = _torch()
         qb = torch.zeros((len(qq), self.d + _PAD), dtype=torch.bfloat16, device=self.device)
         qb[:, : self.d] = qq.to(torch.bfloat16)
@@ -266,14 +279,17 @@ class TorchIndex:
         # small batches: (N, d) @ (d, b) runs ~15 % faster than (b, d) @ (d, N) here (its
         # transpose is used as a view); from ~128 queries on the other order is faster
         scores = (self.scan @ qb.T).T if len(qq) < 128 else qb @ self.scan.T
-        return scores, (srt[:, -1] - c_b.float()) - 1e-3
+        # Σ|products| <= ‖stored row‖·‖query‖ + |offset|; each float32 rounding is relative to it
+        rel = (float32_error_bound(self.d + 1) + 2.0**-24) * (1 + 1e-6)
+        slope = rel * torch.linalg.vector_norm(qb[:, : self.d].float(), dim=1)
+        base = self._margin(qq) + rel * c_b.float().abs()
+        return scores, (srt[:, -1] - c_b.float()) - 1e-3, (base, slope)
 
     def _margin(self, qq):
         """Per query, 6σ of the bf16 rounding error of a centred score under the independent
         rounding model: keys and query both rounded to 8 significant bits (u = 2⁻⁸), error
-        variance u²/3 · Σ qᵢ² E[cᵢ²] for each. Rows this close below the shortlist's edge join it:
-        where scores are denser than bf16 can resolve (a standstill query among thousands of
-        near-standstill rows) the shortlist grows instead of losing rows."""
+        variance u²/3 · Σ qᵢ² E[cᵢ²] for each (a failure probability of ~2e-9 per score under
+        that model)."""
         torch = _torch()
         u = 2.0**-8
         return 6.0 * u * np.sqrt(2.0 / 3.0) * torch.sqrt((qq.float() ** 2) @ self._var)
@@ -358,12 +374,37 @@ def _normalize(q, given, normalization: str, latent_shape: tuple[int, int]):
     return out.contiguous()
 
 
-def _top_above(scores, cutoff, m: int, margin, k: int) -> list:
-    """Per row, the ``m`` best entries of ``scores (b, N)`` and every entry within ``margin
-    (b,)`` below the m-th (near-ties bf16 cannot order, duplicated keys): all go to the
+#: bf16's unit roundoff (8 significant bits), with room for the division in |x| <= |v|/(1 − u)
+_BF16_REL = 2.0**-8 * (1 + 2.0**-7)
+
+
+def _kept(vals, err, k: int, m: int):
+    """Which of the bf16 scores ``vals (..., n)`` (float; ``-inf`` for rows excluded) can still
+    tie or beat the true K-th score, the ``m`` best (m = ⌈α·K⌉ ≥ K) kept in any case: a bool
+    mask of the same shape, and the lower bound on the true K-th score ``(..., 1)``. ``err``
+    (broadcast to ``vals``) bounds each score's error before its output was rounded to bf16.
+
+    A score ``s`` comes out of the matmul as ``v`` with ``|v − s| <= err + a·|v|`` (a: bf16's
+    rounding of the output, relative), so ``lo <= s <= hi`` for ``lo, hi = v ∓ (err + a·|v|)``.
+    The true K-th score is at least the K-th largest ``lo``; a row whose ``hi`` stays below that
+    cannot reach it. Over a subset of the rows that holds the K best, the K-th largest ``lo`` is
+    lower still: the subset keeps every row the whole would."""
+    torch = _torch()
+    a = _BF16_REL
+    pos = vals >= 0
+    hi = torch.where(pos, vals * (1 + a), vals * (1 - a)) + err
+    lo = torch.where(pos, vals * (1 - a), vals * (1 + a)) - err
+    kth_lo = torch.topk(lo, k, dim=-1).values[..., -1:]
+    mth = torch.topk(vals, m, dim=-1).values[..., -1:]
+    return (hi >= kth_lo) | (vals >= mth), kth_lo
+
+
+def _top_above(scores, cutoff, m: int, err, norms, k: int) -> list:
+    """Per row, every entry of ``scores (b, N)`` that :func:`_kept` keeps, from the error bound
+    ``base + slope·norms`` (``err = (base (b,), slope (b,))``, ``norms (N,)``): all go to the
     re-score, with a mask of the ``k`` best among them (all false where more than ``4·m``
     candidates came). Only entries above ``cutoff (b,)`` are examined where at least ``m`` lie
-    above it and the margin stays above it."""
+    above it and no entry below it can be kept."""
     torch = _torch()
     low = cutoff.to(scores.dtype)
     low = torch.where(low.float() > cutoff, torch.nextafter(low, torch.full_like(low, -1.0)), low)
@@ -371,17 +412,24 @@ def _top_above(scores, cutoff, m: int, margin, k: int) -> list:
     hit = torch.nonzero(mask)
     bounds = torch.searchsorted(hit[:, 0].contiguous(), torch.arange(len(scores) + 1, device=scores.device))
     bounds = bounds.tolist()
+    base, slope = err
+    # the largest hi of an entry below low (hi grows with v, and every row's norm <= the largest)
+    lowf = low.float()
+    below = lowf + _BF16_REL * lowf.abs() + base + slope * float(norms.max())
+    below = below.tolist()
     out = []
     for i in range(len(scores)):
         idx = hit[bounds[i] : bounds[i + 1], 1]
-        vals = scores[i, idx].float()
-        if len(idx) >= m:
-            edge = torch.topk(vals, m, sorted=False).values.min() - margin[i]
-        if len(idx) < m or edge < low[i].float():  # the subset is not enough: the whole row
+        whole = len(idx) < m
+        if not whole:
+            vals = scores[i, idx].float()
+            e = base[i] + slope[i] * norms[idx]
+            keep, kth_lo = _kept(vals, e, k, m)
+            whole = below[i] >= float(kth_lo)
+        if whole:  # the subset is not enough: the whole row
             idx = torch.arange(scores.shape[1], device=scores.device)
             vals = scores[i].float()
-            edge = torch.topk(vals, m, sorted=False).values.min() - margin[i]
-        keep = vals >= edge
+            keep, _ = _kept(vals, base[i] + slope[i] * norms, k, m)
         idx, vals = idx[keep], vals[keep]
         hint = torch.zeros(len(idx), dtype=torch.bool, device=scores.device)
         if len(idx) <= 4 * m:  # where bf16 cannot order the candidates its K best say nothing
