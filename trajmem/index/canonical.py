@@ -5,7 +5,10 @@ are re-scored in float64 from the stored float32 keys, rounded to float32 and so
 (−score, id). The products of two float32 numbers are exact in float64 and the float64 sum of
 8,192 of them is accurate to ~1e-12, far below a float32 ulp, so the rounded score is a
 function of the stored key and the query alone: results are bit-identical across thread
-counts, chunk sizes, backends and shards.
+counts, chunk sizes, backends and shards. (Strictly: OpenBLAS sums one row in a slightly
+different order depending on where it falls in a block of rows, ~1e-17 apart here, so a score
+whose float64 sum lies that close to a float32 rounding midpoint, one in 10⁸ or fewer, could round
+either way.)
 """
 
 from __future__ import annotations

@@ -17,7 +17,8 @@ Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
   bf16 error (:func:`_sound_edge`), goes to the re-score, and the ``ceil(α·K)`` best rows in
   any case (α = 1 by default): so the re-score sees the true top-K, and the result is exact,
   whenever each score's error is within its bound (a 6σ bound of the keys' and the query's
-  rounding to bf16, plus worst cases for the float32 sums and the output's rounding). Where
+  rounding to bf16, :func:`float32_error_bound` for AMX's float32 sums, and the output's own
+  rounding to bf16 in full). Where
   scores are denser than bf16 resolves (standstill queries among thousands of near-standstill
   rows) the shortlist grows instead of losing rows. The K best by bf16 are passed on as ``likely``
   (:class:`~trajmem.index.base.Shortlists`): the re-score takes them to float64 at once and
