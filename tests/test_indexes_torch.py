@@ -77,6 +77,8 @@ def test_bf16_shortlist_then_canonical_rescore(real):
     np.testing.assert_array_equal(res.scores, exact.scores)
     wide = mem.search(q, 300, index="bf16", params={"alpha": 2.0})
     np.testing.assert_array_equal(wide.ids, exact.ids)
+    lone = trajmem.Query(q.latents[3:4], q.fingerprint)  # one query takes a matrix-vector product
+    np.testing.assert_array_equal(mem.search(lone, 300, index="bf16").ids, exact.ids[3:4])
     qk = mem.query_keys(q).astype(np.float64)
     expect = np.einsum("bkd,bd->bk", mem.keys[res.rows].astype(np.float64), qk).astype(np.float32)
     np.testing.assert_array_equal(res.scores, expect)  # scores are canonical, never bf16

@@ -207,14 +207,10 @@ class TorchIndex:
 
     # -- shortlists ------------------------------------------------------------------------
     def _approx(self, q):
-        torch = _torch()
+        """float32 scores ``(b, N)`` of the exact and reduced stages (bf16: :meth:`_bf16_scores`)."""
         if self.reduced is not None:
             return (q @ self.components.T) @ self.scan.T
-        if self.precision == "float32":
-            return q @ self.keys.T
-        qb = torch.zeros((len(q), self.d + _PAD), dtype=torch.bfloat16, device=self.device)
-        qb[:, : self.d] = q.to(torch.bfloat16)
-        return qb @ self.scan.T  # first pass: plain centred scores (offset column × 0)
+        return q @ self.keys.T
 
     def _torch_shortlists(self, q, k: int, alpha: float, row_filter: RowFilter | None):
         """Per query, a 1-D int64 tensor of candidate rows (device), and for the bf16 stage a
@@ -277,9 +273,13 @@ class TorchIndex:
         c = srt[:, rank(k)]
         c_b = c.to(torch.bfloat16)
         qb[:, self.d] = -c_b
-        # small batches: (N, d) @ (d, b) runs ~15 % faster than (b, d) @ (d, N) here (its
-        # transpose is used as a view); from ~128 queries on the other order is faster
-        scores = (self.scan @ qb.T).T if len(qq) < 128 else qb @ self.scan.T
+        # one query: a matrix-vector product (70–77 ms here against 170–206 ms for a one-column
+        # matmul, N = 110,335); small batches: (N, d) @ (d, b) runs ~15 % faster than
+        # (b, d) @ (d, N) (its transpose is used as a view); from ~128 queries the other order
+        if len(qq) == 1:
+            scores = torch.mv(self.scan, qb[0])[None]
+        else:
+            scores = (self.scan @ qb.T).T if len(qq) < 128 else qb @ self.scan.T
         # Σ|products| <= ‖stored row‖·‖query‖ + |offset|; each float32 rounding is relative to it
         rel = (float32_error_bound(self.d + 1) + 2.0**-24) * (1 + 1e-6)
         slope = rel * torch.linalg.vector_norm(qb[:, : self.d].float(), dim=1)
