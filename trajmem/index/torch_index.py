@@ -14,13 +14,13 @@ Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
   ones in the keys, with ``c_q`` an estimate of its K-th centred score from a seeded sample of
   rows, so the products near the K-th score come out near zero, where bf16 is fine-grained.
   Every row whose bf16 score can still tie or beat the true K-th score, given a bound on the
-  bf16 error (:func:`_sound_edge`), goes to the re-score, and the ``ceil(α·K)`` best rows in
-  any case (α = 1 by default): so the re-score sees the true top-K, and the result is exact,
+  bf16 error (:func:`_kept`), goes to the re-score, and the ``ceil(α·K)`` best rows in any
+  case (α = 1 by default): so the re-score sees the true top-K, and the result is exact,
   whenever each score's error is within its bound (a 6σ bound of the keys' and the query's
   rounding to bf16, :func:`float32_error_bound` for AMX's float32 sums, and the output's own
-  rounding to bf16 in full). Where
-  scores are denser than bf16 resolves (standstill queries among thousands of near-standstill
-  rows) the shortlist grows instead of losing rows. The K best by bf16 are passed on as ``likely``
+  rounding to bf16 in full). Where scores are denser than bf16 resolves (standstill queries
+  among thousands of near-standstill rows) the shortlist grows instead of losing rows. The K
+  best by bf16 are passed on as ``likely``
   (:class:`~trajmem.index.base.Shortlists`): the re-score takes them to float64 at once and
   sends only the rest through its float32 prefilter.
 - ``reduced=``: the projected keys of a :class:`ReducedIndex` as a tensor (float32).
@@ -148,7 +148,6 @@ class TorchIndex:
             self.scan = scan
             # norms of the stored centred rows: they bound each row's error from AMX's float32 sums
             self._norms = norms * (1 + self.d * 2.0**-24)  # room for the float32 sums of squares
-            self._rmax = float(self._norms.max())
             self._var = torch.as_tensor((var / self.n).astype(np.float32), device=self.device)
             rng = np.random.default_rng(seed)
             sample = torch.as_tensor(np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)))
@@ -275,7 +274,7 @@ class TorchIndex:
         qb[:, self.d] = -c_b
         # one query: a matrix-vector product (70–77 ms here against 170–206 ms for a one-column
         # matmul, N = 110,335); small batches: (N, d) @ (d, b) runs ~15 % faster than
-        # (b, d) @ (d, N) (its transpose is used as a view); from ~128 queries the other order
+        # (b, d) @ (d, N) (its transpose is used as a view); from ~128 queries the other is
         if len(qq) == 1:
             scores = torch.mv(self.scan, qb[0])[None]
         else:
@@ -396,8 +395,10 @@ def _kept(vals, err, k: int, m: int):
     hi = torch.where(pos, vals * (1 + a), vals * (1 - a)) + err
     lo = torch.where(pos, vals * (1 - a), vals * (1 + a)) - err
     kth_lo = torch.topk(lo, k, dim=-1).values[..., -1:]
-    mth = torch.topk(vals, m, dim=-1).values[..., -1:]
-    return (hi >= kth_lo) | (vals >= mth), kth_lo
+    keep = hi >= kth_lo
+    if m > k:  # the K best are kept already (lo grows with v: the K-th v is at least kth_lo)
+        keep |= vals >= torch.topk(vals, m, dim=-1).values[..., -1:]
+    return keep, kth_lo
 
 
 def _top_above(scores, cutoff, m: int, err, norms, k: int) -> list:
