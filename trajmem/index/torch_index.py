@@ -273,8 +273,8 @@ class TorchIndex:
         c_b = c.to(torch.bfloat16)
         qb[:, self.d] = -c_b
         # one query: a matrix-vector product (70–77 ms here against 170–206 ms for a one-column
-        # matmul, N = 110,335); small batches: (N, d) @ (d, b) runs ~15 % faster than
-        # (b, d) @ (d, N) (its transpose is used as a view); from ~128 queries the other is
+        # matmul, N = 110,335); small batches: (N, d) @ (d, b) (its transpose used as a view)
+        # runs ~15 % faster than (b, d) @ (d, N); from ~128 queries the latter is faster
         if len(qq) == 1:
             scores = torch.mv(self.scan, qb[0])[None]
         else:
