@@ -48,3 +48,18 @@ def synth_set():
     from trajmem import synth
 
     return synth.generate(3000, seed=42)
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def kernel_mode(request, monkeypatch):
+    """Run a test with the compiled re-score kernel and again with numpy's path alone (the
+    kernel switched off): both must give the same canonical results."""
+    from trajmem.index import kernels
+
+    if request.param == "compiled":
+        if not kernels.available():
+            pytest.skip("the compiled kernel was not built here (no C compiler at install)")
+    else:
+        monkeypatch.setattr(kernels, "available", lambda: False)
+        monkeypatch.setattr(kernels, "gather_dot64", lambda *a, **k: None)
+    return request.param

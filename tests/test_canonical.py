@@ -2,11 +2,14 @@
 shared prefilter of long overlapping shortlists — always the exact result."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from trajmem.index import canonical_topk
 from trajmem.index.canonical import SHARED_MIN_ROWS
+
+pytestmark = pytest.mark.usefixtures("kernel_mode")  # each test with the kernel and without
 
 
 def _exact(keys, q64, ids, k):
@@ -30,7 +33,7 @@ def _unit(rng, n, d):
 )
 def test_hints_never_change_the_result(seed, k, extra, p_hint, dup):
     rng = np.random.default_rng(seed)
-    n, d, b = 600, 24, 4
+    n, d, b = 600, 24, 9  # nine queries: the grouped pass of a batch
     keys = _unit(rng, n, d)
     q = _unit(rng, b, d)
     if dup == "exact":  # tied scores: exact copies of a few rows, broken by id

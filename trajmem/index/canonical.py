@@ -2,25 +2,30 @@
 
 Whatever found a shortlist (float32 BLAS, bf16, a projection, FAISS, shards), the final top-K
 are re-scored in float64 from the stored float32 keys, rounded to float32 and sorted by
-(−score, id). The products of two float32 numbers are exact in float64 and the float64 sum of
-8,192 of them is accurate to ~1e-12, far below a float32 ulp, so the rounded score is a
-function of the stored key and the query alone: results are bit-identical across thread
-counts, chunk sizes, backends and shards. (Strictly: OpenBLAS sums one row in a slightly
-different order depending on where it falls in a block of rows, ~1e-17 apart here, so a score
-whose float64 sum lies that close to a float32 rounding midpoint, one in 10⁸ or fewer, could round
-either way.)
+(−score, id). The products of two float32 numbers are exact in float64, and the float64 sum of
+8,192 of them is within γ_d = d·2⁻⁵³ ≈ 9e-13 of the exact inner product whatever the order of
+summation. The rounding to float32 is the rounding of the *exact* inner product
+(:func:`correctly_rounded`): a float64 sum that lies within that bound of a float32 rounding
+midpoint (about 3 in 10⁵ of unit-scale scores) is settled by an exact sum of its products. So a
+score is a function of the stored key and the query alone, and results are bit-identical across
+thread counts, chunk sizes, summation orders (matrix-vector or matrix-matrix products, CPU or
+GPU), backends and shards.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from threading import Lock
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from ..errors import ConfigError
+from . import kernels
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = Lock()
@@ -65,11 +70,15 @@ def shortlist_slack(dim: int) -> float:
 def rescore(keys: np.ndarray, rows: np.ndarray, query: np.ndarray, block_bytes: int = 1 << 20) -> np.ndarray:
     """float64 scores ``(len(rows),)`` of ``keys[rows]`` against one float64 ``query (d,)``.
 
-    Rows are gathered and widened in blocks of about ``block_bytes`` so that no float64 copy of
-    more than a block ever exists. ``rows`` must be valid row numbers (they come from an index).
+    The compiled kernel (:mod:`~trajmem.index.kernels`) where it was built; else the rows are
+    gathered and widened in blocks of about ``block_bytes`` so that no float64 copy of more than
+    a block ever exists. ``rows`` must be valid row numbers (they come from an index).
     """
     d = keys.shape[1]
     query = np.ascontiguousarray(query, dtype=np.float64)
+    fast = kernels.gather_dot64(keys, rows, query[None])
+    if fast is not None:
+        return fast[:, 0]
     step = max(1, block_bytes // (8 * d))
     out = np.empty(len(rows), dtype=np.float64)
     buf32 = np.empty((min(step, len(rows)), d), dtype=keys.dtype)
@@ -111,6 +120,32 @@ def _distinct(rows: np.ndarray, likely: np.ndarray | None) -> tuple[np.ndarray, 
     return r[first], lk
 
 
+def _dots64(keys: np.ndarray, rows: np.ndarray, queries64: np.ndarray, n_threads: int = 1) -> np.ndarray:
+    """float64 scores ``(len(rows), nq)`` of ``keys[rows]`` against ``queries64 (nq, d)``: the
+    compiled kernel, else numpy (blocks of rows gathered, widened and multiplied by all the
+    queries at once); the rows split across ``n_threads`` of the pool (only for a caller that
+    is not a pool worker) when there are enough of them."""
+    parts = [rows] if n_threads <= 1 or len(rows) < 128 else np.array_split(rows, n_threads)
+    if len(parts) > 1:
+        with _one_blas_thread():
+            return np.concatenate(list(thread_pool().map(lambda r: _dots64(keys, r, queries64), parts)))
+    fast = kernels.gather_dot64(keys, rows, queries64)
+    if fast is not None:
+        return fast
+    d = keys.shape[1]
+    q_t = np.ascontiguousarray(queries64, np.float64).T
+    out = np.empty((len(rows), q_t.shape[1]), np.float64)
+    b32 = np.empty((min(GROUP_BLOCK_ROWS, len(rows)), d), keys.dtype)
+    b64 = np.empty((len(b32), d), np.float64)
+    for s in range(0, len(rows), GROUP_BLOCK_ROWS):
+        r = rows[s : s + GROUP_BLOCK_ROWS]
+        m = len(r)
+        np.take(keys, r, axis=0, out=b32[:m], mode="clip")
+        np.copyto(b64[:m], b32[:m])
+        np.dot(b64[:m], q_t, out=out[s : s + m])
+    return out
+
+
 def _long(n: int, k: int) -> bool:
     """Whether a shortlist of ``n`` rows is long enough for the float32 prefilter to pay."""
     return n > k + max(64, k // 4)
@@ -125,8 +160,55 @@ def _check(keys: np.ndarray, rows: np.ndarray, k: int, i: int) -> None:
         raise ConfigError(f"an index returned {len(rows)} distinct rows for query {i}, fewer than k={k}")
 
 
-def _top(rows: np.ndarray, scores64: np.ndarray, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    s32 = scores64.astype(np.float32)
+#: Unit keys: every memory's rows have norm 1 within ~d·2⁻²⁴; the rounding guard allows 1.001.
+KEY_NORM_BOUND = 1.001
+
+
+def float64_error_bound(dim: int) -> float:
+    """γ_d = d·u/(1 − d·u), u = 2⁻⁵³: bound on |fl64(Σ xᵢ) − Σ xᵢ| relative to Σ|xᵢ| for ``dim``
+    exact products summed in float64 in any order (with or without FMA)."""
+    u = 2.0**-53
+    return dim * u / (1 - dim * u)
+
+
+def correctly_rounded(
+    keys: np.ndarray, rows: np.ndarray, query: np.ndarray, scores64: np.ndarray
+) -> np.ndarray:
+    """The float32 rounding (to nearest, ties to even) of the exact inner products of
+    ``keys[rows]`` with ``query (d,)`` (float64 holding float32 values), from their float64
+    sums ``scores64 (len(rows),)`` in any order of summation: ``(len(rows),)`` float32.
+
+    A float64 sum is within :func:`float64_error_bound` · ‖k‖‖q‖ of the exact value (keys of norm
+    at most :data:`KEY_NORM_BOUND`), so its own rounding is the exact one unless a float32
+    rounding midpoint lies that close; those few (~3e-5 of unit-scale scores at d = 8,192) are
+    summed exactly (``math.fsum`` of the products, which are exact in float64).
+    """
+    s32 = np.asarray(scores64, np.float64).astype(np.float32)
+    if len(s32) == 0:
+        return s32
+    eps = float64_error_bound(keys.shape[1]) * KEY_NORM_BOUND * float(np.linalg.norm(query)) * (1 + 1e-6)
+    r64 = s32.astype(np.float64)
+    up = (r64 + np.nextafter(s32, np.float32(np.inf))) * 0.5  # midpoints: exact in float64
+    down = (r64 + np.nextafter(s32, np.float32(-np.inf))) * 0.5
+    near = np.flatnonzero((up - scores64 <= eps) | (scores64 - down <= eps))
+    for i in near:
+        products = np.asarray(keys[rows[i]], np.float64) * query
+        f = math.fsum(products.tolist())  # the exact sum, rounded once to float64
+        r = np.float32(f)
+        if float(r) != f:
+            other = np.nextafter(r, np.float32(np.inf if float(r) < f else -np.inf))
+            lo, hi = min(r, other), max(r, other)
+            if (float(lo) + float(hi)) * 0.5 == f:  # f is a midpoint: the side of the exact sum decides
+                side = math.fsum([*products.tolist(), -f])
+                r = hi if side > 0 else lo if side < 0 else r
+        s32[i] = r
+    return s32
+
+
+def _top(
+    keys: np.ndarray, rows: np.ndarray, scores64: np.ndarray, query: np.ndarray, ids: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    s32 = correctly_rounded(keys, rows, query, scores64)
     order = np.lexsort((ids[rows], -s32))[:k]
     return rows[order], s32[order]
 
@@ -136,16 +218,18 @@ def _one(keys, rows, query, ids, k, likely=None, n_threads=1):
     (a long shortlist's rows split across ``n_threads`` of the pool: only for a caller that is
     not a pool worker).
 
-    Long shortlists are narrowed first: rows marked ``likely`` (a hint of the index) go
-    straight to the float64 pass; the others get a float32 score and only those within
+    Without the compiled kernel, long shortlists are narrowed first: rows marked ``likely`` (a
+    hint of the index) go straight to the float64 pass; the others get a float32 score and only those within
     :func:`shortlist_slack` of the K-th of all scores follow. A float32 score is within the
     error bound of the canonical one, so every row that can tie or beat the canonical K-th is
     kept whatever the hint was.
     """
     if not _long(len(rows), k):
-        return _top(rows, rescore(keys, rows, query), ids, k)
+        return _top(keys, rows, rescore(keys, rows, query), query, ids, k)
     if len(rows) >= SHARED_MIN_ROWS:  # near-ties bf16 could not order: hints say nothing there
         return _centred_topk(keys, [rows], query[None], ids, k, n_threads)[0]
+    if kernels.available():  # a float64 score costs what numpy's float32 one would: no prefilter
+        return _top(keys, rows, _dots64(keys, rows, query[None], n_threads)[:, 0], query, ids, k)
     sure = np.zeros(len(rows), bool) if likely is None else likely
     rest = ~sure
     s32 = _gather_dot32(keys, rows[rest], query.astype(np.float32))
@@ -154,7 +238,8 @@ def _one(keys, rows, query, ids, k, likely=None, n_threads=1):
     kth = np.partition(mixed, len(mixed) - k)[len(mixed) - k]
     rest[rest] = s32 >= kth - shortlist_slack(keys.shape[1])
     rows = np.concatenate([rows[sure], rows[rest]])
-    return _top(rows, np.concatenate([s_sure, rescore(keys, rows[len(s_sure) :], query)]), ids, k)
+    s64 = np.concatenate([s_sure, rescore(keys, rows[len(s_sure) :], query)])
+    return _top(keys, rows, s64, query, ids, k)
 
 
 #: Shortlists at least this long get the centred float32 prefilter of :func:`_centred_topk`,
@@ -180,40 +265,37 @@ def _shared_dots(
     centre: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Scores ``(len(queries), len(union))`` of the sorted distinct rows ``union`` against every
-    query, each row read once: float64 from widened keys (the canonical score) when the queries
-    are float64; float32 when they are float32, then of ``keys[r] − centre`` with the float32
-    norms ``(len(union),)`` of those differences as second output (``None`` otherwise)."""
-    wide = queries.dtype == np.float64
-    q = np.ascontiguousarray(queries)
-    table = np.empty((len(q), len(union)), q.dtype)
+    query, each row read once for all of them: float64 (:func:`_dots64`; the canonical score
+    before :func:`correctly_rounded`) when the queries are float64; float32 when they are
+    float32, then of ``keys[r] − centre`` where a ``centre`` is given, with the float32 norms
+    ``(len(union),)`` of those differences as second output (``None`` otherwise)."""
+    if queries.dtype == np.float64:
+        return _dots64(keys, union, queries, n_threads).T, None
+    q_t = np.ascontiguousarray(queries).T
+    table = np.empty((len(union), len(queries)), queries.dtype)
     norms2 = np.empty(len(union), np.float32) if centre is not None else None
     d = keys.shape[1]
-    block = max(1, (1 << 20) // ((8 if wide else 4) * d))
+    block = GROUP_BLOCK_ROWS
 
     def work(span: range) -> None:
         buf = np.empty((block, d), keys.dtype)
-        buf64 = np.empty((block, d), np.float64) if wide else buf
         for s in span:
             r = union[s : s + block]
             m = len(r)
             np.take(keys, r, axis=0, out=buf[:m], mode="clip")
-            if wide:
-                np.copyto(buf64[:m], buf[:m])
-            elif centre is not None:
+            if centre is not None:
                 np.subtract(buf[:m], centre, out=buf[:m])
                 _row_sumsq(buf[:m], norms2[s : s + m])
-            # one matrix-vector product per query: OpenBLAS's gemm with a handful of columns
-            # ran 2× slower per row here and did not scale across threads
-            for j in range(len(q)):
-                np.dot(buf64[:m], q[j], out=table[j, s : s + m])
+            np.dot(buf[:m], q_t, out=table[s : s + m])
 
     starts = np.arange(0, len(union), block)
     parts = [range(int(a[0]), int(a[-1]) + 1, block) for a in np.array_split(starts, n_threads) if len(a)]
-    if len(parts) > 1:
-        list(thread_pool().map(work, parts))
-    elif parts:
-        work(parts[0])
-    return table, None if norms2 is None else np.sqrt(norms2)
+    with _one_blas_thread():
+        if len(parts) > 1:
+            list(thread_pool().map(work, parts))
+        elif parts:
+            work(parts[0])
+    return table.T, None if norms2 is None else np.sqrt(norms2)
 
 
 def _centred_bounds(norms: np.ndarray, qnorm: float, cnorm: float, dim: int) -> np.ndarray:
@@ -246,8 +328,14 @@ def _centred_topk(
     keys): scores closer together than a float32 error bound of a unit key. The float32 pass
     scores ``k − c`` instead, ``c`` a centre of the rows, so each row's error bound shrinks with
     ``‖k − c‖`` (~10⁻³ for standstill keys) and only rows that can still reach the K-th go on to
-    the float64 pass."""
+    the float64 pass. With the compiled kernel every row of the union goes to float64 at once:
+    8,350 rows for seven standstill queries at batch 256: 45–47 against 78–117 ms here."""
     union = np.unique(np.concatenate(rows)) if union is None else union
+    if kernels.available():  # float64 scores of every row cost what the float32 pass would
+        s64 = _dots64(keys, union, queries64, n_threads).T
+        return [
+            _top(keys, r, s64[j, np.searchsorted(union, r)], queries64[j], ids, k) for j, r in enumerate(rows)
+        ]
     d = keys.shape[1]
     sample = union[np.linspace(0, len(union) - 1, min(256, len(union))).astype(np.int64)]
     centre = np.asarray(keys[sample], np.float64).mean(0).astype(keys.dtype)
@@ -269,7 +357,102 @@ def _centred_topk(
         kept.append(r[est + err >= kth - 2.0**-23])
     union_kept = np.unique(np.concatenate(kept))
     s64, _ = _shared_dots(keys, union_kept, queries64, n_threads)
-    return [_top(r, s64[j, np.searchsorted(union_kept, r)], ids, k) for j, r in enumerate(kept)]
+    return [
+        _top(keys, r, s64[j, np.searchsorted(union_kept, r)], queries64[j], ids, k)
+        for j, r in enumerate(kept)
+    ]
+
+
+#: Ordinary shortlists of a batch are re-scored in groups of this many similar queries (the
+#: rows of a group read once for all of them), in blocks of this many rows, once a batch has
+#: at least GROUP_MIN_QUERIES of them.
+GROUP_QUERIES = 4
+GROUP_BLOCK_ROWS = 16
+GROUP_MIN_QUERIES = 8
+_GROUP_WINDOW = 512  # queries grouped within windows of this many (the similarity matrix stays small)
+
+_BLAS_LOCK = Lock()
+_BLAS_STATE: dict = {"users": 0, "limiter": None, "controller": None}
+
+
+@contextmanager
+def _one_blas_thread():
+    """numpy's BLAS on one thread while any caller is inside (reference-counted, so that
+    concurrent searches restore the user's setting only when the last of them leaves): the
+    grouped pass runs small matrix products on every core at once, and OpenBLAS threading each
+    of them as well made them serialise."""
+    with _BLAS_LOCK:
+        if _BLAS_STATE["users"] == 0:
+            if _BLAS_STATE["controller"] is None:
+                _BLAS_STATE["controller"] = ThreadpoolController()
+            _BLAS_STATE["limiter"] = _BLAS_STATE["controller"].limit(limits=1, user_api="blas")
+        _BLAS_STATE["users"] += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS_STATE["users"] -= 1
+            if _BLAS_STATE["users"] == 0:
+                _BLAS_STATE["limiter"].restore_original_limits()
+                _BLAS_STATE["limiter"] = None
+
+
+def _groups(queries64: np.ndarray, size: int) -> list[list[int]]:
+    """The queries ``(B, d)`` in groups of up to ``size``: the first query left with its
+    ``size − 1`` most similar ones left (float32 cosine), within windows of 512 queries."""
+    out = []
+    for w in range(0, len(queries64), _GROUP_WINDOW):
+        q = queries64[w : w + _GROUP_WINDOW].astype(np.float32)
+        sim = q @ q.T
+        left = np.ones(len(q), bool)
+        for a in range(len(q)):
+            if not left[a]:
+                continue
+            left[a] = False
+            cand = np.flatnonzero(left)
+            pick = cand[np.argsort(-sim[a, cand], kind="stable")[: size - 1]]
+            left[pick] = False
+            out.append([w + a, *(w + pick).tolist()])
+    return out
+
+
+def _grouped_topk(
+    keys: np.ndarray,
+    rows: list[np.ndarray],
+    queries64: np.ndarray,
+    ids: np.ndarray,
+    k: int,
+    n_threads: int,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`_one` for a batch of ordinary shortlists ``rows`` (sorted, distinct), with no
+    float32 prefilter: similar queries shortlist many of the same rows (at batch 256 on the
+    paper's memory, groups of four read 55 % of the rows their queries read one by one), so
+    each group's distinct rows are read and widened once, a block at a time, and multiplied by
+    all its queries in one small float64 matrix product. The products sum in another order
+    than a matrix-vector product; :func:`correctly_rounded` makes the scores the same."""
+    groups = _groups(queries64, GROUP_QUERIES)
+    out: list = [None] * len(rows)
+    queue = iter(groups)
+    lock = Lock()
+
+    def worker(_: int) -> None:
+        while True:
+            with lock:
+                grp = next(queue, None)
+            if grp is None:
+                return
+            union = np.unique(np.concatenate([rows[i] for i in grp]))
+            table = _dots64(keys, union, queries64[grp])
+            for j, i in enumerate(grp):
+                at = np.searchsorted(union, rows[i])
+                out[i] = _top(keys, rows[i], table[at, j], queries64[i], ids, k)
+
+    with _one_blas_thread():
+        if n_threads > 1 and len(groups) > 1:
+            list(thread_pool().map(worker, range(min(n_threads, len(groups)))))
+        else:
+            worker(0)
+    return out
 
 
 def canonical_topk(
@@ -311,6 +494,13 @@ def canonical_topk(
             for i, (r, s) in zip(dense, done):
                 out_rows[i], out_scores[i] = r, s
             todo = sorted(set(todo) - set(dense))
+
+    ordinary = [i for i in todo if len(dist[i][0]) < SHARED_MIN_ROWS]
+    if len(ordinary) >= GROUP_MIN_QUERIES:
+        done = _grouped_topk(keys, [dist[i][0] for i in ordinary], queries64[ordinary], ids, k, n_threads)
+        for i, (r, s) in zip(ordinary, done):
+            out_rows[i], out_scores[i] = r, s
+        todo = sorted(set(todo) - set(ordinary))
 
     if len(todo) == 1:  # a lone query: a long shortlist's rows across the pool
         i = todo[0]

@@ -25,10 +25,11 @@ Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
   sends only the rest through its float32 prefilter.
 - ``reduced=``: the projected keys of a :class:`ReducedIndex` as a tensor (float32).
 
-On the CPU the re-score runs the numpy canonical code on zero-copy views, so ids and scores
-are bit-identical to the numpy backends; on CUDA it gathers the shortlisted rows on the device
-and sums in float64 there (the float32 rounding of a float64 sum can differ from the CPU's in
-the last bit, roughly once in 10⁵ scores).
+On the CPU the re-score runs the canonical code of :mod:`~trajmem.index.canonical` on
+zero-copy views; on CUDA it gathers the shortlisted rows on the device and sums in float64
+there. Either way each score is rounded to float32 as the exact inner product would be
+(:func:`~trajmem.index.canonical.correctly_rounded`), so ids and scores are bit-identical to
+the numpy backends whatever order the float64 sums took.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ import numpy as np
 
 from ..errors import ConfigError, InvalidKError, NonFiniteError, ShapeError, ZeroNormError
 from .base import RowFilter, Shortlists
-from .canonical import canonical_topk, float32_error_bound, shortlist_slack
+from .canonical import canonical_topk, correctly_rounded, float32_error_bound, shortlist_slack
 
 Precision = Literal["float32", "bfloat16"]
 _PAD = 32  # bf16 keys get 32 extra columns (the offset column, then zeros): AMX tiles stay whole
@@ -338,7 +339,7 @@ class TorchIndex:
             )
             rows_t, scores_t = torch.from_numpy(rows), torch.from_numpy(scores)
         else:
-            rows_t, scores_t = _device_canonical(self.keys, short, q, self.ids, int(k))
+            rows_t, scores_t = _device_canonical(self.keys, self._keys_np, short, q, self.ids, int(k))
         return TorchResult(ids=self.ids[rows_t], scores=scores_t, rows=rows_t)
 
 
@@ -462,14 +463,20 @@ def _apply_filter(row_filter: RowFilter, scores, start: int) -> None:
                 scores[i, torch.as_tensor(rows, device=scores.device)] = -float("inf")
 
 
-def _device_canonical(keys, shortlists, q, ids, k: int):
-    """The canonical re-score on the device: float64 sums, float32 rounding, (−score, id)."""
+def _device_canonical(keys, keys_np: np.ndarray, shortlists, q, ids, k: int):
+    """The canonical re-score on the device: float64 sums there, rounded to float32 as the
+    exact inner product would be (:func:`~trajmem.index.canonical.correctly_rounded`, on the
+    host from the float64 sums and, for the few near a rounding midpoint, the host keys
+    ``keys_np``), then the (−score, id) order: the same scores as the CPU's."""
     torch = _torch()
     rows_out, scores_out = [], []
     q64 = q.to(torch.float64)
+    q64_np = q64.cpu().numpy()
     for i, r in enumerate(shortlists):
         r = torch.sort(r).values
-        s32 = (keys[r].to(torch.float64) @ q64[i]).to(torch.float32)
+        s64 = (keys[r].to(torch.float64) @ q64[i]).cpu().numpy()
+        s32 = correctly_rounded(keys_np, r.cpu().numpy(), q64_np[i], s64)
+        s32 = torch.as_tensor(s32, device=keys.device)
         # (−score, id) order: stable sort by id, then stable sort by −score
         o = torch.argsort(ids[r], stable=True)
         o = o[torch.argsort(-s32[o], stable=True)][:k]

@@ -1,0 +1,174 @@
+"""Canonical scores are the float32 rounding of the exact inner product, whatever order the
+float64 sums took (matrix-vector, matrix-matrix, the compiled kernel, a GPU): checked against
+exact rational arithmetic, on scores built to sit on and next to float32 rounding midpoints."""
+
+from __future__ import annotations
+
+import threading
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from trajmem.index import canonical_topk, kernels
+from trajmem.index.canonical import GROUP_MIN_QUERIES, correctly_rounded, float64_error_bound
+
+
+def _exact_round(k: np.ndarray, q: np.ndarray) -> np.float32:
+    """The float32 nearest to the exact Σ kᵢqᵢ (ties to even), in rational arithmetic."""
+    s = sum((Fraction(float(a)) * Fraction(float(b)) for a, b in zip(k, q)), Fraction(0))
+    a = np.float32(float(s))
+    cands = [np.nextafter(a, np.float32(-np.inf)), a, np.nextafter(a, np.float32(np.inf))]
+    dist = [abs(Fraction(float(c)) - s) for c in cands]
+    best = min(dist)
+    ties = [c for c, x in zip(cands, dist) if x == best]
+    return min(ties, key=lambda c: int(np.array(c).view(np.uint32)) & 1)  # even mantissa wins
+
+
+@given(seed=st.integers(0, 2**31 - 1), d=st.integers(1, 48), push=st.floats(-1.0, 1.0))
+def test_any_float64_sum_within_the_bound_rounds_as_the_exact_product(seed, d, push):
+    rng = np.random.default_rng(seed)
+    keys = rng.standard_normal((20, d))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    q = rng.standard_normal(d)
+    q = (q / np.linalg.norm(q)).astype(np.float32).astype(np.float64)
+    rows = np.arange(20)
+    # another summation order: anywhere within the error bound of the float64 sum
+    s64 = keys.astype(np.float64) @ q
+    s64 = s64 + push * float64_error_bound(d) * np.abs(keys.astype(np.float64) * q).sum(1)
+    got = correctly_rounded(keys, rows, q, s64)
+    want = np.array([_exact_round(keys[i], q) for i in rows], np.float32)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("offset_ulps", [0, 1, -1, 3, -3])
+@pytest.mark.parametrize("wrong_side", [-1.0, 1.0])
+def test_scores_on_and_beside_a_rounding_midpoint(offset_ulps, wrong_side):
+    """k·q = a + ulp(a)/2 + δ exactly (a float32, δ a few float64 ulps or 0), and the float64
+    estimate pushed across the midpoint: the result is the exact rounding (ties to even)."""
+    for a in (np.float32(0.75), np.float32(0.7500001), np.float32(0.5), np.float32(0.99999994)):
+        half = (float(np.nextafter(a, np.float32(1.0))) - float(a)) / 2
+        delta = offset_ulps * 2.0**-60
+        # keys: [a, half, delta-ish] against q = [1, 1, 1]; every part exact in float32
+        parts = np.array([a, half, delta], np.float32)
+        assert float(parts[2]) == delta
+        k = np.zeros((1, 8), np.float32)
+        k[0, :3] = parts
+        q = np.zeros(8)
+        q[:3] = 1.0
+        exact = float(a) + half + delta  # exact in float64 here
+        est = np.array([exact + wrong_side * 2.0**-50])
+        got = correctly_rounded(k, np.array([0]), q, est)
+        assert got[0] == _exact_round(k[0], q), (a, offset_ulps, wrong_side)
+
+
+def test_the_compiled_kernel_is_built_where_a_compiler_is():
+    import shutil
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler here: trajmem runs on numpy alone")
+    assert kernels.available(), "setup.py should have compiled trajmem/index/_kernels.c"
+
+
+def test_kernel_sums_within_the_float64_bound_of_the_exact_product():
+    if not kernels.available():
+        pytest.skip("the compiled kernel was not built here")
+    rng = np.random.default_rng(42)
+    for d in (1, 7, 16, 33, 300):
+        keys = rng.standard_normal((50, d)).astype(np.float32)
+        q = rng.standard_normal((6, d)).astype(np.float32).astype(np.float64)
+        rows = rng.integers(0, 50, 40)
+        got = kernels.gather_dot64(keys, rows, q)
+        assert got.shape == (40, 6)
+        for i, r in enumerate(rows):
+            for j in range(6):
+                exact = sum(Fraction(float(a)) * Fraction(float(b)) for a, b in zip(keys[r], q[j]))
+                bound = float64_error_bound(d) * float(np.abs(keys[r].astype(np.float64) * q[j]).sum())
+                assert abs(Fraction(got[i, j]) - exact) <= Fraction(bound)
+    assert kernels.gather_dot64(keys, np.zeros(0, np.int64), q).shape == (0, 6)
+    assert kernels.gather_dot64(keys.astype(np.float64), rows, q) is None  # not float32: numpy's turn
+    with pytest.raises(ValueError, match="queries must have shape"):
+        kernels.gather_dot64(keys, rows, q[:, :-1])
+
+
+def test_compiled_and_numpy_paths_give_identical_batches(monkeypatch):
+    """A batch large enough for the grouped pass, lone queries, and long shortlists: the same
+    ids and scores with the kernel and with numpy alone."""
+    rng = np.random.default_rng(42)
+    n, d, k, b = 3000, 256, 20, GROUP_MIN_QUERIES + 5
+    keys = rng.standard_normal((n, d))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    q = keys[rng.integers(0, n, b)] + 0.05 * rng.standard_normal((b, d)).astype(np.float32)
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32).astype(np.float64)
+    ids = rng.permutation(n).astype(np.int64)
+    short = [rng.choice(n, 2500 if i % 5 == 0 else 400, replace=False) for i in range(b)]
+    runs = []
+    for off in (False, True):
+        if off:
+            monkeypatch.setattr(kernels, "available", lambda: False)
+            monkeypatch.setattr(kernels, "gather_dot64", lambda *a, **kw: None)
+        runs.append(canonical_topk(keys, short, q, ids, k))
+        runs.append(canonical_topk(keys, short[:1], q[:1], ids, k))
+    for a, c in zip(runs[:2], runs[2:]):
+        np.testing.assert_array_equal(a[0], c[0])
+        np.testing.assert_array_equal(a[1], c[1])
+
+
+def test_concurrent_batches_leave_the_blas_threads_as_they_were():
+    """The grouped pass holds numpy's BLAS to one thread while it runs; searches from many
+    threads at once must hand the user's setting back when the last one leaves."""
+    from threadpoolctl import threadpool_info
+
+    before = [(i["filepath"], i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
+    rng = np.random.default_rng(42)
+    keys = rng.standard_normal((2000, 64))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    q = keys[: GROUP_MIN_QUERIES * 2].astype(np.float64)
+    short = [rng.choice(2000, 300, replace=False) for _ in q]
+    ids = np.arange(2000)
+    ref = canonical_topk(keys, short, q, ids, 10)
+    errors = []
+
+    def run():
+        for _ in range(5):
+            got = canonical_topk(keys, short, q, ids, 10)
+            if not (np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])):
+                errors.append("differs")
+
+    threads = [threading.Thread(target=run) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    after = [(i["filepath"], i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
+    assert not errors
+    assert after == before
+
+
+def test_device_rescore_rounds_as_the_cpu_does():
+    """The CUDA re-score sums on the device in its own order; run on CPU tensors here, it must
+    give the CPU's canonical ids and scores."""
+    torch = pytest.importorskip("torch")
+    from trajmem.index.torch_index import _device_canonical
+
+    rng = np.random.default_rng(42)
+    n, d, k = 1500, 96, 25
+    keys = rng.standard_normal((n, d))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    q = keys[:6] + 0.1 * rng.standard_normal((6, d)).astype(np.float32)
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+    ids = rng.permutation(n).astype(np.int64)
+    short = [rng.choice(n, 300, replace=False) for _ in range(6)]
+    rows, scores = canonical_topk(keys, short, q.astype(np.float64), ids, k)
+    got_rows, got_scores = _device_canonical(
+        torch.from_numpy(keys),
+        keys,
+        [torch.from_numpy(s) for s in short],
+        torch.from_numpy(q),
+        torch.from_numpy(ids),
+        k,
+    )
+    np.testing.assert_array_equal(got_rows.numpy(), rows)
+    np.testing.assert_array_equal(got_scores.numpy(), scores)

@@ -1,0 +1,60 @@
+"""The compiled gather-and-dot of the canonical re-score (``_kernels.c``), when it was built.
+
+``pip install`` compiles it where a C compiler is found (``setup.py``, optional); without it
+:func:`gather_dot64` returns ``None`` and the callers use numpy. Both give the same canonical
+scores: the float64 sums differ only in their order, and :func:`~trajmem.index.canonical.
+correctly_rounded` rounds either to the float32 of the exact inner product.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+
+import numpy as np
+
+_LIB = None
+_LOADED = False
+
+
+def _lib():
+    global _LIB, _LOADED
+    if not _LOADED:
+        _LOADED = True
+        if os.environ.get("TRAJMEM_NO_KERNELS"):
+            return None
+        try:
+            from . import _kernels
+        except ImportError:
+            return None
+        lib = ctypes.CDLL(_kernels.__file__)
+        fn = lib.trajmem_gather_dot64
+        p, i64 = ctypes.c_void_p, ctypes.c_int64
+        fn.argtypes = [p, i64, p, i64, p, i64, p]
+        fn.restype = ctypes.c_int
+        _LIB = fn
+    return _LIB
+
+
+def available() -> bool:
+    """Whether the compiled kernel is there (and not switched off by ``TRAJMEM_NO_KERNELS``)."""
+    return _lib() is not None
+
+
+def gather_dot64(keys: np.ndarray, rows: np.ndarray, queries64: np.ndarray) -> np.ndarray | None:
+    """float64 scores ``(len(rows), len(queries64))`` of the float32 rows ``keys[rows]`` against
+    float64 queries ``(nq, d)``, or ``None`` where the kernel is missing or ``keys`` is not a
+    C-contiguous float32 array (the caller then uses numpy). ``rows`` must be valid row numbers
+    (they come from an index and were checked). Releases the GIL while it runs."""
+    fn = _lib()
+    if fn is None or keys.dtype != np.float32 or keys.ndim != 2 or not keys.flags.c_contiguous:
+        return None
+    rows = np.ascontiguousarray(rows, np.int64)
+    q = np.ascontiguousarray(queries64, np.float64)
+    if q.ndim != 2 or q.shape[1] != keys.shape[1]:
+        raise ValueError(f"queries must have shape (nq, {keys.shape[1]}), got {q.shape}")
+    out = np.empty((len(rows), len(q)), np.float64)
+    if len(rows) and len(q):
+        d = keys.shape[1]
+        fn(keys.ctypes.data, d, rows.ctypes.data, len(rows), q.ctypes.data, len(q), out.ctypes.data)
+    return out
