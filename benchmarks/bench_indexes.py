@@ -1,8 +1,8 @@
 """Indexes at paper scale: recall@300 against exact search, median latency at batches 1, 64 and
 256, build time, resident bytes of the scan structure and bytes touched per query, for
-trajmem's flat, reduced, torch float32 and torch bf16 indexes, trajmem's FAISS backends
-(HNSW32, IVF1024,Flat, SQ8) and FAISS's own ``PCA128,Flat`` + ``IndexRefineFlat``; the peer
-``faiss.knn`` runs in the same process for the ratios.
+trajmem's flat, reduced, torch float32 and torch bf16 indexes (all dimensions, and a 1,024-d
+basis), trajmem's FAISS backends (HNSW32, IVF1024,Flat, SQ8) and FAISS's own ``PCA128,Flat``
++ ``IndexRefineFlat``; the peer ``faiss.knn`` runs in the same process for the ratios.
 
     python benchmarks/paper_memory.py      # once: trains/encodes the cached paper-scale memory
     python benchmarks/bench_indexes.py     # ~15 min on 2 cores
@@ -34,6 +34,7 @@ from trajmem.eval import recall_at_k  # noqa: E402
 
 K = 300
 BATCHES = (1, 64, 256)
+BF16_DIM = 1024  # the projected bf16 index: coordinates in a 1,024-d principal basis
 
 
 def _set_threads(n: int) -> None:
@@ -168,6 +169,20 @@ def main(argv: list[str] | None = None) -> dict:
     bf = None
     mem._indexes.pop("torch-bf16")
     gc.collect()
+    t0 = time.perf_counter()
+    bp = mem.add_index("torch", name="torch-bf16-proj", precision="bfloat16", dim=BF16_DIM)
+    record(
+        f"torch bf16 dim {BF16_DIM}",
+        via_mem("torch-bf16-proj"),
+        build_s=time.perf_counter() - t0,
+        scan_bytes=bp.nbytes,
+        touched=bp.nbytes,
+        rerank=int(np.ceil(bp.alpha * K)) * d * 4,
+        note="principal basis + residual bound, canonical re-score",
+    )
+    bp = None
+    mem._indexes.pop("torch-bf16-proj")
+    gc.collect()
 
     # FAISS's own PCA128 + IndexRefineFlat: k_factor swept to the reduced index's recall
     t0 = time.perf_counter()
@@ -233,6 +248,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     by = {r["index"]: r for r in rows}
     knn = by["faiss.knn (peer)"]
+    proj = by[f"torch bf16 dim {BF16_DIM}"]
     targets = {
         "reduced recall@300 >= 0.999": by["reduced"]["recall@300"] >= 0.999,
         "reduced >= 20x flat at batch 1": by["flat float32"]["ms@1"] / by["reduced"]["ms@1"] >= 20,
@@ -242,6 +258,8 @@ def main(argv: list[str] | None = None) -> dict:
         "torch bf16 >= 2x faiss.knn at batch 64": knn["ms@64"] / by["torch bf16"]["ms@64"] >= 2,
         "torch bf16 >= 2.5x faiss.knn at batch 256": knn["ms@256"] / by["torch bf16"]["ms@256"] >= 2.5,
         "torch bf16 top-300 identical to exact": by["torch bf16"]["identical"] == 1.0,
+        f"torch bf16 dim {BF16_DIM} >= 2.5x faiss.knn at batch 256": knn["ms@256"] / proj["ms@256"] >= 2.5,
+        f"torch bf16 dim {BF16_DIM} top-300 identical to exact": proj["identical"] == 1.0,
     }
     ratios = {
         "flat/reduced @1": by["flat float32"]["ms@1"] / by["reduced"]["ms@1"],
@@ -249,6 +267,8 @@ def main(argv: list[str] | None = None) -> dict:
         "faiss.knn/torch bf16 @256": knn["ms@256"] / by["torch bf16"]["ms@256"],
         "faiss.knn/torch bf16 tensors @64": knn["ms@64"] / tb_rows[64],
         "faiss.knn/torch bf16 tensors @256": knn["ms@256"] / tb_rows[256],
+        f"faiss.knn/torch bf16 dim {BF16_DIM} @64": knn["ms@64"] / proj["ms@64"],
+        f"faiss.knn/torch bf16 dim {BF16_DIM} @256": knn["ms@256"] / proj["ms@256"],
         "keys/reduced scan bytes": keys.nbytes / (by["reduced"]["scan_MB"] * 1e6),
     }
     cols = [

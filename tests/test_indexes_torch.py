@@ -84,6 +84,72 @@ def test_bf16_shortlist_then_canonical_rescore(real):
     np.testing.assert_array_equal(res.scores, expect)  # scores are canonical, never bf16
 
 
+def test_projected_bf16_shortlist_is_exact_too(real):
+    """bf16 coordinates in a principal basis of dim < d, each row's residual bounding what the
+    projection leaves out: the same ids and scores as exact search."""
+    mem, q, exact = real
+    dim = mem.dim // 4
+    idx = mem.add_index("torch", name="bf16-proj", precision="bfloat16", dim=dim)
+    assert idx.scan.shape == (len(mem), dim + 32)
+    basis = idx.basis.numpy()
+    np.testing.assert_allclose(basis.T @ basis, np.eye(dim), atol=1e-12)
+    # each stored residual bounds the true one: ‖(k − μ) − V Vᵀ(k − μ)‖
+    c = mem.keys[:50].astype(np.float64) - mem.keys.astype(np.float64).mean(0)
+    true = np.linalg.norm(c - (c @ basis) @ basis.T, axis=1)
+    assert (idx._resid[:50].numpy() >= true).all()
+    assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (dim + 32) * 2 + len(mem) * 8 + mem.dim * dim * 8
+    res = mem.search(q, 300, index="bf16-proj")
+    np.testing.assert_array_equal(res.ids, exact.ids)
+    np.testing.assert_array_equal(res.scores, exact.scores)
+    lone = trajmem.Query(q.latents[3:4], q.fingerprint)
+    np.testing.assert_array_equal(mem.search(lone, 300, index="bf16-proj").ids, exact.ids[3:4])
+    for bad in (0, mem.dim, 2.5, True):
+        with pytest.raises(ConfigError, match="dim must be"):
+            mem.add_index("torch", name="x", precision="bfloat16", dim=bad)
+    with pytest.raises(ConfigError, match="needs precision='bfloat16'"):
+        mem.add_index("torch", name="x", dim=8)
+
+
+def test_a_tiny_projection_still_keeps_the_true_top_k(real):
+    """A 4-dimensional projection leaves most of each score to the residual bound: the
+    shortlists grow (towards the whole memory) but never lose a true top-K row."""
+    mem, q, exact = real
+    mem.add_index("torch", name="bf16-4", precision="bfloat16", dim=4)
+    res = mem.search(q, 30, index="bf16-4")
+    np.testing.assert_array_equal(res.ids, exact.ids[:, :30])
+    np.testing.assert_array_equal(res.scores, exact.scores[:, :30])
+
+
+def test_residual_bound_holds_where_cauchy_schwarz_is_tight():
+    """Keys in a 4-d subspace, and 30 of them leaning along one more direction e; queries lean
+    along e too. A 4-d projection misses exactly that shared lean, which the residual bound
+    ‖r_q‖·‖r_k‖ then equals: the leaning keys must stay in the shortlist and win."""
+    from trajmem.index.torch_index import TorchIndex
+
+    rng = np.random.default_rng(42)
+    n, d, k = 2000, 32, 20
+    u = np.zeros((n, d))
+    u[:, :4] = rng.standard_normal((n, 4))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    lean = np.zeros(n)
+    lean[rng.choice(n, 30, replace=False)] = 0.35
+    keys = u * np.sqrt(1 - lean**2)[:, None]
+    keys[:, d - 1] = lean
+    keys = keys.astype(np.float32)
+    q = np.zeros((8, d))
+    q[:, :4] = rng.standard_normal((8, 4))
+    q[:, :4] /= np.linalg.norm(q[:, :4], axis=1, keepdims=True)
+    q = q * np.sqrt(1 - 0.35**2)
+    q[:, d - 1] = 0.35
+    q = q.astype(np.float32)
+    idx = TorchIndex(keys, np.arange(n), precision="bfloat16", dim=4)
+    got = idx.search(torch.from_numpy(q), k, unchecked=True)
+    exact = (keys.astype(np.float64) @ q.astype(np.float64).T).astype(np.float32).T
+    want = np.stack([np.lexsort((np.arange(n), -row))[:k] for row in exact])
+    np.testing.assert_array_equal(got.rows.numpy(), want)
+    assert np.isin(want, np.flatnonzero(lean)).any()  # the leaning keys are among the winners
+
+
 def test_device_dtype_and_query_errors(real):
     mem, q, _ = real
     with pytest.raises(ConfigError, match="precision"):

@@ -91,6 +91,7 @@ class TorchIndex:
         device: str = "cpu",
         precision: Precision = "float32",
         alpha: float | None = None,
+        dim: int | None = None,
         reduced: Any = None,
         fingerprint: str | None = None,
         normalization: str = "flat",
@@ -106,6 +107,14 @@ class TorchIndex:
             raise ConfigError(f"alpha must be a number >= 1, got {alpha!r}")
         if reduced is not None and precision != "float32":
             raise ConfigError("the reduced torch index runs in float32; drop precision= or reduced=")
+        if dim is not None and precision != "bfloat16":
+            raise ConfigError(
+                f"dim= projects the bf16 keys; it needs precision='bfloat16' (got {precision!r})"
+            )
+        if dim is not None and (
+            isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or not 1 <= dim < keys.shape[1]
+        ):
+            raise ConfigError(f"dim must be an integer in 1..{keys.shape[1] - 1}, got {dim!r}")
         self.device = _device(torch, device)
         self.precision = precision
         default = reduced.alpha if reduced is not None else 1.0 if precision == "bfloat16" else 2.0
@@ -132,32 +141,58 @@ class TorchIndex:
             self.components = torch.as_tensor(reduced.components, device=self.device)
             self.scan = torch.as_tensor(reduced.z, device=self.device)
         elif precision == "bfloat16":
-            mean = np.asarray(keys, np.float64).mean(0) if self.n <= 16384 else _chunked_mean(keys)
-            self.mean = torch.as_tensor(mean.astype(np.float32), device=self.device)
-            scan = torch.zeros((self.n, self.d + _PAD), dtype=torch.bfloat16, device=self.device)
-            var = np.zeros(self.d)
-            norms = torch.empty(self.n, dtype=torch.float32, device=self.device)
-            for s in range(0, self.n, 4096):
-                blk = np.asarray(keys[s : s + 4096], np.float64) - mean
-                var += (blk * blk).sum(0)
-                b16 = (torch.as_tensor(np.asarray(keys[s : s + 4096]), device=self.device) - self.mean).to(
-                    torch.bfloat16
-                )
-                scan[s : s + len(b16), : self.d] = b16
-                norms[s : s + len(b16)] = torch.linalg.vector_norm(b16.float(), dim=1)
-            scan[:, self.d] = 1.0
-            self.scan = scan
-            # norms of the stored centred rows: they bound each row's error from AMX's float32 sums
-            self._norms = norms * (1 + self.d * 2.0**-24)  # room for the float32 sums of squares
-            self._var = torch.as_tensor((var / self.n).astype(np.float32), device=self.device)
-            rng = np.random.default_rng(seed)
-            sample = torch.as_tensor(np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)))
-            self._sample_scan = scan[sample.to(self.device)].contiguous()  # for the offset estimate
+            self._build_bf16(keys, dim, seed)
         self.name = (
             "torch"
             if reduced is None and precision == "float32"
             else ("torch:reduced" if reduced is not None else "torch:bfloat16")
+            + ("" if dim is None else f"-{int(dim)}")
         )
+
+    def _build_bf16(self, keys: np.ndarray, dim: int | None, seed: int) -> None:
+        """The bf16 scan: centred keys ``k − μ`` ``(N, d)``, or with ``dim`` their coordinates
+        ``z = Vᵀ(k − μ)`` ``(N, dim)`` in an orthonormal basis ``V`` of the keys' leading
+        principal directions, with each row's residual norm ‖(k − μ) − Vz‖ (float64 sums) for
+        the certificate; plus a column of ones for the offset, padding, norms and a sample."""
+        torch = _torch()
+        mean = np.asarray(keys, np.float64).mean(0) if self.n <= 16384 else _chunked_mean(keys)
+        self.mean = torch.as_tensor(mean.astype(np.float32), device=self.device)
+        self.basis = None
+        self._resid = None
+        if dim is not None:
+            self.basis = torch.as_tensor(_pca_basis(keys, mean, int(dim), seed), device=self.device)
+        width = self.d if self.basis is None else int(dim)
+        self._width = width
+        scan = torch.zeros((self.n, width + _PAD), dtype=torch.bfloat16, device=self.device)
+        var = torch.zeros(width, dtype=torch.float64, device=self.device)
+        norms = torch.empty(self.n, dtype=torch.float32, device=self.device)
+        resid = None if self.basis is None else torch.empty(self.n, dtype=torch.float64, device=self.device)
+        mean64 = torch.as_tensor(mean, device=self.device)
+        for s in range(0, self.n, 4096):
+            blk = torch.as_tensor(np.asarray(keys[s : s + 4096]), device=self.device)
+            if self.basis is None:
+                var += ((blk.double() - mean64) ** 2).sum(0)
+                b16 = (blk - self.mean).to(torch.bfloat16)
+            else:
+                c = blk.double() - mean64
+                z = c @ self.basis
+                var += (z * z).sum(0)
+                # ‖c − Vz‖² = ‖c‖² − ‖z‖² for orthonormal V (float64: ~1e-16 of ‖c‖², far
+                # below a residual's square here; the slack covers it)
+                resid[s : s + len(z)] = torch.sqrt(((c * c).sum(1) - (z * z).sum(1)).clamp_min(0) + 1e-14)
+                b16 = z.to(torch.bfloat16)
+            scan[s : s + len(b16), :width] = b16
+            norms[s : s + len(b16)] = torch.linalg.vector_norm(b16.float(), dim=1)
+        scan[:, width] = 1.0
+        self.scan = scan
+        # norms of the stored rows: they bound each row's error from AMX's float32 sums
+        self._norms = norms * (1 + width * 2.0**-24)  # room for the float32 sums of squares
+        if resid is not None:
+            self._resid = (resid * (1 + 1e-6)).float() * (1 + 2.0**-23)  # rounded up to float32
+        self._var = (var / self.n).float()
+        rng = np.random.default_rng(seed)
+        sample = torch.as_tensor(np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)))
+        self._sample_scan = scan[sample.to(self.device)].contiguous()  # for the offset estimate
 
     # -- bytes -----------------------------------------------------------------------------
     @property
@@ -166,7 +201,8 @@ class TorchIndex:
         if self.scan is None:
             return int(self.keys.numel() * 4)
         if self.reduced is None:
-            return int((self.scan.numel() + self._sample_scan.numel()) * 2 + self._norms.numel() * 4)
+            extra = 0 if self.basis is None else self.basis.numel() * 8 + self._resid.numel() * 4
+            return int((self.scan.numel() + self._sample_scan.numel()) * 2 + self._norms.numel() * 4 + extra)
         extra = self.components.numel() * 4 if self.reduced is not None else 0
         return int(self.scan.numel() * self.scan.element_size() + extra)
 
@@ -241,11 +277,11 @@ class TorchIndex:
                 keep = scores >= (kth - np.float32(shortlist_slack(self.d)))[:, None]
                 out.extend(torch.nonzero(row)[:, 0] for row in keep)
             elif cutoff is not None and row_filter is None:
-                for rows, hint in _top_above(scores, cutoff, m, err, self._norms, k):
+                for rows, hint in _top_above(scores, cutoff, m, err, (self._norms, self._resid), k):
                     out.append(rows)
                     likely.append(hint)
             elif cutoff is not None:  # bf16 with exclusions: the same certificate, whole rows
-                e = err[0][:, None] + err[1][:, None] * self._norms[None, :]
+                e = _row_err(err, self._norms, self._resid)
                 keep = _kept(scores, e, k, m)[0] & torch.isfinite(scores)
                 out.extend(torch.nonzero(row)[:, 0] for row in keep)
             else:
@@ -256,13 +292,25 @@ class TorchIndex:
     def _bf16_scores(self, qq, k: int, m: int):
         """bf16 scores ``(b, N)`` offset by each query's estimated K-th centred score, a cutoff
         ``(b,)`` above which about 4·m rows are expected (from the same sample), and per query
-        the bound on a score's error before its rounding to bf16 as ``(base (b,), slope (b,))``:
-        ``base + slope·‖row‖`` for a stored row of norm ``‖row‖`` (:func:`_kept`). It covers the
-        keys' and the query's rounding to bf16 (:meth:`_margin`), AMX's float32 sums and the
-        float32 ``k − μ`` behind the stored keys."""
+        the bound on a score's error before its rounding to bf16 as ``(base, slope, resid)``
+        (each ``(b,)``; ``resid`` ``None`` without a projection): ``base + slope·‖row‖ +
+        resid·ρ`` for a stored row of norm ``‖row‖`` and residual norm ``ρ`` (:func:`_kept`).
+        It covers the keys' and the query's rounding to bf16 (:meth:`_margin`), AMX's float32
+        sums, the float32 ``k − μ`` behind unprojected keys, and with a projection ``V`` the
+        part of the score it leaves out: ``|q·(k − μ − Vz)| <= ‖q − VVᵀq‖·ρ`` (Cauchy–Schwarz;
+        both residuals are orthogonal to ``V``)."""
         torch = _torch()
-        qb = torch.zeros((len(qq), self.d + _PAD), dtype=torch.bfloat16, device=self.device)
-        qb[:, : self.d] = qq.to(torch.bfloat16)
+        w = self._width
+        resid = None
+        if self.basis is None:
+            proj = qq
+        else:  # float64, so that the projection's own error is ~1e-13, not float32's ~1e-5
+            q64 = qq.double()
+            proj = q64 @ self.basis
+            resid = torch.sqrt(((q64 * q64).sum(1) - (proj * proj).sum(1)).clamp_min(0) + 1e-14)
+            resid = (resid * (1 + 1e-6)).float() * (1 + 2.0**-23)
+        qb = torch.zeros((len(qq), w + _PAD), dtype=torch.bfloat16, device=self.device)
+        qb[:, :w] = proj.to(torch.bfloat16)
         est = (qb @ self._sample_scan.T).float()  # (b, S): centred scores of a seeded sample
         n_s = est.shape[1]
 
@@ -272,7 +320,7 @@ class TorchIndex:
         srt = torch.topk(est, rank(4 * m) + 1, dim=1).values
         c = srt[:, rank(k)]
         c_b = c.to(torch.bfloat16)
-        qb[:, self.d] = -c_b
+        qb[:, w] = -c_b
         # one query: a matrix-vector product (70–77 ms here against 170–206 ms for a one-column
         # matmul, N = 110,335); small batches: (N, d) @ (d, b) (its transpose used as a view)
         # runs ~15 % faster than (b, d) @ (d, N); from ~128 queries the latter is faster
@@ -281,16 +329,16 @@ class TorchIndex:
         else:
             scores = (self.scan @ qb.T).T if len(qq) < 128 else qb @ self.scan.T
         # Σ|products| <= ‖stored row‖·‖query‖ + |offset|; each float32 rounding is relative to it
-        rel = (float32_error_bound(self.d + 1) + 2.0**-24) * (1 + 1e-6)
-        slope = rel * torch.linalg.vector_norm(qb[:, : self.d].float(), dim=1)
-        base = self._margin(qq) + rel * c_b.float().abs()
-        return scores, (srt[:, -1] - c_b.float()) - 1e-3, (base, slope)
+        rel = (float32_error_bound(w + 1) + 2.0**-24) * (1 + 1e-6)
+        slope = rel * torch.linalg.vector_norm(qb[:, :w].float(), dim=1)
+        base = self._margin(proj) + rel * c_b.float().abs() + (0.0 if resid is None else 1e-12)
+        return scores, (srt[:, -1] - c_b.float()) - 1e-3, (base, slope, resid)
 
     def _margin(self, qq):
-        """Per query, 6σ of the bf16 rounding error of a centred score under the independent
-        rounding model: keys and query both rounded to 8 significant bits (u = 2⁻⁸), error
-        variance u²/3 · Σ qᵢ² E[cᵢ²] for each (a failure probability of ~2e-9 per score under
-        that model)."""
+        """Per query ``qq (b, w)`` (the query, or its projection), 6σ of the bf16 rounding error
+        of a centred score under the independent rounding model: keys and query both rounded
+        to 8 significant bits (u = 2⁻⁸), error variance u²/3 · Σ qᵢ² E[cᵢ²] for each, cᵢ the
+        stored coordinates (a failure probability of ~2e-9 per score under that model)."""
         torch = _torch()
         u = 2.0**-8
         return 6.0 * u * np.sqrt(2.0 / 3.0) * torch.sqrt((qq.float() ** 2) @ self._var)
@@ -402,23 +450,38 @@ def _kept(vals, err, k: int, m: int):
     return keep, kth_lo
 
 
-def _top_above(scores, cutoff, m: int, err, norms, k: int) -> list:
+def _row_err(err, norms, resid, i: int | None = None, idx=None):
+    """The error bound of :meth:`TorchIndex._bf16_scores` per (query, row): ``(b, N)`` for all
+    queries and rows, or ``(len(idx),)`` for query ``i`` and rows ``idx``."""
+    base, slope, rq = err
+    if i is None:
+        e = base[:, None] + slope[:, None] * norms[None, :]
+        return e if rq is None else e + rq[:, None] * resid[None, :]
+    n = norms if idx is None else norms[idx]
+    e = base[i] + slope[i] * n
+    return e if rq is None else e + rq[i] * (resid if idx is None else resid[idx])
+
+
+def _top_above(scores, cutoff, m: int, err, rownorms, k: int) -> list:
     """Per row, every entry of ``scores (b, N)`` that :func:`_kept` keeps, from the error bound
-    ``base + slope·norms`` (``err = (base (b,), slope (b,))``, ``norms (N,)``): all go to the
-    re-score, with a mask of the ``k`` best among them (all false where more than ``4·m``
-    candidates came). Only entries above ``cutoff (b,)`` are examined where at least ``m`` lie
-    above it and no entry below it can be kept."""
+    of :func:`_row_err` (``err = (base, slope, resid)`` per query, ``rownorms = (norms (N,),
+    residuals (N,) or None)``): all go to the re-score, with a mask of the ``k`` best among
+    them (all false where more than ``4·m`` candidates came). Only entries above ``cutoff
+    (b,)`` are examined where at least ``m`` lie above it and no entry below it can be kept."""
     torch = _torch()
+    norms, resid = rownorms
     low = cutoff.to(scores.dtype)
     low = torch.where(low.float() > cutoff, torch.nextafter(low, torch.full_like(low, -1.0)), low)
     mask = (scores >= low[:, None]).contiguous()  # low <= cutoff: never fewer rows than the cutoff keeps
     hit = torch.nonzero(mask)
     bounds = torch.searchsorted(hit[:, 0].contiguous(), torch.arange(len(scores) + 1, device=scores.device))
     bounds = bounds.tolist()
-    base, slope = err
+    base, slope, rq = err
     # the largest hi of an entry below low (hi grows with v, and every row's norm <= the largest)
     lowf = low.float()
     below = lowf + _BF16_REL * lowf.abs() + base + slope * float(norms.max())
+    if rq is not None:
+        below = below + rq * float(resid.max())
     below = below.tolist()
     out = []
     for i in range(len(scores)):
@@ -426,19 +489,50 @@ def _top_above(scores, cutoff, m: int, err, norms, k: int) -> list:
         whole = len(idx) < m
         if not whole:
             vals = scores[i, idx].float()
-            e = base[i] + slope[i] * norms[idx]
-            keep, kth_lo = _kept(vals, e, k, m)
+            keep, kth_lo = _kept(vals, _row_err(err, norms, resid, i, idx), k, m)
             whole = below[i] >= float(kth_lo)
         if whole:  # the subset is not enough: the whole row
             idx = torch.arange(scores.shape[1], device=scores.device)
             vals = scores[i].float()
-            keep, _ = _kept(vals, base[i] + slope[i] * norms, k, m)
+            keep, _ = _kept(vals, _row_err(err, norms, resid, i), k, m)
         idx, vals = idx[keep], vals[keep]
         hint = torch.zeros(len(idx), dtype=torch.bool, device=scores.device)
         if len(idx) <= 4 * m:  # where bf16 cannot order the candidates its K best say nothing
             hint[torch.topk(vals, min(k, len(vals)), sorted=False).indices] = True
         out.append((idx, hint))
     return out
+
+
+def _pca_basis(keys: np.ndarray, mean: np.ndarray, dim: int, seed: int) -> np.ndarray:
+    """An orthonormal basis ``(d, dim)`` float64 of a subspace holding the keys' mean and their
+    leading ``dim − 1`` principal directions (randomised SVD of a seeded sample of centred
+    rows, ``torch.pca_lowrank``), in random (seeded) axes.
+
+    Any orthonormal basis keeps the certificate sound; this one keeps it tight. The mean's
+    direction: queries are not centred, so without it every query would carry ‖μ‖'s share in
+    its residual. The random rotation: principal coordinates pile a row's energy into a few
+    large values, whose bf16 rounding (8 bits, relative) would cost ~30× the error of the
+    original coordinates; rotated, the energy spreads evenly again."""
+    torch = _torch()
+    n, d = keys.shape
+    rng = np.random.default_rng(seed)
+    take = np.sort(rng.choice(n, size=min(n, max(4 * dim, 16384)), replace=False))
+    a = torch.as_tensor((np.asarray(keys[take], np.float64) - mean).astype(np.float32))
+    q = min(dim - 1, *a.shape)
+    cols = [torch.as_tensor(mean, dtype=torch.float64)[:, None]]
+    if q > 0:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            _, _, v = torch.pca_lowrank(a, q=q, center=False, niter=3)
+        cols.append(v.double())
+    if 1 + q < dim:  # fewer sampled rows than dim: seeded random directions fill the rest
+        cols.append(torch.as_tensor(rng.standard_normal((d, dim - 1 - q))))
+    basis, r = torch.linalg.qr(torch.cat(cols, dim=1))
+    basis = basis * torch.sign(torch.diagonal(r))[None, :]
+    rot, _ = torch.linalg.qr(torch.as_tensor(rng.standard_normal((dim, dim))))
+    basis = basis @ rot
+    basis, _ = torch.linalg.qr(basis)  # orthonormal to float64's precision after the product
+    return basis.numpy()
 
 
 def _chunked_mean(keys: np.ndarray) -> np.ndarray:
