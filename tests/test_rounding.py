@@ -91,6 +91,9 @@ def test_kernel_sums_within_the_float64_bound_of_the_exact_product():
     assert kernels.gather_dot64(keys.astype(np.float64), rows, q) is None  # not float32: numpy's turn
     with pytest.raises(ValueError, match="queries must have shape"):
         kernels.gather_dot64(keys, rows, q[:, :-1])
+    for bad in (-1, 50):  # never a read outside the keys
+        with pytest.raises(IndexError, match=f"row {bad} is outside the 50 rows"):
+            kernels.gather_dot64(keys, np.array([0, bad]), q)
 
 
 def test_compiled_and_numpy_paths_give_identical_batches(monkeypatch):

@@ -500,7 +500,8 @@ class TrajectoryMemory:
         ``spec``: ``"reduced"`` (PCA projection; ``dim=``/``alpha=`` or chosen from
         ``target_recall=`` at build time, see :meth:`ReducedIndex.build`), ``"faiss:<factory
         string>"`` (``alpha=``), or ``"torch"`` (``device=``, ``precision="float32"|"bfloat16"``,
-        ``alpha=``, ``reduced=True`` or a dict of reduced-index parameters). Search with
+        ``alpha=``, ``dim=`` for bf16 coordinates in a principal basis, ``reduced=True`` or a
+        dict of reduced-index parameters; see :class:`~trajmem.index.torch_index.TorchIndex`). Search with
         ``mem.search(q, k, index=name)``; results are re-scored canonically.
 
         Reduced and FAISS indexes are saved beside the memory's file (``<file>.indexes/``,

@@ -18,7 +18,7 @@ import math
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from threading import Lock
 
 import numpy as np
@@ -127,7 +127,7 @@ def _dots64(keys: np.ndarray, rows: np.ndarray, queries64: np.ndarray, n_threads
     is not a pool worker) when there are enough of them."""
     parts = [rows] if n_threads <= 1 or len(rows) < 128 else np.array_split(rows, n_threads)
     if len(parts) > 1:
-        with _one_blas_thread():
+        with _one_blas_thread() if not kernels.available() else nullcontext():
             return np.concatenate(list(thread_pool().map(lambda r: _dots64(keys, r, queries64), parts)))
     fast = kernels.gather_dot64(keys, rows, queries64)
     if fast is not None:
@@ -378,9 +378,10 @@ _BLAS_STATE: dict = {"users": 0, "limiter": None, "controller": None}
 @contextmanager
 def _one_blas_thread():
     """numpy's BLAS on one thread while any caller is inside (reference-counted, so that
-    concurrent searches restore the user's setting only when the last of them leaves): the
-    grouped pass runs small matrix products on every core at once, and OpenBLAS threading each
-    of them as well made them serialise."""
+    concurrent searches restore the user's setting only when the last of them leaves): without
+    the compiled kernel the grouped pass runs small matrix products on every core at once, and
+    OpenBLAS threading each of them as well made them serialise. (Process-wide while it lasts:
+    threadpoolctl has no per-thread limit.)"""
     with _BLAS_LOCK:
         if _BLAS_STATE["users"] == 0:
             if _BLAS_STATE["controller"] is None:
@@ -426,10 +427,11 @@ def _grouped_topk(
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """:func:`_one` for a batch of ordinary shortlists ``rows`` (sorted, distinct), with no
     float32 prefilter: similar queries shortlist many of the same rows (at batch 256 on the
-    paper's memory, groups of four read 55 % of the rows their queries read one by one), so
-    each group's distinct rows are read and widened once, a block at a time, and multiplied by
-    all its queries in one small float64 matrix product. The products sum in another order
-    than a matrix-vector product; :func:`correctly_rounded` makes the scores the same."""
+    paper's memory, groups of four read 70 % of the rows their queries read one by one), so
+    each group's distinct rows are read once and multiplied by all its queries (the compiled
+    kernel, or numpy's widened blocks and one small float64 matrix product each). The products
+    sum in another order than a matrix-vector product; :func:`correctly_rounded` makes the
+    scores the same."""
     groups = _groups(queries64, GROUP_QUERIES)
     out: list = [None] * len(rows)
     queue = iter(groups)
@@ -447,7 +449,7 @@ def _grouped_topk(
                 at = np.searchsorted(union, rows[i])
                 out[i] = _top(keys, rows[i], table[at, j], queries64[i], ids, k)
 
-    with _one_blas_thread():
+    with _one_blas_thread() if not kernels.available() else nullcontext():
         if n_threads > 1 and len(groups) > 1:
             list(thread_pool().map(worker, range(min(n_threads, len(groups)))))
         else:

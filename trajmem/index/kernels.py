@@ -44,12 +44,15 @@ def available() -> bool:
 def gather_dot64(keys: np.ndarray, rows: np.ndarray, queries64: np.ndarray) -> np.ndarray | None:
     """float64 scores ``(len(rows), len(queries64))`` of the float32 rows ``keys[rows]`` against
     float64 queries ``(nq, d)``, or ``None`` where the kernel is missing or ``keys`` is not a
-    C-contiguous float32 array (the caller then uses numpy). ``rows`` must be valid row numbers
-    (they come from an index and were checked). Releases the GIL while it runs."""
+    C-contiguous float32 array (the caller then uses numpy). A row number outside the keys
+    raises ``IndexError`` (the C code reads no bounds). Releases the GIL while it runs."""
     fn = _lib()
     if fn is None or keys.dtype != np.float32 or keys.ndim != 2 or not keys.flags.c_contiguous:
         return None
     rows = np.ascontiguousarray(rows, np.int64)
+    if len(rows) and (int(rows.min()) < 0 or int(rows.max()) >= len(keys)):  # C reads no bounds
+        bad = int(rows.min()) if int(rows.min()) < 0 else int(rows.max())
+        raise IndexError(f"row {bad} is outside the {len(keys)} rows of the keys")
     q = np.ascontiguousarray(queries64, np.float64)
     if q.ndim != 2 or q.shape[1] != keys.shape[1]:
         raise ValueError(f"queries must have shape (nq, {keys.shape[1]}), got {q.shape}")

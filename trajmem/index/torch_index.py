@@ -23,6 +23,11 @@ Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
   best by bf16 are passed on as ``likely``
   (:class:`~trajmem.index.base.Shortlists`): the re-score takes them to float64 at once and
   sends only the rest through its float32 prefilter.
+- ``precision="bfloat16", dim=r``: the same stage on the bf16 coordinates ``Vᵀ(k − μ)`` in an
+  orthonormal basis ``V (d, r)`` of the mean and the leading principal directions (randomly
+  rotated, :func:`_pca_basis`); each row's residual norm ``ρ`` joins its error bound as
+  ``‖q − VVᵀq‖·ρ``, so the shortlist still holds the true top-K, from a scan ``d/r`` times
+  smaller.
 - ``reduced=``: the projected keys of a :class:`ReducedIndex` as a tensor (float32).
 
 On the CPU the re-score runs the canonical code of :mod:`~trajmem.index.canonical` on
