@@ -63,11 +63,15 @@ def test_killed_writer_leaves_old_or_new(tmp_path, ext):
     rng = random.Random(42)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     seen = set()
-    kills = 12
-    for _ in range(kills):
+    kills = 0
+    # 12 kills within 0.5 s of the start; on a slow moment of the machine the writer may not
+    # get past one stage that soon, so up to 12 more, later, until two stages have been seen
+    while kills < 12 or (len(seen) < 2 and kills < 24):
+        late = kills >= 12
+        kills += 1
         child = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, env=env)
         assert child.stdout.readline().strip() == b"ready"
-        time.sleep(rng.uniform(0.0, 0.5))
+        time.sleep(rng.uniform(0.0, 2.0 if late else 0.5))
         child.send_signal(signal.SIGKILL)
         child.wait()
         mem = trajmem.TrajectoryMemory.load(path, verify=True)

@@ -4,6 +4,7 @@ exact rational arithmetic, on scores built to sit on and next to float32 roundin
 
 from __future__ import annotations
 
+import os
 import threading
 from fractions import Fraction
 
@@ -69,6 +70,8 @@ def test_the_compiled_kernel_is_built_where_a_compiler_is():
 
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler here: trajmem runs on numpy alone")
+    if os.environ.get("TRAJMEM_NO_KERNELS"):
+        pytest.skip("TRAJMEM_NO_KERNELS switches the kernel off")
     assert kernels.available(), "setup.py should have compiled trajmem/index/_kernels.c"
 
 
