@@ -432,29 +432,40 @@ def _grouped_topk(
     kernel, or numpy's widened blocks and one small float64 matrix product each). The products
     sum in another order than a matrix-vector product; :func:`correctly_rounded` makes the
     scores the same."""
-    groups = _groups(queries64, GROUP_QUERIES)
     out: list = [None] * len(rows)
-    queue = iter(groups)
+
+    def work(grp: list[int]) -> None:
+        union = np.unique(np.concatenate([rows[i] for i in grp]))
+        table = _dots64(keys, union, queries64[grp])
+        for j, i in enumerate(grp):
+            at = np.searchsorted(union, rows[i])
+            out[i] = _top(keys, rows[i], table[at, j], queries64[i], ids, k)
+
+    with _one_blas_thread() if not kernels.available() else nullcontext():
+        _each(_groups(queries64, GROUP_QUERIES), work, n_threads)
+    return out
+
+
+def _each(items: list, work, n_threads: int) -> None:
+    """``work(item)`` for every item, on ``n_threads`` workers of the pool that each take the
+    next item as they finish one (items differ in cost by 20× within a batch), or in this
+    thread when one suffices."""
+    if n_threads <= 1 or len(items) <= 1:
+        for item in items:
+            work(item)
+        return
+    queue = iter(items)
     lock = Lock()
 
     def worker(_: int) -> None:
         while True:
             with lock:
-                grp = next(queue, None)
-            if grp is None:
+                item = next(queue, None)
+            if item is None:
                 return
-            union = np.unique(np.concatenate([rows[i] for i in grp]))
-            table = _dots64(keys, union, queries64[grp])
-            for j, i in enumerate(grp):
-                at = np.searchsorted(union, rows[i])
-                out[i] = _top(keys, rows[i], table[at, j], queries64[i], ids, k)
+            work(item)
 
-    with _one_blas_thread() if not kernels.available() else nullcontext():
-        if n_threads > 1 and len(groups) > 1:
-            list(thread_pool().map(worker, range(min(n_threads, len(groups)))))
-        else:
-            worker(0)
-    return out
+    list(thread_pool().map(worker, range(min(n_threads, len(items)))))
 
 
 def canonical_topk(
@@ -512,20 +523,5 @@ def canonical_topk(
     def work(i: int) -> None:
         out_rows[i], out_scores[i] = _one(keys, dist[i][0], queries64[i], ids, k, dist[i][1])
 
-    if n_threads <= 1 or len(todo) <= 1:
-        for i in todo:
-            work(i)
-    else:  # n_threads workers, each taking the next query from a shared queue
-        queue = iter(todo)
-        lock = Lock()
-
-        def worker(_: int) -> None:
-            while True:
-                with lock:
-                    i = next(queue, None)
-                if i is None:
-                    return
-                work(i)
-
-        list(thread_pool().map(worker, range(n_threads)))
+    _each(todo, work, n_threads)
     return out_rows, out_scores
