@@ -48,7 +48,13 @@ import numpy as np
 
 from ..errors import ConfigError, InvalidKError, NonFiniteError, ShapeError, ZeroNormError
 from .base import RowFilter, Shortlists
-from .canonical import canonical_topk, correctly_rounded, float32_error_bound, shortlist_slack
+from .canonical import (
+    canonical_topk,
+    correctly_rounded,
+    float32_error_bound,
+    float64_error_bound,
+    shortlist_slack,
+)
 
 Precision = Literal["float32", "bfloat16"]
 _PAD = 32  # bf16 keys get 32 extra columns (the offset column, then zeros): AMX tiles stay whole
@@ -182,9 +188,7 @@ class TorchIndex:
                 c = blk.double() - mean64
                 z = c @ self.basis
                 var += (z * z).sum(0)
-                # ‖c − Vz‖² = ‖c‖² − ‖z‖² for orthonormal V (float64: ~1e-16 of ‖c‖², far
-                # below a residual's square here; the slack covers it)
-                resid[s : s + len(z)] = torch.sqrt(((c * c).sum(1) - (z * z).sum(1)).clamp_min(0) + 1e-14)
+                resid[s : s + len(z)] = _residual_norm(c, z)
                 b16 = z.to(torch.bfloat16)
             scan[s : s + len(b16), :width] = b16
             norms[s : s + len(b16)] = torch.linalg.vector_norm(b16.float(), dim=1)
@@ -312,8 +316,7 @@ class TorchIndex:
         else:  # float64, so that the projection's own error is ~1e-13, not float32's ~1e-5
             q64 = qq.double()
             proj = q64 @ self.basis
-            resid = torch.sqrt(((q64 * q64).sum(1) - (proj * proj).sum(1)).clamp_min(0) + 1e-14)
-            resid = (resid * (1 + 1e-6)).float() * (1 + 2.0**-23)
+            resid = (_residual_norm(q64, proj) * (1 + 1e-6)).float() * (1 + 2.0**-23)
         qb = torch.zeros((len(qq), w + _PAD), dtype=torch.bfloat16, device=self.device)
         qb[:, :w] = proj.to(torch.bfloat16)
         est = (qb @ self._sample_scan.T).float()  # (b, S): centred scores of a seeded sample
@@ -336,7 +339,10 @@ class TorchIndex:
         # Σ|products| <= ‖stored row‖·‖query‖ + |offset|; each float32 rounding is relative to it
         rel = (float32_error_bound(w + 1) + 2.0**-24) * (1 + 1e-6)
         slope = rel * torch.linalg.vector_norm(qb[:, :w].float(), dim=1)
-        base = self._margin(proj) + rel * c_b.float().abs() + (0.0 if resid is None else 1e-12)
+        base = self._margin(proj) + rel * c_b.float().abs()
+        if resid is not None:  # the float64 projections of query and keys (‖k − μ‖ <= 2)
+            qnorm = torch.linalg.vector_norm(qq.float(), dim=1)
+            base = base + 4 * np.sqrt(w) * float64_error_bound(self.d) * qnorm
         return scores, (srt[:, -1] - c_b.float()) - 1e-3, (base, slope, resid)
 
     def _margin(self, qq):
@@ -506,6 +512,15 @@ def _top_above(scores, cutoff, m: int, err, rownorms, k: int) -> list:
             hint[torch.topk(vals, min(k, len(vals)), sorted=False).indices] = True
         out.append((idx, hint))
     return out
+
+
+def _residual_norm(x, z):
+    """``‖x − Vz‖`` per row from ``x (n, d)`` and its coordinates ``z = Vᵀx (n, w)`` (float64,
+    ``V`` orthonormal): ``√(‖x‖² − ‖z‖²)``, with room for the float64 sums (γ_d of each) and for
+    ``V`` being orthonormal only to float64's precision, so never below the true value."""
+    xx, zz = (x * x).sum(1), (z * z).sum(1)
+    slack = 2 * float64_error_bound(x.shape[1]) * (xx + zz) + 1e-14
+    return ((xx - zz).clamp_min(0) + slack).sqrt()
 
 
 def _pca_basis(keys: np.ndarray, mean: np.ndarray, dim: int, seed: int) -> np.ndarray:
