@@ -74,24 +74,8 @@ def rescore(keys: np.ndarray, rows: np.ndarray, query: np.ndarray, block_bytes: 
     gathered and widened in blocks of about ``block_bytes`` so that no float64 copy of more than
     a block ever exists. ``rows`` must be valid row numbers (they come from an index).
     """
-    d = keys.shape[1]
-    query = np.ascontiguousarray(query, dtype=np.float64)
-    fast = kernels.gather_dot64(keys, rows, query[None])
-    if fast is not None:
-        return fast[:, 0]
-    step = max(1, block_bytes // (8 * d))
-    out = np.empty(len(rows), dtype=np.float64)
-    buf32 = np.empty((min(step, len(rows)), d), dtype=keys.dtype)
-    buf64 = np.empty((min(step, len(rows)), d), dtype=np.float64)
-    for i in range(0, len(rows), step):
-        r = rows[i : i + step]
-        m = len(r)
-        # mode="raise" with out= gathers into a hidden copy of out first (as costly as the
-        # gather itself); the rows come from an index, so "clip" never changes one.
-        np.take(keys, r, axis=0, out=buf32[:m], mode="clip")
-        np.copyto(buf64[:m], buf32[:m])
-        np.dot(buf64[:m], query, out=out[i : i + m])
-    return out
+    step = max(1, block_bytes // (8 * keys.shape[1]))
+    return _dots64(keys, rows, np.ascontiguousarray(query, np.float64)[None], block_rows=step)[:, 0]
 
 
 def _gather_dot32(
@@ -120,26 +104,37 @@ def _distinct(rows: np.ndarray, likely: np.ndarray | None) -> tuple[np.ndarray, 
     return r[first], lk
 
 
-def _dots64(keys: np.ndarray, rows: np.ndarray, queries64: np.ndarray, n_threads: int = 1) -> np.ndarray:
+def _dots64(
+    keys: np.ndarray,
+    rows: np.ndarray,
+    queries64: np.ndarray,
+    n_threads: int = 1,
+    block_rows: int | None = None,
+) -> np.ndarray:
     """float64 scores ``(len(rows), nq)`` of ``keys[rows]`` against ``queries64 (nq, d)``: the
-    compiled kernel, else numpy (blocks of rows gathered, widened and multiplied by all the
-    queries at once); the rows split across ``n_threads`` of the pool (only for a caller that
-    is not a pool worker) when there are enough of them."""
+    compiled kernel, else numpy (blocks of ``block_rows`` rows, :data:`GROUP_BLOCK_ROWS` unless
+    given, gathered, widened and multiplied by all the queries at once); the rows split across
+    ``n_threads`` of the pool (only for a caller that is not a pool worker) when there are
+    enough of them. :func:`rescore` is its one-query form."""
     parts = [rows] if n_threads <= 1 or len(rows) < 128 else np.array_split(rows, n_threads)
     if len(parts) > 1:
         with _one_blas_thread() if not kernels.available() else nullcontext():
-            return np.concatenate(list(thread_pool().map(lambda r: _dots64(keys, r, queries64), parts)))
+            parts = thread_pool().map(lambda r: _dots64(keys, r, queries64, 1, block_rows), parts)
+            return np.concatenate(list(parts))
     fast = kernels.gather_dot64(keys, rows, queries64)
     if fast is not None:
         return fast
     d = keys.shape[1]
+    block_rows = block_rows or GROUP_BLOCK_ROWS
     q_t = np.ascontiguousarray(queries64, np.float64).T
     out = np.empty((len(rows), q_t.shape[1]), np.float64)
-    b32 = np.empty((min(GROUP_BLOCK_ROWS, len(rows)), d), keys.dtype)
+    b32 = np.empty((min(block_rows, len(rows)), d), keys.dtype)
     b64 = np.empty((len(b32), d), np.float64)
-    for s in range(0, len(rows), GROUP_BLOCK_ROWS):
-        r = rows[s : s + GROUP_BLOCK_ROWS]
+    for s in range(0, len(rows), block_rows):
+        r = rows[s : s + block_rows]
         m = len(r)
+        # mode="raise" with out= gathers into a hidden copy of out first (as costly as the
+        # gather itself); the rows come from an index, so "clip" never changes one.
         np.take(keys, r, axis=0, out=b32[:m], mode="clip")
         np.copyto(b64[:m], b32[:m])
         np.dot(b64[:m], q_t, out=out[s : s + m])
