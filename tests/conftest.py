@@ -4,6 +4,7 @@ tests that need it skip with a clear reason when it is absent."""
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,12 @@ REPO = Path(__file__).resolve().parents[1]
 DATA_DIR = Path(os.environ.get("TRAJMEM_DATA", REPO.parent / "shared" / "data"))
 WINDOWS = DATA_DIR / "real_windows.npz"
 VOCAB = DATA_DIR / "vocab_nuplan_8192.npy"
+# NAVSIM v2.2 and nuPlan-devkit are not on the registries: their real sources lie in
+# ../shared/vendor and go on the path (appended, so nothing installed is shadowed)
+VENDOR = Path(os.environ.get("TRAJMEM_VENDOR", REPO.parent / "shared" / "vendor"))
+for _sub in ("navsim", "nuplan-devkit"):
+    if (VENDOR / _sub).is_dir() and str(VENDOR / _sub) not in sys.path:
+        sys.path.append(str(VENDOR / _sub))
 
 settings.register_profile(
     "trajmem",

@@ -2,6 +2,7 @@
 real nuScenes scenes, the tracker, the label store and command, the NAVSIM adapter's absence."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -80,8 +81,10 @@ def test_driving_into_a_stopped_car_is_an_at_fault_collision():
 
 
 def test_time_to_collision_within_one_second():
-    scene = straight_scene(agents=[(20 + 42.0, 0.0, 0.0)])
-    late = profile([10, 10, 10, 10, 10, 10, 3, 0])  # stops ~6 m short, but 1 s at 10 m/s reaches it
+    # NAVSIM's tracker brakes ahead of this reference and stops ~1 m short of the car; 0.9 s
+    # ahead at its speed it reaches it
+    scene = straight_scene(agents=[(20 + 37.0, 0.0, 0.0)])
+    late = profile([10, 10, 10, 10, 10, 10, 3, 0])
     lab = label(scene, [late])
     assert lab.nc[0, 0] == 1.0 and lab.ttc[0, 0] == 0.0
     early = profile([8, 6, 4, 2, 0.5, 0, 0, 0])
@@ -108,7 +111,9 @@ def test_stopping_short_of_the_human_progress():
     half = profile(np.full(8, V / 2))
     lab = label(scene, [CRUISE, half])
     assert lab.ep[0, 0] == pytest.approx(1.0, abs=0.02)
-    assert lab.ep[0, 1] == pytest.approx(0.5, abs=0.08)
+    # half the human's speed from the logged 10 m/s: the tracker needs ~2 s to slow down, so a
+    # little more than half the progress
+    assert 0.5 < lab.ep[0, 1] < 0.7
     stopped = straight_scene()
     stopped.ego[:, 0] = 200.0
     stopped.ego[:, 3] = 0.0
@@ -127,7 +132,7 @@ def test_tracker_follows_feasible_trajectories_and_not_infeasible_ones():
     s = trajmem.synth.generate(300, seed=42)
     tr, ref = track(s.future, s.speed), reference(s.future)
     err = np.hypot(tr.x - ref[..., 0], tr.y - ref[..., 1])
-    assert np.median(err.max(1)) < 0.3 and err.mean() < 0.15
+    assert np.median(err.max(1)) < 0.4 and err.mean() < 0.3  # NAVSIM's LQR lags by design
     jump = profile(np.full(8, V), [0, 0, 20, 20, 20, 20, 20, 20])[None]
     tj, rj = track(jump, V), reference(jump)
     assert np.hypot(tj.x - rj[..., 0], tj.y - rj[..., 1]).max() > 5.0
@@ -175,7 +180,9 @@ def test_real_scenes_label_shapes_ranges_and_the_human(real_scenes):
     lab = ev.label([(sc.name, t) for t in times], np.stack([vocab[:50]] * len(times)))
     for f, v in lab.as_dict().items():
         assert v.shape == (len(times), 50)
-        if f != "progress":
+        if f == "ec":
+            assert np.isnan(v).all()  # needs the previous frame's plan
+        elif f != "progress":
             assert ((v >= 0) & (v <= 1)).all(), f
     r = ev.label_one(sc, int(times[0]), vocab[:5])
     assert r["_human"]["dac"] == 1.0 and r["_human"]["nc"] == 1.0
@@ -238,14 +245,13 @@ def test_label_command(real_scenes, tmp_path, capsys):
     assert out["scene_times"] >= 2 and LabelSet.load(tmp_path / "l.h5").ids.shape[1] == 10
 
 
-def test_navsim_adapter_absent_is_a_clear_error():
+def test_navsim_scorer_without_navsim_is_a_clear_error(monkeypatch):
     import trajmem_models  # noqa: F401  (never an import error)
-    from trajmem_models.labels.navsim import NavsimLabelProvider, navsim_available
+    from trajmem_models.labels.navsim_scorer import NavsimScorer
 
-    if navsim_available():
-        pytest.skip("NAVSIM is installed here")
+    monkeypatch.setitem(sys.modules, "navsim", None)  # as if NAVSIM were not installed
     with pytest.raises(ConfigError, match="needs NAVSIM"):
-        NavsimLabelProvider("/nonexistent/metric_cache")
+        NavsimScorer([straight_scene()])
 
 
 def test_vector_scene_encoder_is_a_scene_backbone(real_scenes):

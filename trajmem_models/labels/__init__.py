@@ -4,7 +4,9 @@ uncomfortable, make progress?
 - :class:`LabelProvider`: ``label(scene_time, candidates) -> Labels`` with sub-scores ``(B, K)``;
 - :class:`~.pdm.PDMEvaluator`: the built-in evaluator for scenes of agent boxes and road
   geometry (:mod:`.scene`), tracking each candidate first (:mod:`.tracker`);
-- :class:`~.navsim.NavsimLabelProvider`: NAVSIM's own PDM scorer, where NAVSIM is installed;
+- :class:`~.navsim_scorer.NavsimScorer`: NAVSIM's own ``PDMSimulator`` + ``PDMScorer`` on the
+  same scenes, where NAVSIM is installed (the reference the built-in evaluator is measured
+  against);
 - :mod:`.store`: labels on disk (HDF5) with their provenance.
 """
 
@@ -13,8 +15,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
-from .pdm import FIELDS, VERSION, Labels, PDMEvaluator, pdm_score
+from .pdm import FIELDS, VERSION, Labels, PDMEvaluator, epdm_score, pdm_score
 from .scene import Scene, load_scene, load_scenes
+
+
+def __getattr__(name: str) -> Any:
+    if name == "NavsimScorer":  # imported on use: NAVSIM is optional
+        from .navsim_scorer import NavsimScorer
+
+        return NavsimScorer
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @runtime_checkable
@@ -31,9 +41,11 @@ __all__ = [
     "VERSION",
     "LabelProvider",
     "Labels",
+    "NavsimScorer",
     "PDMEvaluator",
     "Scene",
     "load_scene",
     "load_scenes",
+    "epdm_score",
     "pdm_score",
 ]

@@ -1,35 +1,43 @@
-"""A PDM-style evaluator for scenes of agent boxes and road geometry (the built-in
-``LabelProvider``).
+"""The built-in PDM evaluator (a ``LabelProvider``): NAVSIM v2.2's ``PDMScorer`` definitions on
+scenes of agent boxes and road geometry, in vectorised numpy and shapely, with no NAVSIM or
+nuPlan import (users without NAVSIM run this; :class:`~.navsim_scorer.NavsimScorer` is the
+reference it is measured against, ``benchmarks/bench_navsim_agreement.py``).
 
-For each candidate of a scene time: track it from the current ego state at 10 Hz (see
-:mod:`.tracker`), then score the tracked 4 s against the logged agents (non-reactive replay):
+For each scene time, the logged human future (the reference proposal, index 0) and every
+candidate are tracked from the logged ego state at 10 Hz by the port of NAVSIM's LQR and bicycle
+model (:mod:`.tracker`), then scored against the logged agents (non-reactive replay) on the map
+layers, route and centre line that :class:`~.scene.Scene` gives both evaluators:
 
-- **NC** (no at-fault collision): ego and agent boxes (separating-axis test, exact for
-  rectangles), judged at the first step they touch. A collision is not at fault when the ego
-  is stopped (< 5e-3 m/s) or the agent hits it from behind (agent centre behind the ego's
-  rear edge); agents already overlapping the ego at t = 0 are ignored (annotation overlap).
-  An at-fault collision with a vehicle, pedestrian or cyclist gives 0, with a static object
-  (cone, barrier) 0.5.
-- **DAC**: every corner of the ego footprint inside the drivable area at every step
-  (shapely, prepared, vectorised ``contains_xy``).
-- **TTC**: at every step, the ego box moved ahead at its current velocity for 0.1 … 1.0 s
-  against the agents' logged boxes at those times; any at-fault overlap gives 0.
-- **C**: comfort bounds of DESIGN.md on the tracked states, derivatives by a Savitzky–Golay
-  filter (window 15, order 2) as nuPlan computes them.
-- **EP**: progress along the route, which is the logged human path (NAVSIM's route and
-  reference planner are not in the data: the tracked human trajectory stands in for the
-  PDM-Closed reference). Progress is the arc length gained along the route; EP = progress /
-  max(progress of this candidate, of the human), each counted only when it passes NC and DAC,
-  and 1 when that maximum is under 5 m.
-- **PDMS** = NC · DAC · (5·EP + 5·TTC + 2·C) / 12.
-- v2 terms the map supports: **DDC** (driving-direction compliance: distance driven against
-  the direction of the nearest lane centre line, ≤ 2 m → 1, ≤ 6 m → 0.5, else 0) and **LK**
-  (lane keeping: 0 when the ego is more than 0.5 m from the nearest lane centre line for more
-  than 2 s in a row).
+- ego footprint: nuPlan's Pacifica around the rear axle (:mod:`.vehicle`);
+- ego areas per step: *multiple lanes* (corners in more than one lane polygon and in none all
+  four), *non-drivable* (a corner in no ROADBLOCK / DRIVABLE_AREA polygon), *oncoming* (the
+  centre in no on-route lane);
+- **NC**: the first contact with each track decides; not at fault when the ego is stopped
+  (≤ 0.05 m/s) or the track is behind the rear axle (> 150°); at fault when the track is stopped
+  (≤ 0.05 m/s at its first observation, or a static object), when the ego's front edge touches
+  it, or for a lateral contact while the ego spans lanes or leaves the drivable area; 0 for a
+  vehicle, pedestrian or cyclist, 0.5 for a static object;
+- **DAC**: 0 if the ego is non-drivable at any step; **DDC**: the worst rolling 1 s sum of
+  distance driven in oncoming lanes, < 2 m → 1, < 6 m → 0.5, else 0; **TLC** = 1 (no traffic
+  lights in the data);
+- **TTC**: the ego box at steps 0 … 3.1 s projected 0, 0.3, 0.6, 0.9 s ahead at its speed
+  against the agents at those times; the first contact with each track decides; at fault when
+  the track is ahead (< 30°), or the ego spans lanes / is off-road and the track is not behind;
+- **EP**: progress of the centre along the route centre line, normalised against the reference
+  proposal only (NAVSIM scores each submission beside one reference planner; here the logged
+  human stands in for PDM-Closed), each masked by its multiplicative metrics; 1 when the larger
+  is under 5 m. ``ep`` uses NC·DAC (v1), EPDMS uses NC·DAC·DDC·TLC (v2);
+- **LK**: 0 when the centre stays more than 0.5 m from the centre line for 21 consecutive steps
+  (NAVSIM's ``ceil(2.0 / 0.1)``); **C**: NAVSIM's comfort on the 41 tracked states (v1);
+  **HC**: the same on 14 logged history states (t−1.5 … t−0.2 s, as NAVSIM samples its past
+  trajectory) followed by the tracked states; **EC** needs the previous frame's plan: NaN, and
+  its weight drops out, as NAVSIM does;
+- ``pdms`` = NC·DAC·(5·EP + 5·TTC + 2·C)/12 (v1), ``epdms`` = NC·DAC·DDC·TLC·(5·EP + 5·TTC +
+  2·LK + 2·HC)/14 (v2 with EC absent).
 
-Simplifications against NAVSIM: box centres instead of rear axles; lateral collisions are
-always at fault (NAVSIM excuses some when the ego stays in its lane); no traffic lights, stop
-lines or crosswalks exist in the data; the human stands in for the reference planner.
+What stays different from NAVSIM is listed in ``benchmarks/README.md`` with the measured
+agreement; the inputs (map from lane polygons, the route as the lanes the human drove, the
+human as reference planner) are shared and so are no difference between the two.
 """
 
 from __future__ import annotations
@@ -39,24 +47,29 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from scipy.signal import savgol_filter
 
 from trajmem.errors import ConfigError, ShapeError
-from trajmem.kinematics import COMFORT
 
-from .scene import HZ, STATIC_TYPES, Scene
-from .tracker import DT, track
+from .comfort import is_comfortable
+from .scene import AGENT_TYPES, HZ, Scene, points_in
+from .tracker import DT, reference, simulate
+from .vehicle import PACIFICA
 
-VERSION = "trajmem-pdm-1"
-STOPPED = 5e-3
-TTC_HORIZON = 1.0
-AGENT_RADIUS = 80.0
-FIELDS = ("nc", "dac", "ttc", "c", "ep", "pdms", "ddc", "lk", "progress")
+VERSION = "trajmem-pdm-2"
+STOPPED_TTC = 5e-3  # ego speed below which TTC is not judged (m/s)
+STOPPED_COLLISION = 5e-2  # ego / track speed below which it counts as stopped in NC (m/s)
+PROGRESS_THRESHOLD = 5.0
+FIELDS = ("nc", "dac", "ttc", "c", "ep", "pdms", "ddc", "lk", "progress", "tlc", "hc", "ec", "epdms")
+TTC_STEPS = np.arange(0, int(1.0 * 10), 3)  # NAVSIM: 0, 3, 6, 9 steps of 0.1 s
+DDC_HORIZON = int(1.0 / DT)
+LK_STEPS = int(np.ceil(2.0 / DT))  # 21: NAVSIM's ceil(2.0 / 0.1)
+HISTORY_STEPS = 14
 
 
 @dataclass(frozen=True)
 class Labels:
-    """Sub-scores ``(B, K)`` float32 of every candidate; ``progress`` in metres."""
+    """Sub-scores ``(B, K)`` float32 of every candidate; ``progress`` in metres; ``ec`` NaN
+    where no previous plan exists."""
 
     nc: np.ndarray
     dac: np.ndarray
@@ -67,6 +80,10 @@ class Labels:
     ddc: np.ndarray
     lk: np.ndarray
     progress: np.ndarray
+    tlc: np.ndarray
+    hc: np.ndarray
+    ec: np.ndarray
+    epdms: np.ndarray
 
     def as_dict(self) -> dict[str, np.ndarray]:
         return {f: getattr(self, f) for f in FIELDS}
@@ -79,9 +96,27 @@ def pdm_score(nc, dac, ep, ttc, c):
     )
 
 
+def epdm_score(nc, dac, ddc, tlc, ep, ttc, lk, hc, ec=np.nan):
+    """NAVSIM v2's EPDMS = NC·DAC·DDC·TLC·(5·EP + 5·TTC + 2·LK + 2·HC + 2·EC)/16; where EC is NaN
+    its term and weight drop out (/14), as NAVSIM's ``compute_final_scores`` does."""
+    ec = np.asarray(ec, np.float64)
+    has = np.isfinite(ec)
+    num = 5 * np.asarray(ep) + 5 * np.asarray(ttc) + 2 * np.asarray(lk) + 2 * np.asarray(hc)
+    num = num + np.where(has, 2 * np.nan_to_num(ec), 0.0)
+    den = np.where(has, 16.0, 14.0)
+    return np.asarray(nc) * np.asarray(dac) * np.asarray(ddc) * np.asarray(tlc) * num / den
+
+
+def pairwise_progress(progress: np.ndarray, multi: np.ndarray) -> np.ndarray:
+    """EP of every proposal against proposal 0 (the reference): ``progress``, ``multi (N,)``."""
+    masked = progress * multi
+    norm = np.maximum(masked[0], masked)
+    return np.where(norm > PROGRESS_THRESHOLD, np.clip(progress / np.where(norm > 0, norm, 1.0), 0, 1), 1.0)
+
+
 def boxes_overlap(c1, h1, l1, w1, c2, h2, l2, w2) -> np.ndarray:
     """Separating-axis test of oriented rectangles (centres ``(..., 2)``, headings, lengths,
-    widths; broadcast): True where they overlap."""
+    widths; broadcast): True where they overlap or touch."""
     d = c2 - c1
     u1 = np.stack([np.cos(h1), np.sin(h1)], -1)
     v1 = np.stack([-np.sin(h1), np.cos(h1)], -1)
@@ -98,21 +133,237 @@ def boxes_overlap(c1, h1, l1, w1, c2, h2, l2, w2) -> np.ndarray:
     return ~sep
 
 
-def comfort(speed: np.ndarray, yaw_rate: np.ndarray) -> np.ndarray:
-    """``(N,)`` 1.0 where tracked ``(N, S)`` states at 10 Hz respect the comfort bounds."""
-    win = min(15, speed.shape[1] - (1 - speed.shape[1] % 2))
-    kw = dict(window_length=win, polyorder=2, delta=DT, axis=1, mode="interp")
-    lon = savgol_filter(speed, deriv=1, **kw)
-    lon_jerk = savgol_filter(speed, deriv=2, **kw)
-    yaw = savgol_filter(yaw_rate, deriv=0, **kw)
-    yaw_acc = savgol_filter(yaw_rate, deriv=1, **kw)
-    lat = speed * yaw
-    jerk = savgol_filter(np.hypot(lon, lat), deriv=1, **kw)
-    b = COMFORT
-    ok = (lon >= b.min_lon_accel) & (lon <= b.max_lon_accel) & (np.abs(lat) <= b.max_abs_lat_accel)
-    ok &= (np.abs(jerk) <= b.max_abs_jerk) & (np.abs(lon_jerk) <= b.max_abs_lon_jerk)
-    ok &= (np.abs(yaw) <= b.max_abs_yaw_rate) & (np.abs(yaw_acc) <= b.max_abs_yaw_accel)
-    return ok.all(1).astype(np.float64)
+def ego_coords(states: np.ndarray) -> np.ndarray:
+    """``(N, S, 5, 2)`` footprint corners FL, RL, RR, FR and the centre from rear-axle states."""
+    v = PACIFICA
+    h = states[..., 2]
+    c, s = np.cos(h), np.sin(h)
+    cx = states[..., 0] + v.rear_axle_to_center * c
+    cy = states[..., 1] + v.rear_axle_to_center * s
+    out = np.empty(states.shape[:2] + (5, 2))
+    for i, (lon, lat) in enumerate(
+        ((v.half_length, v.half_width), (-v.half_length, v.half_width), (-v.half_length, -v.half_width))
+        + ((v.half_length, -v.half_width), (0.0, 0.0))
+    ):
+        out[..., i, 0] = cx + lon * c - lat * s
+        out[..., i, 1] = cy + lon * s + lat * c
+    return out
+
+
+def _angle_to(states: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Angle (rad) between each ego heading and the direction from its rear axle to ``xy``."""
+    d = xy - states[..., :2]
+    with np.errstate(invalid="ignore", divide="ignore"):  # a track at the rear axle: NaN, as nuPlan
+        u = d / np.linalg.norm(d, axis=-1)[..., None]
+        return np.arccos(np.cos(states[..., 2]) * u[..., 0] + np.sin(states[..., 2]) * u[..., 1])
+
+
+@dataclass(frozen=True)
+class _Agents:
+    """The logged tracks of a scene time over the horizon: ``xy (S, A, 2)``, ``box (S, A, 3)``
+    heading/length/width, ``valid (S, A)``; per track its class (``dynamic``: nuPlan's agent
+    types), ``stopped`` and ``heading0`` at its first observation."""
+
+    xy: np.ndarray
+    box: np.ndarray
+    valid: np.ndarray
+    dynamic: np.ndarray
+    stopped: np.ndarray
+    heading0: np.ndarray
+
+    @classmethod
+    def of(cls, scene: Scene, t: int, steps: int) -> _Agents:
+        near = scene.near_agents(t, steps=steps)
+        ag = scene.agents[near, t : t + steps]  # (A, S, 7)
+        valid = np.isfinite(ag[..., 0]).T
+        first = np.argmax(valid, axis=0)
+        a = np.arange(ag.shape[0])
+        speed0 = np.hypot(ag[a, first, 3], ag[a, first, 4])
+        dynamic = np.isin(scene.agent_type[near], AGENT_TYPES)
+        return cls(
+            xy=np.nan_to_num(ag[..., :2]).transpose(1, 0, 2),
+            box=np.nan_to_num(ag[..., [2, 5, 6]]).transpose(1, 0, 2),
+            valid=valid,
+            dynamic=dynamic,
+            stopped=~dynamic | ~(np.nan_to_num(speed0) > STOPPED_COLLISION),
+            heading0=np.nan_to_num(ag[a, first, 2]),
+        )
+
+    def within(self, xy: np.ndarray, margin: float) -> _Agents:
+        """The tracks that come within ``margin`` m of the bounding box of ``xy (..., 2)`` (the
+        others cannot touch the ego: dropping them changes no score, only the cost)."""
+        lo, hi = xy.reshape(-1, 2).min(0) - margin, xy.reshape(-1, 2).max(0) + margin
+        inside = self.valid & (self.xy >= lo).all(-1) & (self.xy <= hi).all(-1)
+        keep = inside.any(0)
+        return _Agents(
+            xy=self.xy[:, keep],
+            box=self.box[:, keep],
+            valid=self.valid[:, keep],
+            dynamic=self.dynamic[keep],
+            stopped=self.stopped[keep],
+            heading0=self.heading0[keep],
+        )
+
+    def polygons(self, step: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Footprints of tracks ``idx`` at ``step`` (arrays of one length)."""
+        xy, (h, length, width) = self.xy[step, idx], self.box[step, idx].T
+        c, s = np.cos(h), np.sin(h)
+        corners = [(0.5, 0.5), (-0.5, 0.5), (-0.5, -0.5), (0.5, -0.5)]
+        pts = np.stack(
+            [
+                np.stack(
+                    [
+                        xy[:, 0] + lo * length * c - la * width * s,
+                        xy[:, 1] + lo * length * s + la * width * c,
+                    ],
+                    -1,
+                )
+                for lo, la in corners
+            ],
+            axis=1,
+        )
+        return shapely.polygons(pts)
+
+
+def _hits(ego_xy: np.ndarray, ego_h: np.ndarray, agents: _Agents, steps: np.ndarray) -> np.ndarray:
+    """``(N, len(steps), A)`` ego boxes (centres ``(N, len(steps), 2)``) touching the tracks at
+    ``steps``: a centre-distance test first, the separating-axis test for the pairs it leaves."""
+    v = PACIFICA
+    axy, abox, valid = agents.xy[steps], agents.box[steps], agents.valid[steps]
+    reach = np.hypot(v.length, v.width) / 2 + np.hypot(abox[..., 1], abox[..., 2]) / 2
+    dx = ego_xy[:, :, None, 0] - axy[None, ..., 0]
+    dy = ego_xy[:, :, None, 1] - axy[None, ..., 1]
+    cand = (dx * dx + dy * dy <= (reach * reach)[None]) & valid[None]
+    hit = np.zeros_like(cand)
+    if cand.any():
+        i, j, a = np.nonzero(cand)
+        hit[i, j, a] = boxes_overlap(
+            ego_xy[i, j],
+            ego_h[i, j],
+            v.length,
+            v.width,
+            axy[j, a],
+            abox[j, a, 0],
+            abox[j, a, 1],
+            abox[j, a, 2],
+        )
+    return hit
+
+
+def score_states(scene: Scene, t: int, states: np.ndarray) -> dict[str, np.ndarray]:
+    """NAVSIM's sub-scores ``(N,)`` of world-frame rear-axle ``states (N, 41, 11)`` at scene
+    time ``t``: nc, dac, ddc, tlc, ttc, lk, c, hc and the raw ``progress`` (m, ≥ 0)."""
+    n, s = states.shape[:2]
+    coords = ego_coords(states)
+    centre = coords[..., 4, :]
+    speed = np.hypot(states[..., 3], states[..., 4])
+
+    # ego areas: which polygons hold each corner and the centre (strictly inside, as NAVSIM)
+    tokens, layers, geoms = scene.map_layers(t)
+    layers = np.array(layers)
+    inside = np.zeros((n * s * 5, len(geoms)), bool)
+    inside[points_in(geoms, coords.reshape(-1, 2))] = True
+    inside = inside.reshape(n, s, 5, -1)
+    corners, centre_in = inside[:, :, :4], inside[:, :, 4]
+    lane = layers == "LANE"
+    route = set(scene.route_lanes(t))
+    on_route = lane & np.isin(np.array(tokens, dtype=object), list(route))
+    per_lane = corners[..., lane].sum(axis=2)  # (N, S, L) corners in each lane
+    multiple = ((per_lane > 0).sum(-1) > 1) & (per_lane != 4).all(-1)
+    nondrivable = (
+        corners[..., np.isin(layers, ["ROADBLOCK", "INTERSECTION", "DRIVABLE_AREA"])].any(-1).sum(-1) < 4
+    )
+    oncoming = ~centre_in[..., on_route].any(-1)
+    spans = multiple | nondrivable
+    inter = layers == "INTERSECTION"
+    centre_inter = centre_in[..., inter].any(-1)
+    rear_inter = np.zeros((n, s), bool)
+    rear_inter.reshape(-1)[points_in(geoms[inter], states[..., :2])[0]] = True
+
+    agents = _Agents.of(scene, t, s).within(centre, margin=PACIFICA.length + 10.0 + 0.9 * speed.max())
+    nc = np.ones(n)
+    if agents.xy.shape[1]:
+        hit = _hits(centre, states[..., 2], agents, np.arange(s))
+        pn, a = np.nonzero(hit.any(1))
+        i = np.argmax(hit, axis=1)[pn, a]  # the first contact with each track decides
+        moving = speed[pn, i] > STOPPED_COLLISION  # a stopped ego is never at fault
+        behind = _angle_to(states[pn, i], agents.xy[i, a]) > np.deg2rad(150)
+        front = shapely.intersects(shapely.linestrings(coords[pn, i][:, [0, 3]]), agents.polygons(i, a))
+        active = ~behind & (front | spans[pn, i])  # front contact, or lateral while spanning lanes
+        fault = moving & (agents.stopped[a] | active)
+        for p_, v in zip(pn[fault], np.where(agents.dynamic[a[fault]], 0.0, 0.5)):
+            nc[p_] = min(nc[p_], v)
+
+    dac = np.where(nondrivable.any(1), 0.0, 1.0)
+
+    moved = np.zeros((n, s))
+    moved[:, 1:] = np.linalg.norm(np.diff(centre, axis=1), axis=-1)
+    moved = np.where(oncoming & ~centre_inter, moved, 0.0)
+    csum = np.concatenate([np.zeros((n, 1)), np.cumsum(moved, axis=1)], axis=1)
+    lo = np.maximum(np.arange(s) - DDC_HORIZON, 0)
+    worst = (csum[:, 1:] - csum[:, lo]).max(1)
+    ddc = np.where(worst < 2.0, 1.0, np.where(worst < 6.0, 0.5, 0.0))
+
+    ttc = np.ones(n)
+    if agents.xy.shape[1]:
+        # every (step, projection) pair in NAVSIM's order (time outer, projection inner); the
+        # first contact with each track decides, later ones are ignored
+        base = np.repeat(np.arange(s - TTC_STEPS.max()), len(TTC_STEPS))
+        ahead = np.tile(TTC_STEPS, s - TTC_STEPS.max())
+        h = states[:, base, 2]
+        shift = (speed[:, base] * ahead * DT)[..., None] * np.stack([np.cos(h), np.sin(h)], -1)
+        hit = _hits(centre[:, base] + shift, h, agents, base + ahead)
+        hit &= (speed[:, base] >= STOPPED_TTC)[..., None]
+        pn, a = np.nonzero(hit.any(1))
+        col = np.argmax(hit, axis=1)[pn, a]
+        ti = base[col]
+        ang = _angle_to(states[pn, ti], agents.xy[ti + ahead[col], a])
+        near_side = spans[pn, ti] | rear_inter[pn, ti]
+        fault = (ang < np.deg2rad(30)) | (near_side & ~(ang > np.deg2rad(150)))
+        ttc[pn[fault]] = 0.0
+
+    line = shapely.LineString(scene.centerline(t)[:, :2])
+    ends = shapely.points(centre[:, [0, -1]].reshape(-1, 2))
+    proj = shapely.line_locate_point(line, ends).reshape(n, 2)
+    progress = np.clip(proj[:, 1] - proj[:, 0], 0, None)
+
+    off = shapely.distance(line, shapely.points(centre.reshape(-1, 2))).reshape(n, s) > 0.5
+    run = np.zeros(n)
+    longest = np.zeros(n)
+    for j in range(s):  # steps in an intersection are skipped: they neither count nor reset
+        run = np.where(centre_inter[:, j], run, np.where(off[:, j], run + 1, 0))
+        longest = np.maximum(longest, run)
+    lk = np.where(longest >= LK_STEPS, 0.0, 1.0)
+
+    c = is_comfortable(states)
+    past = scene.ego_states[t - 15 : t - 15 + HISTORY_STEPS].copy()
+    past[:, 9:] = 0.0  # nuPlan's interpolated past states carry no angular velocity / acceleration
+    hc = is_comfortable(np.concatenate([np.broadcast_to(past, (n,) + past.shape), states], axis=1))
+    return {
+        "nc": nc,
+        "dac": dac,
+        "ddc": ddc,
+        "tlc": np.ones(n),
+        "ttc": ttc,
+        "lk": lk,
+        "c": c,
+        "hc": hc,
+        "progress": progress,
+    }
+
+
+def aggregate(sub: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Add ``ep`` (v1 masking), ``ec`` (NaN), ``pdms`` and ``epdms`` to the sub-scores of a
+    reference (index 0) and its proposals."""
+    ep1 = pairwise_progress(sub["progress"], sub["nc"] * sub["dac"])
+    ep2 = pairwise_progress(sub["progress"], sub["nc"] * sub["dac"] * sub["ddc"] * sub["tlc"])
+    ec = np.full(len(ep1), np.nan)
+    out = dict(sub, ep=ep1, ec=ec)
+    out["pdms"] = pdm_score(sub["nc"], sub["dac"], ep1, sub["ttc"], sub["c"])
+    out["epdms"] = epdm_score(
+        sub["nc"], sub["dac"], sub["ddc"], sub["tlc"], ep2, sub["ttc"], sub["lk"], sub["hc"], ec
+    )
+    return out
 
 
 class PDMEvaluator:
@@ -127,180 +378,53 @@ class PDMEvaluator:
             raise ConfigError("PDMEvaluator needs at least one scene")
 
     def label(self, scene_time: Sequence[tuple[str, int]], candidates: np.ndarray) -> Labels:
-        """Sub-scores ``(B, K)`` of ``candidates (B, K, 8, 3)`` (ego frame of each scene time)
-        for ``scene_time`` = B pairs ``(scene name, time index)``."""
-        cand = np.asarray(candidates)
-        if cand.ndim != 4 or cand.shape[2:] != (8, 3):
-            raise ShapeError(f"candidates must be (B, K, 8, 3), got {cand.shape}")
-        if len(scene_time) != len(cand):
-            raise ShapeError(f"{len(scene_time)} scene times for {len(cand)} candidate sets")
-        if not np.isfinite(cand).all():
-            raise ShapeError("candidates hold NaN or infinite values")
-        rows = [self.label_one(*self._scene_time(st), cand[i]) for i, st in enumerate(scene_time)]
+        """Sub-scores ``(B, K)`` of ``candidates (B, K, 8, 3)`` (rear-axle frame of each scene
+        time) for ``scene_time`` = B pairs ``(scene name, time index)``."""
+        cand = check_candidates(scene_time, candidates)
+        rows = [self.label_one(*self.scene_time(st), cand[i]) for i, st in enumerate(scene_time)]
         return Labels(**{f: np.stack([r[f] for r in rows]).astype(np.float32) for f in FIELDS})
 
-    def _scene_time(self, st) -> tuple[Scene, int]:
-        name, t = st
-        if name not in self.scenes:
-            raise ConfigError(f"unknown scene {name!r}; have {sorted(self.scenes)}")
-        scene = self.scenes[name]
-        t = int(t)
-        if not 0 <= t < scene.n_steps - 40:
-            raise ConfigError(
-                f"time index {t} of scene {name!r} has no 4 s of logged future (0..{scene.n_steps - 41})"
-            )
-        return scene, t
+    def scene_time(self, st) -> tuple[Scene, int]:
+        return resolve_scene_time(self.scenes, st)
 
     def human(self, scene: Scene, t: int) -> np.ndarray:
-        """The logged future ``(8, 3)`` in the ego frame of ``t``."""
+        """The logged future ``(8, 3)`` in the rear-axle frame of ``t``."""
         return scene.window(t)[1]
 
     def label_one(self, scene: Scene, t: int, cand: np.ndarray) -> dict[str, np.ndarray]:
-        """Sub-scores ``(K,)`` of ``cand (K, 8, 3)``; the human is scored beside them."""
-        k = len(cand)
-        allc = np.concatenate([cand.astype(np.float64), self.human(scene, t)[None].astype(np.float64)])
-        speed0 = float(np.hypot(*scene.ego[t, 3:5]))
-        tr = track(allc, speed0)
-        s = tr.x.shape[1]
-        world = scene.to_world(t, tr.poses)  # (K+1, S, 3)
-        el, ew = scene.ego[t, 5], scene.ego[t, 6]
-        ag = scene.agents[:, t : t + s]  # (A, S, 7) logged, non-reactive
-        near = np.isfinite(ag[:, 0, 0]) & (np.hypot(*(ag[:, 0, :2] - scene.ego[t, :2]).T) < AGENT_RADIUS)
-        near |= np.isfinite(ag[:, :, 0]).any(1) & (
-            np.nanmin(
-                np.hypot(ag[:, :, 0] - scene.ego[t, 0], ag[:, :, 1] - scene.ego[t, 1]), axis=1, initial=1e9
-            )
-            < AGENT_RADIUS
+        """Sub-scores ``(K,)`` of ``cand (K, 8, 3)``; the human, scored beside them as the
+        reference proposal, under ``"_human"``."""
+        allc = np.concatenate([self.human(scene, t)[None].astype(np.float64), np.asarray(cand, np.float64)])
+        local = simulate(reference(allc), scene.local_state(t))
+        states = local.copy()
+        states[..., :3] = scene.to_world_rear(t, local[..., :3])
+        out = aggregate(score_states(scene, t, states))
+        return {f: out[f][1:] for f in FIELDS} | {"_human": {f: out[f][0] for f in FIELDS}}
+
+
+def check_candidates(scene_time: Sequence, candidates: np.ndarray) -> np.ndarray:
+    cand = np.asarray(candidates)
+    if cand.ndim != 4 or cand.shape[2:] != (8, 3):
+        raise ShapeError(f"candidates must be (B, K, 8, 3), got {cand.shape}")
+    if len(scene_time) != len(cand):
+        raise ShapeError(f"{len(scene_time)} scene times for {len(cand)} candidate sets")
+    if not np.isfinite(cand).all():
+        raise ShapeError("candidates hold NaN or infinite values")
+    return cand
+
+
+def resolve_scene_time(scenes: Mapping[str, Scene], st) -> tuple[Scene, int]:
+    name, t = st
+    if name not in scenes:
+        raise ConfigError(f"unknown scene {name!r}; have {sorted(scenes)}")
+    scene = scenes[name]
+    t = int(t)
+    if not 15 <= t < scene.n_steps - 40:
+        raise ConfigError(
+            f"time index {t} of scene {name!r} has no 1.5 s of logged history and 4 s of logged "
+            f"future (15..{scene.n_steps - 41})"
         )
-        ag, types = ag[near], scene.agent_type[near]
-        start_overlap = boxes_overlap(
-            scene.ego[t, :2], scene.ego[t, 2], el, ew, ag[:, 0, :2], ag[:, 0, 2], ag[:, 0, 5], ag[:, 0, 6]
-        )
-        start_overlap &= np.isfinite(ag[:, 0, 0])
-        ag, types = ag[~start_overlap], types[~start_overlap]
-        static = np.isin(types, STATIC_TYPES)
-        nc, coll = self._collisions(world, tr.speed, el, ew, ag, static)
-        ttc = self._ttc(world, tr.speed, el, ew, ag, coll)
-        dac = self._dac(scene, world, el, ew)
-        c = comfort(tr.speed, tr.yaw_rate)
-        prog = self._progress(scene, t, world)
-        passes = (nc > 0) & (dac > 0)
-        ref = prog[-1] if passes[-1] else 0.0
-        best = np.maximum(np.where(passes, prog, 0.0), ref)
-        ep = np.where(best < 5.0, 1.0, np.clip(prog / np.maximum(best, 1e-9), 0.0, 1.0))
-        ddc, lk = self._lanes(scene, world)
-        out = {"nc": nc, "dac": dac, "ttc": ttc, "c": c, "ep": ep, "ddc": ddc, "lk": lk, "progress": prog}
-        out["pdms"] = pdm_score(nc, dac, ep, ttc, c)
-        return {f: v[:k] for f, v in out.items()} | {"_human": {f: v[k] for f, v in out.items()}}
+    return scene, t
 
-    # -- terms ------------------------------------------------------------------------------
-    @staticmethod
-    def _at_fault(world, speed, ag_xy, ego_len) -> np.ndarray:
-        """At fault unless the ego is stopped or the agent is behind the ego's rear edge."""
-        d = ag_xy - world[..., None, :2]
-        lon = d[..., 0] * np.cos(world[..., None, 2]) + d[..., 1] * np.sin(world[..., None, 2])
-        return (speed[..., None] >= STOPPED) & (lon > -0.5 * ego_len)
 
-    @staticmethod
-    def _box_hits(ego_xy, ego_h, el, ew, ag) -> tuple[np.ndarray, np.ndarray]:
-        """``(hit (N, S, A), agent centres (S, A, 2))``: ego boxes at ``ego_xy (N, S, 2)``,
-        ``ego_h (N, S)`` against the agents ``ag (A, S, 7)``; a centre-distance test first, the
-        separating-axis test only for the pairs it leaves."""
-        valid = np.isfinite(ag[:, :, 0]).T  # (S, A)
-        axy = np.nan_to_num(ag[:, :, :2]).transpose(1, 0, 2)  # (S, A, 2)
-        ah, al, aw = (np.nan_to_num(ag[:, :, c]).T for c in (2, 5, 6))
-        reach = np.hypot(el, ew) / 2 + np.hypot(al, aw) / 2  # (S, A)
-        dist = np.linalg.norm(ego_xy[:, :, None] - axy[None], axis=-1)  # (N, S, A)
-        cand = (dist < reach[None]) & valid[None]
-        hit = np.zeros_like(cand)
-        if cand.any():
-            i, j, a = np.nonzero(cand)
-            hit[i, j, a] = boxes_overlap(
-                ego_xy[i, j], ego_h[i, j], el, ew, axy[j, a], ah[j, a], al[j, a], aw[j, a]
-            )
-        return hit, axy
-
-    def _collisions(self, world, speed, el, ew, ag, static):
-        n, s = world.shape[:2]
-        if len(ag) == 0:
-            return np.ones(n), np.zeros((n, s, 0), bool)
-        hit, axy = self._box_hits(world[..., :2], world[..., 2], el, ew, ag)
-        # as NAVSIM, a collision is judged once, at the first step the boxes touch: an agent of
-        # the non-reactive replay that drives on through the ego does not turn it into a new one
-        first = hit & (np.cumsum(hit, axis=1) == 1)
-        fault = first & self._at_fault(world, speed, axy[None], el)
-        moving_hit = (fault & ~static[None, None]).any((1, 2))
-        static_hit = (fault & static[None, None]).any((1, 2))
-        nc = np.where(moving_hit, 0.0, np.where(static_hit, 0.5, 1.0))
-        return nc, fault
-
-    def _ttc(self, world, speed, el, ew, ag, coll):
-        n, s = world.shape[:2]
-        if len(ag) == 0:
-            return np.ones(n)
-        bad = coll.any((1, 2))
-        heading = np.stack([np.cos(world[..., 2]), np.sin(world[..., 2])], -1)
-        for step in range(1, int(round(TTC_HORIZON * HZ)) + 1):
-            fut = ag[:, np.minimum(np.arange(s) + step, s - 1)]  # (A, S, 7): agents at t + δ
-            moved = world[..., :2] + (speed * step * DT)[..., None] * heading
-            hit, axy = self._box_hits(moved, world[..., 2], el, ew, fut)
-            bad |= (hit & self._at_fault(world, speed, axy[None], el)).any((1, 2))
-        return np.where(bad, 0.0, 1.0)
-
-    @staticmethod
-    def _dac(scene: Scene, world, el, ew):
-        c, s = np.cos(world[..., 2]), np.sin(world[..., 2])
-        ok = np.ones(world.shape[:2], bool)
-        for fx, fy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
-            x = world[..., 0] + fx * 0.5 * el * c - fy * 0.5 * ew * s
-            y = world[..., 1] + fx * 0.5 * el * s + fy * 0.5 * ew * c
-            ok &= shapely.contains_xy(scene.drivable_area, x, y)
-        return ok.all(1).astype(np.float64)
-
-    @staticmethod
-    def _route(scene: Scene, t: int):
-        path = scene.ego[t:, :2]
-        path = path[np.isfinite(path).all(1)]
-        step = np.linalg.norm(np.diff(path, axis=0), axis=1)
-        path = np.concatenate([path[:1], path[1:][step > 0.05]])
-        if len(path) < 2:  # a standstill log: the route is the current heading
-            h = scene.ego[t, 2]
-            path = np.array([scene.ego[t, :2], scene.ego[t, :2] + 1.0 * np.array([np.cos(h), np.sin(h)])])
-        d = path[-1] - path[-2]
-        ext = path[-1] + 50.0 * d / np.linalg.norm(d)
-        return shapely.LineString(np.concatenate([path, ext[None]]))
-
-    def _progress(self, scene: Scene, t: int, world) -> np.ndarray:
-        route = self._route(scene, t)
-        start = shapely.line_locate_point(route, shapely.points(scene.ego[t, :2]))
-        end = shapely.line_locate_point(route, shapely.points(world[:, -1, :2]))
-        return end - start
-
-    @staticmethod
-    def _lanes(scene: Scene, world) -> tuple[np.ndarray, np.ndarray]:
-        n, s = world.shape[:2]
-        lines = scene.lane_lines
-        if len(lines) == 0:
-            return np.ones(n), np.ones(n)
-        pts = shapely.points(world[..., :2].reshape(-1, 2))
-        inp, tree_idx = scene.lane_tree.query_nearest(pts, return_distance=False, all_matches=False)
-        lane = np.empty(len(pts), np.int64)
-        lane[inp] = tree_idx
-        ln = lines[lane]
-        along = shapely.line_locate_point(ln, pts)
-        a = shapely.get_coordinates(shapely.line_interpolate_point(ln, np.maximum(along - 0.5, 0)))
-        b = shapely.get_coordinates(shapely.line_interpolate_point(ln, along + 0.5))
-        lane_dir = np.arctan2(b[:, 1] - a[:, 1], b[:, 0] - a[:, 0]).reshape(n, s)
-        dist = shapely.distance(ln, pts).reshape(n, s)
-        against = (np.cos(world[..., 2] - lane_dir) < 0) & (dist < 2.0)
-        step = np.concatenate([np.zeros((n, 1)), np.linalg.norm(np.diff(world[..., :2], axis=1), axis=-1)], 1)
-        oncoming = (step * against).sum(1)
-        ddc = np.where(oncoming <= 2.0, 1.0, np.where(oncoming <= 6.0, 0.5, 0.0))
-        off = dist > 0.5
-        run = np.zeros(n)
-        longest = np.zeros(n)
-        for j in range(s):
-            run = np.where(off[:, j], run + 1, 0)
-            longest = np.maximum(longest, run)
-        lk = np.where(longest > 2.0 * HZ, 0.0, 1.0)
-        return ddc, lk
+__all__ = ["FIELDS", "HZ", "VERSION", "Labels", "PDMEvaluator", "epdm_score", "pdm_score"]

@@ -2,8 +2,19 @@
 ``../shared/data/scenes_nuscenes_mini/``): world frame, 10 Hz, metres and radians.
 
 The drivable area is the union of the lane polygons and of the closed road-boundary rings
-(ids ``boundary_N``), built once per scene with shapely. Poses are box centres (the data has no
-rear-axle offset); trajmem's ego frame is taken at the ego box centre.
+(ids ``boundary_N``), built once per scene with shapely. Logged poses are box centres; the ego
+is NAVSIM's vehicle (nuPlan's Pacifica, :mod:`.vehicle`) and trajmem's ego frame is its rear
+axle, 1.461 m behind the box centre along the heading (DESIGN.md, NAVSIM's convention), so
+:meth:`Scene.window` returns rear-axle trajectories and candidates are read in that frame.
+
+What both evaluators read of a scene (so they score the same inputs): the map as NAVSIM layers
+(:meth:`Scene.map_layers`: every lane polygon as a ``LANE`` and as a ``ROADBLOCK``, every
+closed road boundary as a ``DRIVABLE_AREA``, the drivable area that no lane polygon covers and
+that is wider than 2 m as ``INTERSECTION``; the data has no crosswalks or traffic lights), the
+route (:meth:`Scene.route_lanes`: the lanes the logged ego centre passes through from ``t``
+on), the route centre line (:meth:`Scene.centerline`: the logged ego centre path from ``t``,
+extended 50 m straight ahead), and the logged ego states at the rear axle
+(:meth:`Scene.ego_states`).
 """
 
 from __future__ import annotations
@@ -17,8 +28,24 @@ import shapely
 
 from trajmem.errors import ConfigError, ShapeError
 
+from .vehicle import PACIFICA
+
 HZ = 10
 STATIC_TYPES = ("TRAFFIC_CONE", "TRAFFIC_BARRIER")
+AGENT_TYPES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")  # nuPlan's AGENT_TYPES (vehicle, pedestrian, bicycle)
+MAP_RADIUS = 100.0  # map polygons nearer than this to the ego centre are scored (m)
+
+
+def points_in(polygons: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(point index, polygon index)`` pairs of the points ``xy (P, 2)`` strictly inside the
+    ``polygons`` (shapely's ``contains``, the boundary excluded, as NAVSIM tests points):
+    bounding boxes through an STRtree, then prepared ``contains_xy`` on those pairs."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    if len(polygons) == 0 or len(xy) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pi, gi = shapely.STRtree(polygons).query(shapely.points(xy))
+    ok = shapely.contains_xy(polygons[gi], xy[pi, 0], xy[pi, 1])
+    return pi[ok], gi[ok]
 
 
 def _split(points: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
@@ -40,6 +67,7 @@ class Scene:
     lane_polygons: list[np.ndarray]
     boundaries: list[np.ndarray]
     map_name: str = ""
+    lane_ids: list[str] | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -99,13 +127,147 @@ class Scene:
         y = y0 + s * p[..., 0] + c * p[..., 1]
         return np.stack([x, y, p[..., 2] + h0], axis=-1)
 
+    # -- the ego at the rear axle -------------------------------------------------------------
+    @cached_property
+    def rear_axle(self) -> np.ndarray:
+        """``(T, 3)`` world rear-axle poses of the logged ego."""
+        x, y, h = self.ego[:, 0], self.ego[:, 1], self.ego[:, 2]
+        d = PACIFICA.rear_axle_to_center
+        return np.stack([x - d * np.cos(h), y - d * np.sin(h), h], axis=1)
+
+    @cached_property
+    def ego_states(self) -> np.ndarray:
+        """``(T, 11)`` logged ego states at the rear axle, world pose and body-frame
+        kinematics (:data:`.tracker.STATE`): speed along the heading, its derivative,
+        centripetal lateral acceleration, yaw rate and its derivative (Savitzky–Golay, window 7,
+        order 2, on the 10 Hz log), steering angle 0 (as NAVSIM's logged states)."""
+        from scipy.signal import savgol_filter
+
+        ok = np.isfinite(self.ego[:, :5]).all(1)
+        ego = self.ego.copy()
+        if not ok.all():  # gaps: interpolate so derivatives stay finite (eligible times have none)
+            idx = np.arange(len(ego))
+            for c in range(5):
+                ego[:, c] = np.interp(idx, idx[ok], ego[ok, c]) if ok.any() else 0.0
+        h = np.unwrap(ego[:, 2])
+        v = ego[:, 3] * np.cos(ego[:, 2]) + ego[:, 4] * np.sin(ego[:, 2])
+        win = min(7, len(ego) - (1 - len(ego) % 2))
+        kw = dict(window_length=win, polyorder=min(2, win - 1), delta=1.0 / HZ, mode="interp")
+        yaw = savgol_filter(h, deriv=1, **kw)
+        out = np.zeros((len(ego), 11))
+        out[:, :3] = self.rear_axle
+        out[:, 3] = v
+        out[:, 5] = savgol_filter(v, deriv=1, **kw)
+        out[:, 6] = v * yaw
+        out[:, 9] = yaw
+        out[:, 10] = savgol_filter(h, deriv=2, **kw)
+        return out
+
+    def local_state(self, t: int) -> np.ndarray:
+        """The ego state ``(11,)`` at ``t`` in its own rear-axle frame (pose at the origin)."""
+        s = self.ego_states[t].copy()
+        s[:3] = 0.0
+        return s
+
+    def to_world_rear(self, t: int, poses: np.ndarray) -> np.ndarray:
+        """Rear-axle-frame ``(..., 3)`` poses of time ``t`` → world rear-axle poses."""
+        x0, y0, h0 = self.rear_axle[t]
+        c, s = np.cos(h0), np.sin(h0)
+        p = np.asarray(poses, np.float64)
+        return np.stack(
+            [x0 + c * p[..., 0] - s * p[..., 1], y0 + s * p[..., 0] + c * p[..., 1], p[..., 2] + h0], -1
+        )
+
+    # -- map and route, as both evaluators read them -----------------------------------------
+    @cached_property
+    def _polygons(self) -> tuple[list[str], list[str], np.ndarray]:
+        tokens, layers, geoms = [], [], []
+        ids = self.lane_ids or [f"lane_{i}" for i in range(len(self.lane_polygons))]
+        for lid, p in zip(ids, self.lane_polygons):
+            if len(p) >= 3:
+                g = shapely.make_valid(shapely.Polygon(p))
+                tokens += [str(lid), f"roadblock_{lid}"]
+                layers += ["LANE", "ROADBLOCK"]
+                geoms += [g, g]
+        rings = [shapely.make_valid(shapely.Polygon(b)) for b in self.boundaries if len(b) >= 3]
+        for i, g in enumerate(rings):
+            tokens.append(f"boundary_{i}")
+            layers.append("DRIVABLE_AREA")
+            geoms.append(g)
+        lanes = [g for g, layer in zip(geoms, layers) if layer == "LANE"]
+        if rings and lanes:
+            # the drivable area no lane covers, wider than 2 m: intersections (the data has no
+            # polygons for the lane connectors that cross them, nor an intersection layer)
+            free = shapely.difference(shapely.union_all(rings), shapely.union_all(lanes))
+            free = shapely.buffer(shapely.buffer(free, -1.0), 1.0)
+            for i, g in enumerate(p for p in shapely.get_parts(free) if p.area > 4.0):
+                tokens.append(f"intersection_{i}")
+                layers.append("INTERSECTION")
+                geoms.append(g)
+        geoms = np.array(geoms, dtype=object)
+        shapely.prepare(geoms)
+        return tokens, layers, geoms
+
+    def map_layers(self, t: int, radius: float = MAP_RADIUS) -> tuple[list[str], list[str], np.ndarray]:
+        """``(tokens, layer names, polygons)`` of the map within ``radius`` m of the ego centre at
+        ``t``: lanes as ``LANE`` and ``ROADBLOCK``, closed road boundaries as ``DRIVABLE_AREA``,
+        the drivable area no lane covers (wider than 2 m) as ``INTERSECTION``."""
+        tokens, layers, geoms = self._polygons
+        near = shapely.dwithin(geoms, shapely.Point(*self.ego[t, :2]), radius)
+        return (
+            [tokens[i] for i in np.flatnonzero(near)],
+            [layers[i] for i in np.flatnonzero(near)],
+            geoms[near],
+        )
+
+    def near_agents(self, t: int, radius: float = MAP_RADIUS, steps: int = 41) -> np.ndarray:
+        """Indices of the agents observed within ``radius`` m of the ego centre at ``t`` at some
+        step of ``t … t + steps − 1`` (the tracks both evaluators score against)."""
+        key = ("near", t, radius, steps)
+        if key not in self._cache:
+            ag = self.agents[:, t : t + steps, :2]
+            d = np.hypot(ag[..., 0] - self.ego[t, 0], ag[..., 1] - self.ego[t, 1])
+            self._cache[key] = np.flatnonzero(np.nanmin(np.where(np.isfinite(d), d, np.inf), axis=1) < radius)
+        return self._cache[key]
+
+    def route_lanes(self, t: int) -> list[str]:
+        """Tokens of the lanes whose polygon holds the logged ego centre at some time from ``t``
+        on (the route; NAVSIM's comes from the route roadblocks of its map)."""
+        tokens, layers, geoms = self._polygons
+        lanes = np.array([i for i, layer in enumerate(layers) if layer == "LANE"], dtype=np.int64)
+        path = self.ego[t:, :2]
+        path = path[np.isfinite(path).all(1)]
+        if len(lanes) == 0 or len(path) == 0:
+            return []
+        _, hit = points_in(geoms[lanes], path)
+        return [tokens[i] for i in lanes[np.unique(hit)]]
+
+    def centerline(self, t: int) -> np.ndarray:
+        """``(P, 3)`` route centre line ``x, y, heading``: the logged ego centre path from ``t``
+        (points closer than 5 cm dropped), extended 50 m straight ahead."""
+        path = self.ego[t:, :3]
+        path = path[np.isfinite(path).all(1)]
+        keep = np.ones(len(path), bool)
+        last = 0
+        for i in range(1, len(path)):  # drop points within 5 cm of the last kept one
+            keep[i] = np.linalg.norm(path[i, :2] - path[last, :2]) > 0.05
+            last = i if keep[i] else last
+        path = path[keep]
+        h = self.ego[t, 2] if len(path) < 2 else float(np.arctan2(*(path[-1, 1::-1] - path[-2, 1::-1])))
+        end = path[-1, :2] + 50.0 * np.array([np.cos(h), np.sin(h)])
+        out = np.concatenate([path[:, :2], end[None]])
+        head = np.concatenate([np.arctan2(np.diff(out[:, 1]), np.diff(out[:, 0])), [h]])
+        return np.column_stack([out, np.unwrap(head)])
+
     def window(self, t: int) -> tuple[np.ndarray, np.ndarray, float]:
-        """``(history (4, 3), future (8, 3), speed)`` in the ego frame of ``t`` (DESIGN.md:
-        history at t−1.5 … t, future at t+0.5 … t+4.0)."""
-        h0 = self.ego[t, 2]
+        """``(history (4, 3), future (8, 3), speed)`` in the rear-axle ego frame of ``t``
+        (DESIGN.md: history at t−1.5 … t, future at t+0.5 … t+4.0)."""
+        x0, y0, h0 = self.rear_axle[t]
+        c, s = np.cos(h0), np.sin(h0)
 
         def poses(idx):
-            xy = self.to_ego(t, self.ego[idx, :2])
+            d = self.rear_axle[idx, :2] - (x0, y0)
+            xy = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
             head = np.unwrap(self.ego[idx, 2] - h0)
             return np.concatenate([xy, head[:, None]], axis=1).astype(np.float32)
 
@@ -135,6 +297,7 @@ def load_scene(path: str | Path) -> Scene:
             lane_polygons=_split(z["lane_polygons"], z["lane_polygon_offsets"]),
             boundaries=[r for r, i in zip(rings, rl_ids) if i.startswith("boundary_")],
             map_name=str(z["map_name"]),
+            lane_ids=[str(i) for i in z["lane_id"]] if "lane_id" in z else None,
         )
     except KeyError as exc:
         raise ConfigError(
