@@ -266,3 +266,24 @@ def test_vector_scene_encoder_is_a_scene_backbone(real_scenes):
     tok = enc.tokens(feats)
     assert tok.shape == (3, 20, 32) and torch.isfinite(tok).all()
     assert feats[0][..., -1].sum() > 0 and feats[1][..., -1].sum() > 0  # real agents and lanes
+
+
+def test_builtin_evaluator_imports_neither_navsim_nor_nuplan():
+    """What users without NAVSIM run: labels with NAVSIM and nuPlan made unimportable."""
+    import os
+    import subprocess
+    from pathlib import Path
+
+    code = (
+        "import sys\n"
+        "sys.modules['navsim'] = None\n"
+        "sys.modules['nuplan'] = None\n"
+        "from tests.test_labels import CRUISE, straight_scene, label\n"
+        "lab = label(straight_scene(), [CRUISE])\n"
+        "assert lab.pdms[0, 0] > 0.9, lab\n"
+        "assert not any(m.startswith(('navsim', 'nuplan')) for m in sys.modules if sys.modules[m])\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]

@@ -17,6 +17,14 @@ if not (VENDOR / "navsim").is_dir() or not (VENDOR / "nuplan-devkit").is_dir():
     )
 
 torch = pytest.importorskip("torch")
+try:
+    import navsim.agents.abstract_agent  # noqa: F401
+    import navsim.evaluate.pdm_score  # noqa: F401
+except ImportError as exc:  # the sources are here, the packages their imports need are not
+    pytest.skip(
+        f"NAVSIM's imports need the navsim extra (pip install -e '.[navsim]' after torch): {exc}",
+        allow_module_level=True,
+    )
 
 import trajmem  # noqa: E402
 from trajmem.errors import ConfigError, FingerprintMismatchError  # noqa: E402
@@ -187,23 +195,33 @@ def test_agent_end_to_end(tmp_path, scenes, kitti):
     mem = agent.parts["memory"]
     assert (np.abs(mem.trajectories - traj.poses[None]).max(axis=(1, 2)) < 1e-6).any()  # a memory row
 
-    # one training step through NAVSIM's own loss interface
-    agent.train()
-    feats = agent.get_feature_builders()[0].compute_features(scene.get_agent_input())
-    targets = agent.get_target_builders()[0].compute_targets(scene)
-    np.testing.assert_allclose(targets["trajectory"].numpy(), kitti.future[i], atol=1e-4)
-    batch = {k: torch.stack([v, v]) for k, v in feats.items()}
-    tb = {"trajectory": torch.stack([targets["trajectory"], targets["trajectory"] * 0.8])}
-    opt = agent.get_optimizers()
+    # two training steps through NAVSIM's own Lightning module (compute_loss, get_optimizers)
+    import pytorch_lightning as pl
+    from navsim.planning.training.agent_lightning_module import AgentLightningModule
+
+    samples = []
+    for j in range(4):
+        sj = window_scene(
+            kitti.history[j], kitti.future[j], kitti.speed[j], kitti.command[j],
+            images=list(kitti.frames[j]), log_name="kitti-06", token=f"kitti_{j}",
+        )  # fmt: skip
+        feats = agent.get_feature_builders()[0].compute_features(sj.get_agent_input())
+        targets = agent.get_target_builders()[0].compute_targets(sj)
+        np.testing.assert_allclose(targets["trajectory"].numpy(), kitti.future[j], atol=1e-4)
+        samples.append((feats, targets))
     before = [p.detach().clone() for p in agent.parts["predictor"].model.parameters()]
-    loss = agent.compute_loss(batch, tb, agent.forward(batch))
-    assert torch.isfinite(loss)
-    opt.zero_grad()
-    loss.backward()
-    opt.step()
+    backbone_before = [p.detach().clone() for p in agent.parts["backbone"].model.parameters()]
+    trainer = pl.Trainer(
+        max_steps=2, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
+        enable_progress_bar=False, enable_model_summary=False,
+    )  # fmt: skip
+    trainer.fit(AgentLightningModule(agent), torch.utils.data.DataLoader(samples, batch_size=2))
+    assert trainer.global_step == 2 and torch.isfinite(trainer.callback_metrics["train/loss_step"])
     after = list(agent.parts["predictor"].model.parameters())
     assert any(not torch.equal(a, b) for a, b in zip(after, before))
-    assert sum(p.numel() for p in opt.param_groups[0]["params"]) == sum(p.numel() for p in after)
+    backbone_after = list(agent.parts["backbone"].model.parameters())
+    assert all(torch.equal(a, b) for a, b in zip(backbone_after, backbone_before))  # frozen
+    assert not agent.parts["backbone"].model.training
 
     # the agent's plan on a nuScenes scene (KITTI frames as its camera), scored by NAVSIM's scorer
     agent.eval()

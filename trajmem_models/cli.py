@@ -125,8 +125,21 @@ def cmd_label(a) -> int:
     else:
         mem, enc = default_memory()
     producer = {"cv": ConstantVelocityProducer, "oracle": OracleProducer}[a.producer](enc)
+    if a.evaluator == "navsim":
+        from .labels.navsim_scorer import NavsimScorer
+
+        evaluator = NavsimScorer(scenes)
+    else:
+        evaluator = None  # the built-in PDMEvaluator
     labels, timing = label_scenes(
-        scenes, mem, producer, k=a.k, stride=a.stride, progress=not a.quiet, producer_name=a.producer
+        scenes,
+        mem,
+        producer,
+        k=a.k,
+        evaluator=evaluator,
+        stride=a.stride,
+        progress=not a.quiet,
+        producer_name=a.producer,
     )
     labels.save(a.out)
     print(json.dumps({"out": a.out, "scene_times": len(labels.t), **timing}))
@@ -245,6 +258,12 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--producer", choices=("cv", "oracle"), default="cv")
     lb.add_argument("--k", type=int, default=300)
     lb.add_argument("--stride", type=int, default=1, help="label every STRIDE-th eligible time")
+    lb.add_argument(
+        "--evaluator",
+        choices=("builtin", "navsim"),
+        default="builtin",
+        help="builtin: trajmem's port of NAVSIM's scorer (fast, no NAVSIM needed); navsim: NAVSIM's own",
+    )
     lb.add_argument("--out", required=True)
     lb.add_argument("--quiet", action="store_true")
     lb.set_defaults(func=cmd_label)

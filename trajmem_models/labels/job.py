@@ -37,7 +37,7 @@ def label_scenes(
     producer: Any,
     *,
     k: int = 300,
-    evaluator: PDMEvaluator | None = None,
+    evaluator: Any = None,
     stride: int = 1,
     progress: bool = True,
     producer_name: str | None = None,

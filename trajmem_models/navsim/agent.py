@@ -211,6 +211,13 @@ class AutoJEPAAgent(AbstractAgent):
         self.predictor_model = predictor.model
         self.backbone_model = backbone.model
 
+    def train(self, mode: bool = True) -> AutoJEPAAgent:
+        """As ``nn.Module.train``, but the frozen backbone always stays in eval mode."""
+        super().train(mode)
+        if self.backbone_model is not None:
+            self.backbone_model.eval()
+        return self
+
     # -- AbstractAgent ------------------------------------------------------------------------
     def name(self) -> str:
         return self.__class__.__name__
