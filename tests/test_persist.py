@@ -335,7 +335,7 @@ def test_two_readers_and_a_writer(tmp_path, ext):
         for _ in range(2)
     ]
     for i in range(6):  # the writer replaces the memory while they read
-        (a if i % 2 else b).save(path)
+        (a if i % 2 else b).save(path, overwrite=True)
     for p in readers:
         out, err = p.communicate(timeout=120)
         assert p.returncode == 0, err

@@ -29,11 +29,11 @@ WRITER = textwrap.dedent(
     B = trajmem.TrajectoryMemory.build(b.future, enc, metadata={"log": b.log}, progress=False)
     print("ready", flush=True)
     while True:
-        A.save(path)                                   # full rewrite (3000 rows)
+        A.save(path, overwrite=True)                   # full rewrite (3000 rows)
         m = trajmem.TrajectoryMemory.load(path)
         m.add(extra.future, enc, metadata={"log": extra.log}, progress=False)
         m.save(path)                                   # append in place (3100 rows)
-        B.save(path)                                   # full rewrite (3500 rows)
+        B.save(path, overwrite=True)                   # full rewrite (3500 rows)
     """
 )
 

@@ -40,11 +40,9 @@ def test_round_trip_on_url_stores_and_versions_kept(mem, tmp_path):
         info = trajmem.TrajectoryMemory.inspect(url)
         assert info.n == 400 and info.bytes_on_disk > mem.keys.nbytes
         fs, root = fsspec.core.url_to_fs(url)
-        assert sorted(p.rsplit("/", 1)[-1] for p in fs.ls(root, detail=False)) == [
-            "v000002",
-            "v000003",
-            "zarr.json",
-        ]
+        names = sorted(p.rsplit("/", 1)[-1] for p in fs.ls(root, detail=False))
+        # no lock on an object store: version names carry a random tag (vNNNNNN_<tag>)
+        assert [n.split("_")[0] for n in names] == ["v000002", "v000003", "zarr.json"]
     # a store written through fsspec on a disk is an ordinary zarr memory for a local path
     local = trajmem.TrajectoryMemory.load(tmp_path / "m.zarr")
     np.testing.assert_array_equal(local.keys, mem.keys)

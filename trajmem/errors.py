@@ -60,6 +60,11 @@ class StorageError(TrajmemError, OSError):
     """A memory file is unreadable, truncated, corrupted, foreign or of an unsupported version."""
 
 
+class ConcurrentWriteError(StorageError):
+    """A save or append would overwrite what another writer saved: the path's lineage moved on
+    since this memory was loaded or saved, it holds another memory, or its writer lock is held."""
+
+
 class ConfigError(TrajmemError, ValueError):
     """A configuration value is out of range or of the wrong kind."""
 
@@ -78,5 +83,6 @@ __all__ = [
     "MetadataError",
     "DataFileError",
     "StorageError",
+    "ConcurrentWriteError",
     "ConfigError",
 ]

@@ -398,20 +398,30 @@ class TrajectoryMemory:
 
     # -- persistence --------------------------------------------------------------------
     def save(
-        self, path: str | Path, *, reserve: int | None = None, storage_options: dict[str, Any] | None = None
+        self,
+        path: str | Path,
+        *,
+        reserve: int | None = None,
+        storage_options: dict[str, Any] | None = None,
+        overwrite: bool = False,
     ) -> None:
         """Save to ``path`` (``.h5``/``.hdf5``: HDF5; ``.zarr``: zarr v3), atomically.
 
         Saving again to the file this memory was loaded from or saved to, after :meth:`add`,
         appends the new rows without rewriting the existing keys. ``reserve`` (HDF5) is the
         room, in rows, kept for such appends (sparse on disk; default ``n/4 + 1024``).
+        A path that holds another memory, or this one changed by another writer since it was
+        loaded or saved, raises :class:`~trajmem.errors.ConcurrentWriteError` unless
+        ``overwrite=True`` (see :func:`trajmem.storage.save`; saves hold a writer lock).
         ``path`` may also be an fsspec URL of a zarr store (``memory://…/m.zarr``,
         ``s3://bucket/m.zarr``; ``storage_options`` go to fsspec), always written whole.
         """
         from .storage import save
 
         with self._lock:
-            self._origin = save(self, path, reserve=reserve, storage_options=storage_options)
+            self._origin = save(
+                self, path, reserve=reserve, storage_options=storage_options, overwrite=overwrite
+            )
 
     @classmethod
     def load(

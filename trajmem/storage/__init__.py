@@ -7,6 +7,7 @@ checksum, and can memory-map the keys of an HDF5 file; ``inspect`` reads only th
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -148,62 +149,133 @@ def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) 
 
 
 def save(
-    mem, path: str | Path, *, reserve: int | None = None, storage_options: dict[str, Any] | None = None
+    mem,
+    path: str | Path,
+    *,
+    reserve: int | None = None,
+    storage_options: dict[str, Any] | None = None,
+    overwrite: bool = False,
 ) -> Origin | None:
     """Save ``mem`` at ``path`` atomically; append in place when ``path`` holds the memory this
-    one was loaded from or last saved to, and only rows were added since.
+    one was loaded from or last saved to, unchanged since, and only rows were added.
+
+    Every save and append to a local path holds the path's writer lock (:mod:`.lock`) from
+    before the first byte to the commit, and checks at commit what the path holds: a memory this
+    one does not descend from, or one that moved on since this memory was loaded or saved
+    (another writer appended or saved), raises :class:`~trajmem.errors.ConcurrentWriteError`
+    instead of being overwritten, unless ``overwrite=True``. A damaged memory is not replaced
+    without ``overwrite=True`` either; a file or store that is not a trajmem memory never is. A
+    zarr store whose first save was interrupted (trajmem's marker inside) is replaced. A path
+    that is a symbolic link is written through: the link stays, its target gets the memory.
 
     ``reserve`` (HDF5): rows of room kept for appends; sparse on disk. Default ``n/4 + 1024``.
     ``path`` may be an fsspec URL of a ``.zarr`` store (:mod:`.fsspec_store`; always written
-    whole, returns no origin to append to).
+    whole, and refused when the store's pointer changed while the save was writing).
     """
+    bad_reserve = isinstance(reserve, bool) or not isinstance(reserve, (int, np.integer)) or reserve < 0
+    if reserve is not None and bad_reserve:
+        raise ConfigError(f"reserve must be a non-negative number of rows, got {reserve!r}")
+    if not isinstance(overwrite, bool):
+        raise ConfigError(f"overwrite must be True or False, got {overwrite!r}")
     if fsspec_store.is_url(path):
         container_of(path)
         arrays = memory_arrays(mem)
         fsspec_store.write(path, make_header(mem, arrays), arrays, storage_options)
         return None
-    path = Path(path)
     container = container_of(path)
+    path = Path(os.path.realpath(os.path.abspath(path)))  # through a symbolic link, to its target
+    from .lock import writer_lock
+
+    with writer_lock(path):
+        return _save_locked(mem, path, container, reserve, overwrite)
+
+
+def _state(path: Path, container: str) -> tuple[str, Header | None, str]:
+    """What ``path`` holds: ``("absent" | "memory" | "partial" | "damaged", header, why)``;
+    raises :class:`ForeignFileError` for anything that is not a trajmem memory."""
+    refuse = f"{str(path)!r} exists and is not a trajmem memory; refusing to overwrite it"
+    if not path.exists():
+        return "absent", None, ""
+    if container == "hdf5":
+        if path.is_dir():
+            raise ForeignFileError(f"{refuse} (it is a directory)")
+        try:
+            return "memory", read_header(path), ""
+        except ForeignFileError as exc:
+            if hdf5.looks_like_ours(path):  # HDF5 cannot open it, but it is a damaged memory
+                return "damaged", None, str(exc)
+            raise ForeignFileError(refuse) from None
+        except StorageError as exc:
+            return "damaged", None, str(exc)
+    if not path.is_dir():
+        raise ForeignFileError(f"{refuse} (it is a file, a zarr store is a directory)")
+    marker = (path / zarr_store.WRITING).exists()
+    if not (path / zarr_store.ROOT_META).exists():
+        if marker:
+            return "partial", None, ""
+        if any(path.iterdir()):
+            raise ForeignFileError(refuse)
+        return "absent", None, ""
+    try:
+        return "memory", read_header(path), ""
+    except ForeignFileError:
+        raise ForeignFileError(refuse) from None
+    except StorageError as exc:
+        return ("partial" if marker else "damaged"), None, str(exc)
+
+
+def _save_locked(mem, path: Path, container: str, reserve, overwrite: bool) -> Origin:
+    from ..errors import ConcurrentWriteError
     from . import atomic
 
     atomic.remove_stale_temps(path)  # siblings left by writers that died
     if container == "zarr" and path.is_dir():
         atomic.remove_stale_temps(path / zarr_store.ROOT_META)
-    if container == "hdf5" and path.exists():
-        try:
-            read_header(path)
-        except ForeignFileError:  # never replace a file that is not a memory
-            raise ForeignFileError(
-                f"{str(path)!r} exists and is not a trajmem memory; refusing to overwrite it"
-            ) from None
-        except StorageError:
-            pass  # a damaged memory may be replaced by a good one
-    arrays = memory_arrays(mem)
+    state, current, why = _state(path, container)
     origin: Origin | None = getattr(mem, "_origin", None)
-    if origin is not None and origin.path == path.resolve() and path.exists() and origin.n <= len(mem):
-        try:
-            old = read_header(path)
-        except StorageError:
-            old = None
-        if old is not None and old.lineage == origin.lineage and old.seq == origin.seq and old.n == origin.n:
-            done = _append(container, path, old, mem, arrays)
+    where = repr(str(path))
+    if state == "memory":
+        ours = origin is not None and origin.path == path and (current.lineage, current.seq) == (
+            origin.lineage,
+            origin.seq,
+        )
+        if not ours and not overwrite:
+            if origin is not None and origin.path == path and current.lineage == origin.lineage:
+                raise ConcurrentWriteError(
+                    f"{where} changed since this memory was loaded or saved (version {origin.seq} with "
+                    f"{origin.n} rows then, version {current.seq} with {current.n} rows now: another writer "
+                    "saved or appended); saving would erase that. Load it again and redo the change, or "
+                    "pass overwrite=True to replace it"
+                )
+            raise ConcurrentWriteError(
+                f"{where} holds another memory ({current.n} rows, lineage {current.lineage}) that this one "
+                "was not loaded from; pass overwrite=True to replace it"
+            )
+        if ours and origin.n <= len(mem):
+            done = _append(container, path, current, mem, memory_arrays(mem))
             if done is not None:
                 return done
+    elif state == "damaged" and not overwrite:
+        raise CorruptedFileError(
+            f"{where} holds a damaged memory ({why}); saving over it would lose what is left of it: "
+            "pass overwrite=True to replace it"
+        )
+    arrays = memory_arrays(mem)
     header = make_header(mem, arrays)
     if container == "hdf5":
         if reserve is None:
             reserve = len(mem) // 4 + 1024
         hdf5.write_new(path, header, arrays, int(reserve))
     else:
-        zarr_store.write_version(path, header, arrays)
-    return Origin(path.resolve(), header.lineage, header.seq, header.n)
+        zarr_store.write_version(path, header, arrays, fresh=state != "memory")
+    return Origin(path, header.lineage, header.seq, header.n)
 
 
 def _append(container: str, path: Path, old: Header, mem, arrays) -> Origin | None:
     if set(arrays) != set(old.arrays) or old.fingerprint != mem.fingerprint:
         return None
     if old.n == len(mem):
-        return Origin(path.resolve(), old.lineage, old.seq, old.n)  # nothing new
+        return Origin(path, old.lineage, old.seq, old.n)  # nothing new
     specs = {}
     for name, (arr, kind) in arrays.items():
         spec = old.arrays[name]
@@ -225,7 +297,7 @@ def _append(container: str, path: Path, old: Header, mem, arrays) -> Origin | No
     else:
         _, vdir = zarr_store.read_header(path)
         zarr_store.write_version(path, new, arrays, base=(vdir, old))
-    return Origin(path.resolve(), new.lineage, new.seq, new.n)
+    return Origin(path, new.lineage, new.seq, new.n)
 
 
 def load(
@@ -283,5 +355,5 @@ def load(
         raise
     except Exception as exc:
         raise CorruptedFileError(f"{where}: the arrays are inconsistent ({exc})") from None
-    mem._origin = None if url else Origin(path.resolve(), header.lineage, header.seq, header.n)
+    mem._origin = None if url else Origin(Path(os.path.realpath(path)), header.lineage, header.seq, header.n)
     return mem

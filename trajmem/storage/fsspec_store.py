@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, StorageError
+from ..errors import ConcurrentWriteError, ConfigError, StorageError
 from . import zarr_store
 from .schema import CorruptedFileError, ForeignFileError, Header
 
@@ -112,7 +112,8 @@ def write(
     fs, root = filesystem(url, storage_options)
     where = repr(url)
     prev = None
-    if fs.exists(f"{root}/{ROOT_META}"):
+    pointer_before = _read_pointer(fs, root)
+    if pointer_before is not None:
         try:
             prev = _pointer(fs, root, where)["current"]
         except ForeignFileError:
@@ -124,7 +125,7 @@ def write(
     elif fs.exists(root) and fs.ls(root, detail=False):
         raise ForeignFileError(f"{where} exists and is not a trajmem memory; refusing to overwrite it")
     names = [p.rstrip("/").rsplit("/", 1)[-1] for p in fs.ls(root, detail=False)] if fs.exists(root) else []
-    version = zarr_store.next_version(names)
+    version = zarr_store.next_version(names, tagged=True)
     vurl = f"{url.rstrip('/')}/{version}"
     try:
         group = zarr.open_group(store=_store(vurl, storage_options, read_only=False), mode="w")
@@ -136,10 +137,19 @@ def write(
     except BaseException:
         _remove(fs, f"{root}/{version}")
         raise
+    # no lock exists on an object store: refuse if another writer moved the pointer meanwhile
+    # (compare-before-move; two writers racing inside this window remain possible on stores
+    # without conditional writes)
+    if _read_pointer(fs, root) != pointer_before:
+        _remove(fs, f"{root}/{version}")
+        raise ConcurrentWriteError(
+            f"{where} was saved by another writer while this save was writing; nothing of this save "
+            "was kept: load the store again and redo the change"
+        )
     _put(fs, f"{root}/{ROOT_META}", zarr_store.pointer_doc(version, header))  # current from here
     keep = {version} | ({prev} if prev else set())
     for name in names:
-        if name[:1] == "v" and name[1:].isdigit() and name not in keep:
+        if zarr_store.version_number(name) is not None and name not in keep:
             _remove(fs, f"{root}/{name}")
 
 
@@ -148,6 +158,13 @@ def put(url: str, data: bytes, storage_options: dict[str, Any] | None = None) ->
     written under a temporary key beside it, then moved onto it."""
     fs, path = filesystem(url, storage_options)
     _put(fs, path, data)
+
+
+def _read_pointer(fs, root: str) -> bytes | None:
+    try:
+        return fs.cat_file(f"{root}/{ROOT_META}")
+    except (FileNotFoundError, OSError):
+        return None
 
 
 def _put(fs, path: str, data: bytes) -> None:

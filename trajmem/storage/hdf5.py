@@ -70,6 +70,17 @@ def _open(path: Path):
         raise ForeignFileError(f"{str(path)!r} is not a readable HDF5 file ({exc})") from None
 
 
+def looks_like_ours(path: Path) -> bool:
+    """An HDF5 file holding a trajmem header slot near its start, even where HDF5 can no longer
+    open it (a truncated or damaged memory, as opposed to somebody else's file)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4 << 20)
+    except OSError:
+        return False
+    return head.startswith(b"\x89HDF\r\n\x1a\n") and _MAGIC in head
+
+
 def read_header(path: Path) -> tuple[Header, Any]:
     """The valid header with the highest sequence number, and the open h5py file."""
     f = _open(path)

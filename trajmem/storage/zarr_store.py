@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from . import atomic
 from .schema import FORMAT_NAME, CorruptedFileError, ForeignFileError, Header, crc32c
 
 ROOT_META = "zarr.json"
+WRITING = ".trajmem-first-save"  # written first into a new store, removed once it is complete
 
 
 def _root_attrs(path: Path) -> dict:
@@ -143,10 +145,19 @@ def write_rows(z, arr: np.ndarray, start: int, chunk: int) -> None:
         z[s : s + step] = np.ascontiguousarray(arr[s : s + step])
 
 
-def next_version(names) -> str:
-    """The name after the highest ``vNNNNNN`` among ``names``."""
-    nums = [int(n[1:]) for n in names if n[:1] == "v" and n[1:].isdigit()]
-    return f"v{max(nums, default=0) + 1:06d}"
+def version_number(name: str) -> int | None:
+    """The number of a version directory ``vNNNNNN`` or ``vNNNNNN_<tag>``, else None."""
+    head = name[1:].split("_", 1)[0]
+    return int(head) if name[:1] == "v" and head.isdigit() else None
+
+
+def next_version(names, *, tagged: bool = False) -> str:
+    """The name after the highest version among ``names``; ``tagged`` adds a random tag
+    (``vNNNNNN_<tag>``) for stores without a writer lock, so two writers that never saw each
+    other's versions cannot pick the same directory."""
+    nums = [v for v in (version_number(n) for n in names) if v is not None]
+    name = f"v{max(nums, default=0) + 1:06d}"
+    return f"{name}_{uuid.uuid4().hex[:8]}" if tagged else name
 
 
 def _next_version(path: Path) -> str:
@@ -162,7 +173,7 @@ def _open_group(vdir: Path, mode: str):
 
 def _gc(path: Path, keep: set[str]) -> None:
     for p in path.iterdir():
-        if p.is_dir() and p.name[:1] == "v" and p.name[1:].isdigit() and p.name not in keep:
+        if p.is_dir() and version_number(p.name) is not None and p.name not in keep:
             shutil.rmtree(p, ignore_errors=True)
 
 
@@ -172,16 +183,25 @@ def write_version(
     arrays: dict[str, tuple[np.ndarray, str]],
     *,
     base: tuple[Path, Header] | None = None,
+    fresh: bool = False,
 ) -> None:
     """Write ``arrays`` as a new version and make it current. With ``base`` (the current
-    version's directory and header), full chunks of rows ``< base.n`` are hard-linked."""
-    if path.exists() and not (path / ROOT_META).exists() and any(path.iterdir()):
-        raise ForeignFileError(f"{str(path)!r} exists and is not a trajmem memory; refusing to overwrite it")
-    path.mkdir(parents=True, exist_ok=True)
-    try:
-        prev = _root_attrs(path)["current"] if (path / ROOT_META).exists() else None
-    except StorageError:
+    version's directory and header), full chunks of rows ``< base.n`` are hard-linked.
+
+    ``fresh``: ``path`` holds no memory (absent, empty, or a store whose first save was
+    interrupted, which is cleared): the marker :data:`WRITING` goes in first and comes out
+    after the pointer, so a crash leaves a store the next save recognises as its own."""
+    if fresh:
+        if path.exists():
+            for p in path.iterdir():  # what an interrupted first save left (the caller checked)
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        path.mkdir(exist_ok=True)
+        (path / WRITING).write_bytes(b"")
+        atomic.fsync_path(path / WRITING)
+        atomic.fsync_dir(path)
         prev = None
+    else:
+        prev = _root_attrs(path)["current"]
     version = _next_version(path)
     vdir = path / version
     try:
@@ -203,6 +223,9 @@ def write_version(
         shutil.rmtree(vdir, ignore_errors=True)
         raise
     _write_root(path, version, header)
+    if fresh:
+        (path / WRITING).unlink()
+        atomic.fsync_dir(path)
     _gc(path, {version} | ({prev} if prev else set()))
 
 
