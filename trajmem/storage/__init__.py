@@ -235,9 +235,14 @@ def _save_locked(mem, path: Path, container: str, reserve, overwrite: bool) -> O
     origin: Origin | None = getattr(mem, "_origin", None)
     where = repr(str(path))
     if state == "memory":
-        ours = origin is not None and origin.path == path and (current.lineage, current.seq) == (
-            origin.lineage,
-            origin.seq,
+        ours = (
+            origin is not None
+            and origin.path == path
+            and (current.lineage, current.seq)
+            == (
+                origin.lineage,
+                origin.seq,
+            )
         )
         if not ours and not overwrite:
             if origin is not None and origin.path == path and current.lineage == origin.lineage:
