@@ -79,22 +79,115 @@ def test_a_killed_worker_and_an_interrupted_build_resume_to_the_same_memory(
     shutil.rmtree(root / "shard-00001.zarr")
     with pytest.raises(StorageError, match="did not finish"):
         ShardedMemory.open(root)
-    # resume on the cluster, killing a worker while it runs
-    import threading
 
-    def kill():
-        workers = list(cluster.scheduler_info()["workers"])
-        cluster.run(os._exit, 1, workers=workers[:1], on_error="ignore")
+    # resume on the cluster: every worker dies (os._exit) at a named stage, the first row
+    # write of the shard it saves, and is restarted clean by its nanny; the tasks are retried
+    def die_in_first_write():
+        from trajmem.storage import zarr_store
 
-    threading.Timer(0.5, kill).start()
+        real = zarr_store.write_rows
+
+        def dying(*a, **k):
+            os._exit(1)
+
+        zarr_store.write_rows = dying
+        zarr_store._real_write_rows = real
+
+    before = set(cluster.scheduler_info()["workers"])
+    cluster.run(die_in_first_write)
     report = build_sharded(src, enc, root, shard_rows=300, client=cluster)
-    assert report.rows == 1500 and report.skipped >= 3
+    cluster.wait_for_workers(2)
+    assert not before & set(cluster.scheduler_info()["workers"])  # both workers really died
+    assert report.rows == 1500 and report.skipped == 3 and report.built == 2
     sharded = ShardedMemory.open(root, client=cluster)
     q = _queries(synth_set)
     res = sharded.search(q, len(traj))  # every row exactly once
     assert sorted(res.ids[0].tolist()) == list(range(1500))
     single = trajmem.TrajectoryMemory.build(traj, enc, progress=False).search(q, 40)
     np.testing.assert_array_equal(sharded.search(q, 40).scores, single.scores)
+
+
+KILLED_BUILD = """
+import os, signal, sys
+from trajmem.encoders import FourierEncoder
+from trajmem.sharded import build_sharded
+from trajmem.storage import zarr_store
+src, root, at = sys.argv[1], sys.argv[2], int(sys.argv[3])
+real, calls = zarr_store.write_rows, [0]
+def dying(*a, **k):
+    calls[0] += 1
+    if calls[0] == at:
+        os.kill(os.getpid(), signal.SIGKILL)  # killed inside a shard's first save
+    return real(*a, **k)
+zarr_store.write_rows = dying
+build_sharded(src, FourierEncoder(), root, shard_rows=300)
+"""
+
+
+@pytest.mark.parametrize("at", [1, 4, 9])
+def test_a_build_killed_inside_a_shard_resumes_with_every_row_once(source, synth_set, tmp_path, at):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src, traj = source
+    root = tmp_path / "m"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    out = subprocess.run([sys.executable, "-c", KILLED_BUILD, src, str(root), str(at)], env=env)
+    assert out.returncode == -9
+    assert not (root / "manifest.json").exists()
+    report = build_sharded(src, FourierEncoder(), root, shard_rows=300)
+    assert report.rows == 1500 and report.built >= 1
+    res = ShardedMemory.open(root).search(_queries(synth_set), len(traj))
+    assert sorted(res.ids[0].tolist()) == list(range(1500))
+
+
+def test_a_stale_shard_of_another_source_is_rebuilt(source, synth_set, tmp_path):
+    src, traj = source
+    enc = FourierEncoder()
+    root = tmp_path / "m"
+    build_sharded(src, enc, root, shard_rows=500)
+    other = tmp_path / "other.zarr"
+    arr = zarr.create_array(str(other), shape=traj.shape, chunks=(256, 8, 3), dtype="float32")
+    arr[:] = synth_set.future[1500:3000]  # same row count, same encoder, other trajectories
+    report = build_sharded(str(other), enc, root, shard_rows=500)
+    assert (report.built, report.skipped) == (3, 0)
+    q = _queries(synth_set)
+    res = ShardedMemory.open(root).search(q, 30)
+    ref = trajmem.TrajectoryMemory.build(synth_set.future[1500:3000], enc, progress=False).search(q, 30)
+    np.testing.assert_array_equal(res.ids, ref.ids)
+    np.testing.assert_array_equal(res.trajectories, ref.trajectories)
+
+
+def test_a_manifest_that_lists_a_shard_twice_or_leaves_rows_out_is_refused(source, tmp_path):
+    src, _ = source
+    root = tmp_path / "m"
+    build_sharded(src, FourierEncoder(), root, shard_rows=500)
+    good = json.loads((root / "manifest.json").read_text())
+    cases = {
+        "more than once": lambda m: m["shards"].append(dict(m["shards"][0])),
+        "in no shard": lambda m: m["shards"].pop(1),
+        "cover rows": lambda m: m.update(n=m["n"] + 10),
+        "overlap": lambda m: m["shards"][1].update(start=m["shards"][1]["start"] - 5),
+        "no shard": lambda m: m.update(shards=[]),
+    }
+    for what, change in cases.items():
+        m = json.loads(json.dumps(good))
+        change(m)
+        (root / "manifest.json").write_text(json.dumps(m))
+        with pytest.raises(StorageError, match=what):
+            ShardedMemory.open(root)
+
+
+def test_a_rerun_on_the_same_client_runs_afresh(cluster, tmp_path, synth_set):
+    enc = FourierEncoder()
+    src = tmp_path / "src.zarr"
+    with pytest.raises(Exception):  # noqa: B017 - the source does not exist yet: the build fails
+        build_sharded(str(src), enc, tmp_path / "m", shard_rows=200, client=cluster)
+    arr = zarr.create_array(str(src), shape=(600, 8, 3), chunks=(200, 8, 3), dtype="float32")
+    arr[:] = synth_set.future[:600]
+    report = build_sharded(str(src), enc, tmp_path / "m", shard_rows=200, client=cluster)
+    assert (report.rows, report.built) == (600, 3)
 
 
 def test_missing_corrupted_and_foreign_shards_are_named(source, synth_set, tmp_path):
@@ -205,7 +298,9 @@ def test_shards_and_manifest_on_fsspec_urls(cluster, source, synth_set, tmp_path
     assert (report.shards, report.built, report.rows) == (4, 4, 1500)
     fs, path = fsspec.core.url_to_fs(root)
     names = sorted(p.rsplit("/", 1)[-1] for p in fs.ls(path, detail=False))
-    assert names == ["manifest.json"] + [f"shard-{i:05d}.zarr" for i in range(4)]  # no temporaries left
+    shards = [f"shard-{i:05d}.zarr" for i in range(4)]
+    want = sorted(["manifest.json"] + shards + [f"{n}.source.json" for n in shards])
+    assert names == want  # each shard with its provenance; no temporaries left
     q = _queries(synth_set)
     single = trajmem.TrajectoryMemory.build(traj, enc, progress=False).search(q, 50)
     res = ShardedMemory.open(root, client=client).search(q, 50)

@@ -298,7 +298,7 @@ def cmd_build(args) -> int:
         mem = TrajectoryMemory.build(
             scenes.future, enc, metadata=meta, dedup=args.dedup, progress=not args.quiet
         )
-    mem.save(args.output)
+    mem.save(args.output, overwrite=args.overwrite)
     info = {
         "output": args.output,
         "n": len(mem),
@@ -680,6 +680,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--shard-rows", type=int, default=100_000, help="rows per shard with --dask")
     b.add_argument("--hz", type=float, default=10.0, help="sampling rate of an (N, 40, 3) vocabulary")
+    b.add_argument(
+        "--overwrite", action="store_true", help="replace a memory already at OUTPUT (refused otherwise)"
+    )
     b.add_argument("--json", action="store_true")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=cmd_build)

@@ -29,6 +29,7 @@ without a client or with a threads-only cluster).
 from __future__ import annotations
 
 import json
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,6 +138,28 @@ def _open_source(source: str, component: str | None, storage_options: dict | Non
 
 
 # -- build -------------------------------------------------------------------------------------
+def shard_provenance(source: str, component: str | None, start: int, stop: int, traj: np.ndarray,
+                     fingerprint: str) -> dict:  # fmt: skip
+    """What a shard was built from: the source's identity, the row range, the encoder and a
+    SHA-256 of the source rows' float32 bytes (a shard of another source, or of rows that
+    changed, differs here even where its row count and encoder match)."""
+    import hashlib
+
+    digest = hashlib.sha256(np.ascontiguousarray(traj, np.float32).tobytes()).hexdigest()
+    return {
+        "source": source,
+        "component": component,
+        "start": int(start),
+        "stop": int(stop),
+        "fingerprint": fingerprint,
+        "rows_sha256": digest,
+    }
+
+
+def _provenance_path(out: str) -> str:
+    return out.rstrip("/") + ".source.json"
+
+
 def build_shard(
     source: str,
     component: str | None,
@@ -146,25 +169,32 @@ def build_shard(
     out: str,
     storage_options: dict | None = None,
 ) -> dict:
-    """Encode rows ``start:stop`` of the zarr array ``source`` and save them as shard ``out``
-    (idempotent: an existing complete shard of the same rows and encoder is kept)."""
+    """Encode rows ``start:stop`` of the zarr array ``source`` and save them as shard ``out``,
+    its provenance beside it (``<shard>.source.json``, written after the shard). Idempotent: a
+    complete shard whose provenance matches (same source, rows, encoder and row digest) is
+    kept; any other (stale, damaged, half-written by a killed worker) is rebuilt."""
     from .memory import TrajectoryMemory
     from .storage import inspect
 
     name = out.rstrip("/").rsplit("/", 1)[-1]
-    if exists(out, storage_options):
-        try:
-            info = inspect(out, storage_options=storage_options)
-            if info.n == stop - start and info.fingerprint == spec["fingerprint"]:
-                return {"path": name, "start": start, "stop": stop, "n": info.n, "skipped": True}
-        except Exception:  # noqa: BLE001 - a damaged or foreign shard is rebuilt below
-            pass
     arr = _open_source(source, component, storage_options)
     traj = np.asarray(arr[start:stop], dtype=np.float32)
+    prov = shard_provenance(source, component, start, stop, traj, spec["fingerprint"])
+    record = {"path": name, "start": start, "stop": stop, "rows_sha256": prov["rows_sha256"]}
+    if exists(out, storage_options) and exists(_provenance_path(out), storage_options):
+        try:
+            info = inspect(out, storage_options=storage_options)
+            had = json.loads(_read_text(_provenance_path(out), storage_options))
+            if had == prov and info.n == stop - start and info.fingerprint == spec["fingerprint"]:
+                return record | {"n": info.n, "skipped": True}
+        except Exception:  # noqa: BLE001 - a damaged or foreign shard is rebuilt below
+            pass
     enc = encoder_from_spec(spec)
     mem = TrajectoryMemory.build(traj, enc, ids=np.arange(start, stop, dtype=np.int64), progress=False)
-    mem.save(out, storage_options=storage_options)  # atomic: no shard or a complete one
-    return {"path": name, "start": start, "stop": stop, "n": stop - start, "skipped": False}
+    # atomic: no shard or a complete one; a stale shard of this root is replaced on purpose
+    mem.save(out, storage_options=storage_options, overwrite=True)
+    _write_atomic(_provenance_path(out), json.dumps(prov, indent=1), storage_options)
+    return record | {"n": stop - start, "skipped": False}
 
 
 @dataclass(frozen=True)
@@ -204,7 +234,9 @@ def build_sharded(
     if client is None:
         results = [build_shard(*a, storage_options) for a in args]
     else:
-        spec_f = client.scatter(spec, broadcast=True, hash=False)
+        # the encoder travels inside each task, not scattered: scattered data is lost with the
+        # workers that held it, and a build must survive its workers dying
+        spec_f = spec
         futures = [
             client.submit(
                 build_shard,
@@ -215,7 +247,9 @@ def build_sharded(
                 spec_f,
                 a[5],
                 storage_options,
-                key=f"trajmem-shard-{a[5]}-{a[2]}",
+                # a fresh key per build: a rerun on the same client runs afresh instead of
+                # replaying the result (or the error) of a build before it
+                key=f"trajmem-shard-{a[5]}-{a[2]}-{uuid.uuid4().hex}",
                 retries=2,
                 pure=False,
             )
@@ -228,7 +262,10 @@ def build_sharded(
         "fingerprint": encoder.fingerprint,
         "encoder": spec["config"],
         "n": n,
-        "shards": [{"path": r["path"], "start": r["start"], "stop": r["stop"]} for r in results],
+        "shards": [
+            {"path": r["path"], "start": r["start"], "stop": r["stop"], "rows_sha256": r["rows_sha256"]}
+            for r in results
+        ],
     }
     # written last: the memory exists from this instant
     _write_atomic(join(root, MANIFEST), json.dumps(manifest, indent=1), storage_options)
@@ -338,6 +375,7 @@ class ShardedMemory:
             raise StorageError(f"{str(mpath)!r} is not a trajmem sharded-memory manifest")
         if int(manifest.get("version", -1)) != VERSION:
             raise StorageError(f"{str(mpath)!r}: manifest version {manifest.get('version')} is not {VERSION}")
+        check_manifest(manifest, repr(mpath))
         for s in manifest["shards"]:
             if not exists(join(root, s["path"]), storage_options):
                 raise StorageError(f"shard {s['path']} named by {mpath!r} is missing")
@@ -420,6 +458,37 @@ class ShardedMemory:
             ]
             parts = self.client.gather(futs)
         return merge_topk(parts, int(k), self.fingerprint)
+
+
+def check_manifest(manifest: dict, where: str) -> None:
+    """The shards of a manifest tile rows ``0 … n`` exactly once, each named once; anything
+    else is refused by name (a shard listed twice would return its rows twice, a gap would
+    silently lose rows)."""
+    try:
+        n = int(manifest["n"])
+        shards = list(manifest["shards"])
+        spans = [(int(s["start"]), int(s["stop"]), str(s["path"])) for s in shards]
+        fp = manifest["fingerprint"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StorageError(f"{where}: the manifest is incomplete ({exc!r})") from None
+    if not isinstance(fp, str) or not fp:
+        raise StorageError(f"{where}: the manifest names no encoder fingerprint")
+    if not spans:
+        raise StorageError(f"{where}: the manifest lists no shard")
+    paths = [p for _, _, p in spans]
+    twice = sorted({p for p in paths if paths.count(p) > 1})
+    if twice:
+        raise StorageError(f"{where}: shard(s) {twice} are listed more than once")
+    at = 0
+    for start, stop, path in sorted(spans):
+        if start != at:
+            what = f"rows {at}..{start - 1} are in no shard" if start > at else f"rows {start}.. overlap"
+            raise StorageError(f"{where}: {what} (shard {path} starts at {start})")
+        if stop <= start or "/" in path or path.startswith("."):
+            raise StorageError(f"{where}: shard entry {path!r} ({start}..{stop}) is invalid")
+        at = stop
+    if at != n:
+        raise StorageError(f"{where}: the shards cover rows 0..{at - 1}, the manifest says n = {n}")
 
 
 def merge_topk(parts: Sequence[tuple], k: int, fingerprint: str) -> SearchResult:
