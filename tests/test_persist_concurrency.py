@@ -275,3 +275,64 @@ def test_a_held_writer_lock_is_a_named_error(tmp_path, monkeypatch):
         child.communicate("go\n", timeout=30)
     mem.save(path)  # released when its holder let go
     del held
+
+
+def _rewrite_consistently(path: Path, edit_header=None, edit_keys=None) -> None:
+    """Edit an HDF5 memory as a hostile user would: change the keys and/or the header, then
+    recompute every checksum so that the file passes its own integrity checks."""
+    from dataclasses import replace
+
+    import h5py
+
+    from trajmem.storage import hdf5
+    from trajmem.storage.schema import block_checksums
+
+    header, f = hdf5.read_header(path)
+    f.close()
+    with h5py.File(path, "r+", locking=False) as f:
+        if edit_keys is not None:
+            keys = f["keys"][: header.n]
+            edit_keys(keys)
+            f["keys"][: header.n] = keys
+            spec = header.arrays["keys"]
+            new_spec = replace(spec, checksums=tuple(block_checksums(keys, spec.block_rows)))
+            header = replace(header, arrays={**header.arrays, "keys": new_spec})
+        if edit_header is not None:
+            header = edit_header(header)
+        slot = f["header"].shape[1]
+        packed = hdf5._pack(replace(header, seq=header.seq + 1), slot)
+        f["header"][0] = packed
+        f["header"][1] = packed
+
+
+@pytest.mark.parametrize(
+    "edit,why",
+    [
+        (
+            dict(edit_header=lambda h: __import__("dataclasses").replace(h, normalization="per_token")),
+            "unit key",
+        ),
+        (
+            dict(
+                edit_header=lambda h: __import__("dataclasses").replace(h, fingerprint="sha256:" + "0" * 64)
+            ),
+            "fingerprint",
+        ),
+        (dict(edit_keys=lambda k: k.__setitem__((7, 3), np.nan)), "NaN"),
+        (dict(edit_keys=lambda k: k.__setitem__(11, 0.0)), "not a unit key"),
+        (dict(edit_keys=lambda k: k.__setitem__(5, k[5] * 2)), "not a unit key"),
+    ],
+)
+@pytest.mark.parametrize("mmap", [False, True])
+def test_load_checks_what_the_header_claims_against_the_data(tmp_path, edit, why, mmap):
+    path = tmp_path / "m.h5"
+    s = trajmem.synth.generate(300, seed=1)
+    # coordinate keys: their tokens differ in norm, so "flat" and "per_token" keys differ
+    trajmem.TrajectoryMemory.build(s.future, trajmem.encoders.CoordinateEncoder(), progress=False).save(path)
+    _rewrite_consistently(path, **edit)
+    with pytest.raises(CorruptedFileError, match=why):
+        trajmem.TrajectoryMemory.load(path, mmap=mmap)  # verify=True: every row
+    if "edit_keys" in edit and not mmap:
+        # without verification a sample of rows is checked (here: every row of a small memory)
+        with pytest.raises(CorruptedFileError, match=why):
+            trajmem.TrajectoryMemory.load(path, verify=False)

@@ -93,3 +93,37 @@ def _reject_zero(norms: np.ndarray, name: str, offset: int, per_token: bool = Fa
             f"{name} has {int(zero.sum())} zero-norm {'token' if per_token else 'row'}(s), "
             f"the first at {what}: a zero vector has no direction and cannot be a key"
         )
+
+
+def check_unit_keys(
+    keys: np.ndarray,
+    normalization: str,
+    latent_shape: tuple[int, int],
+    *,
+    rows: np.ndarray | None = None,
+    tol: float = 1e-3,
+) -> str | None:
+    """Why stored ``keys`` (or their ``rows``) are not keys of ``normalization`` — NaN or
+    infinite values, a zero row, a norm (per-token norm × √T) away from 1 by more than ``tol`` —
+    or None when they are. Checked in bounded chunks, float64 norms."""
+    t, d = latent_shape
+    idx = np.arange(len(keys)) if rows is None else np.asarray(rows)
+    step = max(1, _CHUNK_ELEMENTS // max(t * d, 1))
+    for s in range(0, len(idx), step):
+        sel = idx[s : s + step]
+        part = np.asarray(keys[sel] if rows is not None else keys[s : s + step], np.float64)
+        bad = ~np.isfinite(part).all(axis=1)
+        if bad.any():
+            return f"key row {int(sel[np.argmax(bad)])} holds NaN or infinite values"
+        part = part.reshape(len(part), t, d)
+        if normalization == "flat":
+            dev = np.abs(np.sqrt(np.einsum("ntd,ntd->n", part, part)) - 1.0)
+        else:
+            dev = np.abs(np.linalg.norm(part, axis=2) * np.sqrt(t) - 1.0).max(axis=1)
+        if (dev > tol).any():
+            j = int(np.argmax(dev > tol))
+            return (
+                f"key row {int(sel[j])} is not a unit key under {normalization!r} normalisation "
+                f"(off by {float(dev[j]):.3g})"
+            )
+    return None

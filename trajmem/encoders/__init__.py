@@ -51,10 +51,15 @@ def from_config(config: dict):
     params = {k: v for k, v in config.items() if k not in ("class", "version", "latent_dim", "checkpoint")}
     if "channels" in params:
         params["channels"] = tuple(params["channels"])
-    if cls == "trajmem.encoders.FourierEncoder":
-        return FourierEncoder(**params)
-    if cls == "trajmem.encoders.CoordinateEncoder":
-        return CoordinateEncoder(**params)
+    simple = {
+        "trajmem.encoders.FourierEncoder": FourierEncoder,
+        "trajmem.encoders.CoordinateEncoder": CoordinateEncoder,
+    }
+    if cls in simple:
+        try:
+            return simple[cls](**params)
+        except TypeError as exc:  # an unknown or missing parameter
+            raise ConfigError(f"invalid configuration for {cls}: {exc}") from None
     if cls == "trajmem.encoders.TrajectoryEncoder":
         if not config.get("checkpoint"):
             raise ConfigError("this TrajectoryEncoder was never saved: its configuration names no checkpoint")

@@ -305,6 +305,43 @@ def _append(container: str, path: Path, old: Header, mem, arrays) -> Origin | No
     return Origin(path, new.lineage, new.seq, new.n)
 
 
+SAMPLE_ROWS = 1024
+
+
+def _check_claims(header: Header, keys: np.ndarray, where: str, *, full: bool) -> None:
+    """What the header claims, checked against the data where that is cheap: keys finite and
+    of unit norm under the declared normalisation (every row with ``full``, else an evenly
+    spread sample), and the fingerprint recomputed from the stored encoder configuration where
+    the encoder is rebuilt without weights. A header edited consistently (checksums
+    recomputed) to claim another normalisation or encoder is refused here."""
+    from ..keys import check_unit_keys
+
+    rows = (
+        None if full or len(keys) <= SAMPLE_ROWS else np.linspace(0, len(keys) - 1, SAMPLE_ROWS).astype(int)
+    )
+    why = check_unit_keys(keys, header.normalization, header.latent_shape, rows=rows)
+    if why is not None:
+        raise CorruptedFileError(f"{where}: {why}; the file does not hold what its header says")
+    cfg = header.encoder_config
+    if isinstance(cfg, dict) and cfg.get("class") in (
+        "trajmem.encoders.FourierEncoder",
+        "trajmem.encoders.CoordinateEncoder",
+    ):
+        from ..encoders import from_config
+
+        try:
+            fp = from_config(cfg).fingerprint
+        except Exception as exc:  # noqa: BLE001 - any failure to rebuild is a bad header
+            raise CorruptedFileError(
+                f"{where}: the stored encoder configuration is invalid ({exc})"
+            ) from None
+        if fp != header.fingerprint:
+            raise CorruptedFileError(
+                f"{where}: the header's fingerprint {header.fingerprint} is not that of the encoder "
+                f"configuration it stores ({fp})"
+            )
+
+
 def load(
     path: str | Path,
     *,
@@ -339,6 +376,7 @@ def load(
     if verify:
         for name, spec in header.arrays.items():
             verify_blocks(arrays[name], spec, name, where)
+    _check_claims(header, arrays["keys"], where, full=verify)
     metadata = {
         name[5:]: decode_column(arrays[name], header.arrays[name].kind)
         for name in header.arrays
