@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import DtypeError, EmptyInputError, NonFiniteError, ShapeError
+from .errors import DtypeError, DuplicateIdError, EmptyInputError, InvalidKError, NonFiniteError, ShapeError
 
 
 def as_float_array(x: object, name: str, dtype: type | None = np.float32) -> np.ndarray:
@@ -16,11 +16,78 @@ def as_float_array(x: object, name: str, dtype: type | None = np.float32) -> np.
         arr = np.asarray(x)
     except Exception as exc:  # ragged lists and the like
         raise DtypeError(f"{name} cannot be read as a numeric array: {exc}") from None
-    if arr.dtype == object or arr.dtype.kind not in "biuf":
+    if arr.dtype == bool:
+        raise DtypeError(f"{name} must be a real numeric array, got booleans (True/False are no metres)")
+    if arr.dtype == object or arr.dtype.kind not in "iuf":
         raise DtypeError(f"{name} must be a real numeric array, got dtype {arr.dtype}")
     if dtype is None:
         dtype = arr.dtype if arr.dtype in (np.float32, np.float64) else np.float64
+    if np.dtype(dtype) == np.float32 and arr.dtype != np.float32 and arr.size:
+        big = np.abs(arr[np.isfinite(arr)]) > np.finfo(np.float32).max
+        if big.any():
+            v = arr[np.isfinite(arr)][big][0]
+            raise NonFiniteError(
+                f"{name} holds {v!r}, beyond float32's range (±{np.finfo(np.float32).max:.3g}): "
+                "it would become infinite"
+            )
     return np.ascontiguousarray(arr, dtype=dtype)
+
+
+def as_ids(ids: object, n: int, name: str = "ids") -> np.ndarray:
+    """``(n,)`` unique int64 ids; integral floats accepted, anything that would wrap refused."""
+    arr = np.asarray(ids)
+    if arr.ndim != 1 or len(arr) != n:
+        raise ShapeError(f"{name} must have shape ({n},), got shape {arr.shape}")
+    if arr.dtype == bool:
+        raise DtypeError(f"{name} must be integers, got booleans")
+    if arr.dtype.kind == "f" and n and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
+        if np.abs(arr).max() >= 2.0**63:
+            raise DtypeError(f"{name} must fit in int64, got {arr[np.argmax(np.abs(arr))]!r}")
+        arr = arr.astype(np.int64)
+    if arr.dtype.kind not in "iu" and not (n == 0 and arr.dtype.kind == "f"):
+        raise DtypeError(f"{name} must be integers, got dtype {arr.dtype}")
+    if arr.dtype.kind == "u" and n and arr.max() > np.iinfo(np.int64).max:
+        raise DtypeError(f"{name} must fit in int64, got {arr.max()}")
+    arr = arr.astype(np.int64)
+    uniq, counts = np.unique(arr, return_counts=True)
+    if (counts > 1).any():
+        dup = uniq[counts > 1]
+        raise DuplicateIdError(f"{name} must be unique: {len(dup)} id(s) repeat, e.g. {dup[:5].tolist()}")
+    return arr
+
+
+def check_k(k: object, n: int, what: str = "len(memory)") -> int:
+    """``k`` as an int in ``1..n`` (:class:`InvalidKError` otherwise, naming the value)."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+        raise InvalidKError(f"k must be an integer, got {k!r}")
+    if not 1 <= int(k) <= n:
+        raise InvalidKError(f"k={k} is outside 1..{what} = 1..{n}")
+    return int(k)
+
+
+def as_query_batch(x: object, dim: int, *, latent_shape: tuple[int, int] | None = None, name: str = "query"):
+    """A query batch ``(B, dim)`` (float32 or float64 as given): one row ``(dim,)`` or one latent
+    ``latent_shape`` becomes a batch of one, ``(B, T, D)`` is flattened; refused by name when
+    not real numbers, empty, of another dimension, or not finite. The one check every search
+    entry point shares (memories, sharded memories, ``trajmem.knn``)."""
+    arr = as_float_array(x, name, None)
+    if arr.ndim == 1:
+        arr = arr[None]
+    elif latent_shape is not None and arr.shape == tuple(latent_shape) and arr.shape[1] != dim:
+        arr = arr[None]
+    if arr.ndim == 3 and latent_shape is not None and arr.shape[1:] == tuple(latent_shape):
+        arr = arr.reshape(len(arr), dim)
+    want = (
+        f"(N, {dim})" if latent_shape is None else f"(N, {latent_shape[0]}, {latent_shape[1]}) or (N, {dim})"
+    )
+    if arr.ndim != 2:
+        raise ShapeError(f"{name} must have shape {want}, got shape {arr.shape}")
+    if arr.shape[0] == 0:
+        raise EmptyInputError(f"the {name} batch is empty (shape {arr.shape})")
+    if arr.shape[1] != dim:
+        raise ShapeError(f"{name} must have shape {want}, got shape {arr.shape} (keys have dimension {dim})")
+    check_finite(arr, name)
+    return np.ascontiguousarray(arr)
 
 
 def check_finite(arr: np.ndarray, name: str, offset: int = 0) -> None:

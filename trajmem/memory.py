@@ -11,13 +11,11 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from ._validate import as_float_array, check_finite, check_nonempty
+from ._validate import as_float_array, as_ids, check_finite, check_nonempty
 from .encoders.base import Encoder
 from .errors import (
     ConfigError,
-    DtypeError,
     DuplicateIdError,
-    EmptyInputError,
     FingerprintMismatchError,
     InvalidKError,
     MetadataError,
@@ -28,7 +26,7 @@ from .index.base import RowFilter
 from .index.canonical import canonical_topk
 from .index.flat import FlatIndex
 from .keys import check_normalization, normalize
-from .query import Query
+from .query import Query, query_keys
 from .result import SearchResult
 from .trajectory import as_trajectories
 
@@ -59,24 +57,6 @@ class _Store:
 def _readonly(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
-
-
-def _as_ids(ids: object, n: int, name: str = "ids") -> np.ndarray:
-    arr = np.asarray(ids)
-    if arr.ndim != 1 or len(arr) != n:
-        raise ShapeError(f"{name} must have shape ({n},), got shape {arr.shape}")
-    if arr.dtype.kind == "f" and n and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
-        arr = arr.astype(np.int64)
-    if arr.dtype.kind not in "iu" and not (n == 0 and arr.dtype.kind == "f"):
-        raise DtypeError(f"{name} must be integers, got dtype {arr.dtype}")
-    if arr.dtype.kind == "u" and n and arr.max() > np.iinfo(np.int64).max:
-        raise DtypeError(f"{name} must fit in int64, got {arr.max()}")
-    arr = arr.astype(np.int64)
-    uniq, counts = np.unique(arr, return_counts=True)
-    if (counts > 1).any():
-        dup = uniq[counts > 1]
-        raise DuplicateIdError(f"{name} must be unique: {len(dup)} id(s) repeat, e.g. {dup[:5].tolist()}")
-    return arr
 
 
 def _as_metadata(metadata: Mapping[str, Any] | None, n: int) -> dict[str, np.ndarray]:
@@ -184,7 +164,7 @@ class TrajectoryMemory:
         self._fingerprint = fingerprint
         self._encoder_config = None if encoder_config is None else dict(encoder_config)
         key_arr = normalize(raw, self._normalization, latent_shape, name="keys")
-        ids_arr = np.arange(n, dtype=np.int64) if ids is None else _as_ids(ids, n)
+        ids_arr = np.arange(n, dtype=np.int64) if ids is None else as_ids(ids, n)
         self._lock = threading.Lock()
         self._origin = None  # set by save/load: where this memory lives on disk
         self._indexes: dict[str, tuple[Any, int]] = {}
@@ -235,7 +215,7 @@ class TrajectoryMemory:
         self._store = _Store(
             keys=keys,
             trajectories=_readonly(traj),
-            ids=_readonly(_as_ids(ids, n)),
+            ids=_readonly(as_ids(ids, n)),
             metadata=_as_metadata(metadata, n),
             counts=_as_counts(counts, n),
         )
@@ -293,7 +273,7 @@ class TrajectoryMemory:
         """
         traj = as_trajectories(trajectories)
         n = len(traj)
-        ids_arr = None if ids is None else _as_ids(ids, n)
+        ids_arr = None if ids is None else as_ids(ids, n)
         meta = _as_metadata(metadata, n)
         counts = None
         if dedup is not None:
@@ -361,7 +341,7 @@ class TrajectoryMemory:
         with self._lock:
             old = self._store
             new_ids = (
-                np.arange(n, dtype=np.int64) + (int(old.ids.max()) + 1) if ids is None else _as_ids(ids, n)
+                np.arange(n, dtype=np.int64) + (int(old.ids.max()) + 1) if ids is None else as_ids(ids, n)
             )
             clash = np.intersect1d(old.ids, new_ids)
             if len(clash):
@@ -613,34 +593,14 @@ class TrajectoryMemory:
         self, query: Query | object, *, fingerprint: str | None = None, unchecked: bool = False
     ) -> np.ndarray:
         """The unit float32 keys ``(B, T·D)`` of a query, after the fingerprint check."""
-        if isinstance(query, Query):
-            if fingerprint is not None and fingerprint != query.fingerprint:
-                raise FingerprintMismatchError(
-                    f"fingerprint= {fingerprint!r} contradicts the Query's own {query.fingerprint!r}"
-                )
-            fp: str | None = query.fingerprint
-            lat = query.latents
-        else:
-            if fingerprint is None and not unchecked:
-                raise MissingFingerprintError(
-                    "a bare array query needs fingerprint=<the encoder's fingerprint> (or "
-                    "unchecked=True to skip the check); pass a trajmem.Query to carry it"
-                )
-            fp = fingerprint
-            lat = as_float_array(query, "query", None)
-        if fp is not None and fp != self._fingerprint:
-            raise FingerprintMismatchError(
-                f"the query was made by encoder {fp} but the memory was built by "
-                f"{self._fingerprint}; re-encode the query (or rebuild the memory) with one encoder"
-            )
-        t, d = self._latent_shape
-        if lat.ndim == 1:
-            lat = lat[None]
-        elif lat.ndim == 2 and lat.shape == (t, d) and lat.shape[1] != t * d:
-            lat = lat[None]
-        if lat.shape[0] == 0:
-            raise EmptyInputError(f"the query batch is empty (shape {lat.shape})")
-        return normalize(lat, self._normalization, self._latent_shape, name="query")
+        return query_keys(
+            query,
+            fingerprint=fingerprint,
+            unchecked=unchecked,
+            memory_fingerprint=self._fingerprint,
+            latent_shape=self._latent_shape,
+            normalization=self._normalization,
+        )
 
     def search(
         self,

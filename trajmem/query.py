@@ -7,8 +7,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ._validate import as_float_array, check_finite
-from .errors import ConfigError, ShapeError
+from ._validate import as_float_array, as_query_batch, check_finite
+from .errors import ConfigError, FingerprintMismatchError, MissingFingerprintError, ShapeError
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,6 +34,46 @@ class Query:
 
     def __len__(self) -> int:
         return 1 if self.latents.ndim == 1 else len(self.latents)
+
+
+def query_keys(
+    query: Query | object,
+    *,
+    memory_fingerprint: str,
+    latent_shape: tuple[int, int],
+    normalization: str,
+    fingerprint: str | None = None,
+    unchecked: bool = False,
+) -> np.ndarray:
+    """Unit float32 keys ``(B, T·D)`` of a query for a memory of ``memory_fingerprint``: the
+    fingerprint check (a :class:`Query` carries it; a bare array needs ``fingerprint=`` or
+    ``unchecked=True``), the shared batch checks (:func:`trajmem._validate.as_query_batch`)
+    and the memory's normalisation. Every memory-like search goes through here."""
+    from .keys import normalize
+
+    if isinstance(query, Query):
+        if fingerprint is not None and fingerprint != query.fingerprint:
+            raise FingerprintMismatchError(
+                f"fingerprint= {fingerprint!r} contradicts the Query's own {query.fingerprint!r}"
+            )
+        fp: str | None = query.fingerprint
+        lat = query.latents
+    else:
+        if fingerprint is None and not unchecked:
+            raise MissingFingerprintError(
+                "a bare array query needs fingerprint=<the encoder's fingerprint> (or "
+                "unchecked=True to skip the check); pass a trajmem.Query to carry it"
+            )
+        fp = fingerprint
+        lat = query
+    if fp is not None and fp != memory_fingerprint:
+        raise FingerprintMismatchError(
+            f"the query was made by encoder {fp} but the memory was built by "
+            f"{memory_fingerprint}; re-encode the query (or rebuild the memory) with one encoder"
+        )
+    t, d = latent_shape
+    batch = as_query_batch(lat, t * d, latent_shape=(t, d))
+    return normalize(batch, normalization, (t, d), name="query")
 
 
 @runtime_checkable

@@ -41,7 +41,6 @@ from .errors import (
     ConfigError,
     FingerprintMismatchError,
     InvalidKError,
-    MissingFingerprintError,
     StorageError,
 )
 from .query import Query
@@ -409,27 +408,21 @@ class ShardedMemory:
         shards hold (one value, or one per query). ``index="flat"`` is exact; another index
         spec (``"reduced"``, ``"faiss:…"``) is built on each shard where it is first searched
         (``index_params`` for its build, ``params`` per call); scores stay canonical."""
-        from .keys import normalize
+        from ._validate import check_k
+        from .query import query_keys
 
-        if isinstance(query, Query):
-            fp, lat = query.fingerprint, query.latents
-        else:
-            if fingerprint is None and not unchecked:
-                raise MissingFingerprintError("a bare array query needs fingerprint= (or unchecked=True)")
-            fp, lat = fingerprint, np.asarray(query)
-        if fp is not None and fp != self.fingerprint:
-            raise FingerprintMismatchError(
-                f"the query was made by encoder {fp} but the sharded memory by {self.fingerprint}"
-            )
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= len(self):
-            raise InvalidKError(f"k={k!r} is outside 1..len(memory) = 1..{len(self)}")
+        latent_shape, norm = self._shape_of_queries()
+        q32 = query_keys(  # the checks of a single memory's search, from the same function
+            query,
+            fingerprint=fingerprint,
+            unchecked=unchecked,
+            memory_fingerprint=self.fingerprint,
+            latent_shape=tuple(latent_shape),
+            normalization=norm,
+        )
+        k = check_k(k, len(self))
         if exclude is not None and not isinstance(exclude, dict):
             raise ConfigError(f"exclude must be a mapping, got {type(exclude).__name__}")
-        latent_shape, norm = self._shape_of_queries()
-        lat = np.asarray(lat, np.float32)
-        if lat.ndim == 1 or (lat.ndim == 2 and lat.shape == tuple(latent_shape)):
-            lat = lat[None]
-        q32 = normalize(lat, norm, tuple(latent_shape), name="query")
         args = [
             (join(self.root, s["path"]), self.fingerprint, int(s["start"]), q32, int(k), exclude)
             for s in self.shards

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..errors import ConfigError, ShapeError
 from .base import RowFilter
 from .canonical import canonical_topk, shortlist_slack
 
@@ -137,9 +138,20 @@ def knn(
     (``(B, k)`` int64; row numbers unless ``ids`` is given) and scores ``(B, k)`` float32,
     sorted by (−score, id). The reference every approximate index is checked against.
     """
-    keys = np.ascontiguousarray(keys, dtype=np.float32)
-    q32 = np.ascontiguousarray(queries, dtype=np.float32)
-    ids_arr = np.arange(len(keys), dtype=np.int64) if ids is None else np.asarray(ids, np.int64)
+    from .._validate import as_float_array, as_ids, as_query_batch, check_finite, check_k
+
+    keys = as_float_array(keys, "keys", np.float32)
+    if keys.ndim != 2 or keys.shape[0] == 0:
+        raise ShapeError(f"keys must be (N, d) with N >= 1, got shape {keys.shape}")
+    check_finite(keys, "keys")
+    queries = as_query_batch(queries, keys.shape[1], name="queries")
+    k = check_k(k, len(keys), "len(keys)")
+    ids_arr = np.arange(len(keys), dtype=np.int64) if ids is None else as_ids(ids, len(keys))
+    if chunk_rows is not None and (
+        isinstance(chunk_rows, bool) or not isinstance(chunk_rows, (int, np.integer)) or chunk_rows < 1
+    ):
+        raise ConfigError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
+    q32 = as_float_array(queries, "queries", np.float32)  # keys are float32: so must queries be
     short = flat_shortlists(keys, q32, k, chunk_rows=chunk_rows)
     rows, scores = canonical_topk(keys, short, np.asarray(queries, np.float64), ids_arr, k)
     return ids_arr[rows], scores
