@@ -143,9 +143,42 @@ def test_values_that_would_wrap_or_pass_as_metres_are_refused():
         trajmem.TrajectoryMemory.build(s.future, ENC, ids=np.array([0, 1, 2, 3, 1e19]), progress=False)
     with pytest.raises(DtypeError, match="booleans"):
         trajmem.TrajectoryMemory.build(s.future > 0, ENC, progress=False)
-    keys = ENC.encode(s.future).reshape(5, -1).astype(np.float64)
-    keys[0, 0] = 1e39
-    with pytest.raises(NonFiniteError, match="beyond float32"):
-        trajmem.TrajectoryMemory.from_keys(keys, s.future, fingerprint=ENC.fingerprint)
+    # keys are normalised in float64 before the float32 cast: any finite, non-zero row is a key
+    keys = ENC.encode(s.future).reshape(5, -1).astype(np.float64) * 1e39
+    huge = trajmem.TrajectoryMemory.from_keys(keys, s.future, fingerprint=ENC.fingerprint)
+    assert np.isfinite(huge.keys).all() and np.allclose(np.linalg.norm(huge.keys, axis=1), 1, atol=1e-6)
+    with pytest.raises(NonFiniteError, match="beyond float32"):  # a float32 array stays float32
+        trajmem.TrajectoryMemory.build(s.future * np.float64(1e39), ENC, progress=False)
     with pytest.raises(ConfigError, match="invalid configuration"):
         trajmem.encoders.from_config({"class": "trajmem.encoders.FourierEncoder", "bogus": 1})
+
+
+def test_the_named_errors_of_the_attack_list():
+    from trajmem.errors import DtypeError, MetadataError
+
+    s = trajmem.synth.generate(50, seed=1)
+    mem = trajmem.TrajectoryMemory.build(
+        s.future, ENC, metadata={"log": s.log, "t": np.arange(50.0)}, progress=False
+    )
+    q = trajmem.Query(ENC.encode(s.future[:2]), ENC.fingerprint)
+    top = trajmem.TrajectoryMemory.build(s.future[:3], ENC, ids=np.array([1, 2, 2**63 - 1]), progress=False)
+    with pytest.raises(DtypeError, match="would not fit in int64"):
+        top.add(s.future[:2], ENC, progress=False)
+    with pytest.raises(MetadataError, match="one value per row"):
+        trajmem.TrajectoryMemory.build(s.future[:2], ENC, metadata={"x": [[1], [1, 2]]}, progress=False)
+    with pytest.raises(MetadataError, match="not strings, e.g. None"):
+        trajmem.TrajectoryMemory.build(
+            s.future[:2], ENC, metadata={"x": np.array([None, "a"])}, progress=False
+        )
+    with pytest.raises(MetadataError, match=r"exclude\['t'\]"):
+        mem.search(q, 3, exclude={"t": None})
+    with pytest.raises(ConfigError, match="no search parameter"):
+        mem.search(q, 3, params={"bogus": 1})
+    res = mem.search(q, 5)
+    with pytest.raises(ConfigError, match="ks must be positive"):
+        trajmem.stats.candidate_stats(res, s.future[:2], ks=(0,))
+    with pytest.raises(ConfigError, match="diversity_k"):
+        trajmem.stats.candidate_stats(res, s.future[:2], diversity_k=0)
+    tiny = ENC.encode(s.future).reshape(50, -1).astype(np.float64) * 1e-300
+    made = trajmem.TrajectoryMemory.from_keys(tiny, s.future, fingerprint=ENC.fingerprint)  # as add_keys
+    np.testing.assert_allclose(made.keys, mem.keys, atol=1e-6)

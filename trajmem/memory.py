@@ -15,6 +15,7 @@ from ._validate import as_float_array, as_ids, check_finite, check_nonempty
 from .encoders.base import Encoder
 from .errors import (
     ConfigError,
+    DtypeError,
     DuplicateIdError,
     FingerprintMismatchError,
     InvalidKError,
@@ -59,6 +60,22 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _check_params(idx: Any, name: str, params: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Per-call search parameters, checked against what index ``name`` takes."""
+    import inspect
+
+    if params is None:
+        return {}
+    if not isinstance(params, Mapping):
+        raise ConfigError(f"params must be a mapping of search parameters, got {type(params).__name__}")
+    sig = inspect.signature(idx.shortlists).parameters
+    takes = sorted(p for p, v in sig.items() if v.kind == v.KEYWORD_ONLY and p != "row_filter")
+    bogus = sorted(set(params) - set(takes))
+    if bogus:
+        raise ConfigError(f"index {name!r} takes no search parameter {bogus}; it takes {takes or 'none'}")
+    return dict(params)
+
+
 def _as_metadata(metadata: Mapping[str, Any] | None, n: int) -> dict[str, np.ndarray]:
     if metadata is None:
         return {}
@@ -72,12 +89,17 @@ def _as_metadata(metadata: Mapping[str, Any] | None, n: int) -> dict[str, np.nda
             raise MetadataError(
                 f"metadata column names must be non-empty strings other than 'id'/'ids', got {name!r}"
             )
-        arr = np.asarray(col)
+        try:
+            arr = np.asarray(col)
+        except Exception as exc:  # ragged lists and the like
+            raise MetadataError(f"metadata column {name!r} is not one value per row ({exc})") from None
         if arr.dtype == object:
-            try:
-                arr = arr.astype(str)
-            except Exception:
-                raise MetadataError(f"metadata column {name!r} holds objects that are not strings") from None
+            odd = [v for v in arr.reshape(-1) if not isinstance(v, (str, bytes, np.str_, np.bytes_))]
+            if odd:  # str(None) would be stored as the string "None"
+                raise MetadataError(
+                    f"metadata column {name!r} holds objects that are not strings, e.g. {odd[0]!r}"
+                )
+            arr = arr.astype(str)
         if arr.dtype.kind == "S":
             arr = arr.astype(str)
         if arr.dtype.kind not in "biufU":
@@ -147,7 +169,7 @@ class TrajectoryMemory:
         self._normalization = check_normalization(normalization)
         traj = as_trajectories(trajectories)
         n, horizon = traj.shape[:2]
-        raw = as_float_array(keys, "keys", np.float32)
+        raw = as_float_array(keys, "keys", None)  # float64 kept: normalised before the float32 cast
         if raw.ndim == 3:
             latent_shape = latent_shape or (raw.shape[1], raw.shape[2])
         elif raw.ndim == 2:
@@ -340,9 +362,16 @@ class TrajectoryMemory:
             raise ShapeError(f"keys have {len(new_keys)} rows but trajectories have {n}")
         with self._lock:
             old = self._store
-            new_ids = (
-                np.arange(n, dtype=np.int64) + (int(old.ids.max()) + 1) if ids is None else as_ids(ids, n)
-            )
+            if ids is None:
+                first = int(old.ids.max()) + 1
+                if first + n - 1 > np.iinfo(np.int64).max:
+                    raise DtypeError(
+                        f"the memory's largest id is {first - 1}: {n} more ids after it would not fit in "
+                        "int64; pass ids= for the new rows"
+                    )
+                new_ids = np.arange(n, dtype=np.int64) + first
+            else:
+                new_ids = as_ids(ids, n)
             clash = np.intersect1d(old.ids, new_ids)
             if len(clash):
                 raise DuplicateIdError(
@@ -661,7 +690,7 @@ class TrajectoryMemory:
         """The search proper, on validated unit queries ``(B, d)`` and a ``k`` every query can
         reach after ``row_filter``."""
         idx = self._index(index, store, chunk_rows)
-        shortlists = idx.shortlists(q32, k, row_filter=row_filter, **dict(params or {}))
+        shortlists = idx.shortlists(q32, k, row_filter=row_filter, **_check_params(idx, index, params))
         rows, scores = canonical_topk(store.keys, shortlists, q32.astype(np.float64), store.ids, k)
         return SearchResult(
             ids=store.ids[rows],
@@ -736,6 +765,11 @@ class TrajectoryMemory:
             if vals.shape != (b,):
                 raise ShapeError(
                     f"exclude[{name!r}] must be one value or one per query ({b},), got shape {vals.shape}"
+                )
+            if vals.dtype == object or vals.dtype.kind not in "biufUS":
+                raise MetadataError(
+                    f"exclude[{name!r}] must hold numbers, booleans or strings like the column, got "
+                    f"{value!r:.80}"
                 )
             if (col.dtype.kind == "U") != (vals.dtype.kind in "US"):
                 raise MetadataError(

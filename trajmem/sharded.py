@@ -133,7 +133,12 @@ def _open_source(source: str, component: str | None, storage_options: dict | Non
         kw["path"] = component
     if is_url(source) and storage_options:
         kw["storage_options"] = storage_options
-    return zarr.open_array(source, **kw)
+    if not exists(source, storage_options):
+        raise StorageError(f"the source array {source!r} does not exist")
+    try:
+        return zarr.open_array(source, **kw)
+    except Exception as exc:  # noqa: BLE001 - whatever zarr raises for a store that is no array
+        raise StorageError(f"the source {source!r} is not a readable zarr array ({exc})") from None
 
 
 # -- build -------------------------------------------------------------------------------------

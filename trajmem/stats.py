@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .errors import ShapeError
+from .errors import ConfigError, ShapeError
 from .result import SearchResult
 from .trajectory import as_trajectories
 
@@ -58,6 +58,13 @@ def candidate_stats(
     """
     from .kinematics import COMFORT, from_poses
 
+    for name, values in (("ks", ks), ("diversity_k", [diversity_k])):
+        try:
+            bad = [v for v in values if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1]
+        except TypeError:
+            raise ConfigError(f"{name} must be positive integers, got {values!r}") from None
+        if bad:
+            raise ConfigError(f"{name} must be positive integers, got {bad[0]!r}")
     ade = candidate_ade(result, ground_truth)
     fde = candidate_fde(result, ground_truth)
     b, k = ade.shape

@@ -56,6 +56,9 @@ class FaissIndex:
 
     def _params(self, nprobe: int | None, ef_search: int | None):
         faiss = _faiss()
+        for name, v in (("nprobe", nprobe), ("ef_search", ef_search)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
         if nprobe is not None:
             return faiss.SearchParametersIVF(nprobe=int(nprobe))
         if ef_search is not None:
