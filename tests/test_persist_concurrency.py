@@ -336,3 +336,27 @@ def test_load_checks_what_the_header_claims_against_the_data(tmp_path, edit, why
         # without verification a sample of rows is checked (here: every row of a small memory)
         with pytest.raises(CorruptedFileError, match=why):
             trajmem.TrajectoryMemory.load(path, verify=False)
+
+
+def test_threads_adding_the_same_index_to_a_saved_memory(tmp_path):
+    pytest.importorskip("faiss")
+    from concurrent.futures import ThreadPoolExecutor
+
+    path = tmp_path / "m.h5"
+    memory(600, 1).save(path)
+    mems = [trajmem.TrajectoryMemory.load(path) for _ in range(4)]
+    barrier = __import__("threading").Barrier(4)
+
+    def add(m):
+        barrier.wait()  # all four at once
+        m.add_index("faiss:HNSW32")
+        return m.search(trajmem.Query(m.keys[:3], m.fingerprint), 10, index="faiss:HNSW32").ids
+
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(add, mems))
+    for r in results[1:]:
+        np.testing.assert_array_equal(r, results[0])
+    again = trajmem.TrajectoryMemory.load(path)
+    again.add_index("faiss:HNSW32")  # the saved file and sidecar agree: loaded, not rebuilt
+    files = sorted(p.name for p in (tmp_path / "m.h5.indexes").iterdir() if not p.name.startswith("."))
+    assert len(files) == 2 and any(f.endswith(".faiss") for f in files)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import warnings
 from pathlib import Path
@@ -20,7 +19,6 @@ from typing import Any
 
 import numpy as np
 
-from ..storage.atomic import fsync_dir
 from ..storage.schema import BLOCK_BYTES, crc32c
 
 SIDECAR_FORMAT = "trajmem-index"
@@ -54,16 +52,16 @@ def _canonical(params: dict[str, Any]) -> dict[str, Any]:
 
 
 def _write_atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    from ..storage import atomic
+
+    tmp = atomic.temp_sibling(path)  # process id and a random tag: unique across threads too
     try:
         write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        atomic.fsync_path(tmp)
+        atomic.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
-    fsync_dir(path.parent)
 
 
 def load_index(directory: Path, spec: str, digest: str, params: dict[str, Any]):
@@ -95,7 +93,16 @@ def load_index(directory: Path, spec: str, digest: str, params: dict[str, Any]):
 
 
 def save_index(directory: Path, spec: str, index: Any, digest: str, params: dict[str, Any]) -> None:
+    """Save the index file and its sidecar under the sidecar's writer lock, so that threads and
+    processes adding the same index never interleave one's file with another's sidecar."""
+    from ..storage.lock import writer_lock
+
     directory.mkdir(parents=True, exist_ok=True)
+    with writer_lock(directory / f"{_slug(spec)}.json"):
+        _save_index(directory, spec, index, digest, params)
+
+
+def _save_index(directory: Path, spec: str, index: Any, digest: str, params: dict[str, Any]) -> None:
     from .faiss_index import FaissIndex
     from .reduced import ReducedIndex
 
