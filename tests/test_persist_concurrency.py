@@ -360,3 +360,38 @@ def test_threads_adding_the_same_index_to_a_saved_memory(tmp_path):
     again.add_index("faiss:HNSW32")  # the saved file and sidecar agree: loaded, not rebuilt
     files = sorted(p.name for p in (tmp_path / "m.h5.indexes").iterdir() if not p.name.startswith("."))
     assert len(files) == 2 and any(f.endswith(".faiss") for f in files)
+
+
+FULL_DISK = textwrap.dedent(
+    """
+    import resource, signal, sys
+    import trajmem
+    path, limit = sys.argv[1], int(sys.argv[2])
+    s = trajmem.synth.generate(20000, seed=3)
+    big = trajmem.TrajectoryMemory.build(s.future, trajmem.encoders.FourierEncoder(n_bands=4), progress=False)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail (EFBIG), as on a full disk
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    try:
+        big.save(path, overwrite=True)
+    except trajmem.errors.StorageError as exc:
+        print("refused:", exc)
+    """
+)
+
+
+@pytest.mark.parametrize("ext", CONTAINERS)
+def test_a_write_that_fails_midway_is_a_named_error_and_keeps_the_old_memory(tmp_path, ext):
+    path = tmp_path / f"m.{ext}"
+    old = memory(200, 1)
+    old.save(path)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    out = subprocess.run(
+        [sys.executable, "-c", FULL_DISK, str(path), str(1 << 20)], env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("refused:") and "failed while writing" in out.stdout, out.stdout
+    assert "File too large" in out.stdout or "EFBIG" in out.stdout or "errno" in out.stdout.lower()
+    back = trajmem.TrajectoryMemory.load(path, verify=True)
+    np.testing.assert_array_equal(back.keys, old.keys)
+    leftovers = [p.name for p in tmp_path.iterdir() if ".trajmem-tmp-" in p.name]
+    assert not leftovers

@@ -184,10 +184,23 @@ def save(
         return None
     container = container_of(path)
     path = Path(os.path.realpath(os.path.abspath(path)))  # through a symbolic link, to its target
+    from ..errors import TrajmemError
     from .lock import writer_lock
 
     with writer_lock(path):
-        return _save_locked(mem, path, container, reserve, overwrite)
+        try:
+            return _save_locked(mem, path, container, reserve, overwrite)
+        except TrajmemError:
+            raise
+        except Exception as exc:  # a full disk, a quota, an I/O error, a read-only file system
+            cause = f"{type(exc).__name__}: {exc}"
+            errno = getattr(exc, "errno", None)
+            if errno is not None:
+                cause = f"{os.strerror(errno)} ({cause})"
+            raise StorageError(
+                f"saving to {str(path)!r} failed while writing ({cause}); what was saved there before "
+                "is unchanged"
+            ) from exc
 
 
 def _state(path: Path, container: str) -> tuple[str, Header | None, str]:
