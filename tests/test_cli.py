@@ -221,3 +221,44 @@ def test_construction_commands(tmp_path, capsys):
     assert cov["v.npz"] == cov["m.h5"] and cov["a.npz"] >= cov["d.npz"]
     assert png.stat().st_size > 1000
     assert main(["dedup", str(WINDOWS), str(tmp_path / "x.txt")]) == 2  # outputs are .npz sets
+
+
+@pytest.fixture
+def cli_files(tmp_path):
+    s = trajmem.synth.generate(120, seed=1)
+    np.save(tmp_path / "traj.npy", s.future)
+    np.save(tmp_path / "obj.npy", np.array([1, "a", None], dtype=object), allow_pickle=True)
+    np.savez(tmp_path / "obj.npz", trajectories=np.array([None] * 3, dtype=object))
+    from trajmem.cli import main
+
+    assert main(["build", str(tmp_path / "m.h5"), "--data", str(tmp_path / "traj.npy"), "--split", "all",
+                 "--quiet"]) == 0  # fmt: skip
+    return tmp_path
+
+
+@pytest.mark.parametrize(
+    "argv,says",
+    [
+        ("build {d}/nodir/m.h5 --data {d}/traj.npy --split all", "does not exist"),
+        ("search {d}/m.h5 --data {d}/traj.npy --split all --out {d}/nodir/x.npz", "does not exist"),
+        ("dedup {d}/traj.npy {d}/nodir/d.npz", "does not exist"),
+        ("vocab {d}/traj.npy {d}/nodir/v.npz --k 4", "does not exist"),
+        (
+            "coverage {d}/traj.npy {d}/traj.npy --queries {d}/traj.npy --plot {d}/nodir/c.png",
+            "does not exist",
+        ),
+        ("build {d}/x.h5 --data {d}/obj.npy --split all", "cannot read"),
+        ("build {d}/x.h5 --data {d}/obj.npz --split all", "cannot read"),
+        ("build {d}/s --data {d}/traj.npy --split all --dask local:abc", "positive number of workers"),
+        ("build {d}/s --data {d}/traj.npy --split all --dask local:0", "positive number of workers"),
+        ("build {d}/m.h5 --data {d}/traj.npy --split all", "--overwrite"),
+        ("info {d}/missing.h5", "does not exist"),
+    ],
+)
+def test_every_cli_error_is_one_line_and_exit_2(cli_files, capsys, argv, says):
+    from trajmem.cli import main
+
+    capsys.readouterr()
+    rc = main(argv.format(d=cli_files).split() + (["--quiet"] if argv.startswith(("build", "dedup")) else []))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and says in err[0] and "Traceback" not in err[0], err

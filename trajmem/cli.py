@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -53,8 +54,12 @@ def _scenes(path: str, split: str, seed: int = 42, hz: float = 10.0):
     if not p.exists():
         raise DataFileError(f"data file {path!r} does not exist")
     if p.suffix == ".npz" and _is_trajectory_set(p):
-        with np.load(p, allow_pickle=False) as z:
-            return _trajectory_scenes(from_navsim_poses(z["trajectories"]), p.stem)
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                traj = z["trajectories"]
+        except Exception as exc:  # object arrays (pickles) are never read
+            raise DataFileError(f"cannot read {path!r}: {exc}") from None
+        return _trajectory_scenes(from_navsim_poses(traj), p.stem)
     if p.suffix == ".npz":
         w = load_windows(p)
         if split == "all":
@@ -222,7 +227,10 @@ def _dask_client(address: str):
     except ImportError:
         raise ConfigError("--dask needs the 'dask' extra: pip install trajmem[dask]") from None
     if address.startswith("local:"):
-        n = int(address.split(":", 1)[1] or 2)
+        text = address.split(":", 1)[1] or "2"
+        if not text.isdigit() or int(text) < 1:
+            raise ConfigError(f"--dask local:N needs a positive number of workers N, got {address!r}")
+        n = int(text)
         return Client(
             LocalCluster(n_workers=n, threads_per_worker=1, dashboard_address=None, silence_logs=40)
         )
@@ -269,8 +277,18 @@ def cmd_build_sharded(args, scenes, enc) -> int:
 
 
 def cmd_build(args) -> int:
+    from .errors import ConcurrentWriteError
     from .memory import TrajectoryMemory
 
+    if not args.dask and not args.overwrite and Path(args.output).exists():
+        try:
+            TrajectoryMemory.inspect(args.output)
+        except TrajmemError:
+            pass  # not a readable memory: the save names the problem
+        else:  # said before encoding anything
+            raise ConcurrentWriteError(
+                f"{args.output!r} already holds a memory; pass --overwrite to replace it"
+            )
     scenes = _scenes(args.data, args.split, hz=args.hz)
     enc = _encoder(args.encoder)
     if args.dask:
@@ -783,12 +801,30 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_WRITES = {"build": ("output",), "search": ("out",), "dedup": ("output",), "vocab": ("output",),
+           "augment": ("output",), "coverage": ("plot",)}  # fmt: skip
+
+
+def _check_outputs(args) -> None:
+    """Every file a command will write has an existing directory: said before any work."""
+    for attr in _WRITES.get(getattr(args, "command", None), ()):
+        value = getattr(args, attr, None)
+        if not value or "://" in str(value):
+            continue
+        parent = Path(os.path.abspath(value)).parent
+        if not parent.is_dir():
+            raise ConfigError(f"the directory {str(parent)!r} of {value!r} does not exist")
+        if not os.access(parent, os.W_OK):
+            raise ConfigError(f"the directory {str(parent)!r} of {value!r} is not writable")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "command", None) == "bench" and args.batch is None:
         args.batch = [1, 64]
     try:
+        _check_outputs(args)
         return int(args.func(args) or 0)
     except TrajmemError as exc:
         print(f"trajmem {args.command}: error: {exc}", file=sys.stderr)
@@ -796,6 +832,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # one line, never a traceback (TRAJMEM_DEBUG=1 shows it)
+        if os.environ.get("TRAJMEM_DEBUG"):
+            raise
+        detail = f"{os.strerror(exc.errno)}: " if isinstance(exc, OSError) and exc.errno else ""
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"trajmem {args.command}: error: {detail}{msg} ({type(exc).__name__})", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
