@@ -74,3 +74,32 @@ def test_corrupted_and_missing_chunks_and_foreign_stores_are_named(mem, tmp_path
         mem.save("memory://trajmem-tests/m.h5")
     with pytest.raises(ConfigError, match="memory-mapped"):
         trajmem.TrajectoryMemory.load(_urls(tmp_path, "m2")[0], mmap=True)
+
+
+def test_a_pointer_moved_by_another_writer_during_a_save_is_refused(mem, tmp_path, monkeypatch):
+    """No lock exists on an object store: a save that finds the pointer changed since it began
+    refuses to move it (the other writer's memory stays), instead of overwriting it."""
+    from trajmem.errors import ConcurrentWriteError
+    from trajmem.storage import zarr_store
+
+    other = trajmem.TrajectoryMemory.build(mem.trajectories[:50], FourierEncoder(), progress=False)
+    for url in _urls(tmp_path, "race"):
+        mem.save(url)
+        real, fired = zarr_store.write_rows, []
+
+        def racing(*a, **k):  # the other writer saves while this save writes its first rows
+            if not fired:
+                fired.append(True)
+                monkeypatch.setattr(zarr_store, "write_rows", real)
+                other.save(url)
+                monkeypatch.setattr(zarr_store, "write_rows", racing)
+            return real(*a, **k)
+
+        monkeypatch.setattr(zarr_store, "write_rows", racing)
+        with pytest.raises(ConcurrentWriteError, match="another writer"):
+            mem.save(url)
+        monkeypatch.setattr(zarr_store, "write_rows", real)
+        back = trajmem.TrajectoryMemory.load(url)
+        np.testing.assert_array_equal(back.keys, other.keys)  # the other writer's save survives
+        fs, root = fsspec.core.url_to_fs(url)
+        assert len([p for p in fs.ls(root, detail=False) if p.rsplit("/", 1)[-1].startswith("v")]) == 2
