@@ -87,7 +87,7 @@ def test_a_pointer_moved_by_another_writer_during_a_save_is_refused(mem, tmp_pat
         mem.save(url)
         real, fired = zarr_store.write_rows, []
 
-        def racing(*a, **k):  # the other writer saves while this save writes its first rows
+        def racing(*a, fired=fired, real=real, url=url, **k):  # the other writer saves meanwhile
             if not fired:
                 fired.append(True)
                 monkeypatch.setattr(zarr_store, "write_rows", real)

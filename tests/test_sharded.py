@@ -195,3 +195,176 @@ def test_a_rerun_on_the_same_client_runs_afresh(cluster, tmp_path, synth_set):
     assert report.rows == 600 and report.built >= 1 and failed.value is not None
     res = ShardedMemory.open(tmp_path / "m").search(_queries(synth_set), 600)
     assert sorted(res.ids[0].tolist()) == list(range(600))
+
+
+def test_missing_corrupted_and_foreign_shards_are_named(source, synth_set, tmp_path):
+    src, traj = source
+    enc = FourierEncoder()
+    root = tmp_path / "m"
+    build_sharded(src, enc, root, shard_rows=500)
+    q = _queries(synth_set)
+    # a shard built with another encoder
+    other = trajmem.TrajectoryMemory.build(
+        traj[500:1000], CoordinateEncoder(), ids=np.arange(500, 1000), progress=False
+    )
+    shutil.rmtree(root / "shard-00001.zarr")
+    other.save(root / "shard-00001.zarr")
+    with pytest.raises(FingerprintMismatchError, match="shard-00001"):
+        ShardedMemory.open(root).search(q, 5)
+    # a missing shard
+    shutil.rmtree(root / "shard-00001.zarr")
+    with pytest.raises(StorageError, match="shard-00001.zarr.*missing"):
+        ShardedMemory.open(root)
+    # a corrupted shard
+    build_sharded(src, enc, root, shard_rows=500)
+    chunks = [
+        p
+        for p in (root / "shard-00002.zarr").rglob("*")
+        if p.is_file() and "keys" in str(p) and p.name not in ("zarr.json",)
+    ]
+    victim = max(chunks, key=lambda p: p.stat().st_size)
+    raw = bytearray(victim.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    victim.write_bytes(bytes(raw))
+    with pytest.raises(StorageError, match="shard-00002"):
+        ShardedMemory.open(root).search(q, 5)
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["format"] == "trajmem-sharded" and len(manifest["shards"]) == 3
+
+
+def test_cli_build_and_search_on_dask(tmp_path, synth_set, capsys):
+    from trajmem.cli import main
+
+    np.save(tmp_path / "traj.npy", synth_set.future[:900])
+    rc = main(
+        [
+            "build",
+            f"file://{tmp_path}/sharded",  # built through fsspec, searched below by its path
+            "--data",
+            str(tmp_path / "traj.npy"),
+            "--split",
+            "all",
+            "--dask",
+            "local:2",
+            "--shard-rows",
+            "300",
+            "--json",
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["shards"] == 3 and info["n"] == 900
+    np.save(tmp_path / "q.npy", synth_set.future[1600:1605])
+    rc = main(
+        [
+            "search",
+            str(tmp_path / "sharded"),
+            "--data",
+            str(tmp_path / "q.npy"),
+            "--split",
+            "all",
+            "--k",
+            "7",
+            "--dask",
+            "local:2",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    single = trajmem.TrajectoryMemory.build(synth_set.future[:900], FourierEncoder(), progress=False)
+    ref = single.search(
+        trajmem.Query(FourierEncoder().encode(synth_set.future[1600:1605]), FourierEncoder().fingerprint), 7
+    )
+    np.testing.assert_array_equal(np.array(out["ids"]), ref.ids)
+
+
+def _url_source(url, traj):
+    from trajmem.storage.fsspec_store import options
+
+    arr = zarr.create_array(
+        url, shape=traj.shape, chunks=(256, 8, 3), dtype="float32", storage_options=options(url)
+    )
+    arr[:] = traj
+    return url
+
+
+@pytest.mark.parametrize("scheme", ["file", "memory"])
+def test_shards_and_manifest_on_fsspec_urls(cluster, source, synth_set, tmp_path, scheme):
+    """file:// on the two worker processes; memory:// (one process's file system) without one."""
+    import fsspec
+
+    _, traj = source
+    base = f"file://{tmp_path}" if scheme == "file" else f"memory://trajmem-sharded/{tmp_path.name}"
+    client = cluster if scheme == "file" else None
+    src = _url_source(f"{base}/traj.zarr", traj)
+    enc = FourierEncoder()
+    root = f"{base}/m"
+    report = build_sharded(src, enc, root, shard_rows=400, client=client)
+    assert (report.shards, report.built, report.rows) == (4, 4, 1500)
+    fs, path = fsspec.core.url_to_fs(root)
+    names = sorted(p.rsplit("/", 1)[-1] for p in fs.ls(path, detail=False))
+    shards = [f"shard-{i:05d}.zarr" for i in range(4)]
+    want = sorted(["manifest.json"] + shards + [f"{n}.source.json" for n in shards])
+    assert names == want  # each shard with its provenance; no temporaries left
+    q = _queries(synth_set)
+    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False).search(q, 50)
+    res = ShardedMemory.open(root, client=client).search(q, 50)
+    np.testing.assert_array_equal(res.ids, single.ids)
+    np.testing.assert_array_equal(res.scores, single.scores)
+    # idempotent and resumable: without its manifest there is no memory; a rerun completes it
+    fs.rm(f"{path}/manifest.json")
+    fs.rm(f"{path}/shard-00002.zarr", recursive=True)
+    with pytest.raises(StorageError, match="did not finish"):
+        ShardedMemory.open(root)
+    again = build_sharded(src, enc, root, shard_rows=400, client=client)
+    assert (again.built, again.skipped) == (1, 3)
+    np.testing.assert_array_equal(ShardedMemory.open(root, client=client).search(q, 50).ids, single.ids)
+    # a missing shard is named
+    fs.rm(f"{path}/shard-00001.zarr", recursive=True)
+    with pytest.raises(StorageError, match="shard-00001.zarr.*missing"):
+        ShardedMemory.open(root)
+
+
+def test_sharded_exclusions_are_those_of_one_memory(source, synth_set, tmp_path):
+    from trajmem.errors import InvalidKError, MetadataError
+
+    src, traj = source
+    enc = FourierEncoder()
+    build_sharded(src, enc, tmp_path / "m", shard_rows=400)
+    sharded = ShardedMemory.open(tmp_path / "m")
+    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False)
+    q = _queries(synth_set)
+    top = single.search(q, 30).ids
+    # one id list per query, each removing that query's own best 25 (most from one shard)
+    per_query = [row[:25] for row in top]
+    for excl in ({"ids": per_query}, {"ids": top[0, :7]}):
+        a, b = sharded.search(q, 30, exclude=excl), single.search(q, 30, exclude=excl)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.scores, b.scores)
+    # a shard left with fewer rows than k for some queries still contributes what it has
+    whole_shard = [np.arange(0, 400) if i % 2 else np.arange(400, 1390) for i in range(len(top))]
+    a = sharded.search(q, 200, exclude={"ids": whole_shard})
+    b = single.search(q, 200, exclude={"ids": whole_shard})
+    np.testing.assert_array_equal(a.ids, b.ids)
+    with pytest.raises(InvalidKError, match="after exclusions query 0 can return only 510"):
+        sharded.search(q, 600, exclude={"ids": whole_shard})
+    with pytest.raises(MetadataError, match="'log'"):
+        sharded.search(q, 5, exclude={"log": "a"})
+
+
+def test_sharded_search_with_the_reduced_index_on_each_shard(cluster, source, synth_set, tmp_path):
+    src, traj = source
+    enc = FourierEncoder()
+    build_sharded(src, enc, tmp_path / "m", shard_rows=500, client=cluster)
+    sharded = ShardedMemory.open(tmp_path / "m", client=cluster)
+    q = _queries(synth_set)
+    exact = sharded.search(q, 50)
+    red = sharded.search(q, 50, index="reduced", index_params={"dim": 64, "alpha": 4.0})
+    recall = np.mean([len(np.intersect1d(a, b)) / 50 for a, b in zip(red.ids, exact.ids)])
+    assert recall >= 0.99
+    # canonical scores: wherever the reduced result holds the exact top-K it is the exact result
+    same = [np.array_equal(a, b) for a, b in zip(red.ids, exact.ids)]
+    np.testing.assert_array_equal(red.scores[same], exact.scores[same])
+    assert sorted(p.name for p in (tmp_path / "m").iterdir() if p.name.endswith(".indexes"))  # saved beside
