@@ -1,4 +1,4 @@
-"""Candidate labels on the seven nuScenes scenes: the built-in PDM-style evaluator labels the
+"""Candidate labels on the seven nuScenes scenes: the built-in evaluator (NAVSIM v2.2's definitions) labels the
 top-300 candidates of every eligible scene time (2 s of history, 4 s of future).
 
     python benchmarks/bench_labels.py                 # every eligible scene time
@@ -26,7 +26,7 @@ from _common import RESULTS, print_table, write_json  # noqa: E402
 from trajmem.cache import cache_dir  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-SUB = ("nc", "dac", "ttc", "c", "ep", "pdms", "ddc", "lk")
+SUB = ("nc", "dac", "ttc", "c", "ep", "pdms", "ddc", "lk", "hc", "epdms")
 
 
 def main(argv: list[str] | None = None) -> dict:
