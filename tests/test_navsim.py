@@ -291,3 +291,28 @@ def test_memory_from_navsim_scenes(scenes, monkeypatch):
     res = mem.search(trajmem.Query(trajmem.encoders.FourierEncoder().encode(w2.future), mem.fingerprint), 1,
                      exclude={"log": w2.log_keys})  # fmt: skip
     assert not (mem.metadata["log"][res.ids[:, 0]] == w2.log_keys).any()
+
+
+def test_label_command_with_navsims_scorer(tmp_path, capsys):
+    import json
+
+    from trajmem_models.cli import main
+    from trajmem_models.labels.store import LabelSet
+
+    if not SCENES.exists():
+        pytest.skip(f"nuScenes scenes not found at {SCENES}")
+    vocab = np.load(DATA_DIR / "vocab_nuplan_8192.npy")[:500].astype(np.float32)
+    trajmem.TrajectoryMemory.build(vocab, trajmem.encoders.FourierEncoder(), progress=False).save(
+        tmp_path / "m.h5"
+    )
+    d = tmp_path / "scenes"
+    d.mkdir()
+    (d / "scene-0553.npz").symlink_to(SCENES / "scene-0553.npz")
+    args = ["label", "--scenes", str(d), "--memory", str(tmp_path / "m.h5"), "--k", "5", "--stride", "70"]
+    assert main([*args, "--evaluator", "navsim", "--out", str(tmp_path / "n.h5"), "--quiet"]) == 0
+    assert main([*args, "--out", str(tmp_path / "b.h5"), "--quiet"]) == 0
+    capsys.readouterr()
+    nav, ours = LabelSet.load(tmp_path / "n.h5"), LabelSet.load(tmp_path / "b.h5")
+    assert nav.provenance["evaluator"] == "navsim-2.2-pdm" and ours.provenance["evaluator"] == "trajmem-pdm-2"
+    np.testing.assert_allclose(nav.scores["pdms"], ours.scores["pdms"], atol=1e-6)
+    assert json.dumps(nav.provenance)  # plain JSON, no pickle
