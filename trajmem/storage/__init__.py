@@ -248,17 +248,10 @@ def _save_locked(mem, path: Path, container: str, reserve, overwrite: bool) -> O
     origin: Origin | None = getattr(mem, "_origin", None)
     where = repr(str(path))
     if state == "memory":
-        ours = (
-            origin is not None
-            and origin.path == path
-            and (current.lineage, current.seq)
-            == (
-                origin.lineage,
-                origin.seq,
-            )
-        )
+        here = origin is not None and origin.path == path
+        ours = here and (current.lineage, current.seq) == (origin.lineage, origin.seq)
         if not ours and not overwrite:
-            if origin is not None and origin.path == path and current.lineage == origin.lineage:
+            if here and current.lineage == origin.lineage:
                 raise ConcurrentWriteError(
                     f"{where} changed since this memory was loaded or saved (version {origin.seq} with "
                     f"{origin.n} rows then, version {current.seq} with {current.n} rows now: another writer "
