@@ -117,7 +117,8 @@ def test_index_files_live_beside_the_memory_and_are_reused(tmp_path, synth_set, 
     a = mem.add_index("faiss:IVF16,Flat")
     mem.add_index("reduced", dim=16, alpha=4.0)
     folder = tmp_path / "m.h5.indexes"
-    assert sorted(p.name for p in folder.iterdir()) == [
+    # (hidden .<name>.lock files are the sidecars' writer locks)
+    assert sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")) == [
         "faiss_IVF16_Flat.faiss",
         "faiss_IVF16_Flat.json",
         "reduced.json",

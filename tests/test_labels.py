@@ -249,7 +249,8 @@ def test_navsim_scorer_without_navsim_is_a_clear_error(monkeypatch):
     import trajmem_models  # noqa: F401  (never an import error)
     from trajmem_models.labels.navsim_scorer import NavsimScorer
 
-    monkeypatch.setitem(sys.modules, "navsim", None)  # as if NAVSIM were not installed
+    for name in [m for m in sys.modules if m.split(".")[0] in ("navsim", "nuplan")] + ["navsim", "nuplan"]:
+        monkeypatch.setitem(sys.modules, name, None)  # as if NAVSIM were not installed
     with pytest.raises(ConfigError, match="needs NAVSIM"):
         NavsimScorer([straight_scene()])
 
