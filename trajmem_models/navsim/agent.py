@@ -202,11 +202,15 @@ class AutoJEPAAgent(AbstractAgent):
                 raise ConfigError(
                     f"the {name} reads {dim}-d scene tokens, the backbone gives {backbone.token_dim}-d"
                 )
-        self.parts = {"backbone": backbone, "encoder": encoder, "predictor": predictor, "memory": memory}
-        self.planner = RetrievalPlanner(
-            _FixedQuery(None), memory, k=min(self.k, len(memory)), scorer=scorer, gate=gate, tau=self.tau,
-            exclude_column=None,
-        )  # fmt: skip
+        self.parts = {
+            "backbone": backbone,
+            "encoder": encoder,
+            "predictor": predictor,
+            "memory": memory,
+            "scorer": scorer,
+            "gate": gate,
+        }
+        self._planner(None)  # checks k, tau, scorer and gate once, here
         # registered submodules, so Lightning moves them to its device; the backbone stays frozen
         self.predictor_model = predictor.model
         self.backbone_model = backbone.model
@@ -268,28 +272,41 @@ class AutoJEPAAgent(AbstractAgent):
             raise ConfigError("call initialize() first (NAVSIM's scripts do)")
         return self.parts
 
+    def _planner(self, query: trajmem.Query | None) -> RetrievalPlanner:
+        """A planner for one batch's query (made per call: nothing shared between calls)."""
+        p = self._ready()
+        return RetrievalPlanner(
+            _FixedQuery(query), p["memory"], k=min(self.k, len(p["memory"])), scorer=p["scorer"],
+            gate=p["gate"], tau=self.tau, exclude_column=None,
+        )  # fmt: skip
+
     def forward(self, features: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``latent (B, 8, D)`` always; ``trajectory (B, 8, 3)`` (and the chosen candidate's
         memory ``id``) outside training, through search → score → gate → select."""
         parts = self._ready()
         predictor = parts["predictor"]
+        selecting = not self.training and (parts["scorer"] is not None or parts["gate"] is not None)
         scene = None
-        if predictor.config.use_images:
+        if predictor.config.use_images or selecting:  # the scorer and gate read the tokens too
             with torch.no_grad():
                 scene = parts["backbone"].tokens(features["camera"].float())
-        latent = predictor.model(features["history"].float(), features["command"].long(), scene)
+        latent = predictor.model(
+            features["history"].float(),
+            features["command"].long(),
+            scene if predictor.config.use_images else None,
+        )
         out = {"latent": latent}
         if self.training:
             return out
         query = trajmem.Query(latent.detach().float().cpu().numpy(), parts["encoder"].fingerprint)
-        self.planner.producer = _FixedQuery(query)
-        context = SelectionContext(
-            speed=features["speed"].float().cpu().numpy(),
-            command=features["command"].long().cpu().numpy(),
-            scene=scene if scene is not None else torch.zeros(len(latent), 1, 1),
-        )
-        needs = self.planner.scorer is not None or self.planner.gate is not None
-        plan = self.planner.plan(None, context if needs else None)
+        context = None
+        if selecting:
+            context = SelectionContext(
+                speed=features["speed"].float().cpu().numpy(),
+                command=features["command"].long().cpu().numpy(),
+                scene=scene.cpu(),
+            )
+        plan = self._planner(query).plan(None, context)
         out["trajectory"] = torch.as_tensor(np.asarray(plan.trajectory, np.float32))
         out["memory_id"] = torch.as_tensor(plan.id)
         return out
