@@ -167,6 +167,13 @@ def test_first_zarr_save_killed_at_a_stage_is_redone(tmp_path, stage, count):
         pass
     want.save(path, overwrite=True)  # the next save replaces what trajmem itself began
     np.testing.assert_array_equal(trajmem.TrajectoryMemory.load(path, verify=True).keys, want.keys)
+    from trajmem.storage import zarr_store
+
+    assert not (path / zarr_store.WRITING).exists()  # complete: the marker is gone
+    cur = next(p for p in path.iterdir() if p.is_dir())
+    (cur / "zarr.json").write_text("{}")  # damage the complete store now
+    with pytest.raises(CorruptedFileError, match="damaged memory"):
+        memory(10, 2).save(path)  # a damaged memory, not a half-written one: not replaced
 
 
 def test_an_interrupted_first_save_is_replaced_without_overwrite(tmp_path):

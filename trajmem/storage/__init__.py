@@ -245,6 +245,10 @@ def _save_locked(mem, path: Path, container: str, reserve, overwrite: bool) -> O
     if container == "zarr" and path.is_dir():
         atomic.remove_stale_temps(path / zarr_store.ROOT_META)
     state, current, why = _state(path, container)
+    if state == "memory" and container == "zarr" and (path / zarr_store.WRITING).exists():
+        # a first save killed after its pointer, before removing its marker: the store is
+        # complete, so the marker goes (a marker may only ever mean "never completed")
+        (path / zarr_store.WRITING).unlink()
     origin: Origin | None = getattr(mem, "_origin", None)
     where = repr(str(path))
     if state == "memory":
