@@ -1,5 +1,6 @@
-"""Candidate labels on the seven nuScenes scenes: the built-in evaluator (NAVSIM v2.2's definitions) labels the
-top-300 candidates of every eligible scene time (2 s of history, 4 s of future).
+"""Candidate labels on the seven nuScenes scenes: the built-in evaluator (NAVSIM v2.2's
+definitions) labels the top-300 candidates of every eligible scene time (2 s of history, 4 s
+of future).
 
     python benchmarks/bench_labels.py                 # every eligible scene time
     python benchmarks/bench_labels.py --stride 5      # every 5th (a quicker look)

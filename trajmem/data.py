@@ -48,7 +48,7 @@ class Windows:
 def load_windows(path: str | Path) -> Windows:
     """Load a windows file (``real_windows.npz`` schema; see ``../shared/data/README.md``).
 
-    ``history`` is ``past[1:]`` plus the origin (DESIGN.md); headings are unwrapped from 0 at
+    ``history`` is ``past[1:]`` plus the origin (docs/conventions.md); headings are unwrapped from 0 at
     t (the file wraps them to [-π, π)). Raises :class:`DataFileError`
     naming the file for a missing file, an unreadable one or missing arrays.
     """
@@ -78,7 +78,7 @@ def load_windows(path: str | Path) -> Windows:
         if arrays[k].shape != (n,):
             raise ShapeError(f"{str(path)!r}: {k} must be ({n},), got {arrays[k].shape}")
     history = np.concatenate([past[:, 1:], np.zeros((n, 1, 3), past.dtype)], axis=1)
-    # the file wraps yaw to [-pi, pi); DESIGN's headings are unwrapped, continuous from 0 at t
+    # the file wraps yaw to [-pi, pi); the conventions' headings are unwrapped, continuous from 0 at t
     future = future.astype(np.float64)
     future[..., 2] = np.unwrap(np.concatenate([np.zeros((n, 1)), future[..., 2]], 1), axis=1)[:, 1:]
     history = history.astype(np.float64)

@@ -1,4 +1,4 @@
-"""Retrieval keys: latents ``(N, T, D)`` flattened to ``T·D`` and normalised (DESIGN.md).
+"""Retrieval keys: latents ``(N, T, D)`` flattened to ``T·D`` and normalised (docs/conventions.md).
 
 ``"flat"``: the flattened latent divided by its L2 norm (the paper's). ``"per_token"``: each
 token divided by its norm and the whole scaled by ``1/√T``, so no token dominates. Both give

@@ -1,6 +1,6 @@
 """Comfort bounds and finite-difference kinematics of trajectories.
 
-Bounds are nuPlan's, as NAVSIM's PDM score uses them (DESIGN.md, Conventions).
+Bounds are nuPlan's, as NAVSIM's PDM score uses them (docs/conventions.md, Conventions).
 """
 
 from __future__ import annotations

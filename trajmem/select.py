@@ -67,7 +67,7 @@ def select(
     failure_probability: object | None = None,
     tau: float = 0.2,
 ) -> Selection:
-    """Masked argmax with fallback (DESIGN.md). Without ``scores`` the retrieval ranking is the
+    """Masked argmax with fallback (docs/conventions.md). Without ``scores`` the retrieval ranking is the
     score; without ``failure_probability`` nothing is gated. Ties go to the better-ranked
     candidate."""
     if not isinstance(result, SearchResult):

@@ -53,7 +53,7 @@ def candidate_stats(
       a better-ranked kept one) and ``duplicate_share`` (``1 − distinct / k``);
     - candidate kinematics from 0.5 s finite differences (the origin first): mean speed,
       mean of each candidate's peak |longitudinal acceleration|, |jerk|, |yaw rate|, and
-      ``outside_comfort``, the share of candidates breaking a comfort bound of DESIGN.md;
+      ``outside_comfort``, the share of candidates breaking a comfort bound of docs/conventions.md;
     - with ``ego_speed (B,)``: ``speed_mismatch``, mean |first-step speed − ego speed|.
     """
     from .kinematics import COMFORT, from_poses

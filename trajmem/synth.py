@@ -4,7 +4,7 @@ A kinematic bicycle model (rear-axle reference) is integrated at 10 Hz from t−
 under speed and yaw-rate profiles for six manoeuvres: standstill, cruising, accelerating,
 braking (to a smooth stop where it comes to one), turning and lane changes. Longitudinal jerk,
 lateral jerk and yaw acceleration are rate-limited and acceleration, yaw rate and lateral
-acceleration clipped, with a margin, inside the comfort bounds of DESIGN.md; every sample is
+acceleration clipped, with a margin, inside the comfort bounds of docs/conventions.md; every sample is
 checked against those bounds at 10 Hz before it is returned.
 """
 

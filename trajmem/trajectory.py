@@ -1,4 +1,4 @@
-"""Trajectory conventions of DESIGN.md: shapes, frames and the heading of (N, T, 2) inputs.
+"""Trajectory conventions of docs/conventions.md: shapes, frames and the heading of (N, T, 2) inputs.
 
 A trajectory is float32 ``(T, 3)``: ``x, y, heading`` per future pose in the ego frame at the
 current time (metres, x forward, y left, heading in radians counter-clockwise, unwrapped).

@@ -2,7 +2,7 @@
 
 ``RetrievalPlanner(producer, memory, k=300, scorer=None, gate=None, tau=0.2)``; ``plan(batch,
 context)`` returns the chosen trajectory of every scene with its diagnostics. Without a scorer
-the retrieval ranking decides; without a gate nothing is masked (DESIGN.md's ``select``).
+the retrieval ranking decides; without a gate nothing is masked (docs/conventions.md's ``select``).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Canonical scores: the float64 re-score and the (−score, id) order of DESIGN.md.
+"""Canonical scores: the float64 re-score and the (−score, id) order of docs/conventions.md.
 
 Whatever found a shortlist (float32 BLAS, bf16, a projection, FAISS, shards), the final top-K
 are re-scored in float64 from the stored float32 keys, rounded to float32 and sorted by

@@ -3,7 +3,7 @@
 Keys live as a torch tensor on a chosen device (``cpu``, ``cuda``); :meth:`TorchIndex.search`
 takes torch tensors and returns torch tensors on that device, with no numpy round trip.
 
-Three shortlist stages, then the canonical float64 re-score of DESIGN.md:
+Three shortlist stages, then the canonical float64 re-score of docs/conventions.md:
 
 - ``precision="float32"``: exact, as the flat index: every row within :func:`shortlist_slack`
   of the K-th float32 score is kept, so results are bit-identical to numpy's.

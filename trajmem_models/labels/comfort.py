@@ -6,7 +6,7 @@
 - jerk magnitude: |rear-axle acceleration| smoothed (window 8), then its derivative (window 15);
 - longitudinal jerk: the derivative (window 15) of the smoothed centre acceleration x;
 - yaw rate and yaw acceleration: derivatives of the unwrapped heading (window 5; orders 2, 3);
-- every value rounded to 8 decimals and strictly inside nuPlan's bounds (DESIGN.md).
+- every value rounded to 8 decimals and strictly inside nuPlan's bounds (docs/conventions.md).
 """
 
 from __future__ import annotations

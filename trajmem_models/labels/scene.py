@@ -4,7 +4,7 @@
 The drivable area is the union of the lane polygons and of the closed road-boundary rings
 (ids ``boundary_N``), built once per scene with shapely. Logged poses are box centres; the ego
 is NAVSIM's vehicle (nuPlan's Pacifica, :mod:`.vehicle`) and trajmem's ego frame is its rear
-axle, 1.461 m behind the box centre along the heading (DESIGN.md, NAVSIM's convention), so
+axle, 1.461 m behind the box centre along the heading (docs/conventions.md, NAVSIM's convention), so
 :meth:`Scene.window` returns rear-axle trajectories and candidates are read in that frame.
 
 What both evaluators read of a scene (so they score the same inputs): the map as NAVSIM layers
@@ -261,7 +261,7 @@ class Scene:
 
     def window(self, t: int) -> tuple[np.ndarray, np.ndarray, float]:
         """``(history (4, 3), future (8, 3), speed)`` in the rear-axle ego frame of ``t``
-        (DESIGN.md: history at t−1.5 … t, future at t+0.5 … t+4.0)."""
+        (docs/conventions.md: history at t−1.5 … t, future at t+0.5 … t+4.0)."""
         x0, y0, h0 = self.rear_axle[t]
         c, s = np.cos(h0), np.sin(h0)
 
