@@ -397,7 +397,7 @@ class PDMEvaluator:
         allc = np.concatenate([self.human(scene, t)[None].astype(np.float64), np.asarray(cand, np.float64)])
         local = simulate(reference(allc), scene.local_state(t))
         states = local.copy()
-        states[..., :3] = scene.to_world_rear(t, local[..., :3])
+        states[..., :3] = scene.to_world(t, local[..., :3])
         out = aggregate(score_states(scene, t, states))
         return {f: out[f][1:] for f in FIELDS} | {"_human": {f: out[f][0] for f in FIELDS}}
 

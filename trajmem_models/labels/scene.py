@@ -112,15 +112,15 @@ class Scene:
         return idx[ok]
 
     def to_ego(self, t: int, xy: np.ndarray) -> np.ndarray:
-        """World ``(..., 2)`` points in the ego frame of time index ``t``."""
-        x0, y0, h0 = self.ego[t, :3]
+        """World ``(..., 2)`` points in the ego frame of time index ``t`` (its rear axle)."""
+        x0, y0, h0 = self.rear_axle[t]
         c, s = np.cos(h0), np.sin(h0)
         d = np.asarray(xy, np.float64) - (x0, y0)
         return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
     def to_world(self, t: int, poses: np.ndarray) -> np.ndarray:
-        """Ego-frame ``(..., 3)`` poses of time index ``t`` in the world frame."""
-        x0, y0, h0 = self.ego[t, :3]
+        """Ego-frame ``(..., 3)`` poses of time index ``t`` (rear axle) in the world frame."""
+        x0, y0, h0 = self.rear_axle[t]
         c, s = np.cos(h0), np.sin(h0)
         p = np.asarray(poses, np.float64)
         x = x0 + c * p[..., 0] - s * p[..., 1]
@@ -168,15 +168,6 @@ class Scene:
         s = self.ego_states[t].copy()
         s[:3] = 0.0
         return s
-
-    def to_world_rear(self, t: int, poses: np.ndarray) -> np.ndarray:
-        """Rear-axle-frame ``(..., 3)`` poses of time ``t`` → world rear-axle poses."""
-        x0, y0, h0 = self.rear_axle[t]
-        c, s = np.cos(h0), np.sin(h0)
-        p = np.asarray(poses, np.float64)
-        return np.stack(
-            [x0 + c * p[..., 0] - s * p[..., 1], y0 + s * p[..., 0] + c * p[..., 1], p[..., 2] + h0], -1
-        )
 
     # -- map and route, as both evaluators read them -----------------------------------------
     @cached_property
@@ -262,12 +253,10 @@ class Scene:
     def window(self, t: int) -> tuple[np.ndarray, np.ndarray, float]:
         """``(history (4, 3), future (8, 3), speed)`` in the rear-axle ego frame of ``t``
         (docs/conventions.md: history at t−1.5 … t, future at t+0.5 … t+4.0)."""
-        x0, y0, h0 = self.rear_axle[t]
-        c, s = np.cos(h0), np.sin(h0)
+        h0 = self.rear_axle[t, 2]
 
         def poses(idx):
-            d = self.rear_axle[idx, :2] - (x0, y0)
-            xy = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+            xy = self.to_ego(t, self.rear_axle[idx, :2])
             head = np.unwrap(self.ego[idx, 2] - h0)
             return np.concatenate([xy, head[:, None]], axis=1).astype(np.float32)
 
