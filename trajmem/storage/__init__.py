@@ -266,16 +266,16 @@ def _save_locked(mem, path: Path, container: str, reserve, overwrite: bool) -> O
                 f"{where} holds another memory ({current.n} rows, lineage {current.lineage}) that this one "
                 "was not loaded from; pass overwrite=True to replace it"
             )
-        if ours and origin.n <= len(mem):
-            done = _append(container, path, current, mem, memory_arrays(mem))
-            if done is not None:
-                return done
     elif state == "damaged" and not overwrite:
         raise CorruptedFileError(
             f"{where} holds a damaged memory ({why}); saving over it would lose what is left of it: "
             "pass overwrite=True to replace it"
         )
     arrays = memory_arrays(mem)
+    if state == "memory" and ours and origin.n <= len(mem):
+        done = _append(container, path, current, mem, arrays)
+        if done is not None:
+            return done
     header = make_header(mem, arrays)
     if container == "hdf5":
         if reserve is None:
