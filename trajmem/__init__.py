@@ -12,7 +12,12 @@ from .query import Query, QueryProducer
 from .result import Candidates, SearchResult
 from .select import Gate, Reranker, Selection, select
 
-__version__ = "0.1.0"
+try:  # one version number: the installed distribution's (pyproject.toml)
+    from importlib.metadata import PackageNotFoundError, version
+
+    __version__ = version("trajmem")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree never installed
+    __version__ = "0.1.0"
 
 __all__ = [
     "TrajectoryMemory",
