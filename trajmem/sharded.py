@@ -238,9 +238,6 @@ def build_sharded(
     if client is None:
         results = [build_shard(*a, storage_options) for a in args]
     else:
-        # the encoder travels inside each task, not scattered: scattered data is lost with the
-        # workers that held it, and a build must survive its workers dying
-        spec_f = spec
         futures = [
             client.submit(
                 build_shard,
@@ -248,7 +245,7 @@ def build_sharded(
                 a[1],
                 a[2],
                 a[3],
-                spec_f,
+                spec,  # inside each task, not scattered: scattered data dies with its workers
                 a[5],
                 storage_options,
                 # a fresh key per build: a rerun on the same client runs afresh instead of

@@ -194,10 +194,10 @@ class NavsimScorer:
         """The logged past 1.5 s (10 Hz, ending at ``t``) as nuPlan's ``InterpolatedTrajectory``."""
         return self.nv.InterpolatedTrajectory([self.ego_state(scene, i) for i in range(t - 15, t + 1)])
 
-    def proposal_states(self, scene: Scene, t: int, proposals: np.ndarray) -> np.ndarray:
-        """``(N, 41, 11)`` NAVSIM states of ``proposals (N, 8, 3)`` before simulation."""
+    def proposal_states(self, ego: Any, proposals: np.ndarray) -> np.ndarray:
+        """``(N, 41, 11)`` NAVSIM states of ``proposals (N, 8, 3)`` (rear-axle frame of the
+        ``EgoState`` ``ego``) before simulation."""
         nv = self.nv
-        ego = self.ego_state(scene, t)
         out = []
         for p in proposals:
             traj = nv.transform_trajectory(nv.Trajectory(np.asarray(p, np.float32)), ego)
@@ -210,7 +210,7 @@ class NavsimScorer:
         and the raw progress (m)."""
         nv = self.nv
         ego = self.ego_state(scene, t)
-        simulated = self.simulator.simulate_proposals(self.proposal_states(scene, t, proposals), ego)
+        simulated = self.simulator.simulate_proposals(self.proposal_states(ego, proposals), ego)
         with warnings.catch_warnings():  # NAVSIM 2.2 calls shapely.vectorized, deprecated in 2.1
             warnings.filterwarnings("ignore", "The 'shapely.vectorized", DeprecationWarning)
             results = self.scorer.score_proposals(

@@ -162,14 +162,13 @@ def _angle_to(states: np.ndarray, xy: np.ndarray) -> np.ndarray:
 class _Agents:
     """The logged tracks of a scene time over the horizon: ``xy (S, A, 2)``, ``box (S, A, 3)``
     heading/length/width, ``valid (S, A)``; per track its class (``dynamic``: nuPlan's agent
-    types), ``stopped`` and ``heading0`` at its first observation."""
+    types) and ``stopped`` at its first observation."""
 
     xy: np.ndarray
     box: np.ndarray
     valid: np.ndarray
     dynamic: np.ndarray
     stopped: np.ndarray
-    heading0: np.ndarray
 
     @classmethod
     def of(cls, scene: Scene, t: int, steps: int) -> _Agents:
@@ -186,7 +185,6 @@ class _Agents:
             valid=valid,
             dynamic=dynamic,
             stopped=~dynamic | ~(np.nan_to_num(speed0) > STOPPED_COLLISION),
-            heading0=np.nan_to_num(ag[a, first, 2]),
         )
 
     def within(self, xy: np.ndarray, margin: float) -> _Agents:
@@ -201,7 +199,6 @@ class _Agents:
             valid=self.valid[:, keep],
             dynamic=self.dynamic[keep],
             stopped=self.stopped[keep],
-            heading0=self.heading0[keep],
         )
 
     def polygons(self, step: np.ndarray, idx: np.ndarray) -> np.ndarray:
