@@ -14,7 +14,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from trajmem.index import canonical_topk, kernels
-from trajmem.index.canonical import GROUP_MIN_QUERIES, correctly_rounded, float64_error_bound
+from trajmem.index.canonical import GROUP_MIN_QUERIES
+from trajmem.index.rounding import correctly_rounded, float64_error_bound
 
 
 def _exact_round(k: np.ndarray, q: np.ndarray) -> np.float32:

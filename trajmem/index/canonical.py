@@ -14,57 +14,18 @@ GPU), backends and shards.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager, nullcontext
-from threading import Lock
+from contextlib import nullcontext
 
 import numpy as np
-from threadpoolctl import ThreadpoolController
 
 from ..errors import ConfigError
 from . import kernels
+from .pool import each, one_blas_thread, thread_pool
+from .rounding import centred_error_bound, correctly_rounded, shortlist_slack
 
-_POOL: ThreadPoolExecutor | None = None
-_POOL_LOCK = Lock()
-
-
-def thread_pool() -> ThreadPoolExecutor:
-    """The library's shared worker pool (one thread per core), created on first use."""
-    global _POOL
-    with _POOL_LOCK:
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="trajmem")
-        return _POOL
-
-
-#: λ of the probabilistic bound below: a failure probability of 2·exp(−λ²/2) ≈ 4e-22 per score.
-PROBABILISTIC_LAMBDA = 10.0
-
-
-def float32_error_bound(dim: int) -> float:
-    """Bound on |fl32(q·k) − q·k| for unit float32 vectors of ``dim`` components.
-
-    The smaller of Higham's worst case γ_d = d·u/(1 − d·u) (any summation order) and the
-    probabilistic bound λ·√d·u of Higham & Mary (2019), which holds with probability at least
-    1 − 2·exp(−λ²/2) when rounding errors are independent and of mean zero (λ = 10 here), with
-    u = 2⁻²⁴. For d = 8,192 the worst case would keep ~10× more rows for the float64 re-score
-    on no evidence; the probabilistic bound is what makes exact search cheap at paper scale.
-    """
-    u = 2.0**-24
-    worst = (dim * u) / (1 - dim * u)
-    return min(worst, PROBABILISTIC_LAMBDA * np.sqrt(dim) * u)
-
-
-def shortlist_slack(dim: int) -> float:
-    """How far below the K-th float32 score a candidate must be kept to be safe.
-
-    A row whose canonical score ties or beats the K-th can sit at most two error bounds and one
-    float32 ulp of 1.0 below the K-th float32 score.
-    """
-    return 2 * float32_error_bound(dim) + 2.0**-23
+__all__ = ["canonical_topk", "rescore"]
 
 
 def rescore(keys: np.ndarray, rows: np.ndarray, query: np.ndarray, block_bytes: int = 1 << 20) -> np.ndarray:
@@ -118,7 +79,7 @@ def _dots64(
     enough of them. :func:`rescore` is its one-query form."""
     parts = [rows] if n_threads <= 1 or len(rows) < 128 else np.array_split(rows, n_threads)
     if len(parts) > 1:
-        with _one_blas_thread() if not kernels.available() else nullcontext():
+        with one_blas_thread() if not kernels.available() else nullcontext():
             parts = thread_pool().map(lambda r: _dots64(keys, r, queries64, 1, block_rows), parts)
             return np.concatenate(list(parts))
     fast = kernels.gather_dot64(keys, rows, queries64)
@@ -153,51 +114,6 @@ def _check(keys: np.ndarray, rows: np.ndarray, k: int, i: int) -> None:
         raise ConfigError(f"an index returned row {bad}, outside the memory's {len(keys)} rows")
     if len(rows) < k:
         raise ConfigError(f"an index returned {len(rows)} distinct rows for query {i}, fewer than k={k}")
-
-
-#: Unit keys: every memory's rows have norm 1 within ~d·2⁻²⁴; the rounding guard allows 1.001.
-KEY_NORM_BOUND = 1.001
-
-
-def float64_error_bound(dim: int) -> float:
-    """γ_d = d·u/(1 − d·u), u = 2⁻⁵³: bound on |fl64(Σ xᵢ) − Σ xᵢ| relative to Σ|xᵢ| for ``dim``
-    exact products summed in float64 in any order (with or without FMA)."""
-    u = 2.0**-53
-    return dim * u / (1 - dim * u)
-
-
-def correctly_rounded(
-    keys: np.ndarray, rows: np.ndarray, query: np.ndarray, scores64: np.ndarray
-) -> np.ndarray:
-    """The float32 rounding (to nearest, ties to even) of the exact inner products of
-    ``keys[rows]`` with ``query (d,)`` (float64 holding float32 values), from their float64
-    sums ``scores64 (len(rows),)`` in any order of summation: ``(len(rows),)`` float32.
-
-    A float64 sum is within :func:`float64_error_bound` · ‖k‖‖q‖ of the exact value (keys of norm
-    at most :data:`KEY_NORM_BOUND`), so its own rounding is the exact one unless a float32
-    rounding midpoint lies that close; those few (~3e-5 of unit-scale scores at d = 8,192) are
-    summed exactly (``math.fsum`` of the products, which are exact in float64).
-    """
-    s32 = np.asarray(scores64, np.float64).astype(np.float32)
-    if len(s32) == 0:
-        return s32
-    eps = float64_error_bound(keys.shape[1]) * KEY_NORM_BOUND * float(np.linalg.norm(query)) * (1 + 1e-6)
-    r64 = s32.astype(np.float64)
-    up = (r64 + np.nextafter(s32, np.float32(np.inf))) * 0.5  # midpoints: exact in float64
-    down = (r64 + np.nextafter(s32, np.float32(-np.inf))) * 0.5
-    near = np.flatnonzero((up - scores64 <= eps) | (scores64 - down <= eps))
-    for i in near:
-        products = np.asarray(keys[rows[i]], np.float64) * query
-        f = math.fsum(products.tolist())  # the exact sum, rounded once to float64
-        r = np.float32(f)
-        if float(r) != f:
-            other = np.nextafter(r, np.float32(np.inf if float(r) < f else -np.inf))
-            lo, hi = min(r, other), max(r, other)
-            if (float(lo) + float(hi)) * 0.5 == f:  # f is a midpoint: the side of the exact sum decides
-                side = math.fsum([*products.tolist(), -f])
-                r = hi if side > 0 else lo if side < 0 else r
-        s32[i] = r
-    return s32
 
 
 def _top(
@@ -285,25 +201,12 @@ def _shared_dots(
 
     starts = np.arange(0, len(union), block)
     parts = [range(int(a[0]), int(a[-1]) + 1, block) for a in np.array_split(starts, n_threads) if len(a)]
-    with _one_blas_thread():
+    with one_blas_thread():
         if len(parts) > 1:
             list(thread_pool().map(work, parts))
         elif parts:
             work(parts[0])
     return table.T, None if norms2 is None else np.sqrt(norms2)
-
-
-def _centred_bounds(norms: np.ndarray, qnorm: float, cnorm: float, dim: int) -> np.ndarray:
-    """Bound on |est − q·k| for est = fl32((k − c)·q) + (c·q in float64), per row, from the
-    float32 norms of the differences ``D = fl32(k − c)``: the float32 dot (as
-    :func:`float32_error_bound`, relative to Σ|Dⱼqⱼ| ≤ ‖D‖‖q‖), the subtraction's own rounding
-    (u relative to each |kⱼ − cⱼ|), the float32 sum of squares behind ‖D‖ (any order, Higham's
-    γ_d), and the float64 terms (d·2⁻⁵³ relative, and the final addition)."""
-    u = 2.0**-24
-    worst = dim * u / (1 - dim * u)
-    d_norm = norms.astype(np.float64) / np.sqrt(1 - worst) * (1 + 4 * u)
-    rel = (float32_error_bound(dim) + u / (1 - u)) * (1 + 1e-6)
-    return rel * d_norm * qnorm + dim * 2.0**-52 * (cnorm * qnorm + 1.0)
 
 
 def _centred_topk(
@@ -343,7 +246,7 @@ def _centred_topk(
         q = queries64[j]
         q_off = float(np.linalg.norm(q.astype(np.float32) - q))  # 0 for float32 queries
         est = s32[j, at].astype(np.float64) + float(c64 @ q)
-        err = _centred_bounds(norms[at], float(np.linalg.norm(q)), c_norm, d)
+        err = centred_error_bound(norms[at], float(np.linalg.norm(q)), c_norm, d)
         err += norms[at].astype(np.float64) * (1 + 1e-3) * q_off
         low = est - err
         kth = np.partition(low, len(low) - k)[len(low) - k]
@@ -362,35 +265,15 @@ def _centred_topk(
 #: rows of a group read once for all of them), in blocks of this many rows, once a batch has
 #: at least GROUP_MIN_QUERIES of them.
 GROUP_QUERIES = 4
+
+
 GROUP_BLOCK_ROWS = 16
+
+
 GROUP_MIN_QUERIES = 8
+
+
 _GROUP_WINDOW = 512  # queries grouped within windows of this many (the similarity matrix stays small)
-
-_BLAS_LOCK = Lock()
-_BLAS_STATE: dict = {"users": 0, "limiter": None, "controller": None}
-
-
-@contextmanager
-def _one_blas_thread():
-    """numpy's BLAS on one thread while any caller is inside (reference-counted, so that
-    concurrent searches restore the user's setting only when the last of them leaves): without
-    the compiled kernel the grouped pass runs small matrix products on every core at once, and
-    OpenBLAS threading each of them as well made them serialise. (Process-wide while it lasts:
-    threadpoolctl has no per-thread limit.)"""
-    with _BLAS_LOCK:
-        if _BLAS_STATE["users"] == 0:
-            if _BLAS_STATE["controller"] is None:
-                _BLAS_STATE["controller"] = ThreadpoolController()
-            _BLAS_STATE["limiter"] = _BLAS_STATE["controller"].limit(limits=1, user_api="blas")
-        _BLAS_STATE["users"] += 1
-    try:
-        yield
-    finally:
-        with _BLAS_LOCK:
-            _BLAS_STATE["users"] -= 1
-            if _BLAS_STATE["users"] == 0:
-                _BLAS_STATE["limiter"].restore_original_limits()
-                _BLAS_STATE["limiter"] = None
 
 
 def _groups(queries64: np.ndarray, size: int) -> list[list[int]]:
@@ -436,31 +319,9 @@ def _grouped_topk(
             at = np.searchsorted(union, rows[i])
             out[i] = _top(keys, rows[i], table[at, j], queries64[i], ids, k)
 
-    with _one_blas_thread() if not kernels.available() else nullcontext():
-        _each(_groups(queries64, GROUP_QUERIES), work, n_threads)
+    with one_blas_thread() if not kernels.available() else nullcontext():
+        each(_groups(queries64, GROUP_QUERIES), work, n_threads)
     return out
-
-
-def _each(items: list, work, n_threads: int) -> None:
-    """``work(item)`` for every item, on ``n_threads`` workers of the pool that each take the
-    next item as they finish one (items differ in cost by 20× within a batch), or in this
-    thread when one suffices."""
-    if n_threads <= 1 or len(items) <= 1:
-        for item in items:
-            work(item)
-        return
-    queue = iter(items)
-    lock = Lock()
-
-    def worker(_: int) -> None:
-        while True:
-            with lock:
-                item = next(queue, None)
-            if item is None:
-                return
-            work(item)
-
-    list(thread_pool().map(worker, range(min(n_threads, len(items)))))
 
 
 def canonical_topk(
@@ -518,5 +379,5 @@ def canonical_topk(
     def work(i: int) -> None:
         out_rows[i], out_scores[i] = _one(keys, dist[i][0], queries64[i], ids, k, dist[i][1])
 
-    _each(todo, work, n_threads)
+    each(todo, work, n_threads)
     return out_rows, out_scores

@@ -13,7 +13,8 @@ import numpy as np
 
 from ..errors import ConfigError, ShapeError
 from .base import RowFilter
-from .canonical import canonical_topk, shortlist_slack
+from .canonical import canonical_topk
+from .rounding import shortlist_slack
 
 
 def default_chunk_rows(n: int, batch: int) -> int:

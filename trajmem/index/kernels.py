@@ -2,7 +2,7 @@
 
 ``pip install`` compiles it where a C compiler is found (``setup.py``, optional); without it
 :func:`gather_dot64` returns ``None`` and the callers use numpy. Both give the same canonical
-scores: the float64 sums differ only in their order, and :func:`~trajmem.index.canonical.
+scores: the float64 sums differ only in their order, and :func:`~trajmem.index.rounding.
 correctly_rounded` rounds either to the float32 of the exact inner product.
 """
 

@@ -33,7 +33,7 @@ Three shortlist stages, then the canonical float64 re-score of docs/conventions.
 On the CPU the re-score runs the canonical code of :mod:`~trajmem.index.canonical` on
 zero-copy views; on CUDA it gathers the shortlisted rows on the device and sums in float64
 there. Either way each score is rounded to float32 as the exact inner product would be
-(:func:`~trajmem.index.canonical.correctly_rounded`), so ids and scores are bit-identical to
+(:func:`~trajmem.index.rounding.correctly_rounded`), so ids and scores are bit-identical to
 the numpy backends whatever order the float64 sums took.
 """
 
@@ -48,13 +48,8 @@ import numpy as np
 
 from ..errors import ConfigError, InvalidKError, NonFiniteError, ShapeError, ZeroNormError
 from .base import RowFilter, Shortlists
-from .canonical import (
-    canonical_topk,
-    correctly_rounded,
-    float32_error_bound,
-    float64_error_bound,
-    shortlist_slack,
-)
+from .canonical import canonical_topk
+from .rounding import correctly_rounded, float32_error_bound, float64_error_bound, shortlist_slack
 
 Precision = Literal["float32", "bfloat16"]
 _PAD = 32  # bf16 keys get 32 extra columns (the offset column, then zeros): AMX tiles stay whole
@@ -579,7 +574,7 @@ def _apply_filter(row_filter: RowFilter, scores, start: int) -> None:
 
 def _device_canonical(keys, keys_np: np.ndarray, shortlists, q, ids, k: int):
     """The canonical re-score on the device: float64 sums there, rounded to float32 as the
-    exact inner product would be (:func:`~trajmem.index.canonical.correctly_rounded`, on the
+    exact inner product would be (:func:`~trajmem.index.rounding.correctly_rounded`, on the
     host from the float64 sums and, for the few near a rounding midpoint, the host keys
     ``keys_np``), then the (−score, id) order: the same scores as the CPU's."""
     torch = _torch()
