@@ -91,7 +91,7 @@ ks = st.one_of(st.sampled_from([0, -1, 1, 5, N, N + 1, True, 2.0, "3", None]), s
 def test_knn_sharded_and_memory_accept_and_refuse_the_same_inputs(q, k):
     parts = _parts()
     _, arr = q
-    a = outcome(lambda: trajmem.knn(parts["keys"], arr, k))
+    a = outcome(lambda: trajmem.knn(arr, parts["keys"], k))
     b = outcome(lambda: parts["mem"].search(arr, k, fingerprint=ENC.fingerprint))
     c = outcome(lambda: parts["sharded"].search(arr, k, fingerprint=ENC.fingerprint))
     assert not a.startswith("RAW") and not b.startswith("RAW") and not c.startswith("RAW"), (a, b, c)
@@ -108,7 +108,8 @@ def test_the_three_agree_on_results():
     parts = _parts()
     q = np.random.default_rng(1).normal(size=(4, T * D))
     q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)  # unit float32 keys
-    ids, scores = trajmem.knn(parts["keys"], q, 10)
+    res = trajmem.knn(q, parts["keys"], 10)
+    ids, scores = res.ids, res.scores
     r = parts["mem"].search(q, 10, fingerprint=ENC.fingerprint)
     rs = parts["sharded"].search(q, 10, fingerprint=ENC.fingerprint)
     np.testing.assert_array_equal(ids, r.ids)
@@ -122,19 +123,19 @@ def test_knn_names_its_bad_inputs():
     bad_keys[3, 0] = np.nan
     q = keys[:2]
     with pytest.raises(NonFiniteError, match="keys"):
-        trajmem.knn(bad_keys, q, 3)  # a NaN row is never silently dropped
+        trajmem.knn(q, bad_keys, 3)  # a NaN row is never silently dropped
     with pytest.raises(ShapeError, match=r"\(60,\)"):
-        trajmem.knn(keys, q, 3, ids=np.arange(5))
+        trajmem.knn(q, keys, 3, ids=np.arange(5))
     with pytest.raises(InvalidKError, match="outside"):
-        trajmem.knn(keys, q, 0)
+        trajmem.knn(q, keys, 0)
     with pytest.raises(InvalidKError, match="outside"):
-        trajmem.knn(keys, q, len(keys) + 1)
+        trajmem.knn(q, keys, len(keys) + 1)
     with pytest.raises(ShapeError, match="dimension"):
-        trajmem.knn(keys, q[:, :-2], 3)
+        trajmem.knn(q[:, :-2], keys, 3)
     with pytest.raises(EmptyInputError):
-        trajmem.knn(keys, q[:0], 1)
+        trajmem.knn(q[:0], keys, 1)
     with pytest.raises(ShapeError):
-        trajmem.knn(keys[:0], q, 1)
+        trajmem.knn(q, keys[:0], 1)
 
 
 def test_values_that_would_wrap_or_pass_as_metres_are_refused():

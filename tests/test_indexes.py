@@ -129,7 +129,7 @@ def test_index_files_live_beside_the_memory_and_are_reused(tmp_path, synth_set, 
     def no_build(*a, **k):
         raise AssertionError("a fresh index file must be loaded, not rebuilt")
 
-    monkeypatch.setattr(type(again), "_build_index", no_build)
+    monkeypatch.setattr(trajmem.index.registry, "build_index", no_build)
     b = again.add_index("faiss:IVF16,Flat")
     red = again.add_index("reduced", dim=16, alpha=4.0)
     assert b.index.ntotal == a.index.ntotal and red.z.shape == (600, 16)

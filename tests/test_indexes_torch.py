@@ -1,5 +1,5 @@
-"""The torch backend of the exact and reduced indexes: bit-identical to numpy, tensors in and
-out, bf16 as an opt-in shortlist stage, clear device and dtype errors."""
+"""The torch indexes (one class per algorithm): bit-identical to numpy, tensors in and out of
+the memory's own search, bf16 as an opt-in shortlist stage, clear device and input errors."""
 
 import numpy as np
 import pytest
@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 import trajmem
 from trajmem.encoders import FourierEncoder
 from trajmem.errors import ConfigError, FingerprintMismatchError, MissingFingerprintError, ZeroNormError
+from trajmem.index.reduced import recall_at_k
 
 torch = pytest.importorskip("torch", reason="the torch backend needs the torch extra")
 
@@ -27,18 +28,20 @@ def real(windows):
 
 def test_torch_float32_is_bit_identical_to_numpy(real):
     mem, q, exact = real
-    idx = mem.add_index("torch", name="torch32")
+    mem.add_index("torch", name="torch32")
     res = mem.search(q, 300, index="torch32")
     np.testing.assert_array_equal(res.ids, exact.ids)
     np.testing.assert_array_equal(res.scores, exact.scores)
-    out = idx.search(torch.from_numpy(q.latents), 300, fingerprint=q.fingerprint)
+    out = mem.search(torch.from_numpy(q.latents), 300, fingerprint=q.fingerprint, index="torch32")
     assert isinstance(out.ids, torch.Tensor) and out.ids.dtype == torch.int64
     assert out.scores.dtype == torch.float32 and out.ids.device.type == "cpu"
+    assert isinstance(out.trajectories, torch.Tensor) and isinstance(out.rows, torch.Tensor)
     np.testing.assert_array_equal(out.ids.numpy(), exact.ids)
     np.testing.assert_array_equal(out.scores.numpy(), exact.scores)
     # keys as queries (already unit) give the same answer as latents
     keys = torch.from_numpy(mem.query_keys(q))
-    np.testing.assert_array_equal(idx.search(keys, 300, unchecked=True).ids.numpy(), exact.ids)
+    got = mem.search(keys, 300, unchecked=True, index="torch32")
+    np.testing.assert_array_equal(got.ids.numpy(), exact.ids)
 
 
 def test_torch_exclusions_match_numpy(real, windows):
@@ -54,22 +57,18 @@ def test_torch_exclusions_match_numpy(real, windows):
 
 def test_torch_reduced_matches_numpy_reduced(real):
     mem, q, exact = real
-    red = mem.add_index("reduced", name="red", dim=64, alpha=4.0)
-    from trajmem.index.torch_index import TorchIndex
-
-    tidx = TorchIndex(
-        mem.keys, mem.ids, reduced=red, fingerprint=mem.fingerprint, latent_shape=mem.latent_shape
-    )
+    mem.add_index("reduced", name="red", dim=64, alpha=4.0, directory=False)
+    mem.add_index("torch:reduced", name="tred", dim=64, alpha=4.0)
     a = mem.search(q, 300, index="red")
-    b = tidx.search(torch.from_numpy(q.latents), 300, fingerprint=q.fingerprint)
-    assert trajmem.eval.recall_at_k(b.ids.numpy(), exact.ids) >= 0.999
+    b = mem.search(torch.from_numpy(q.latents), 300, fingerprint=q.fingerprint, index="tred")
+    assert recall_at_k(b.ids.numpy(), exact.ids) >= 0.999
     same = [np.array_equal(x, y) for x, y in zip(a.ids, b.ids.numpy())]
     assert np.mean(same) >= 0.99
 
 
 def test_bf16_shortlist_then_canonical_rescore(real):
     mem, q, exact = real
-    idx = mem.add_index("torch", name="bf16", precision="bfloat16")
+    idx = mem.add_index("torch:bfloat16", name="bf16")
     # bf16 rows and sample rows, and one float32 norm per row
     assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (mem.dim + 32) * 2 + len(mem) * 4
     res = mem.search(q, 300, index="bf16")
@@ -89,7 +88,7 @@ def test_projected_bf16_shortlist_is_exact_too(real):
     projection leaves out: the same ids and scores as exact search."""
     mem, q, exact = real
     dim = mem.dim // 4
-    idx = mem.add_index("torch", name="bf16-proj", precision="bfloat16", dim=dim)
+    idx = mem.add_index("torch:bfloat16-pca", name="bf16-proj", dim=dim)
     assert idx.scan.shape == (len(mem), dim + 32)
     basis = idx.basis.numpy()
     np.testing.assert_allclose(basis.T @ basis, np.eye(dim), atol=1e-12)
@@ -105,8 +104,8 @@ def test_projected_bf16_shortlist_is_exact_too(real):
     np.testing.assert_array_equal(mem.search(lone, 300, index="bf16-proj").ids, exact.ids[3:4])
     for bad in (0, mem.dim, 2.5, True):
         with pytest.raises(ConfigError, match="dim must be"):
-            mem.add_index("torch", name="x", precision="bfloat16", dim=bad)
-    with pytest.raises(ConfigError, match="needs precision='bfloat16'"):
+            mem.add_index("torch:bfloat16-pca", name="x", dim=bad)
+    with pytest.raises(ConfigError, match=r"takes no build parameter \['dim'\]"):
         mem.add_index("torch", name="x", dim=8)
 
 
@@ -114,7 +113,7 @@ def test_a_tiny_projection_still_keeps_the_true_top_k(real):
     """A 4-dimensional projection leaves most of each score to the residual bound: the
     shortlists grow (towards the whole memory) but never lose a true top-K row."""
     mem, q, exact = real
-    mem.add_index("torch", name="bf16-4", precision="bfloat16", dim=4)
+    mem.add_index("torch:bfloat16-pca", name="bf16-4", dim=4)
     res = mem.search(q, 30, index="bf16-4")
     np.testing.assert_array_equal(res.ids, exact.ids[:, :30])
     np.testing.assert_array_equal(res.scores, exact.scores[:, :30])
@@ -124,8 +123,6 @@ def test_residual_bound_holds_where_cauchy_schwarz_is_tight():
     """Keys in a 4-d subspace, and 30 of them leaning along one more direction e; queries lean
     along e too. A 4-d projection misses exactly that shared lean, which the residual bound
     ‖r_q‖·‖r_k‖ then equals: the leaning keys must stay in the shortlist and win."""
-    from trajmem.index.torch_index import TorchIndex
-
     rng = np.random.default_rng(42)
     n, d, k = 2000, 32, 20
     u = np.zeros((n, d))
@@ -142,54 +139,57 @@ def test_residual_bound_holds_where_cauchy_schwarz_is_tight():
     q = q * np.sqrt(1 - 0.35**2)
     q[:, d - 1] = 0.35
     q = q.astype(np.float32)
-    idx = TorchIndex(keys, np.arange(n), precision="bfloat16", dim=4)
-    got = idx.search(torch.from_numpy(q), k, unchecked=True)
+    mem = trajmem.TrajectoryMemory.from_keys(keys, np.zeros((n, 8, 3)), fingerprint="f", latent_shape=(1, d))
+    mem.add_index("torch:bfloat16-pca", name="p4", dim=4)
+    got = mem.search(torch.from_numpy(q), k, unchecked=True, index="p4")
     exact = (keys.astype(np.float64) @ q.astype(np.float64).T).astype(np.float32).T
     want = np.stack([np.lexsort((np.arange(n), -row))[:k] for row in exact])
     np.testing.assert_array_equal(got.rows.numpy(), want)
     assert np.isin(want, np.flatnonzero(lean)).any()  # the leaning keys are among the winners
 
 
-def test_device_dtype_and_query_errors(real):
+def test_device_spec_and_query_errors(real):
     mem, q, _ = real
-    with pytest.raises(ConfigError, match="precision"):
-        mem.add_index("torch", name="x", precision="float16")
+    with pytest.raises(ConfigError, match="unknown index 'torch:float16'"):
+        mem.add_index("torch:float16", name="x")
     with pytest.raises(ConfigError, match="unknown device|not supported"):
         mem.add_index("torch", name="x", device="tpu")
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="no CUDA"):
             mem.add_index("torch", name="x", device="cuda")
-    idx = mem.add_index("torch", name="t")
+    with pytest.raises(ConfigError, match="no search parameters"):
+        mem.add_index("torch", name="t")
+        mem.search(q, 5, index="t", params={"alpha": 2.0})
     lat = torch.from_numpy(q.latents)
-    with pytest.raises(ConfigError, match="torch tensor"):
-        idx.search(q.latents, 5, fingerprint=q.fingerprint)
     with pytest.raises(MissingFingerprintError):
-        idx.search(lat, 5)
+        mem.search(lat, 5, index="t")
     with pytest.raises(FingerprintMismatchError):
-        idx.search(lat, 5, fingerprint="0" * 64)
-    with pytest.raises(ZeroNormError, match="zero norm"):
-        idx.search(torch.zeros(2, mem.dim), 5, unchecked=True)
+        mem.search(lat, 5, fingerprint="0" * 64, index="t")
+    with pytest.raises(ZeroNormError, match="zero-norm"):
+        mem.search(torch.zeros(2, mem.dim), 5, unchecked=True, index="t")
     bad = lat.clone()
     bad[1, 0, 0] = float("nan")
-    with pytest.raises(trajmem.errors.NonFiniteError, match="rows \\[1\\]"):
-        idx.search(bad, 5, unchecked=True)
+    with pytest.raises(trajmem.errors.NonFiniteError, match=r"index \(1, 0\)"):
+        mem.search(bad, 5, unchecked=True, index="t")
     with pytest.raises(trajmem.errors.ShapeError):
-        idx.search(torch.ones(2, 7), 5, unchecked=True)
+        mem.search(torch.ones(2, 7), 5, unchecked=True, index="t")
     with pytest.raises(trajmem.errors.InvalidKError):
-        idx.search(lat, len(mem) + 1, unchecked=True)
-    with pytest.raises(ConfigError, match="floating"):
-        idx.search(torch.ones(2, mem.dim, dtype=torch.int64), 5, unchecked=True)
+        mem.search(lat, len(mem) + 1, unchecked=True, index="t")
+    # a tensor query and its numpy twin: the same answer
+    ints = torch.ones(2, mem.dim, dtype=torch.int64)
+    a = mem.search(ints, 5, unchecked=True, index="t")
+    np.testing.assert_array_equal(a.ids.numpy(), mem.search(ints.numpy(), 5, unchecked=True).ids)
 
 
 def test_bf16_with_exclusions_matches_exact(real, windows):
     mem, q, _ = real
     _, te = trajmem.data.split_by_log(windows.log_keys, groups=windows.source)
     logs = np.array(mem.metadata["log"][: len(te)])
-    mem.add_index("torch", name="bf16-ex", precision="bfloat16")
+    mem.add_index("torch:bfloat16", name="bf16-ex")
     excl = {"log": logs, "ids": mem.ids[:3]}
     a = mem.search(q, 100, exclude=excl)
     b = mem.search(q, 100, exclude=excl, index="bf16-ex")
-    assert trajmem.eval.recall_at_k(b.ids, a.ids) >= 0.999
+    assert recall_at_k(b.ids, a.ids) >= 0.999
     np.testing.assert_array_equal(b.scores[b.ids == a.ids], a.scores[b.ids == a.ids])
 
 

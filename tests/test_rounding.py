@@ -152,30 +152,3 @@ def test_concurrent_batches_leave_the_blas_threads_as_they_were():
     after = [(i["filepath"], i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
     assert not errors
     assert after == before
-
-
-def test_device_rescore_rounds_as_the_cpu_does():
-    """The CUDA re-score sums on the device in its own order; run on CPU tensors here, it must
-    give the CPU's canonical ids and scores."""
-    torch = pytest.importorskip("torch")
-    from trajmem.index.torch_index import _device_canonical
-
-    rng = np.random.default_rng(42)
-    n, d, k = 1500, 96, 25
-    keys = rng.standard_normal((n, d))
-    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
-    q = keys[:6] + 0.1 * rng.standard_normal((6, d)).astype(np.float32)
-    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
-    ids = rng.permutation(n).astype(np.int64)
-    short = [rng.choice(n, 300, replace=False) for _ in range(6)]
-    rows, scores = canonical_topk(keys, short, q.astype(np.float64), ids, k)
-    got_rows, got_scores = _device_canonical(
-        torch.from_numpy(keys),
-        keys,
-        [torch.from_numpy(s) for s in short],
-        torch.from_numpy(q),
-        torch.from_numpy(ids),
-        k,
-    )
-    np.testing.assert_array_equal(got_rows.numpy(), rows)
-    np.testing.assert_array_equal(got_scores.numpy(), scores)

@@ -70,7 +70,8 @@ def test_knn_function_matches_memory_search():
     keys /= np.linalg.norm(keys, axis=1, keepdims=True)
     q = keys[:5] + 0.01 * rng.standard_normal((5, 24)).astype(np.float32)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    ids, scores = trajmem.knn(keys, q, 10)
+    res = trajmem.knn(q, keys, 10)
+    ids, scores = res.ids, res.scores
     mem = trajmem.TrajectoryMemory.from_keys(
         keys, np.zeros((500, 8, 3)), fingerprint="f", latent_shape=(8, 3)
     )

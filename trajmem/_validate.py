@@ -2,9 +2,21 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 
-from .errors import DtypeError, DuplicateIdError, EmptyInputError, InvalidKError, NonFiniteError, ShapeError
+from .errors import (
+    ConfigError,
+    DtypeError,
+    DuplicateIdError,
+    EmptyInputError,
+    InvalidKError,
+    MetadataError,
+    NonFiniteError,
+    ShapeError,
+)
 
 
 def as_float_array(x: object, name: str, dtype: type | None = np.float32) -> np.ndarray:
@@ -113,3 +125,61 @@ def check_nonempty(arr: np.ndarray, name: str) -> None:
 def check_ndim(arr: np.ndarray, ndims: tuple[int, ...], name: str, expected: str) -> None:
     if arr.ndim not in ndims:
         raise ShapeError(f"{name} must have shape {expected}, got shape {arr.shape}")
+
+
+def readonly(a: np.ndarray) -> np.ndarray:
+    """``a`` itself, flagged read-only (a memory's arrays are snapshots)."""
+    a.setflags(write=False)
+    return a
+
+
+def as_metadata(metadata: Mapping[str, Any] | None, n: int) -> dict[str, np.ndarray]:
+    """Metadata columns as read-only ``(n,)`` arrays of numbers, booleans or str (names other
+    than ``id``/``ids``, which ``exclude=`` reserves for memory ids)."""
+    if metadata is None:
+        return {}
+    if not isinstance(metadata, Mapping):
+        raise MetadataError(
+            f"metadata must be a mapping of column name to (N,) array, got {type(metadata).__name__}"
+        )
+    out: dict[str, np.ndarray] = {}
+    for name, col in metadata.items():
+        if not isinstance(name, str) or not name or name in ("id", "ids"):
+            raise MetadataError(
+                f"metadata column names must be non-empty strings other than 'id'/'ids', got {name!r}"
+            )
+        try:
+            arr = np.asarray(col)
+        except Exception as exc:  # ragged lists and the like
+            raise MetadataError(f"metadata column {name!r} is not one value per row ({exc})") from None
+        if arr.dtype == object:
+            odd = [v for v in arr.reshape(-1) if not isinstance(v, (str, bytes, np.str_, np.bytes_))]
+            if odd:  # str(None) would be stored as the string "None"
+                raise MetadataError(
+                    f"metadata column {name!r} holds objects that are not strings, e.g. {odd[0]!r}"
+                )
+            arr = arr.astype(str)
+        if arr.dtype.kind == "S":
+            arr = arr.astype(str)
+        if arr.dtype.kind not in "biufU":
+            raise MetadataError(
+                f"metadata column {name!r} must be numbers, booleans or strings, got dtype {arr.dtype}"
+            )
+        if arr.shape != (n,):
+            raise ShapeError(f"metadata column {name!r} must have shape ({n},), got shape {arr.shape}")
+        if arr.dtype.kind == "f":
+            check_finite(arr, f"metadata column {name!r}")
+        out[name] = readonly(np.ascontiguousarray(arr))
+    return out
+
+
+def as_counts(counts: object, n: int) -> np.ndarray | None:
+    """Duplicate counts as read-only ``(n,)`` int64, each at least 1 (``None`` stays ``None``)."""
+    if counts is None:
+        return None
+    arr = np.asarray(counts)
+    if arr.shape != (n,) or arr.dtype.kind not in "iu":
+        raise ShapeError(f"counts must be ({n},) integers, got shape {arr.shape} dtype {arr.dtype}")
+    if n and arr.min() < 1:
+        raise ConfigError(f"counts must be at least 1, got {int(arr.min())}")
+    return readonly(arr.astype(np.int64))

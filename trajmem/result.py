@@ -60,3 +60,26 @@ class SearchResult:
 
     def __iter__(self):
         return (self[b] for b in range(len(self)))
+
+    def to_torch(self, device: object = "cpu") -> SearchResult:
+        """The same result with ``ids``, ``scores``, ``rows``, ``trajectories``, ``counts`` and
+        numeric metadata as torch tensors on ``device`` (string columns stay numpy arrays)."""
+        try:
+            import torch
+        except ImportError:
+            from .errors import ConfigError
+
+            raise ConfigError("to_torch needs the 'torch' extra: pip install trajmem[torch]") from None
+
+        def t(a):
+            return a if a is None or a.dtype.kind in "USO" else torch.as_tensor(a, device=device)
+
+        return SearchResult(
+            ids=t(self.ids),
+            scores=t(self.scores),
+            trajectories=t(self.trajectories),
+            rows=t(self.rows),
+            fingerprint=self.fingerprint,
+            metadata={c: t(v) for c, v in self.metadata.items()},
+            counts=t(self.counts),
+        )

@@ -31,7 +31,7 @@ from __future__ import annotations
 import json
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +43,8 @@ from .errors import (
     InvalidKError,
     StorageError,
 )
+from .index.base import SearchParams
+from .memory import PaddedResult, TrajectoryMemory
 from .query import Query
 from .result import SearchResult
 from .storage import atomic
@@ -177,7 +179,6 @@ def build_shard(
     its provenance beside it (``<shard>.source.json``, written after the shard). Idempotent: a
     complete shard whose provenance matches (same source, rows, encoder and row digest) is
     kept; any other (stale, damaged, half-written by a killed worker) is rebuilt."""
-    from .memory import TrajectoryMemory
     from .storage import inspect
 
     name = out.rstrip("/").rsplit("/", 1)[-1]
@@ -281,8 +282,6 @@ _WORKER_CACHE: dict[tuple, Any] = {}
 def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None):
     """A shard, loaded once per worker process (keyed by its location and its root pointer,
     which names the current version: a rebuilt shard is loaded again)."""
-    from .memory import TrajectoryMemory
-
     name, parent = path.rstrip("/").rsplit("/", 1)[-1], path.rstrip("/").rsplit("/", 1)[0]
     try:
         key = (path, _pointer_of(path, storage_options))
@@ -324,18 +323,18 @@ def search_shard(
     storage_options: dict | None = None,
     index: str = "flat",
     index_params: dict | None = None,
-    params: dict | None = None,
-) -> tuple:
-    """One shard's top-``min(k, available)`` per query, padded (id −1, score −inf):
-    ``(ids, scores, trajectories, global rows, kk)``. ``index`` other than ``"flat"`` is added
+    params: SearchParams | dict | None = None,
+) -> PaddedResult:
+    """One shard's top-``min(k, available)`` per query (:class:`~trajmem.memory.PaddedResult`,
+    rows made global). ``index`` other than ``"flat"`` is added
     to the shard on first use (``index_params`` for :meth:`TrajectoryMemory.add_index`; saved
     beside a shard on a local path, kept in the worker's memory for a URL)."""
     mem = _load_shard(path, fingerprint, storage_options)
     if index != "flat" and index not in mem.indexes:
         mem.add_index(index, directory=False if is_url(path) else None, **(index_params or {}))
-    res, kk = mem._search_padded(q32, k, exclude, index=index, params=params)
+    res = mem.search_available(q32, k, exclude=exclude, index=index, params=params)
     rows = np.where(res.rows >= 0, res.rows + start, -1)
-    return res.ids, res.scores, res.trajectories, rows, kk
+    return replace(res, rows=rows)
 
 
 class ShardedMemory:
@@ -486,19 +485,15 @@ def check_manifest(manifest: dict, where: str) -> None:
         raise StorageError(f"{where}: the shards cover rows 0..{at - 1}, the manifest says n = {n}")
 
 
-def merge_topk(parts: Sequence[tuple], k: int, fingerprint: str) -> SearchResult:
-    """Merge per-shard top-K lists ``(ids, scores, trajectories, rows[, kk])`` into the global
-    top-K by (−score, id), as one memory orders them. Padding entries (score −inf, id −1)
-    never enter the result: too few real candidates for a query is an error."""
-    ids = np.concatenate([p[0] for p in parts], axis=1)
-    scores = np.concatenate([p[1] for p in parts], axis=1)
-    traj = np.concatenate([p[2] for p in parts], axis=1)
-    rows = np.concatenate([p[3] for p in parts], axis=1)
-    real = (
-        np.sum([p[4] for p in parts], axis=0)
-        if all(len(p) > 4 for p in parts)
-        else np.full(len(ids), ids.shape[1])
-    )
+def merge_topk(parts: Sequence[PaddedResult], k: int, fingerprint: str) -> SearchResult:
+    """Merge per-shard answers (:class:`~trajmem.memory.PaddedResult`, rows already global)
+    into the global top-K by (−score, id), as one memory orders them. Padding entries (score
+    −inf, id −1) never enter the result: too few real candidates for a query is an error."""
+    ids = np.concatenate([p.ids for p in parts], axis=1)
+    scores = np.concatenate([p.scores for p in parts], axis=1)
+    traj = np.concatenate([p.trajectories for p in parts], axis=1)
+    rows = np.concatenate([p.rows for p in parts], axis=1)
+    real = np.sum([p.counts for p in parts], axis=0)
     if len(real) and real.min() < k:
         worst = int(real.argmin())
         raise InvalidKError(

@@ -77,3 +77,13 @@ def ade(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def fde(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Final displacement error (metres) between ``(..., T, ≥2)`` trajectories."""
     return np.linalg.norm(np.asarray(a)[..., -1, :2] - np.asarray(b)[..., -1, :2], axis=-1)
+
+
+def exact_dedup(traj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First-occurrence rows of distinct trajectories (sorted) and how many each stands for."""
+    flat = np.ascontiguousarray(traj.reshape(len(traj), -1) + np.float32(0.0))  # -0.0 -> 0.0
+    _, first, inverse, counts = np.unique(
+        flat, axis=0, return_index=True, return_inverse=True, return_counts=True
+    )
+    order = np.argsort(first)
+    return first[order], counts[order].astype(np.int64)

@@ -14,7 +14,9 @@ from collections.abc import Mapping
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from ..errors import ConfigError, ShapeError
 from ..keys import normalize
 from ..trajectory import as_trajectories
 
@@ -123,3 +125,19 @@ class NumpyEncoder:
     def __repr__(self) -> str:
         params = ", ".join(f"{k}={v!r}" for k, v in self._params().items())
         return f"{type(self).__name__}({params}, normalization={self._normalization!r})"
+
+
+def encode_batched(encoder: Encoder, traj: np.ndarray, batch_size: int, progress: bool) -> np.ndarray:
+    """Latents ``(N, T, D)`` float32 of trajectories ``traj (N, T, 3)`` from ``encoder``, in
+    batches of ``batch_size`` rows (a tqdm bar unless ``progress=False``)."""
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
+    parts = []
+    with tqdm(total=len(traj), desc="encoding", unit="traj", disable=not progress, leave=False) as bar:
+        for start in range(0, len(traj), batch_size):
+            lat = np.asarray(encoder.encode(traj[start : start + batch_size]), dtype=np.float32)
+            if lat.ndim != 3 or len(lat) != len(traj[start : start + batch_size]):
+                raise ShapeError(f"the encoder must return latents (N, T, D), got shape {lat.shape}")
+            parts.append(lat)
+            bar.update(len(lat))
+    return np.concatenate(parts)

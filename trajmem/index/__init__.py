@@ -1,15 +1,24 @@
-"""Indexes behind a memory. ``flat`` (exact) is the default."""
+"""Indexes behind a memory: ``flat`` (exact, the default), ``reduced``, ``faiss:<factory>`` and
+the torch indexes (:mod:`trajmem.index.registry` lists the specs). Every index keeps the
+:class:`Index` protocol: it proposes shortlists and the memory re-scores them canonically."""
 
-from .base import Index, RowFilter, Shortlists
+from .base import HNSWParams, Index, IVFParams, SearchParams, Shortlists
 from .canonical import canonical_topk, rescore
+from .filters import RowFilter
+from .flat import FlatIndex, KnnResult, flat_shortlists, knn
+from .registry import SPECS
 from .rounding import shortlist_slack
-from .flat import FlatIndex, flat_shortlists, knn
 
 __all__ = [
     "Index",
+    "SearchParams",
+    "IVFParams",
+    "HNSWParams",
     "RowFilter",
     "Shortlists",
+    "SPECS",
     "FlatIndex",
+    "KnnResult",
     "flat_shortlists",
     "knn",
     "canonical_topk",

@@ -1,72 +1,126 @@
-"""What every index shares: the index protocol and per-query row filters."""
+"""The contract every index keeps: the :class:`Index` protocol, its per-call search
+parameters and the shortlists it returns.
+
+An index never decides a result: it proposes, per query, a shortlist of rows that holds the
+exact top-K, and the memory re-scores the shortlist canonically (docs/conventions.md).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Protocol
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import ConfigError
+from .filters import RowFilter
 
-@dataclass(frozen=True)
-class RowFilter:
-    """Rows that each query of a batch must never return.
+__all__ = [
+    "Index",
+    "SearchParams",
+    "IVFParams",
+    "HNSWParams",
+    "Shortlists",
+    "RowFilter",
+    "as_params",
+]
 
-    ``columns`` holds ``(codes, query_codes)`` pairs: ``codes (N,)`` integer codes of one
-    metadata column and ``query_codes (B,)`` the code each query excludes (−1: none).
-    ``rows`` holds, per query, the sorted row numbers excluded by id (or ``None``).
-    """
 
-    columns: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
-    rows: tuple[np.ndarray | None, ...] | None = None
+@dataclass(frozen=True, kw_only=True)
+class SearchParams:
+    """Per-call parameters of an approximate index (FAISS's ``SearchParameters`` model: one
+    keyword-only object per call; nothing shared changes).
 
-    def apply(self, scores: np.ndarray, start: int) -> None:
-        """Set excluded entries of a ``(B, C)`` score block covering rows ``start..`` to −inf."""
-        stop = start + scores.shape[1]
-        for codes, qcodes in self.columns:
-            mask = codes[None, start:stop] == qcodes[:, None]
-            scores[mask] = -np.inf
-        if self.rows is not None:
-            for b, rows in enumerate(self.rows):
-                if rows is None or len(rows) == 0:
-                    continue
-                lo, hi = np.searchsorted(rows, [start, stop])
-                scores[b, rows[lo:hi] - start] = -np.inf
+    ``alpha``: the shortlist holds ``ceil(alpha·K)`` rows (``None``: the index's own)."""
 
-    def subset(self, queries: np.ndarray) -> RowFilter:
-        """The filter of the queries ``queries`` (indices into this batch), in that order."""
-        cols = tuple((codes, qcodes[queries]) for codes, qcodes in self.columns)
-        rows = None if self.rows is None else tuple(self.rows[int(i)] for i in queries)
-        return RowFilter(columns=cols, rows=rows)
+    alpha: float | None = None
 
-    def excluded_mask(self, b: int, n: int) -> np.ndarray:
-        """``(n,)`` bool: the rows query ``b`` excludes."""
-        mask = np.zeros(n, dtype=bool)
-        for codes, qcodes in self.columns:
-            if qcodes[b] >= 0:
-                mask |= codes == qcodes[b]
-        if self.rows is not None and self.rows[b] is not None:
-            mask[self.rows[b]] = True
-        return mask
+    def __post_init__(self) -> None:
+        a = self.alpha
+        if a is not None and (isinstance(a, bool) or not isinstance(a, (int, float)) or not a >= 1):
+            raise ConfigError(f"alpha must be a number >= 1, got {a!r}")
 
-    def available(self, n: int, batch: int) -> np.ndarray:
-        """``(B,)`` number of rows each query may still return."""
-        return np.array([n - int(self.excluded_mask(b, n).sum()) for b in range(batch)])
+
+def _positive(name: str, v: object) -> None:
+    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+        raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class IVFParams(SearchParams):
+    """An IVF index's: ``nprobe`` inverted lists visited per query."""
+
+    nprobe: int | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _positive("nprobe", self.nprobe)
+
+
+@dataclass(frozen=True, kw_only=True)
+class HNSWParams(SearchParams):
+    """An HNSW index's: ``ef_search``, the size of the search's candidate list."""
+
+    ef_search: int | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _positive("ef_search", self.ef_search)
 
 
 class Shortlists(list):
     """Per-query candidate rows (a list of int64 arrays), as :meth:`Index.shortlists` returns
     them, optionally with ``likely``: per query a bool array marking the rows the index expects
-    in the top-K. The canonical re-score scores those in float64 at once instead of passing
-    them through its float32 prefilter first; a wrong hint costs time, never a result."""
+    in the top-K (the shortlist hint). The canonical re-score scores those in float64 at once
+    instead of passing them through its float32 prefilter first; a wrong hint costs time,
+    never a result."""
 
     likely: list[np.ndarray] | None = None
 
 
+@runtime_checkable
 class Index(Protocol):
-    """A structure that finds, for each query, a shortlist containing its exact top-K."""
+    """A structure that finds, for each query, a shortlist containing its exact top-K.
+
+    ``params_type``: the :class:`SearchParams` class its searches take (``None``: none).
+    ``shortlists(queries32 (B, d) float32 unit rows, k, row_filter=, params=)`` returns
+    :class:`Shortlists` (``B`` int64 row arrays, each holding the top-``k`` after
+    ``row_filter``; ``likely`` optional)."""
+
+    name: str
+    params_type: ClassVar[type[SearchParams] | None]
 
     def shortlists(
-        self, queries32: np.ndarray, k: int, *, row_filter: RowFilter | None = None
-    ) -> Sequence[np.ndarray]: ...
+        self,
+        queries32: np.ndarray,
+        k: int,
+        *,
+        row_filter: RowFilter | None = None,
+        params: SearchParams | None = None,
+    ) -> Shortlists: ...
+
+
+def as_params(index: Any, name: str, params: SearchParams | Mapping[str, Any] | None) -> SearchParams | None:
+    """``params`` as the :class:`SearchParams` that index ``name`` takes: an instance of its
+    ``params_type`` as is, a mapping converted to it (unknown fields refused by name)."""
+    if params is None:
+        return None
+    kind = getattr(index, "params_type", None)
+    if kind is None:
+        raise ConfigError(f"index {name!r} takes no search parameters, got {params!r}")
+    if isinstance(params, SearchParams):
+        if not isinstance(params, kind):
+            raise ConfigError(
+                f"index {name!r} takes {kind.__name__}, got {type(params).__name__}: {params!r}"
+            )
+        return params
+    if not isinstance(params, Mapping):
+        raise ConfigError(
+            f"params must be a {kind.__name__} (or a mapping of its fields), got {type(params).__name__}"
+        )
+    takes = sorted(f.name for f in fields(kind))
+    bogus = sorted(set(params) - set(takes))
+    if bogus:
+        raise ConfigError(f"index {name!r} takes no search parameter {bogus}; it takes {takes}")
+    return kind(**params)

@@ -9,14 +9,14 @@ a ``-1`` placeholder never reaches the user: too few rows is an error.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError
-from .base import RowFilter, Shortlists
+from .base import HNSWParams, IVFParams, SearchParams, Shortlists
+from .filters import RowFilter
 
 
 def _faiss():
@@ -54,16 +54,15 @@ class FaissIndex:
         index.add(x)
         return cls(factory=factory, index=index, alpha=float(alpha))
 
-    def _params(self, nprobe: int | None, ef_search: int | None):
-        faiss = _faiss()
-        for name, v in (("nprobe", nprobe), ("ef_search", ef_search)):
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
-                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
-        if nprobe is not None:
-            return faiss.SearchParametersIVF(nprobe=int(nprobe))
-        if ef_search is not None:
-            return faiss.SearchParametersHNSW(efSearch=int(ef_search))
-        return None
+    @property
+    def params_type(self) -> type[SearchParams]:
+        """What a search of this index takes: :class:`IVFParams` for IVF factories,
+        :class:`HNSWParams` for HNSW ones, :class:`SearchParams` (``alpha``) otherwise."""
+        if "IVF" in self.factory:
+            return IVFParams
+        if "HNSW" in self.factory:
+            return HNSWParams
+        return SearchParams
 
     def shortlists(
         self,
@@ -71,19 +70,24 @@ class FaissIndex:
         k: int,
         *,
         row_filter: RowFilter | None = None,
-        alpha: float | None = None,
-        nprobe: int | None = None,
-        ef_search: int | None = None,
-    ) -> Sequence[np.ndarray]:
+        params: SearchParams | None = None,
+    ) -> Shortlists:
         if row_filter is not None:
             raise ConfigError(
                 "exclusions are not supported by FAISS indexes here; use the flat or reduced index"
             )
+        faiss = _faiss()
+        alpha = None if params is None else params.alpha
         m = int(min(self.index.ntotal, np.ceil((self.alpha if alpha is None else alpha) * k)))
-        if ef_search is None and nprobe is None and "HNSW" in self.factory:
+        native = None
+        if isinstance(params, IVFParams) and params.nprobe is not None:
+            native = faiss.SearchParametersIVF(nprobe=int(params.nprobe))
+        ef_search = params.ef_search if isinstance(params, HNSWParams) else None
+        if ef_search is None and "HNSW" in self.factory and not isinstance(params, IVFParams):
             ef_search = max(m, 64)  # HNSW returns at most efSearch rows
-        params = self._params(nprobe, ef_search)
-        _, rows = self.index.search(np.ascontiguousarray(queries32), m, params=params)
+        if ef_search is not None:
+            native = faiss.SearchParametersHNSW(efSearch=int(ef_search))
+        _, rows = self.index.search(np.ascontiguousarray(queries32), m, params=native)
         out = Shortlists()
         out.likely = []
         for i, r in enumerate(rows):

@@ -7,13 +7,14 @@ canonical re-score makes the result independent of chunking and threading.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import ConfigError, ShapeError
-from .base import RowFilter
+from .base import SearchParams, Shortlists
 from .canonical import canonical_topk
+from .filters import RowFilter
 from .rounding import shortlist_slack
 
 
@@ -114,30 +115,51 @@ class FlatIndex:
     """Exact search over the memory's own keys (no extra structure)."""
 
     name = "flat"
+    params_type = None
 
     def __init__(self, keys: np.ndarray, *, chunk_rows: int | None = None) -> None:
         self.keys = keys
         self.chunk_rows = chunk_rows
 
     def shortlists(
-        self, queries32: np.ndarray, k: int, *, row_filter: RowFilter | None = None
-    ) -> Sequence[np.ndarray]:
-        return flat_shortlists(self.keys, queries32, k, row_filter=row_filter, chunk_rows=self.chunk_rows)
+        self,
+        queries32: np.ndarray,
+        k: int,
+        *,
+        row_filter: RowFilter | None = None,
+        params: SearchParams | None = None,
+    ) -> Shortlists:
+        if params is not None:
+            raise ConfigError(f"the flat index takes no search parameters, got {params!r}")
+        return Shortlists(
+            flat_shortlists(self.keys, queries32, k, row_filter=row_filter, chunk_rows=self.chunk_rows)
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class KnnResult:
+    """What :func:`knn` returns: ``ids (B, k)`` int64 and ``scores (B, k)`` float32 canonical
+    inner products, each row sorted by (−score, id)."""
+
+    ids: np.ndarray
+    scores: np.ndarray
 
 
 def knn(
-    keys: np.ndarray,
     queries: np.ndarray,
+    keys: np.ndarray,
     k: int,
     *,
     ids: np.ndarray | None = None,
     chunk_rows: int | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Exact top-``k`` by inner product with canonical scores, like ``faiss.knn``.
+) -> KnnResult:
+    """Exact top-``k`` of each query by inner product, canonical scores: queries first, keys
+    second, as ``faiss.knn(xq, xb, k)`` (which returns ``(D, I)``; this returns a
+    :class:`KnnResult` with ``.ids`` and ``.scores``).
 
-    ``keys (N, d)`` and ``queries (B, d)`` should be unit rows (float32). Returns ``ids``
-    (``(B, k)`` int64; row numbers unless ``ids`` is given) and scores ``(B, k)`` float32,
-    sorted by (−score, id). The reference every approximate index is checked against.
+    ``queries (B, d)`` and ``keys (N, d)`` should be unit rows (float32). ``ids`` are row
+    numbers unless ``ids (N,)`` is given. The reference every approximate index is checked
+    against.
     """
     from .._validate import as_float_array, as_ids, as_query_batch, check_finite, check_k
 
@@ -155,4 +177,4 @@ def knn(
     q32 = as_float_array(queries, "queries", np.float32)  # keys are float32: so must queries be
     short = flat_shortlists(keys, q32, k, chunk_rows=chunk_rows)
     rows, scores = canonical_topk(keys, short, np.asarray(queries, np.float64), ids_arr, k)
-    return ids_arr[rows], scores
+    return KnnResult(ids=ids_arr[rows], scores=scores)

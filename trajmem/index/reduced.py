@@ -10,14 +10,14 @@ holds the true top-K, the result is bit-identical to exact search.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError
 from ..eval import recall_at_k  # noqa: F401  (re-exported)
-from .base import RowFilter, Shortlists
+from .base import SearchParams, Shortlists
+from .filters import RowFilter
 
 #: Projection dimensions tried when the dimension is chosen from a target recall.
 TUNE_DIMS = (16, 32, 64, 128, 256)
@@ -129,9 +129,9 @@ class ReducedIndex:
         k: int,
         *,
         row_filter: RowFilter | None = None,
-        alpha: float | None = None,
-    ) -> Sequence[np.ndarray]:
-        a = self.alpha if alpha is None else float(alpha)
+        params: SearchParams | None = None,
+    ) -> Shortlists:
+        a = self.alpha if params is None or params.alpha is None else float(params.alpha)
         m = int(min(len(self.z), np.ceil(a * k)))
         pq = queries32 @ self.components.T  # (B, dim): the query projected uncentred
         approx = pq @ self.z.T  # (B, N); q·μ is common to every row and dropped

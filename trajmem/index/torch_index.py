@@ -1,57 +1,54 @@
 """The torch backend of the exact and reduced indexes (the ``torch`` extra).
 
-Keys live as a torch tensor on a chosen device (``cpu``, ``cuda``); :meth:`TorchIndex.search`
-takes torch tensors and returns torch tensors on that device, with no numpy round trip.
+Keys live as a torch tensor on a chosen device (``cpu``, ``cuda``). One class per algorithm,
+each an :class:`~trajmem.index.base.Index` behind ``TrajectoryMemory.search`` (which also takes
+torch tensor queries and answers with tensors, :meth:`~trajmem.result.SearchResult.to_torch`);
+each finds shortlists, then the memory's canonical float64 re-score of docs/conventions.md:
 
-Three shortlist stages, then the canonical float64 re-score of docs/conventions.md:
-
-- ``precision="float32"``: exact, as the flat index: every row within :func:`shortlist_slack`
-  of the K-th float32 score is kept, so results are bit-identical to numpy's.
-- ``precision="bfloat16"`` (opt-in): centred keys ``k − μ`` in bf16 (the term ``q·μ`` is the
-  same for every row and is dropped), so the rounding error scales with ``‖k − μ‖`` instead of
-  ``‖k‖``. bf16 matmuls round their output to bf16 too (8 significant bits); to keep that error
-  small where it matters, each query carries one extra column ``−c_q`` against a column of
-  ones in the keys, with ``c_q`` an estimate of its K-th centred score from a seeded sample of
-  rows, so the products near the K-th score come out near zero, where bf16 is fine-grained.
-  Every row whose bf16 score can still tie or beat the true K-th score, given a bound on the
-  bf16 error (:func:`_kept`), goes to the re-score, and the ``ceil(α·K)`` best rows in any
-  case (α = 1 by default): so the re-score sees the true top-K, and the result is exact,
+- :class:`TorchFlatIndex` (``"torch"``): exact, as the flat index: every row within
+  :func:`shortlist_slack` of the K-th float32 score is kept, so results are bit-identical.
+- :class:`TorchBF16Index` (``"torch:bfloat16"``, opt-in): centred keys ``k − μ`` in bf16 (the
+  term ``q·μ`` is the same for every row and is dropped), so the rounding error scales with ``‖k
+  − μ‖`` instead of ``‖k‖``. bf16 matmuls round their output to bf16 too (8 significant bits);
+  to keep that error small where it matters, each query carries one extra column ``−c_q``
+  against a column of ones in the keys, with ``c_q`` an estimate of its K-th centred score from
+  a seeded sample of rows, so the products near the K-th score come out near zero, where bf16 is
+  fine-grained. Every row whose bf16 score can still tie or beat the true K-th score, given a
+  bound on the bf16 error (:func:`_kept`), goes to the re-score, and the ``ceil(α·K)`` best rows
+  in any case (α = 1 by default): so the re-score sees the true top-K, and the result is exact,
   whenever each score's error is within its bound (a 6σ bound of the keys' and the query's
   rounding to bf16, :func:`float32_error_bound` for AMX's float32 sums, and the output's own
   rounding to bf16 in full). Where scores are denser than bf16 resolves (standstill queries
   among thousands of near-standstill rows) the shortlist grows instead of losing rows. The K
-  best by bf16 are passed on as ``likely``
-  (:class:`~trajmem.index.base.Shortlists`): the re-score takes them to float64 at once and
-  sends only the rest through its float32 prefilter.
-- ``precision="bfloat16", dim=r``: the same stage on the bf16 coordinates ``Vᵀ(k − μ)`` in an
-  orthonormal basis ``V (d, r)`` of the mean and the leading principal directions (randomly
-  rotated, :func:`_pca_basis`); each row's residual norm ``ρ`` joins its error bound as
-  ``‖q − VVᵀq‖·ρ``, so the shortlist still holds the true top-K, from a scan ``d/r`` times
-  smaller.
-- ``reduced=``: the projected keys of a :class:`ReducedIndex` as a tensor (float32).
+  best by bf16 are passed on as ``likely`` (:class:`~trajmem.index.base.Shortlists`): the
+  re-score takes them to float64 at once and sends only the rest through its float32 prefilter.
+- :class:`TorchPCABF16Index` (``"torch:bfloat16-pca"``, ``dim=r``): the same stage on the bf16
+  coordinates ``Vᵀ(k − μ)`` in an orthonormal basis ``V (d, r)`` of the mean and the leading
+  principal directions (randomly rotated, :func:`_pca_basis`); each row's residual norm ``ρ``
+  joins its error bound as ``‖q − VVᵀq‖·ρ``, so the shortlist still holds the true top-K, from a
+  scan ``d/r`` times smaller.
+- :class:`TorchReducedIndex` (``"torch:reduced"``): the projected keys of a
+  :class:`~trajmem.index.reduced.ReducedIndex` as a tensor (float32).
 
-On the CPU the re-score runs the canonical code of :mod:`~trajmem.index.canonical` on
-zero-copy views; on CUDA it gathers the shortlisted rows on the device and sums in float64
-there. Either way each score is rounded to float32 as the exact inner product would be
-(:func:`~trajmem.index.rounding.correctly_rounded`), so ids and scores are bit-identical to
-the numpy backends whatever order the float64 sums took.
+Shortlists return to the host (row numbers only) and the re-score runs the canonical code of
+:mod:`~trajmem.index.canonical` on the memory's float32 keys, so ids and scores are
+bit-identical to the numpy backends.
 """
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, InvalidKError, NonFiniteError, ShapeError, ZeroNormError
-from .base import RowFilter, Shortlists
-from .canonical import canonical_topk
-from .rounding import correctly_rounded, float32_error_bound, float64_error_bound, shortlist_slack
+from ..errors import ConfigError, InvalidKError
+from .base import SearchParams, Shortlists
+from .filters import RowFilter
+from .rounding import float32_error_bound, float64_error_bound, shortlist_slack
 
-Precision = Literal["float32", "bfloat16"]
+__all__ = ["TorchFlatIndex", "TorchBF16Index", "TorchPCABF16Index", "TorchReducedIndex"]
+
 _PAD = 32  # bf16 keys get 32 extra columns (the offset column, then zeros): AMX tiles stay whole
 _SAMPLE = 4096
 
@@ -76,91 +73,149 @@ def _device(torch, device: object):
     return dev
 
 
-@dataclass(frozen=True)
-class TorchResult:
-    """Torch tensors on the index's device: ``ids (B, K)`` int64 memory ids, ``scores (B, K)``
-    float32 canonical scores (descending), ``rows (B, K)`` int64 row numbers."""
-
-    ids: Any
-    scores: Any
-    rows: Any
+def _as_alpha(alpha: object) -> float | None:
+    if alpha is not None and not (
+        isinstance(alpha, (int, float)) and not isinstance(alpha, bool) and alpha >= 1
+    ):
+        raise ConfigError(f"alpha must be a number >= 1, got {alpha!r}")
+    return None if alpha is None else float(alpha)
 
 
-class TorchIndex:
-    """Keys ``(N, d)`` as a torch tensor on ``device``; see the module docstring."""
+class _TorchIndex:
+    """What the torch indexes share: the device, the :class:`Index` protocol (numpy row
+    numbers in and out) and the per-call ``alpha``. Subclasses score a block of queries."""
 
-    def __init__(
+    params_type = SearchParams
+    name = "torch"
+    alpha = 2.0
+
+    def __init__(self, n: int, d: int, device: object) -> None:
+        self.torch = _torch()
+        self.device = _device(self.torch, device)
+        self.n, self.d = n, d
+
+    def shortlists(
         self,
-        keys: np.ndarray,
-        ids: np.ndarray,
+        queries32: np.ndarray,
+        k: int,
         *,
-        device: str = "cpu",
-        precision: Precision = "float32",
-        alpha: float | None = None,
-        dim: int | None = None,
-        reduced: Any = None,
-        fingerprint: str | None = None,
-        normalization: str = "flat",
-        latent_shape: tuple[int, int] | None = None,
-        seed: int = 42,
-    ) -> None:
-        torch = _torch()
-        if precision not in ("float32", "bfloat16"):
-            raise ConfigError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
-        if alpha is not None and not (
-            isinstance(alpha, (int, float)) and not isinstance(alpha, bool) and alpha >= 1
-        ):
-            raise ConfigError(f"alpha must be a number >= 1, got {alpha!r}")
-        if reduced is not None and precision != "float32":
-            raise ConfigError("the reduced torch index runs in float32; drop precision= or reduced=")
-        if dim is not None and precision != "bfloat16":
-            raise ConfigError(
-                f"dim= projects the bf16 keys; it needs precision='bfloat16' (got {precision!r})"
-            )
-        if dim is not None and (
-            isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or not 1 <= dim < keys.shape[1]
-        ):
-            raise ConfigError(f"dim must be an integer in 1..{keys.shape[1] - 1}, got {dim!r}")
-        self.device = _device(torch, device)
-        self.precision = precision
-        default = reduced.alpha if reduced is not None else 1.0 if precision == "bfloat16" else 2.0
-        self.alpha = float(default if alpha is None else alpha)
-        self.fingerprint = fingerprint
-        self.normalization = normalization
-        self.latent_shape = latent_shape or (1, keys.shape[1])
-        self.n, self.d = keys.shape
-        self._keys_np = keys  # the canonical re-score reads these float32 keys
-        self._ids_np = np.asarray(ids, np.int64)
-        self.ids = torch.tensor(self._ids_np, device=self.device)
-        self.reduced = reduced
-        cpu = self.device.type == "cpu"
-        # float32 keys on the device: on the CPU a zero-copy view of the memory's keys
+        row_filter: RowFilter | None = None,
+        params: SearchParams | None = None,
+    ) -> Shortlists:
+        torch = self.torch
+        alpha = self.alpha if params is None or params.alpha is None else float(params.alpha)
+        q = torch.as_tensor(np.ascontiguousarray(queries32), device=self.device)
+        step = max(1, min(256, (1 << 28) // (4 * max(self.n, 1))))
+        out = Shortlists()
+        hints: list[np.ndarray] = []
+        for s in range(0, len(q), step):
+            for rows, hint in self._block(q[s : s + step], k, alpha, row_filter, s):
+                out.append(rows.cpu().numpy().astype(np.int64, copy=False))
+                if hint is not None:
+                    hints.append(hint.cpu().numpy())
+        if hints and len(hints) == len(out):
+            out.likely = hints
+        return out
+
+    def _block(self, qq, k: int, alpha: float, row_filter: RowFilter | None, s: int) -> list:
+        """Per query of the block ``qq (b, d)`` (queries ``s..`` of the batch): its shortlist
+        (a 1-D int64 tensor) and a hint (bool tensor or ``None``)."""
+        raise NotImplementedError
+
+    def _filtered(self, scores, k: int, row_filter: RowFilter | None, s: int):
+        if row_filter is None:
+            return scores
+        scores = scores.float() if scores.dtype != self.torch.float32 else scores
+        row_filter.apply(scores, 0, s)
+        finite = self.torch.isfinite(scores).sum(1)
+        if (finite < k).any():
+            raise InvalidKError(f"k={k} exceeds the rows left after exclusions ({int(finite.min())})")
+        return scores
+
+    def _keys_tensor(self, keys: np.ndarray):
+        """float32 keys on the device: on the CPU a zero-copy view of the memory's keys."""
         with warnings.catch_warnings():  # the keys are read-only; torch is never asked to write
             warnings.simplefilter("ignore", UserWarning)
-            self.keys = (
-                torch.from_numpy(np.asarray(keys))
-                if cpu
-                else torch.as_tensor(np.asarray(keys), device=self.device)
-            )
-        self.scan = None
-        if reduced is not None:
-            self.components = torch.as_tensor(reduced.components, device=self.device)
-            self.scan = torch.as_tensor(reduced.z, device=self.device)
-        elif precision == "bfloat16":
-            self._build_bf16(keys, dim, seed)
-        self.name = (
-            "torch"
-            if reduced is None and precision == "float32"
-            else ("torch:reduced" if reduced is not None else "torch:bfloat16")
-            + ("" if dim is None else f"-{int(dim)}")
-        )
+            if self.device.type == "cpu":
+                return self.torch.from_numpy(np.asarray(keys))
+            return self.torch.as_tensor(np.asarray(keys), device=self.device)
+
+
+class TorchFlatIndex(_TorchIndex):
+    """Exact: float32 keys ``(N, d)`` on ``device``; every row within :func:`shortlist_slack`
+    of the K-th float32 score is kept, so results are bit-identical to the flat index."""
+
+    name = "torch"
+    params_type = None
+
+    def __init__(self, keys: np.ndarray, *, device: str = "cpu") -> None:
+        super().__init__(*keys.shape, device)
+        self.keys = self._keys_tensor(keys)
+
+    def shortlists(self, queries32, k, *, row_filter=None, params=None) -> Shortlists:
+        if params is not None:
+            raise ConfigError(f"the exact torch index takes no search parameters, got {params!r}")
+        return super().shortlists(queries32, k, row_filter=row_filter)
+
+    def _block(self, qq, k, alpha, row_filter, s):
+        torch = self.torch
+        scores = self._filtered(qq @ self.keys.T, k, row_filter, s)
+        kth = torch.topk(scores, k, dim=1, sorted=False).values.min(1).values
+        keep = scores >= (kth - np.float32(shortlist_slack(self.d)))[:, None]
+        return [(torch.nonzero(row)[:, 0], None) for row in keep]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the scan structure: the float32 keys themselves."""
+        return int(self.keys.numel() * 4)
+
+
+class TorchReducedIndex(_TorchIndex):
+    """A :class:`~trajmem.index.reduced.ReducedIndex`'s projected keys as a float32 tensor on
+    ``device``: the ``ceil(α·K)`` best rows by projection (α the reduced index's own)."""
+
+    name = "torch:reduced"
+
+    def __init__(self, reduced: Any, *, device: str = "cpu") -> None:
+        super().__init__(len(reduced.z), reduced.components.shape[1], device)
+        self.reduced = reduced
+        self.alpha = float(reduced.alpha)
+        self.components = self.torch.as_tensor(reduced.components, device=self.device)
+        self.scan = self.torch.as_tensor(reduced.z, device=self.device)
+
+    def _block(self, qq, k, alpha, row_filter, s):
+        torch = self.torch
+        scores = self._filtered((qq @ self.components.T) @ self.scan.T, k, row_filter, s)
+        m = int(min(self.n, np.ceil(alpha * k)))
+        top = torch.topk(scores, m, dim=1, sorted=False)
+        return [(r[torch.isfinite(v)], None) for r, v in zip(top.indices, top.values)]
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.scan.numel() * self.scan.element_size() + self.components.numel() * 4)
+
+
+class TorchBF16Index(_TorchIndex):
+    """Centred bf16 keys ``k − μ`` on ``device`` and a certified shortlist (module docstring):
+    exact whenever each score's error is within its bound. ``alpha`` (default 1): the
+    ``ceil(α·K)`` best rows by bf16 are kept in any case."""
+
+    name = "torch:bfloat16"
+    _dim: int | None = None
+
+    def __init__(
+        self, keys: np.ndarray, *, device: str = "cpu", alpha: float | None = None, seed: int = 42
+    ) -> None:
+        super().__init__(*keys.shape, device)
+        self.alpha = 1.0 if _as_alpha(alpha) is None else float(alpha)
+        self._build_bf16(keys, self._dim, seed)
 
     def _build_bf16(self, keys: np.ndarray, dim: int | None, seed: int) -> None:
         """The bf16 scan: centred keys ``k − μ`` ``(N, d)``, or with ``dim`` their coordinates
         ``z = Vᵀ(k − μ)`` ``(N, dim)`` in an orthonormal basis ``V`` of the keys' leading
         principal directions, with each row's residual norm ‖(k − μ) − Vz‖ (float64 sums) for
         the certificate; plus a column of ones for the offset, padding, norms and a sample."""
-        torch = _torch()
+        torch = self.torch
         mean = np.asarray(keys, np.float64).mean(0) if self.n <= 16384 else _chunked_mean(keys)
         self.mean = torch.as_tensor(mean.astype(np.float32), device=self.device)
         self.basis = None
@@ -198,100 +253,17 @@ class TorchIndex:
         sample = torch.as_tensor(np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)))
         self._sample_scan = scan[sample.to(self.device)].contiguous()  # for the offset estimate
 
-    # -- bytes -----------------------------------------------------------------------------
-    @property
-    def nbytes(self) -> int:
-        """Bytes of the scan structure (the float32 keys themselves for the exact index)."""
-        if self.scan is None:
-            return int(self.keys.numel() * 4)
-        if self.reduced is None:
-            extra = 0 if self.basis is None else self.basis.numel() * 8 + self._resid.numel() * 4
-            return int((self.scan.numel() + self._sample_scan.numel()) * 2 + self._norms.numel() * 4 + extra)
-        extra = self.components.numel() * 4 if self.reduced is not None else 0
-        return int(self.scan.numel() * self.scan.element_size() + extra)
-
-    # -- queries ---------------------------------------------------------------------------
-    def query_keys(self, query: Any, *, fingerprint: str | None = None, unchecked: bool = False):
-        """Unit float32 query keys ``(B, d)`` on the device from latents ``(B, T, D)``/``(T, D)``
-        or keys ``(B, d)``/``(d,)`` (a torch tensor), after the fingerprint check."""
-        from ..errors import FingerprintMismatchError, MissingFingerprintError
-
-        torch = _torch()
-        if not isinstance(query, torch.Tensor):
-            raise ConfigError(f"TorchIndex.search takes a torch tensor, got {type(query).__name__}")
-        if fingerprint is None and not unchecked:
-            raise MissingFingerprintError(
-                "a tensor query needs fingerprint=<the encoder's fingerprint> (or unchecked=True)"
-            )
-        if fingerprint is not None and self.fingerprint is not None and fingerprint != self.fingerprint:
-            raise FingerprintMismatchError(
-                f"the query was made by encoder {fingerprint} but the memory was built by {self.fingerprint}"
-            )
-        if query.device != self.device:
-            raise ConfigError(f"the query is on {query.device} but the index is on {self.device}")
-        if not (query.is_floating_point()):
-            raise ConfigError(f"query must be a floating-point tensor, got {query.dtype}")
-        t, dd = self.latent_shape
-        q = query
-        if q.dim() == 1 or (q.dim() == 2 and tuple(q.shape) == (t, dd) and q.shape[1] != self.d):
-            q = q.reshape(1, -1)
-        q = q.reshape(q.shape[0], -1)
-        if q.shape[1] != self.d or q.shape[0] == 0:
-            raise ShapeError(
-                f"query must have shape (B, {self.d}) or (B, {t}, {dd}), got {tuple(query.shape)}"
-            )
-        if not torch.isfinite(q).all():
-            bad = torch.nonzero(~torch.isfinite(q).all(1))[:, 0].tolist()
-            raise NonFiniteError(f"the query holds NaN or infinite values (rows {bad[:5]})")
-        return _normalize(q, query, self.normalization, (t, dd))
-
-    # -- shortlists ------------------------------------------------------------------------
-    def _approx(self, q):
-        """float32 scores ``(b, N)`` of the exact and reduced stages (bf16: :meth:`_bf16_scores`)."""
-        if self.reduced is not None:
-            return (q @ self.components.T) @ self.scan.T
-        return q @ self.keys.T
-
-    def _torch_shortlists(self, q, k: int, alpha: float, row_filter: RowFilter | None):
-        """Per query, a 1-D int64 tensor of candidate rows (device), and for the bf16 stage a
-        bool tensor of the same length marking the rows among its K best (``None`` else): the
-        hint :func:`canonical_topk` uses to skip its float32 prefilter for them."""
-        torch = _torch()
-        b = len(q)
-        step = max(1, min(256, (1 << 28) // (4 * max(self.n, 1))))
-        out = []
-        likely: list | None = [] if self.precision == "bfloat16" and row_filter is None else None
-        for s in range(0, b, step):
-            qq = q[s : s + step]
-            cutoff = None
-            m = int(min(self.n, np.ceil(alpha * k)))
-            if self.precision == "bfloat16" and self.reduced is None:
-                scores, cutoff, err = self._bf16_scores(qq, k, m)
-            else:
-                scores = self._approx(qq)
-            if row_filter is not None:
-                scores = scores.float() if scores.dtype != torch.float32 else scores
-                _apply_filter(row_filter, scores, s)
-            if row_filter is not None:
-                finite = torch.isfinite(scores).sum(1)
-                if (finite < k).any():
-                    raise InvalidKError(f"k={k} exceeds the rows left after exclusions ({int(finite.min())})")
-            if self.precision == "float32" and self.reduced is None:
-                kth = torch.topk(scores, k, dim=1, sorted=False).values.min(1).values
-                keep = scores >= (kth - np.float32(shortlist_slack(self.d)))[:, None]
-                out.extend(torch.nonzero(row)[:, 0] for row in keep)
-            elif cutoff is not None and row_filter is None:
-                for rows, hint in _top_above(scores, cutoff, m, err, (self._norms, self._resid), k):
-                    out.append(rows)
-                    likely.append(hint)
-            elif cutoff is not None:  # bf16 with exclusions: the same certificate, whole rows
-                e = _row_err(err, self._norms, self._resid)
-                keep = _kept(scores, e, k, m)[0] & torch.isfinite(scores)
-                out.extend(torch.nonzero(row)[:, 0] for row in keep)
-            else:
-                top = torch.topk(scores, m, dim=1, sorted=False)
-                out.extend(r[torch.isfinite(v)] for r, v in zip(top.indices, top.values))
-        return out, likely
+    def _block(self, qq, k, alpha, row_filter, s):
+        torch = self.torch
+        m = int(min(self.n, np.ceil(alpha * k)))
+        scores, cutoff, err = self._bf16_scores(qq, k, m)
+        if row_filter is None:
+            return list(_top_above(scores, cutoff, m, err, (self._norms, self._resid), k))
+        # with exclusions: the same certificate over whole rows
+        scores = self._filtered(scores, k, row_filter, s)
+        e = _row_err(err, self._norms, self._resid)
+        keep = _kept(scores, e, k, m)[0] & torch.isfinite(scores)
+        return [(torch.nonzero(row)[:, 0], None) for row in keep]
 
     def _bf16_scores(self, qq, k: int, m: int):
         """bf16 scores ``(b, N)`` offset by each query's estimated K-th centred score, a cutoff
@@ -303,7 +275,7 @@ class TorchIndex:
         sums, the float32 ``k − μ`` behind unprojected keys, and with a projection ``V`` the
         part of the score it leaves out: ``|q·(k − μ − Vz)| <= ‖q − VVᵀq‖·ρ`` (Cauchy–Schwarz;
         both residuals are orthogonal to ``V``)."""
-        torch = _torch()
+        torch = self.torch
         w = self._width
         resid = None
         if self.basis is None:
@@ -345,88 +317,33 @@ class TorchIndex:
         of a centred score under the independent rounding model: keys and query both rounded
         to 8 significant bits (u = 2⁻⁸), error variance u²/3 · Σ qᵢ² E[cᵢ²] for each, cᵢ the
         stored coordinates (a failure probability of ~2e-9 per score under that model)."""
-        torch = _torch()
+        torch = self.torch
         u = 2.0**-8
         return 6.0 * u * np.sqrt(2.0 / 3.0) * torch.sqrt((qq.float() ** 2) @ self._var)
 
-    def shortlists(
-        self,
-        queries32: np.ndarray,
-        k: int,
-        *,
-        row_filter: RowFilter | None = None,
-        alpha: float | None = None,
-    ) -> Sequence[np.ndarray]:
-        """The :class:`Index` protocol for ``TrajectoryMemory.search``: numpy in and out."""
-        torch = _torch()
-        q = torch.as_tensor(np.ascontiguousarray(queries32), device=self.device)
-        rows, likely = self._torch_shortlists(q, k, self.alpha if alpha is None else float(alpha), row_filter)
-        out = Shortlists(r.cpu().numpy().astype(np.int64, copy=False) for r in rows)
-        if likely is not None:
-            out.likely = [h.cpu().numpy() for h in likely]
-        return out
-
-    # -- search ----------------------------------------------------------------------------
-    def search(
-        self,
-        query: Any,
-        k: int,
-        *,
-        fingerprint: str | None = None,
-        unchecked: bool = False,
-        alpha: float | None = None,
-    ) -> TorchResult:
-        """Top-``k`` with canonical scores, torch in and out (on the index's device)."""
-        torch = _torch()
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= self.n:
-            raise InvalidKError(f"k={k!r} is outside 1..len(memory) = 1..{self.n}")
-        q = self.query_keys(query, fingerprint=fingerprint, unchecked=unchecked)
-        short, likely = self._torch_shortlists(q, int(k), self.alpha if alpha is None else float(alpha), None)
-        if self.device.type == "cpu":
-            rows, scores = canonical_topk(
-                self._keys_np,
-                [r.numpy() for r in short],
-                q.numpy().astype(np.float64),
-                self._ids_np,
-                int(k),
-                likely=None if likely is None else [h.numpy() for h in likely],
-            )
-            rows_t, scores_t = torch.from_numpy(rows), torch.from_numpy(scores)
-        else:
-            rows_t, scores_t = _device_canonical(self.keys, self._keys_np, short, q, self.ids, int(k))
-        return TorchResult(ids=self.ids[rows_t], scores=scores_t, rows=rows_t)
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the scan structure: bf16 rows and sample rows, norms (and with a basis, the
+        basis and the residual norms)."""
+        extra = 0 if self.basis is None else self.basis.numel() * 8 + self._resid.numel() * 4
+        return int((self.scan.numel() + self._sample_scan.numel()) * 2 + self._norms.numel() * 4 + extra)
 
 
-def _normalize(q, given, normalization: str, latent_shape: tuple[int, int]):
-    """Unit float32 keys ``(B, T·D)`` exactly as :func:`trajmem.keys.normalize` makes them:
-    float64 norms, one rounding to float32, unit float32 rows kept bit for bit."""
-    torch = _torch()
-    t, d = latent_shape
-    part = q.to(torch.float64).reshape(len(q), t, d)
-    peak = part.abs().amax(dim=(1, 2))
-    extreme = (peak > 1e150) | ((peak < 1e-150) & (peak > 0))
-    if bool(extreme.any()):
-        part[extreme] /= peak[extreme, None, None]
-    tol = 2.0**-23
-    if normalization == "flat":
-        norms = torch.sqrt(torch.einsum("ntd,ntd->n", part, part))
-        zero = norms <= np.finfo(np.float64).tiny
-        unit = (norms - 1.0).abs() <= tol
-        denom = norms[:, None, None]
-    else:
-        norms = torch.linalg.vector_norm(part, dim=2)
-        zero = (norms <= np.finfo(np.float64).tiny).any(1)
-        unit = ((norms * np.sqrt(t) - 1.0).abs() <= tol).all(1)
-        denom = norms[:, :, None] * np.sqrt(t)
-    if bool(zero.any()):
-        raise ZeroNormError(
-            f"query rows {torch.nonzero(zero)[:, 0].tolist()[:5]} have zero norm: a zero vector "
-            "has no direction and cannot be a key"
-        )
-    out = (part / denom).reshape(len(q), t * d).to(torch.float32)
-    if q.dtype == torch.float32 and bool(unit.any()):
-        out[unit] = q.reshape(len(q), t * d)[unit]
-    return out.contiguous()
+class TorchPCABF16Index(TorchBF16Index):
+    """:class:`TorchBF16Index` on the bf16 coordinates ``Vᵀ(k − μ)`` in an orthonormal basis
+    ``V (d, dim)`` of the mean and the leading principal directions; each row's residual norm
+    joins its error bound, so the shortlist still holds the true top-K (module docstring)."""
+
+    name = "torch:bfloat16-pca"
+
+    def __init__(
+        self, keys: np.ndarray, *, dim: int, device: str = "cpu", alpha: float | None = None, seed: int = 42
+    ) -> None:
+        if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or not 1 <= dim < keys.shape[1]:
+            raise ConfigError(f"dim must be an integer in 1..{keys.shape[1] - 1}, got {dim!r}")
+        self._dim = int(dim)
+        super().__init__(keys, device=device, alpha=alpha, seed=seed)
+        self.name = f"torch:bfloat16-pca-{self._dim}"
 
 
 #: bf16's unit roundoff (8 significant bits), with room for the division in |x| <= |v|/(1 − u)
@@ -457,7 +374,7 @@ def _kept(vals, err, k: int, m: int):
 
 
 def _row_err(err, norms, resid, i: int | None = None, idx=None):
-    """The error bound of :meth:`TorchIndex._bf16_scores` per (query, row): ``(b, N)`` for all
+    """The error bound of :meth:`TorchBF16Index._bf16_scores` per (query, row): ``(b, N)`` for all
     queries and rows, or ``(len(idx),)`` for query ``i`` and rows ``idx``."""
     base, slope, rq = err
     if i is None:
@@ -555,40 +472,3 @@ def _chunked_mean(keys: np.ndarray) -> np.ndarray:
     for s in range(0, len(keys), 16384):
         mean += keys[s : s + 16384].sum(0, dtype=np.float64)
     return mean / len(keys)
-
-
-def _apply_filter(row_filter: RowFilter, scores, start: int) -> None:
-    """Apply a per-query row filter to a ``(b, N)`` torch score block of queries ``start..``."""
-    torch = _torch()
-    b = scores.shape[0]
-    for codes, qcodes in row_filter.columns:
-        c = torch.as_tensor(codes, device=scores.device)
-        qc = torch.as_tensor(qcodes[start : start + b], device=scores.device)
-        scores[c[None, :] == qc[:, None]] = -float("inf")
-    if row_filter.rows is not None:
-        for i in range(b):
-            rows = row_filter.rows[start + i]
-            if rows is not None and len(rows):
-                scores[i, torch.as_tensor(rows, device=scores.device)] = -float("inf")
-
-
-def _device_canonical(keys, keys_np: np.ndarray, shortlists, q, ids, k: int):
-    """The canonical re-score on the device: float64 sums there, rounded to float32 as the
-    exact inner product would be (:func:`~trajmem.index.rounding.correctly_rounded`, on the
-    host from the float64 sums and, for the few near a rounding midpoint, the host keys
-    ``keys_np``), then the (−score, id) order: the same scores as the CPU's."""
-    torch = _torch()
-    rows_out, scores_out = [], []
-    q64 = q.to(torch.float64)
-    q64_np = q64.cpu().numpy()
-    for i, r in enumerate(shortlists):
-        r = torch.sort(r).values
-        s64 = (keys[r].to(torch.float64) @ q64[i]).cpu().numpy()
-        s32 = correctly_rounded(keys_np, r.cpu().numpy(), q64_np[i], s64)
-        s32 = torch.as_tensor(s32, device=keys.device)
-        # (−score, id) order: stable sort by id, then stable sort by −score
-        o = torch.argsort(ids[r], stable=True)
-        o = o[torch.argsort(-s32[o], stable=True)][:k]
-        rows_out.append(r[o])
-        scores_out.append(s32[o])
-    return torch.stack(rows_out), torch.stack(scores_out)

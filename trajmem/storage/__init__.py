@@ -20,6 +20,7 @@ from .schema import (
     CorruptedFileError,
     ForeignFileError,
     Header,
+    MemoryRecord,
     TruncatedFileError,
     UnsupportedVersionError,
     checksums_for_append,
@@ -36,6 +37,8 @@ __all__ = [
     "load",
     "inspect",
     "Info",
+    "MemoryRecord",
+    "Origin",
     "container_of",
     "CorruptedFileError",
     "ForeignFileError",
@@ -149,15 +152,18 @@ def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) 
 
 
 def save(
-    mem,
+    mem: MemoryRecord,
     path: str | Path,
     *,
+    origin: Origin | None = None,
     reserve: int | None = None,
     storage_options: dict[str, Any] | None = None,
     overwrite: bool = False,
 ) -> Origin | None:
     """Save ``mem`` at ``path`` atomically; append in place when ``path`` holds the memory this
-    one was loaded from or last saved to, unchanged since, and only rows were added.
+    one was loaded from or last saved to (``origin``, as :func:`load` and the previous save
+    returned it), unchanged since, and only rows were added. Returns the new origin (``None``
+    for a URL).
 
     Every save and append to a local path holds the path's writer lock (:mod:`.lock`) from
     before the first byte to the commit, and checks at commit what the path holds: a memory this
@@ -189,7 +195,7 @@ def save(
 
     with writer_lock(path):
         try:
-            return _save_locked(mem, path, container, reserve, overwrite)
+            return _save_locked(mem, origin, path, container, reserve, overwrite)
         except TrajmemError:
             raise
         except Exception as exc:  # a full disk, a quota, an I/O error, a read-only file system
@@ -237,7 +243,9 @@ def _state(path: Path, container: str) -> tuple[str, Header | None, str]:
         return ("partial" if marker else "damaged"), None, str(exc)
 
 
-def _save_locked(mem, path: Path, container: str, reserve, overwrite: bool) -> Origin:
+def _save_locked(
+    mem: MemoryRecord, origin: Origin | None, path: Path, container: str, reserve, overwrite: bool
+) -> Origin:
     from ..errors import ConcurrentWriteError
     from . import atomic
 
@@ -249,7 +257,6 @@ def _save_locked(mem, path: Path, container: str, reserve, overwrite: bool) -> O
         # a first save killed after its pointer, before removing its marker: the store is
         # complete, so the marker goes (a marker may only ever mean "never completed")
         (path / zarr_store.WRITING).unlink()
-    origin: Origin | None = getattr(mem, "_origin", None)
     where = repr(str(path))
     if state == "memory":
         here = origin is not None and origin.path == path
@@ -358,12 +365,11 @@ def load(
     mmap: bool | None = None,
     verify: bool = True,
     storage_options: dict[str, Any] | None = None,
-):
-    """Load a memory. ``mmap`` (default: HDF5 yes, zarr no) memory-maps the HDF5 keys;
+) -> tuple[MemoryRecord, Origin | None]:
+    """Read a memory: its :class:`MemoryRecord` and where it came from (``None`` for a URL,
+    which is always saved whole). ``mmap`` (default: HDF5 yes, zarr no) memory-maps the HDF5 keys;
     ``verify`` checks every block checksum (turn it off only for speed). ``path`` may be an
     fsspec URL of a ``.zarr`` store."""
-    from ..memory import TrajectoryMemory
-
     url = fsspec_store.is_url(path)
     path = path if url else Path(path)
     where = repr(str(path))
@@ -392,21 +398,16 @@ def load(
         for name in header.arrays
         if name.startswith("meta/")
     }
-    try:
-        mem = TrajectoryMemory._from_trusted(
-            keys=arrays["keys"],
-            trajectories=np.asarray(arrays["trajectories"]),
-            ids=np.asarray(arrays["ids"]),
-            metadata=metadata,
-            counts=None if "counts" not in arrays else np.asarray(arrays["counts"]),
-            fingerprint=header.fingerprint,
-            latent_shape=header.latent_shape,
-            normalization=header.normalization,
-            encoder_config=header.encoder_config,
-        )
-    except StorageError:
-        raise
-    except Exception as exc:
-        raise CorruptedFileError(f"{where}: the arrays are inconsistent ({exc})") from None
-    mem._origin = None if url else Origin(Path(os.path.realpath(path)), header.lineage, header.seq, header.n)
-    return mem
+    record = MemoryRecord(
+        keys=arrays["keys"],
+        trajectories=np.asarray(arrays["trajectories"]),
+        ids=np.asarray(arrays["ids"]),
+        metadata=metadata,
+        counts=None if "counts" not in arrays else np.asarray(arrays["counts"]),
+        fingerprint=header.fingerprint,
+        latent_shape=header.latent_shape,
+        normalization=header.normalization,
+        encoder_config=header.encoder_config,
+    )
+    origin = None if url else Origin(Path(os.path.realpath(path)), header.lineage, header.seq, header.n)
+    return record, origin

@@ -220,7 +220,30 @@ def decode_column(stored: np.ndarray, kind: str) -> np.ndarray:
     return np.asarray(stored)
 
 
-def memory_arrays(mem) -> dict[str, tuple[np.ndarray, str]]:
+@dataclass(frozen=True, eq=False)
+class MemoryRecord:
+    """A memory as storage sees it: plain arrays and the facts of its header, nothing else.
+
+    ``keys (N, T·D)`` float32 unit keys, ``trajectories (N, T, 3)`` float32, ``ids (N,)``
+    int64, ``metadata`` columns ``(N,)``, ``counts (N,)`` int64 or ``None``; the encoder's
+    ``fingerprint`` and ``encoder_config``, ``latent_shape (T, D)`` and ``normalization``.
+    """
+
+    keys: np.ndarray
+    trajectories: np.ndarray
+    ids: np.ndarray
+    metadata: Mapping[str, np.ndarray]
+    counts: np.ndarray | None
+    fingerprint: str
+    latent_shape: tuple[int, int]
+    normalization: str
+    encoder_config: dict[str, Any] | None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def memory_arrays(mem: MemoryRecord) -> dict[str, tuple[np.ndarray, str]]:
     """Every array of a memory as stored, with its kind."""
     out: dict[str, tuple[np.ndarray, str]] = {
         "keys": (mem.keys, "array"),
@@ -234,7 +257,7 @@ def memory_arrays(mem) -> dict[str, tuple[np.ndarray, str]]:
     return out
 
 
-def make_header(mem, arrays: Mapping[str, tuple[np.ndarray, str]], **extra: Any) -> Header:
+def make_header(mem: MemoryRecord, arrays: Mapping[str, tuple[np.ndarray, str]], **extra: Any) -> Header:
     from .. import __version__
 
     specs = {}
