@@ -56,7 +56,7 @@ def main() -> dict:
     mem = trajmem.TrajectoryMemory.from_keys(pm.keys, pm.trajectories, fingerprint=pm.fingerprint)
     rows = []
     for variant, extra in (("all dims", {}), (f"dim {DIM}", {"dim": DIM})):
-        mem.add_index("torch", name="bf16", precision="bfloat16", **extra)
+        mem.add_index("torch:bfloat16-pca" if extra else "torch:bfloat16", name="bf16", **extra)
         idx, ids = mem.index("bf16"), mem.ids
         for b in (64, 256):
             q = pm.query_keys[np.arange(b) % len(pm.query_keys)]
@@ -93,7 +93,7 @@ def main() -> dict:
                     "likely": int(sum(int(h.sum()) for h in short.likely)),
                 }
             )
-        mem._indexes.pop("bf16")
+        mem.drop_index("bf16")
         idx = short = None
     cols = ["bf16", "batch", "faiss.knn_ms", "torch_bf16_ms", "speedup", "speedup_min", "identical_top300"]
     table = print_table(rows, cols + ["shortlist_ms", "rescore_ms", "pairs", "likely"])

@@ -149,9 +149,9 @@ def main(argv: list[str] | None = None) -> dict:
         rerank=0,
         note="exact, canonical",
     )
-    mem._indexes.pop("torch32")
+    mem.drop_index("torch32")
     t0 = time.perf_counter()
-    bf = mem.add_index("torch", name="torch-bf16", precision="bfloat16")
+    bf = mem.add_index("torch:bfloat16", name="torch-bf16")
     record(
         "torch bf16",
         via_mem("torch-bf16"),
@@ -164,13 +164,14 @@ def main(argv: list[str] | None = None) -> dict:
     tb_rows = {}
     for b in (64, 256):
         tb_rows[b] = 1e3 * median_time(
-            lambda b=b, bf=bf: bf.search(torch.from_numpy(qs[b]), K, unchecked=True), repeat=args.repeat
+            lambda b=b: mem.search(torch.from_numpy(qs[b]), K, unchecked=True, index="torch-bf16"),
+            repeat=args.repeat,
         )
     bf = None
-    mem._indexes.pop("torch-bf16")
+    mem.drop_index("torch-bf16")
     gc.collect()
     t0 = time.perf_counter()
-    bp = mem.add_index("torch", name="torch-bf16-proj", precision="bfloat16", dim=BF16_DIM)
+    bp = mem.add_index("torch:bfloat16-pca", name="torch-bf16-proj", dim=BF16_DIM)
     record(
         f"torch bf16 dim {BF16_DIM}",
         via_mem("torch-bf16-proj"),
@@ -181,7 +182,7 @@ def main(argv: list[str] | None = None) -> dict:
         note="principal basis + residual bound, canonical re-score",
     )
     bp = None
-    mem._indexes.pop("torch-bf16-proj")
+    mem.drop_index("torch-bf16-proj")
     gc.collect()
 
     # FAISS's own PCA128 + IndexRefineFlat: k_factor swept to the reduced index's recall
@@ -242,7 +243,7 @@ def main(argv: list[str] | None = None) -> dict:
             rerank=2 * K * d * 4,
             note=f"alpha 2{', ' + str(params) if params else ''}",
         )
-        mem._indexes.pop(f"faiss:{factory}")
+        mem.drop_index(f"faiss:{factory}")
         del fi
         gc.collect()
 

@@ -10,73 +10,30 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ._validate import as_counts, as_float_array, as_ids, as_metadata, check_k, check_nonempty, readonly
+from ._validate import as_ids, as_metadata, check_k
 from .encoders.base import Encoder, encode_batched
 from .errors import (
     ConfigError,
-    DtypeError,
-    DuplicateIdError,
     FingerprintMismatchError,
     InvalidKError,
-    MetadataError,
     MissingFingerprintError,
     ShapeError,
     StorageError,
 )
+from .index.attached import AttachedIndexes
 from .index.base import Index, SearchParams, as_params
 from .index.canonical import canonical_topk
-from .index.filters import RowFilter, compile_exclude
-from .index.flat import FlatIndex
+from .index.filters import RowFilter
 from .keys import check_normalization, normalize
 from .query import Query, query_keys
-from .result import SearchResult
+from .result import PaddedResult, SearchResult
+from .snapshot import Snapshot, canonical_keys
 from .trajectory import as_trajectories, exact_dedup
-
-
-@dataclass(frozen=True, eq=False)
-class _Store:
-    """One immutable snapshot of a memory's arrays; searches read one snapshot throughout."""
-
-    keys: np.ndarray
-    trajectories: np.ndarray
-    ids: np.ndarray
-    metadata: dict[str, np.ndarray]
-    counts: np.ndarray | None
-    _codes: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
-    _lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def codes(self, column: str) -> tuple[np.ndarray, np.ndarray]:
-        """(sorted unique values, ``(N,)`` int64 codes) of a metadata column, cached."""
-        with self._lock:
-            if column not in self._codes:
-                uniq, inv = np.unique(self.metadata[column], return_inverse=True)
-                self._codes[column] = (uniq, inv.astype(np.int64).reshape(-1))
-            return self._codes[column]
-
-    def row_filter(self, exclude: Mapping[str, Any] | None, batch: int) -> RowFilter | None:
-        return compile_exclude(exclude, ids=self.ids, metadata=self.metadata, codes=self.codes, batch=batch)
-
-
-@dataclass(frozen=True, eq=False)
-class PaddedResult:
-    """Each query's top-``min(k, available)``, for callers that merge partial answers (the
-    shards of a sharded memory; usearch's ``BatchMatches`` is the model).
-
-    ``ids``/``scores``/``rows`` ``(B, W)`` and ``trajectories (B, W, T, 3)`` with
-    ``W = max(counts)``; query ``b``'s real candidates are its first ``counts[b]`` columns, in
-    (−score, id) order (the rest: id −1, score −inf, row −1, zero trajectory)."""
-
-    ids: np.ndarray
-    scores: np.ndarray
-    rows: np.ndarray
-    trajectories: np.ndarray
-    counts: np.ndarray
 
 
 class TrajectoryMemory:
@@ -117,27 +74,9 @@ class TrajectoryMemory:
             )
         normalization = check_normalization(normalization)
         traj = as_trajectories(trajectories)
-        n, horizon = traj.shape[:2]
-        if trusted:
-            assert isinstance(keys, np.ndarray) and latent_shape is not None
-            width = latent_shape[0] * latent_shape[1]
-            if keys.shape != (n, width) or keys.dtype != np.float32:
-                raise ShapeError(f"keys are {keys.dtype}{keys.shape}, expected float32 ({n}, {width})")
-            key_arr = keys if isinstance(keys, np.memmap) else readonly(np.ascontiguousarray(keys))
-        else:
-            raw = as_float_array(keys, "keys", None)  # float64 kept: normalised before the cast
-            if raw.ndim == 3:
-                latent_shape = latent_shape or (raw.shape[1], raw.shape[2])
-            elif raw.ndim == 2:
-                if latent_shape is None:
-                    d = raw.shape[1]
-                    latent_shape = (horizon, d // horizon) if d % horizon == 0 else (1, d)
-            else:
-                raise ShapeError(f"keys must have shape (N, T·D) or (N, T, D), got {raw.shape}")
-            check_nonempty(raw, "keys")
-            if len(raw) != n:
-                raise ShapeError(f"keys have {len(raw)} rows but trajectories have {n}")
-            key_arr = readonly(normalize(raw, normalization, latent_shape, name="keys"))
+        key_arr, latent_shape = canonical_keys(
+            keys, len(traj), traj.shape[1], latent_shape, normalization, trusted
+        )
         self = object.__new__(cls)
         self._normalization = normalization
         self._latent_shape = (int(latent_shape[0]), int(latent_shape[1]))
@@ -145,14 +84,8 @@ class TrajectoryMemory:
         self._encoder_config = None if encoder_config is None else dict(encoder_config)
         self._lock = threading.Lock()
         self._origin = None  # set by save/load: where this memory lives on disk
-        self._indexes: dict[str, tuple[Index, int]] = {}
-        self._store = _Store(
-            keys=key_arr,
-            trajectories=readonly(traj),
-            ids=readonly(np.arange(n, dtype=np.int64) if ids is None else as_ids(ids, n)),
-            metadata=as_metadata(metadata, n),
-            counts=as_counts(counts, n),
-        )
+        self._indexes = AttachedIndexes()
+        self._store = Snapshot.of(key_arr, traj, ids=ids, metadata=metadata, counts=counts)
         return self
 
     @classmethod
@@ -273,49 +206,7 @@ class TrajectoryMemory:
         if len(new_keys) != n:
             raise ShapeError(f"keys have {len(new_keys)} rows but trajectories have {n}")
         with self._lock:
-            old = self._store
-            if ids is None:
-                first = int(old.ids.max()) + 1
-                if first + n - 1 > np.iinfo(np.int64).max:
-                    raise DtypeError(
-                        f"the memory's largest id is {first - 1}: {n} more ids after it would not fit in "
-                        "int64; pass ids= for the new rows"
-                    )
-                new_ids = np.arange(n, dtype=np.int64) + first
-            else:
-                new_ids = as_ids(ids, n)
-            clash = np.intersect1d(old.ids, new_ids)
-            if len(clash):
-                raise DuplicateIdError(
-                    f"{len(clash)} new id(s) are already in the memory, e.g. {clash[:5].tolist()}"
-                )
-            meta = as_metadata(metadata, n)
-            if set(meta) != set(old.metadata):
-                raise MetadataError(
-                    f"appended rows must have the memory's metadata columns {sorted(old.metadata)}, "
-                    f"got {sorted(meta)}"
-                )
-            if (counts is None) != (old.counts is None):
-                raise MetadataError(
-                    "counts must be given exactly when the memory has duplicate counts "
-                    f"(memory has counts: {old.counts is not None})"
-                )
-            new_counts = as_counts(counts, n)
-            merged_meta = {}
-            for c, v in old.metadata.items():
-                if (v.dtype.kind == "U") != (meta[c].dtype.kind == "U"):
-                    raise MetadataError(
-                        f"metadata column {c!r} is {v.dtype} in the memory "
-                        f"but {meta[c].dtype} in the new rows"
-                    )
-                merged_meta[c] = readonly(np.concatenate([v, meta[c]]))
-            self._store = _Store(
-                keys=readonly(np.concatenate([old.keys, new_keys])),
-                trajectories=readonly(np.concatenate([old.trajectories, traj])),
-                ids=readonly(np.concatenate([old.ids, new_ids])),
-                metadata=merged_meta,
-                counts=None if old.counts is None else readonly(np.concatenate([old.counts, new_counts])),
-            )
+            self._store = self._store.appended(new_keys, traj, ids=ids, metadata=metadata, counts=counts)
 
     # -- persistence --------------------------------------------------------------------
     def _record(self):
@@ -483,35 +374,15 @@ class TrajectoryMemory:
         saved index built over the same keys with the same parameters is loaded instead of
         rebuilt, and a stale one is rebuilt and replaced.
         """
-        from .index.registry import build_index, check_spec, persists
+        from .index.registry import check_spec, persists
 
-        store = self._store
         spec = check_spec(spec)
-        name = spec if name is None else str(name)
-        if name == "flat":
-            raise ConfigError("'flat' is the built-in exact index; give the new index another name")
         folder = self._index_directory(directory) if persists(spec) else None
-        digest = None
-        idx = None
-        if folder is not None:
-            from .index.files import keys_digest, load_index
-
-            digest = keys_digest(store.keys)
-            idx = load_index(folder, spec, digest, params)
-        if idx is None:
-            idx = build_index(spec, store.keys, params)
-            if folder is not None:
-                from .index.files import save_index
-
-                save_index(folder, spec, idx, digest, params)
-        self._indexes[name] = (idx, len(store.ids))
-        return idx
+        return self._indexes.add(spec, self._store.keys, name=name, folder=folder, params=params)
 
     def drop_index(self, name: str) -> None:
         """Detach the index ``name`` (its saved copy, if any, stays beside the file)."""
-        if name not in self._indexes:
-            raise ConfigError(f"no index {name!r} on this memory (have {self.indexes})")
-        del self._indexes[name]
+        self._indexes.drop(name)
 
     def _index_directory(self, directory: str | Path | bool | None) -> Path | None:
         if directory is False:
@@ -529,26 +400,11 @@ class TrajectoryMemory:
     @property
     def indexes(self) -> list[str]:
         """Names of the attached indexes, ``"flat"`` first."""
-        return ["flat", *self._indexes]
+        return self._indexes.names()
 
     def index(self, name: str) -> Index:
         """The index attached under ``name`` (see :meth:`add_index`)."""
-        return self._index(name, self._store, None)
-
-    def _index(self, name: str, store: _Store, chunk_rows: int | None) -> Index:
-        if name == "flat":
-            return FlatIndex(store.keys, chunk_rows=chunk_rows)
-        if name not in self._indexes:
-            raise ConfigError(
-                f"no index {name!r} on this memory (have {self.indexes}); add it with add_index"
-            )
-        idx, n = self._indexes[name]
-        if n != len(store.ids):
-            raise ConfigError(
-                f"index {name!r} was built over {n} rows but the memory now has {len(store.ids)}: "
-                "it is stale, rebuild it with add_index"
-            )
-        return idx
+        return self._indexes.get(name, self._store.keys, None)
 
     # -- search -------------------------------------------------------------------------
     def query_keys(
@@ -619,7 +475,7 @@ class TrajectoryMemory:
 
     def _search_keys(
         self,
-        store: _Store,
+        store: Snapshot,
         q32: np.ndarray,
         k: int,
         row_filter: RowFilter | None,
@@ -629,7 +485,7 @@ class TrajectoryMemory:
     ) -> SearchResult:
         """The search proper, on validated unit queries ``(B, d)`` and a ``k`` every query can
         reach after ``row_filter``."""
-        idx = self._index(index, store, chunk_rows)
+        idx = self._indexes.get(index, store.keys, chunk_rows)
         shortlists = idx.shortlists(q32, k, row_filter=row_filter, params=as_params(idx, index, params))
         rows, scores = canonical_topk(store.keys, shortlists, q32.astype(np.float64), store.ids, k)
         return SearchResult(

@@ -83,3 +83,19 @@ class SearchResult:
             metadata={c: t(v) for c, v in self.metadata.items()},
             counts=t(self.counts),
         )
+
+
+@dataclass(frozen=True, eq=False)
+class PaddedResult:
+    """Each query's top-``min(k, available)``, for callers that merge partial answers (the
+    shards of a sharded memory; usearch's ``BatchMatches`` is the model).
+
+    ``ids``/``scores``/``rows`` ``(B, W)`` and ``trajectories (B, W, T, 3)`` with
+    ``W = max(counts)``; query ``b``'s real candidates are its first ``counts[b]`` columns, in
+    (−score, id) order (the rest: id −1, score −inf, row −1, zero trajectory)."""
+
+    ids: np.ndarray
+    scores: np.ndarray
+    rows: np.ndarray
+    trajectories: np.ndarray
+    counts: np.ndarray
