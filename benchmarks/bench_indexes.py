@@ -30,7 +30,7 @@ from _common import median_time, print_table, write_json  # noqa: E402
 from paper_memory import load as load_paper_memory  # noqa: E402
 
 import trajmem  # noqa: E402
-from trajmem.eval import recall_at_k  # noqa: E402
+from trajmem.index.bench import recall_at_k  # noqa: E402
 
 K = 300
 BATCHES = (1, 64, 256)

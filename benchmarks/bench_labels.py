@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from trajmem.query import ConstantVelocityProducer
+    from trajmem.producers import ConstantVelocityProducer
     from trajmem_models.cli import default_memory
     from trajmem_models.labels import load_scenes
     from trajmem_models.labels.job import label_scenes

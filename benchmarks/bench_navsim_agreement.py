@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> dict:
         sys.exit(f"NAVSIM sources not found at {vendor / 'navsim'}")
     t_start = time.perf_counter()
 
-    from trajmem.query import ConstantVelocityProducer
+    from trajmem.producers import ConstantVelocityProducer
     from trajmem_models.cli import default_memory
     from trajmem_models.labels import load_scenes
     from trajmem_models.labels.job import SceneWindows

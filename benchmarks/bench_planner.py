@@ -36,13 +36,13 @@ SUB = ("nc", "dac", "ttc", "c", "ep", "pdms")
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
-    from trajmem.query import ConstantVelocityProducer, MedoidProducer
+    from trajmem.producers import ConstantVelocityProducer, MedoidProducer
     from trajmem_models.cli import default_memory
     from trajmem_models.feature_cache import FeatureCache
     from trajmem_models.intent import IntentBatch, IntentConfig
     from trajmem_models.labels import PDMEvaluator, load_scenes
     from trajmem_models.labels.job import SceneWindows
-    from trajmem_models.selection import (
+    from trajmem_models.scorer import (
         ScorerConfig,
         SelectionContext,
         SelectionData,
@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> dict:
         # scorer and gate
         scfg = ScorerConfig(scene_dim=vec.token_dim, width=64, depth=2, heads=4)
         tc = SelectionTrainConfig(steps=a.steps, batch_size=8, eval_every=25)
-        scorer, s_info = train_scorer(sel_data(train_p), sel_data([sel_p]), scfg, tc, progress=False)
+        scorer, s_info = train_scorer(sel_data(train_p), sel_data([sel_p]), cfg=scfg, tc=tc, progress=False)
         gate, g_info = train_gate(
             scorer,
             sel_data(train_p),

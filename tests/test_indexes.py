@@ -98,9 +98,9 @@ def test_reduced_index_chooses_dim_and_alpha_from_a_target_recall(real):
 def test_recall_at_k_is_the_share_of_exact_ids_found():
     exact = np.array([[1, 2, 3, 4], [5, 6, 7, 8]])
     approx = np.array([[4, 3, 2, 1], [5, 6, 9, 10]])
-    assert trajmem.eval.recall_at_k(approx, exact) == 0.75
+    assert trajmem.index.recall_at_k(approx, exact) == 0.75
     with pytest.raises(ConfigError, match="one shape"):
-        trajmem.eval.recall_at_k(approx[:, :3], exact)
+        trajmem.index.recall_at_k(approx[:, :3], exact)
 
 
 def _mem_on_disk(tmp_path, synth_set, n=600):

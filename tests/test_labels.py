@@ -189,7 +189,7 @@ def test_real_scenes_label_shapes_ranges_and_the_human(real_scenes):
 
 
 def test_label_job_store_and_provenance(real_scenes, tmp_path):
-    from trajmem.query import ConstantVelocityProducer
+    from trajmem.producers import ConstantVelocityProducer
     from trajmem_models.labels.job import label_scenes
 
     enc = trajmem.encoders.FourierEncoder()

@@ -90,7 +90,7 @@ def test_unchecked_bare_array(synth_set):
 
 
 def test_oracle_and_constant_velocity_producers(synth_set):
-    from trajmem.query import ConstantVelocityProducer, OracleProducer
+    from trajmem.producers import ConstantVelocityProducer, OracleProducer
 
     enc = CoordinateEncoder()
     mem = trajmem.TrajectoryMemory.build(synth_set.future, enc, progress=False)

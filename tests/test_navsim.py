@@ -132,7 +132,7 @@ def _parts(tmp_path, vocab):
     from trajmem.encoders.transformer import TrajectoryEncoderConfig
     from trajmem_models.backbones import VJEPA2Backbone
     from trajmem_models.intent import IntentConfig, IntentPredictor
-    from trajmem_models.selection import FeasibilityGate, SceneScorer, ScorerConfig, save_module
+    from trajmem_models.scorer import FeasibilityGate, SceneScorer, ScorerConfig, save_module
 
     cfg = VJEPA2Config(
         hidden_size=64,

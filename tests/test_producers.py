@@ -5,7 +5,7 @@ import pytest
 
 import trajmem
 from trajmem.encoders import CoordinateEncoder, FourierEncoder
-from trajmem.query import (
+from trajmem.producers import (
     ConstantTurnRateProducer,
     ConstantVelocityProducer,
     MedoidProducer,

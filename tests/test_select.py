@@ -8,7 +8,7 @@ from hypothesis.extra.numpy import arrays
 
 import trajmem
 from trajmem.errors import ConfigError, NonFiniteError, ShapeError
-from trajmem.select import Gate, Reranker, select
+from trajmem.gating import Gate, Reranker, select
 
 
 def fake_result(b, k):

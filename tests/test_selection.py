@@ -11,7 +11,7 @@ import torch.nn.functional as F  # noqa: E402
 import trajmem  # noqa: E402
 from trajmem.errors import ConfigError, ShapeError  # noqa: E402
 from trajmem_models.planner import RetrievalPlanner  # noqa: E402
-from trajmem_models.selection import (  # noqa: E402
+from trajmem_models.scorer import (  # noqa: E402
     FeasibilityGate,
     SceneScorer,
     ScorerConfig,
@@ -79,7 +79,7 @@ def real_setup():
     scenes_dir = DATA_DIR / "scenes_nuscenes_mini"
     if not scenes_dir.exists():
         pytest.skip(f"nuScenes scenes not found at {scenes_dir}")
-    from trajmem.query import ConstantVelocityProducer
+    from trajmem.producers import ConstantVelocityProducer
     from trajmem_models.labels import PDMEvaluator, load_scene
     from trajmem_models.labels.job import SceneWindows
     from trajmem_models.vector_scene import VectorSceneConfig, VectorSceneEncoder
@@ -130,7 +130,7 @@ def test_planner_end_to_end_on_a_real_scene(real_setup):
     )
     tc = SelectionTrainConfig(steps=6, batch_size=4, eval_every=3)
     scorer, info = train_scorer(
-        tr, va, ScorerConfig(scene_dim=16, width=16, depth=1, heads=2), tc, progress=False
+        tr, va, cfg=ScorerConfig(scene_dim=16, width=16, depth=1, heads=2), tc=tc, progress=False
     )
     assert info["val_selected_pdms"] >= info["initial"]
     gate, _ = train_gate(scorer, tr, va, tc=tc, progress=False)
@@ -181,7 +181,7 @@ def test_train_selection_command_and_checkpoints(real_setup, tmp_path, capsys):
     from trajmem_models.cli import main
     from trajmem_models.labels import load_scenes
     from trajmem_models.labels.job import label_scenes
-    from trajmem_models.selection import load_gate, load_scorer
+    from trajmem_models.scorer import load_gate, load_scorer
 
     scenes_dir = DATA_DIR / "scenes_nuscenes_mini"
     d = tmp_path / "scenes"

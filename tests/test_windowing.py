@@ -6,7 +6,7 @@ import pytest
 from trajmem.data import PAST_OFFSETS as PAST
 from trajmem.data import windows_from_log
 from trajmem.errors import ConfigError, NonFiniteError, ShapeError
-from trajmem.query import constant_turn_rate
+from trajmem.producers import constant_turn_rate
 
 
 def circle_log(v=10.0, w=0.2, hz=10.0, seconds=20.0, x0=100.0, y0=-50.0, h0=1.0):

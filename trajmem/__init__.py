@@ -1,16 +1,26 @@
 """trajmem: trajectory memory for retrieval-based driving planners.
 
-Encode recorded trajectories, keep them with their unit keys in a :class:`TrajectoryMemory`,
-search it exactly (canonical, bit-reproducible scores) and measure the candidate sets.
+Encode recorded trajectories, keep them with their unit keys in a :class:`TrajectoryMemory`
+(or a :class:`ShardedMemory` across machines), search it exactly (canonical, bit-reproducible
+scores) or through an approximate index, and measure what the candidate sets reach.
+Conventions (frames, shapes, keys, fingerprints, ordering, files): ``docs/conventions.md``.
 """
 
-from . import data, encoders, eval, index, kinematics, stats, synth
+from . import data, encoders, index, kinematics, producers, stats, synth
 from .errors import TrajmemError
-from .index.flat import knn
+from .gating import Gate, Reranker, Selection, select
+from .index import HNSWParams, IVFParams, KnnResult, SearchParams, knn
 from .memory import TrajectoryMemory
+from .producers import (
+    ConstantTurnRateProducer,
+    ConstantVelocityProducer,
+    MedoidProducer,
+    OracleProducer,
+    RandomProducer,
+)
 from .query import Query, QueryProducer
-from .result import Candidates, SearchResult
-from .select import Gate, Reranker, Selection, select
+from .result import Candidates, PaddedResult, SearchResult
+from .sharded import ShardedMemory, build_sharded
 
 try:  # one version number: the installed distribution's (pyproject.toml)
     from importlib.metadata import PackageNotFoundError, version
@@ -21,10 +31,22 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree ne
 
 __all__ = [
     "TrajectoryMemory",
+    "ShardedMemory",
+    "build_sharded",
     "Query",
     "QueryProducer",
+    "OracleProducer",
+    "ConstantVelocityProducer",
+    "ConstantTurnRateProducer",
+    "MedoidProducer",
+    "RandomProducer",
     "SearchResult",
     "Candidates",
+    "PaddedResult",
+    "SearchParams",
+    "IVFParams",
+    "HNSWParams",
+    "KnnResult",
     "TrajmemError",
     "select",
     "Selection",
@@ -33,9 +55,9 @@ __all__ = [
     "knn",
     "data",
     "encoders",
-    "eval",
     "index",
     "kinematics",
+    "producers",
     "stats",
     "synth",
     "__version__",

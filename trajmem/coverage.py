@@ -17,10 +17,13 @@ from .trajectory import as_trajectories
 RADII = (0.5, 1.0, 2.0)
 
 
-def nearest_errors(memory: object, queries: object, *, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
-    """Per query the minimum ADE and the minimum FDE (m) over the memory ``(N, T, 3)``,
-    brute force in memory-row chunks (never a full query × memory × T array)."""
-    mem = as_trajectories(memory, "memory").astype(np.float64)[..., :2]
+def nearest_errors(
+    trajectories: object, queries: object, *, chunk: int = 2048
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per query ``(B, T, 3)`` the minimum ADE and the minimum FDE (m) over the candidate
+    ``trajectories (N, T, 3)`` (a memory's, a vocabulary's), brute force in row chunks (never a
+    full query × candidate × T array). Returns two ``(B,)`` float64 arrays."""
+    mem = as_trajectories(trajectories, "trajectories").astype(np.float64)[..., :2]
     q = as_trajectories(queries, "queries").astype(np.float64)[..., :2]
     best_ade = np.full(len(q), np.inf)
     best_fde = np.full(len(q), np.inf)
@@ -31,11 +34,14 @@ def nearest_errors(memory: object, queries: object, *, chunk: int = 2048) -> tup
     return best_ade, best_fde
 
 
-def coverage_report(memory: object, queries: object, *, radii: Sequence[float] = RADII) -> dict[str, float]:
-    """Nearest-memory ADE and FDE of held-out queries (mean, median, 90th percentile, metres)
-    and coverage: the share of queries with a memory trajectory within each ADE radius."""
-    ade, fde = nearest_errors(memory, queries)
-    out = {"size": float(len(as_trajectories(memory, "memory")))}
+def coverage_report(
+    trajectories: object, queries: object, *, radii: Sequence[float] = RADII
+) -> dict[str, float]:
+    """Nearest-candidate ADE and FDE of held-out ``queries (B, T, 3)`` over candidate
+    ``trajectories (N, T, 3)`` (mean, median, 90th percentile, metres) and coverage: the share
+    of queries with a candidate within each ADE radius (``radii``, metres)."""
+    ade, fde = nearest_errors(trajectories, queries)
+    out = {"size": float(len(as_trajectories(trajectories, "trajectories")))}
     for name, v in (("ade", ade), ("fde", fde)):
         out[f"{name}_mean"] = float(v.mean())
         out[f"{name}_median"] = float(np.median(v))

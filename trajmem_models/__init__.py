@@ -1,6 +1,10 @@
 """trajmem_models: the learned parts of a retrieval planner, plugged into trajmem through its
 small protocols (``QueryProducer``, ``Reranker``, ``Gate``).
 
+- :mod:`.planner`: :class:`RetrievalPlanner`, search → score → gate → select;
+- :mod:`.scorer`: the scene scorer and the feasibility gate, their losses and training;
+- :mod:`.labels`: PDM labels (the built-in ``PDMEvaluator`` and NAVSIM's own ``NavsimScorer``);
+- :mod:`.navsim`: the NAVSIM agent (``AutoJEPAAgent``);
 - :mod:`.backbones`: scene-token backbones (V-JEPA 2 through transformers' ``VJEPA2Model``);
 - :mod:`.feature_cache`: cached backbone tokens (clean and augmented views);
 - :mod:`.intent`, :mod:`.losses`, :mod:`.training`: the JEPA intent predictor;
@@ -17,6 +21,15 @@ import importlib
 from typing import Any
 
 _NAMES = {
+    "RetrievalPlanner": "planner",
+    "SceneScorer": "scorer",
+    "FeasibilityGate": "scorer",
+    "ScorerConfig": "scorer",
+    "SelectionContext": "scorer",
+    "train_scorer": "scorer",
+    "train_gate": "scorer",
+    "PDMEvaluator": "labels",
+    "NavsimScorer": "labels",
     "VJEPA2Backbone": "backbones",
     "SceneBackbone": "backbones",
     "preprocess_frames": "backbones",

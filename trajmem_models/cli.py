@@ -13,10 +13,12 @@ import json
 import os
 import sys
 import warnings
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from trajmem.errors import TrajmemError
+from trajmem.errors import ConfigError, TrajmemError
 
 
 def _backbone(name: str):
@@ -96,14 +98,13 @@ def cmd_train_intent(a) -> int:
     return 0
 
 
-def default_memory(data=None):
+def default_memory(data: str | Path) -> tuple[Any, Any]:
     """The memory the label job uses by default: the nuPlan vocabulary and every real window of
-    ``data`` (default ../shared/data), Fourier keys (no nuScenes log is in it). ``(memory, encoder)``."""
-    from pathlib import Path
-
+    the data directory ``data`` (``vocab_nuplan_8192.npy``, ``real_windows.npz``), Fourier keys
+    (no nuScenes log is in it). ``(memory, encoder)``."""
     import trajmem
 
-    data = Path(__file__).resolve().parents[1].parent / "shared" / "data" if data is None else Path(data)
+    data = Path(data)
     w = trajmem.data.load_windows(data / "real_windows.npz")
     vocab = np.load(data / "vocab_nuplan_8192.npy", allow_pickle=False).astype(np.float32)
     enc = trajmem.encoders.FourierEncoder()
@@ -113,7 +114,7 @@ def default_memory(data=None):
 
 def cmd_label(a) -> int:
     import trajmem
-    from trajmem.query import ConstantVelocityProducer, OracleProducer
+    from trajmem.producers import ConstantVelocityProducer, OracleProducer
 
     from .labels import load_scenes
     from .labels.job import label_scenes
@@ -123,7 +124,9 @@ def cmd_label(a) -> int:
         mem = trajmem.TrajectoryMemory.load(a.memory)
         enc = trajmem.encoders.from_config(mem.encoder_config)
     else:
-        mem, enc = default_memory()
+        if not a.data:
+            raise ConfigError("label needs --memory, or --data DIR holding the default memory's files")
+        mem, enc = default_memory(a.data)
     producer = {"cv": ConstantVelocityProducer, "oracle": OracleProducer}[a.producer](enc)
     if a.evaluator == "navsim":
         from .labels.navsim_scorer import NavsimScorer
@@ -158,7 +161,7 @@ def cmd_train_selection(a) -> int:
     from .labels import load_scenes
     from .labels.job import SceneWindows
     from .labels.store import LabelSet
-    from .selection import (
+    from .scorer import (
         ScorerConfig,
         SelectionData,
         SelectionTrainConfig,
@@ -198,7 +201,7 @@ def cmd_train_selection(a) -> int:
     tr, va = data(~val), data(val)
     tc = SelectionTrainConfig(steps=a.steps, batch_size=8)
     cfg = ScorerConfig(scene_dim=vec.token_dim, width=a.width)
-    scorer, s_info = train_scorer(tr, va, cfg, tc, progress=not a.quiet)
+    scorer, s_info = train_scorer(tr, va, cfg=cfg, tc=tc, progress=not a.quiet)
     gate, g_info = train_gate(
         scorer,
         tr,
@@ -253,7 +256,12 @@ def build_parser() -> argparse.ArgumentParser:
     lb = sub.add_parser("label", help="label the top-K candidates of every eligible scene time (PDM-style)")
     lb.add_argument("--scenes", required=True, help="a directory of scene-*.npz files")
     lb.add_argument(
-        "--memory", default=None, help="a saved memory; default: nuPlan vocabulary + real windows"
+        "--memory", default=None, help="a saved memory; default: nuPlan vocabulary + real windows of --data"
+    )
+    lb.add_argument(
+        "--data",
+        default=os.environ.get("TRAJMEM_DATA"),
+        help="the data directory of the default memory (e.g. ../shared/data; default $TRAJMEM_DATA)",
     )
     lb.add_argument("--producer", choices=("cv", "oracle"), default="cv")
     lb.add_argument("--k", type=int, default=300)

@@ -39,6 +39,7 @@ class RetrievalPlanner:
         self,
         producer: Any,
         memory: trajmem.TrajectoryMemory,
+        *,
         k: int = 300,
         scorer: Any = None,
         gate: Any = None,

@@ -36,6 +36,8 @@ __all__ = [
     "fingerprint_of",
     "canonical_json",
     "from_config",
+    "by_name",
+    "NAMES",
     *_LAZY,
 ]
 
@@ -67,3 +69,19 @@ def from_config(config: dict):
 
         return TrajectoryEncoder.load(config["checkpoint"])
     raise ConfigError(f"unknown encoder class {cls!r}")
+
+
+#: Names of the built-in encoders (the CLI's ``--encoder``); anything else is a checkpoint.
+NAMES = ("fourier", "coordinate")
+
+
+def by_name(name: str) -> Encoder:
+    """The encoder ``name``: ``"fourier"``, ``"coordinate"``, or the directory of a saved
+    :class:`TrajectoryEncoder` checkpoint."""
+    if name == "fourier":
+        return FourierEncoder()
+    if name == "coordinate":
+        return CoordinateEncoder()
+    from .transformer import TrajectoryEncoder
+
+    return TrajectoryEncoder.load(name)

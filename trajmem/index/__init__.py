@@ -3,6 +3,7 @@ the torch indexes (:mod:`trajmem.index.registry` lists the specs). Every index k
 :class:`Index` protocol: it proposes shortlists and the memory re-scores them canonically."""
 
 from .base import HNSWParams, Index, IVFParams, SearchParams, Shortlists
+from .bench import IndexReport, bench_indexes, recall_at_k
 from .canonical import canonical_topk, rescore
 from .filters import RowFilter
 from .flat import FlatIndex, KnnResult, flat_shortlists, knn
@@ -24,4 +25,7 @@ __all__ = [
     "canonical_topk",
     "rescore",
     "shortlist_slack",
+    "recall_at_k",
+    "bench_indexes",
+    "IndexReport",
 ]

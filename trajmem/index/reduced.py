@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError
-from ..eval import recall_at_k  # noqa: F401  (re-exported)
 from .base import SearchParams, Shortlists
+from .bench import recall_at_k  # noqa: F401  (re-exported)
 from .filters import RowFilter
 
 #: Projection dimensions tried when the dimension is chosen from a target recall.

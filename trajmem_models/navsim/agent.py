@@ -3,7 +3,7 @@
 ``forward`` runs the paper's pipeline on a batch of NAVSIM features: the four ``cam_f0`` frames
 through the frozen V-JEPA 2 backbone, the intent predictor (history, command, scene tokens) →
 a latent ``(8, D)`` in the Stage-1 trajectory encoder's space → exact top-K search of the
-trajectory memory → scene scorer and feasibility gate → gated argmax (``trajmem.select``) →
+trajectory memory → scene scorer and feasibility gate → gated argmax (:func:`trajmem.select`) →
 ``{"trajectory": (B, 8, 3)}`` in NAVSIM's rear-axle frame, with the predicted ``latent``.
 
 Training inside NAVSIM (``run_training.py agent=auto_jepa_agent``): ``compute_loss`` is the
@@ -45,7 +45,7 @@ from ..backbones import VJEPA2Backbone, preprocess_frames
 from ..intent import IntentPredictor
 from ..losses import intent_loss
 from ..planner import RetrievalPlanner
-from ..selection import SelectionContext
+from ..scorer import SelectionContext
 
 HISTORY_FRAMES = (0, 1, 2, 3)  # NAVSIM's four history frames, t−1.5 … t
 
@@ -241,7 +241,7 @@ class AutoJEPAAgent(AbstractAgent):
             raise ConfigError("AutoJEPAAgent needs checkpoints= (or build it with from_parts)")
         from trajmem.encoders import TrajectoryEncoder
 
-        from ..selection import load_gate, load_scorer
+        from ..scorer import load_gate, load_scorer
 
         paths = {}
         for name in ("encoder", "predictor", "memory", "scorer", "gate"):

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, is_dataclass
 from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 
 def recall_at_k(approx_ids: object, exact_ids: object) -> float:
@@ -66,7 +66,7 @@ def bench_indexes(
     exclude_ids: np.ndarray | None = None,
     batches: Sequence[int] = (1, 64),
     repeat: int = 3,
-    params: Mapping[str, Mapping[str, Any]] | None = None,
+    params: Mapping[str, Any] | None = None,
     build_params: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[IndexReport]:
     """Measure every index of ``specs`` (``"flat"``, ``"reduced"``, ``"torch"``,
@@ -117,7 +117,16 @@ def bench_indexes(
                 build_s=build_s,
                 latency_ms=lat,
                 index_bytes=int(mem.keys.nbytes if idx is None else idx.nbytes),
-                params=dict((params or {}).get(spec, {})),
+                params=_fields((params or {}).get(spec)),
             )
         )
     return reports
+
+
+def _fields(params: Any) -> dict[str, Any]:
+    """Per-call parameters as a plain dict for the report (a SearchParams or a mapping)."""
+    if params is None:
+        return {}
+    if is_dataclass(params):
+        return {k: v for k, v in asdict(params).items() if v is not None}
+    return dict(params)

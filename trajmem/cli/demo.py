@@ -1,0 +1,136 @@
+"""``trajmem demo``: build a memory, query it with held-out scenes, print and plot what the
+candidate sets reach (generated trajectories by default)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..encoders import NAMES as ENCODERS
+from ..encoders import by_name
+
+
+def _demo_scenes(args):
+    """(memory trajectories, memory metadata, query scenes, description)."""
+    if args.data is None:
+        from .. import synth
+
+        mem = synth.generate(args.n, seed=args.seed)
+        queries = synth.generate(args.queries, seed=args.seed + 1)  # held out: another seed
+        return (
+            mem.future,
+            {"scenario": mem.scenario, "log": mem.log},
+            queries,
+            (
+                f"trajmem.synth: {args.n:,} generated memory trajectories (seed {args.seed}), "
+                f"{args.queries:,} held-out queries (seed {args.seed + 1})"
+            ),
+        )
+    from ..data import load_windows, split_by_log
+
+    w = load_windows(args.data)
+    train, test = split_by_log(w.log_keys, groups=w.source, seed=args.seed)
+    mem_w, q_w = w.subset(train), w.subset(test)
+    if args.queries < len(q_w):
+        pick = np.random.default_rng(args.seed).choice(len(q_w), args.queries, replace=False)
+        q_w = q_w.subset(np.sort(pick))
+    return (
+        mem_w.future,
+        mem_w.metadata(),
+        q_w,
+        (
+            f"{args.data}: {len(mem_w):,} memory windows from {len(set(mem_w.log_keys)):,} logs, "
+            f"{len(q_w):,} queries from {len(set(q_w.log_keys)):,} held-out logs"
+        ),
+    )
+
+
+def cmd_demo(args: Any) -> int:
+    from ..memory import TrajectoryMemory
+    from ..plots import plot_candidates_bev, plot_min_ade_vs_k
+    from ..producers import ConstantVelocityProducer, OracleProducer
+    from ..stats import candidate_stats
+
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    traj, meta, scenes, what = _demo_scenes(args)
+    encoder = by_name(args.encoder)
+    t0 = time.perf_counter()
+    mem = TrajectoryMemory.build(traj, encoder, metadata=meta, progress=not args.quiet)
+    t_build = time.perf_counter() - t0
+    k = min(args.k, len(mem))
+    ks = [x for x in (1, 5, 10, 50, 100, 200, 300) if x <= k]
+    report = {
+        "data": what,
+        "encoder": encoder.config(),
+        "memory_size": len(mem),
+        "k": k,
+        "build_s": t_build,
+        "producers": {},
+    }
+    curves = {}
+    results = {}
+    for producer in (OracleProducer(encoder), ConstantVelocityProducer(encoder)):
+        t0 = time.perf_counter()
+        res = mem.search(producer.produce(scenes), k)
+        dt = time.perf_counter() - t0
+        stats = candidate_stats(res, scenes.future, ks=ks)
+        stats["search_ms_per_query"] = 1e3 * dt / len(res)
+        report["producers"][producer.name] = stats
+        curves[producer.name] = (ks, [stats[f"minADE@{x}"] for x in ks])
+        results[producer.name] = res
+    plots = {
+        "min_ade_vs_k": str(
+            plot_min_ade_vs_k(curves, out_dir / "min_ade_vs_k.png", title=f"minADE@K, {args.encoder} keys")
+        ),
+    }
+    res = results["oracle"]
+    plots["bev"] = str(
+        plot_candidates_bev(
+            res.trajectories[0][: min(k, 50)],
+            scenes.future[0],
+            out_dir / "candidates_bev.png",
+            chosen=res.trajectories[0][0],
+            history=scenes.history[0],
+            title=f"scene 0: oracle top-{min(k, 50)}",
+        )
+    )
+    report["plots"] = plots
+    (out_dir / "demo.json").write_text(json.dumps(report, indent=2))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(what)
+    print(
+        f"memory: {len(mem):,} trajectories, {args.encoder} encoder, keys {mem.dim}-d "
+        f"(built in {t_build:.1f} s)\n"
+    )
+    cols = [f"minADE@{x}" for x in ks] + ["coverage@1m", "coverage@2m", "search_ms_per_query"]
+    print("| producer | " + " | ".join(cols) + " |")
+    print("|---" * (len(cols) + 1) + "|")
+    for name, st in report["producers"].items():
+        print(f"| {name} | " + " | ".join(f"{st[c]:.3f}" for c in cols) + " |")
+    print(f"\nplots: {plots['min_ade_vs_k']}, {plots['bev']}\nreport: {out_dir / 'demo.json'}")
+    return 0
+
+
+def register(sub: Any) -> None:
+    d = sub.add_parser("demo", help="build a memory, query it with held-out scenes, print statistics")
+    d.add_argument(
+        "--data",
+        default=None,
+        help="a windows .npz (e.g. ../shared/data/real_windows.npz); default: generated trajectories",
+    )
+    d.add_argument("--n", type=int, default=20000, help="generated memory size (default 20000)")
+    d.add_argument("--queries", type=int, default=500, help="number of held-out queries (default 500)")
+    d.add_argument("--k", type=int, default=300, help="candidates per query (default 300)")
+    d.add_argument("--encoder", choices=ENCODERS, default="fourier")
+    d.add_argument("--seed", type=int, default=42)
+    d.add_argument("--out", default="trajmem-demo", help="directory for plots and demo.json")
+    d.add_argument("--json", action="store_true", help="print the report as JSON")
+    d.add_argument("--quiet", action="store_true", help="no progress bars")
+    d.set_defaults(func=cmd_demo)

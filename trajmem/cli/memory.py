@@ -1,0 +1,259 @@
+"""Memory commands: ``build``, ``search``, ``stats`` and ``info``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..data import is_trajectory_set, read_scenes
+from ..encoders import by_name
+from ..errors import ConfigError, TrajmemError
+from ..producers import PRODUCERS
+from ..producers import by_name as producer_by_name
+from ._common import dask_client, memory_encoder
+
+
+def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
+    import zarr
+
+    from ..sharded import build_sharded, exists, is_url, join
+
+    root = args.output  # a directory or an fsspec URL
+    if not is_url(root):
+        Path(root).mkdir(parents=True, exist_ok=True)
+    src = join(root, "source.zarr")
+    if not exists(src):  # the chunked trajectory array the workers read
+        from ..storage.fsspec_store import options
+
+        arr = zarr.create_array(
+            src,
+            storage_options=options(src) if is_url(src) else None,
+            shape=scenes.future.shape,
+            chunks=(args.shard_rows, *scenes.future.shape[1:]),
+            dtype="float32",
+        )
+        arr[:] = scenes.future
+    with dask_client(args.dask) as client:
+        rep = build_sharded(src, enc, root, shard_rows=args.shard_rows, client=client)
+    info = {
+        "output": root,
+        "n": rep.rows,
+        "shards": rep.shards,
+        "built": rep.built,
+        "skipped": rep.skipped,
+        "fingerprint": enc.fingerprint,
+    }
+    print(
+        json.dumps(info, indent=2)
+        if args.json
+        else f"built {root}: {rep.rows:,} trajectories in {rep.shards} "
+        f"shards ({rep.built} built, {rep.skipped} already there)"
+    )
+    return 0
+
+
+def cmd_build(args: Any) -> int:
+    from ..errors import ConcurrentWriteError
+    from ..memory import TrajectoryMemory
+
+    if not args.dask and not args.overwrite and Path(args.output).exists():
+        try:
+            TrajectoryMemory.inspect(args.output)
+        except TrajmemError:
+            pass  # not a readable memory: the save names the problem
+        else:  # said before encoding anything
+            raise ConcurrentWriteError(
+                f"{args.output!r} already holds a memory; pass --overwrite to replace it"
+            )
+    scenes = read_scenes(args.data, args.split, hz=args.hz)
+    enc = by_name(args.encoder)
+    if args.dask:
+        return cmd_build_sharded(args, scenes, enc)
+    meta = {"source": scenes.source, "log": scenes.log_keys, "t": scenes.t}
+    counts = None
+    if Path(args.data).suffix == ".npz" and is_trajectory_set(Path(args.data)):
+        # provenance of dedup / vocab / augment sets travels as metadata (counts as counts)
+        with np.load(args.data, allow_pickle=False) as z:
+            n = len(scenes.future)
+            extra = {k: z[k] for k in z.files if k != "trajectories" and z[k].shape == (n,)}
+        counts = extra.pop("counts", None)
+        meta = {"source": scenes.source, **extra}
+    if counts is not None and args.dedup is None:
+        mem = TrajectoryMemory.from_keys(
+            enc.encode(scenes.future),
+            scenes.future,
+            fingerprint=enc.fingerprint,
+            normalization=enc.normalization,
+            metadata=meta,
+            counts=counts,
+            encoder_config=enc.config(),
+        )
+    else:
+        mem = TrajectoryMemory.build(
+            scenes.future, enc, metadata=meta, dedup=args.dedup, progress=not args.quiet
+        )
+    mem.save(args.output, overwrite=args.overwrite)
+    info = {
+        "output": args.output,
+        "n": len(mem),
+        "dim": mem.dim,
+        "fingerprint": mem.fingerprint,
+        "encoder": enc.config(),
+    }
+    print(
+        json.dumps(info, indent=2)
+        if args.json
+        else f"built {args.output}: {len(mem):,} trajectories, keys {mem.dim}-d, {enc.config()['class']}"
+    )
+    return 0
+
+
+def _run_queries(args):
+    from ..memory import TrajectoryMemory
+
+    scenes = read_scenes(args.data, args.split, hz=args.hz)
+    if args.limit and args.limit < len(scenes):
+        scenes = scenes.subset(np.arange(args.limit))
+    from ..sharded import is_sharded
+
+    if getattr(args, "dask", None) or is_sharded(args.memory):
+        from ..encoders import from_config
+        from ..sharded import ShardedMemory
+
+        if args.producer in ("medoid", "random"):
+            raise ConfigError(f"the {args.producer} producer needs a single memory, not a sharded one")
+        client = dask_client(args.dask) if getattr(args, "dask", None) else None
+        try:
+            sm = ShardedMemory.open(args.memory, client=client)
+            enc = by_name(args.encoder) if args.encoder else from_config(sm.manifest["encoder"])
+            query = producer_by_name(args.producer, enc, None).produce(scenes)
+            return sm, scenes, sm.search(query, min(args.k, len(sm)))
+        finally:
+            if client is not None:
+                client.close()
+    mem = TrajectoryMemory.load(args.memory)
+    enc = memory_encoder(mem, args.encoder)
+    query = producer_by_name(args.producer, enc, mem).produce(scenes)
+    exclude = {"log": scenes.log_keys} if args.exclude_own_log and "log" in mem.metadata else None
+    return mem, scenes, mem.search(query, min(args.k, len(mem)), exclude=exclude)
+
+
+def cmd_search(args: Any) -> int:
+    mem, scenes, res = _run_queries(args)
+    if args.out:
+        np.savez(args.out, ids=res.ids, scores=res.scores, trajectories=res.trajectories)
+    if args.json:
+        print(json.dumps({"ids": res.ids.tolist(), "scores": res.scores.tolist()}))
+        return 0
+    for b in range(min(len(res), args.show)):
+        top = ", ".join(f"{i}:{s:.4f}" for i, s in zip(res.ids[b, :5], res.scores[b, :5]))
+        print(f"query {b}: {top}{' …' if res.k > 5 else ''}")
+    print(f"{len(res)} queries, k = {res.k}" + (f"; results in {args.out}" if args.out else ""))
+    return 0
+
+
+def cmd_stats(args: Any) -> int:
+    from ..stats import candidate_stats
+
+    mem, scenes, res = _run_queries(args)
+    st = candidate_stats(res, scenes.future, ego_speed=scenes.speed)
+    if args.json:
+        print(json.dumps(st, indent=2))
+        return 0
+    print(f"{args.memory}: {len(mem):,} trajectories; {len(res)} queries ({args.producer}), k = {res.k}")
+    for key, v in st.items():
+        print(f"  {key:<22} {v:.4f}")
+    return 0
+
+
+def cmd_info(args: Any) -> int:
+    from ..storage import inspect
+
+    info = inspect(args.path)
+    if args.json:
+        print(json.dumps(info.as_dict(), indent=2))
+        return 0
+    enc = info.encoder or {}
+    rows = [
+        ("path", info.path),
+        (
+            "container",
+            f"{info.container} (format version {info.format_version}, trajmem {info.trajmem_version})",
+        ),
+        ("trajectories", f"{info.n:,} x ({info.horizon}, 3)"),
+        (
+            "keys",
+            f"{info.n:,} x {info.dim:,} {info.key_dtype} (latent {info.latent_shape[0]} x "
+            f"{info.latent_shape[1]}), {info.key_bytes / 1e6:,.1f} MB",
+        ),
+        ("normalization", info.normalization),
+        ("encoder", enc.get("class", "unknown")),
+        ("fingerprint", info.fingerprint),
+        ("checkpoint", info.encoder_checkpoint or "-"),
+        ("metadata", ", ".join(info.metadata_columns) or "-"),
+        ("duplicate counts", "yes" if info.has_counts else "no"),
+        ("on disk", f"{info.bytes_on_disk / 1e6:,.1f} MB"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    return 0
+
+
+def register(sub: Any) -> None:
+    i = sub.add_parser("info", help="describe a saved memory from its header (no keys are read)")
+    i.add_argument("path", help="a memory file (.h5, .hdf5) or store (.zarr)")
+    i.add_argument("--json", action="store_true", help="print the header facts as JSON")
+    i.set_defaults(func=cmd_info)
+    b = sub.add_parser("build", help="encode trajectories and save a memory (.h5 or .zarr)")
+    b.add_argument("output", help="memory file to write (.h5, .hdf5 or .zarr)")
+    b.add_argument(
+        "--data", required=True, help="windows .npz, or trajectories .npy ((N,8,3), or (N,40,3) at 10 Hz)"
+    )
+    b.add_argument(
+        "--split",
+        choices=("train", "test", "all"),
+        default="train",
+        help="for windows files: which part of the split by log (default train)",
+    )
+    b.add_argument("--encoder", default="fourier", help="fourier, coordinate, or a checkpoint directory")
+    b.add_argument("--dedup", choices=("exact",), default=None)
+    b.add_argument(
+        "--dask",
+        default=None,
+        help="build a sharded memory (OUTPUT is a directory or an fsspec URL such as "
+        "s3://bucket/m) on this Dask scheduler address, or local:N for N local worker processes",
+    )
+    b.add_argument("--shard-rows", type=int, default=100_000, help="rows per shard with --dask")
+    b.add_argument("--hz", type=float, default=10.0, help="sampling rate of an (N, 40, 3) vocabulary")
+    b.add_argument(
+        "--overwrite", action="store_true", help="replace a memory already at OUTPUT (refused otherwise)"
+    )
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=cmd_build)
+    for name, func, helptext in (
+        ("search", cmd_search, "query a saved memory and print the top-K"),
+        ("stats", cmd_stats, "candidate-set statistics of a producer on a memory"),
+    ):
+        c = sub.add_parser(name, help=helptext)
+        c.add_argument("memory", help="a saved memory (.h5, .hdf5, .zarr; .zarr and sharded: also a URL)")
+        c.add_argument("--data", required=True, help="scenes: a windows .npz (or trajectories .npy)")
+        c.add_argument("--split", choices=("train", "test", "all"), default="test")
+        c.add_argument("--producer", choices=PRODUCERS, default="oracle")
+        c.add_argument("--k", type=int, default=300)
+        c.add_argument("--limit", type=int, default=0, help="use only the first N scenes")
+        c.add_argument("--encoder", default=None, help="override the memory's recorded encoder")
+        c.add_argument("--exclude-own-log", action="store_true", help="never retrieve a scene's own log")
+        c.add_argument(
+            "--dask", default=None, help="search a sharded memory on this Dask scheduler (or local:N)"
+        )
+        c.add_argument("--hz", type=float, default=10.0)
+        c.add_argument("--json", action="store_true")
+        if name == "search":
+            c.add_argument("--out", default=None, help="write ids, scores, trajectories to this .npz")
+            c.add_argument("--show", type=int, default=5, help="queries to print")
+        c.set_defaults(func=func)

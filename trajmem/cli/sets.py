@@ -1,0 +1,132 @@
+"""Trajectory-set commands: ``dedup``, ``vocab``, ``augment`` and ``coverage``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..data import read_scenes, read_trajectories
+from ..encoders import by_name
+from ._common import transform_set
+
+
+def cmd_dedup(args: Any) -> int:
+    from ..construct import merge_near_duplicates
+
+    def work(traj: np.ndarray):
+        m = merge_near_duplicates(traj, args.tolerance, progress=not args.quiet)
+        text = f"kept {len(m.keep):,} of {len(traj):,} trajectories (merged within {args.tolerance:g} m ADE)"
+        return (
+            traj[m.keep],
+            {"source_rows": m.keep, "counts": m.counts},
+            {
+                "kept": len(m.keep),
+                "tolerance_m": args.tolerance,
+            },
+            text,
+        )
+
+    return transform_set(args, work)
+
+
+def cmd_vocab(args: Any) -> int:
+    from ..construct import kmeans_vocabulary
+
+    def work(traj: np.ndarray):
+        enc = by_name(args.encoder) if args.space == "key" else None
+        v = kmeans_vocabulary(traj, args.k, seed=args.seed, space=args.space, encoder=enc)
+        report = {
+            "k": args.k,
+            "backend": v.backend,
+            "smallest_cluster": int(v.sizes.min()),
+            "largest_cluster": int(v.sizes.max()),
+        }
+        text = (
+            f"{args.k} k-means centres ({v.backend}, {args.space} space, "
+            f"clusters of {v.sizes.min()}..{v.sizes.max()}) of {len(traj):,} trajectories"
+        )
+        return v.centres, {"cluster_size": v.sizes}, report, text
+
+    return transform_set(args, work)
+
+
+def cmd_augment(args: Any) -> int:
+    from ..construct import augment
+
+    def work(traj: np.ndarray):
+        a = augment(traj)
+        both = np.concatenate([traj, a.trajectories]) if args.include_original else a.trajectories
+        prov = {"source_rows": a.source, "transform": a.transform, "parameter": a.parameter}
+        text = (
+            f"{len(a.trajectories):,} augmented trajectories inside the comfort bounds from "
+            f"{len(traj):,} ({len(both):,} written)"
+        )
+        return both, prov, {"augmented": len(a.trajectories), "written": len(both)}, text
+
+    return transform_set(args, work)
+
+
+def cmd_coverage(args: Any) -> int:
+    from tqdm.auto import tqdm
+
+    from ..coverage import coverage_report
+
+    queries = read_scenes(args.queries, args.split).future
+    rows = []
+    for m in tqdm(args.memories, desc="coverage", disable=args.quiet or args.json, leave=False):
+        traj = read_trajectories(m, "train")
+        rows.append({"memory": m, **coverage_report(traj, queries)})
+    if args.plot:
+        from ..plots import plot_coverage_vs_size
+
+        plot_coverage_vs_size(
+            {Path(r["memory"]).name: ([r["size"]], [r["coverage@1m"]]) for r in rows}, args.plot
+        )
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    cols = ["size", "ade_mean", "ade_median", "fde_mean", "coverage@0.5m", "coverage@1m", "coverage@2m"]
+    print(f"{len(queries):,} queries from {args.queries} ({args.split})")
+    print("| memory | " + " | ".join(cols) + " |\n" + "|---" * (len(cols) + 1) + "|")
+    for r in rows:
+        print(
+            f"| {r['memory']} | "
+            + " | ".join(f"{r[c]:.3f}" if c != "size" else f"{int(r[c]):,}" for c in cols)
+            + " |"
+        )
+    return 0
+
+
+def register(sub: Any) -> None:
+    for name, func, helptext in (
+        ("dedup", cmd_dedup, "merge near-duplicate trajectories (exact, ADE tolerance in metres)"),
+        ("vocab", cmd_vocab, "a k-means vocabulary of trajectories (FAISS or scikit-learn)"),
+        ("augment", cmd_augment, "kinematic augmentation inside the comfort bounds"),
+    ):
+        c = sub.add_parser(name, help=helptext)
+        c.add_argument("input", help="windows .npz, trajectory set .npz or trajectories .npy")
+        c.add_argument("output", help="trajectory set to write (.npz, with provenance)")
+        c.add_argument("--split", choices=("train", "test", "all"), default="train")
+        c.add_argument("--json", action="store_true")
+        c.add_argument("--quiet", action="store_true")
+        if name == "dedup":
+            c.add_argument("--tolerance", type=float, default=0.1, help="ADE in metres (default 0.1)")
+        if name == "vocab":
+            c.add_argument("--k", type=int, required=True)
+            c.add_argument("--space", choices=("trajectory", "key"), default="trajectory")
+            c.add_argument("--encoder", default="fourier", help="for --space key")
+            c.add_argument("--seed", type=int, default=42)
+        if name == "augment":
+            c.add_argument("--include-original", action="store_true")
+        c.set_defaults(func=func)
+    cv = sub.add_parser("coverage", help="nearest-memory ADE/FDE and coverage of held-out queries")
+    cv.add_argument("memories", nargs="+", help="memories: .h5/.zarr, trajectory sets, windows (train split)")
+    cv.add_argument("--queries", required=True, help="windows .npz of the queries")
+    cv.add_argument("--split", choices=("train", "test", "all"), default="test")
+    cv.add_argument("--plot", default=None, help="write coverage@1m against memory size to this PNG")
+    cv.add_argument("--json", action="store_true")
+    cv.add_argument("--quiet", action="store_true")
+    cv.set_defaults(func=cmd_coverage)

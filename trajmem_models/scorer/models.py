@@ -1,0 +1,190 @@
+"""The scene scorer (a ``trajmem.Reranker``) and the feasibility gate (a ``trajmem.Gate``), and
+their checkpoints.
+
+The selection stage: the scene scorer (a ``trajmem.Reranker``), the feasibility gate (a
+``trajmem.Gate``), their losses, and their training.
+
+Scorer: candidate features (an MLP over the 8 poses, x/y divided by 64) and an ego adapter
+(speed, command one-hot), then blocks of self-attention across the candidate set and
+cross-attention to scene tokens (any scene-token backbone), with heads for NC, DAC, TTC, C, EP
+and an aggregate. Loss ``L_comp + 0.5·L_rank``: ``L_comp`` is the binary cross-entropy of every
+head against its label (labels in {0, 0.5, 1}; the aggregate against PDMS; candidates that fail
+comfort weigh 5× in the C term), ``L_rank`` the listwise cross-entropy between the softmax of
+the aggregate at temperature 0.05 and the uniform distribution over the near-optimal candidates
+(PDMS within 0.02 of the best of the set).
+
+Gate: the scorer's frozen candidate features, 7 kinematic features (ego speed, the first two
+candidate speeds, signed and absolute initial speed mismatch, two finite-difference
+accelerations), candidate-set self-attention, hidden 256, dropout 0.1; loss weighted BCE
+(positive = failure, weight 8) + 0.3 × pairwise hinge ranking (margin 1.0) between failing and
+passing candidates of a set. A candidate fails when it fails a multiplicative metric
+(NC < 1 or DAC < 1).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from trajmem.errors import ConfigError, ShapeError
+
+HEADS = ("nc", "dac", "ttc", "c", "ep")
+
+
+@dataclass
+class SelectionContext:
+    """What the scorer and gate see besides the candidates: ``speed (B,)`` m/s, ``command
+    (B,)`` int, ``scene (B, N, D)`` scene tokens (torch)."""
+
+    speed: Any
+    command: Any
+    scene: Any
+
+
+@dataclass(frozen=True)
+class ScorerConfig:
+    scene_dim: int = 128
+    width: int = 128
+    depth: int = 2
+    heads: int = 4
+    dropout: float = 0.1
+    horizon: int = 8
+
+
+def _candidate_inputs(traj: torch.Tensor) -> torch.Tensor:
+    """``(B, K, 8, 3)`` → ``(B, K, 32)``: x/64, y/64, cos and sin of the heading."""
+    xy = traj[..., :2] / 64.0
+    h = traj[..., 2:3]
+    return torch.cat([xy, torch.cos(h), torch.sin(h)], -1).flatten(2)
+
+
+def kinematic_features(traj: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+    """The gate's 7 features ``(B, K, 7)``: ego speed, first two candidate speeds, signed and
+    absolute initial speed mismatch, two finite-difference accelerations (SI units / 10)."""
+    p = torch.cat([torch.zeros_like(traj[..., :1, :2]), traj[..., :2, :2]], dim=-2)
+    v = torch.linalg.vector_norm(p[..., 1:, :] - p[..., :-1, :], dim=-1) / 0.5  # (B, K, 2)
+    ego = speed[:, None].expand_as(v[..., 0])
+    mism = v[..., 0] - ego
+    feats = [ego, v[..., 0], v[..., 1], mism, mism.abs(), mism / 0.5, (v[..., 1] - v[..., 0]) / 0.5]
+    return torch.stack(feats, -1) / 10.0
+
+
+class SceneScorer(nn.Module):
+    """``score(candidates, context)`` → ``(B, K)`` predicted PDMS (a ``trajmem.Reranker``)."""
+
+    def __init__(self, cfg: ScorerConfig = ScorerConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        self.cand = nn.Sequential(nn.Linear(4 * cfg.horizon, w), nn.GELU(), nn.Linear(w, w))
+        self.ego_adapter = nn.Sequential(nn.Linear(1 + 4, w), nn.GELU(), nn.Linear(w, w))
+        self.scene_in = nn.Sequential(nn.LayerNorm(cfg.scene_dim), nn.Linear(cfg.scene_dim, w))
+        layer = nn.TransformerDecoderLayer(
+            w, cfg.heads, 4 * w, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.blocks = nn.TransformerDecoder(layer, cfg.depth)
+        self.norm = nn.LayerNorm(w)
+        self.heads = nn.Linear(w, len(HEADS) + 1)
+
+    def features(self, traj: torch.Tensor, ctx: SelectionContext) -> torch.Tensor:
+        """Candidate features ``(B, K, width)`` after the attention blocks."""
+        speed = torch.as_tensor(np.asarray(ctx.speed), dtype=torch.float32)
+        command = torch.as_tensor(np.asarray(ctx.command)).long()
+        if traj.dim() != 4 or traj.shape[-2:] != (self.cfg.horizon, 3):
+            raise ShapeError(f"candidates must be (B, K, {self.cfg.horizon}, 3), got {tuple(traj.shape)}")
+        if speed.shape != (len(traj),) or not torch.isfinite(speed).all():
+            raise ConfigError(
+                f"context speed must be (B,) = ({len(traj)},) finite m/s, got {tuple(speed.shape)}"
+            )
+        if command.shape != (len(traj),) or (command < 0).any() or (command > 3).any():
+            raise ConfigError(f"context command must be (B,) ints in 0..3, got {command.tolist()}")
+        cmd = F.one_hot(command, 4).float()
+        ego = self.ego_adapter(torch.cat([speed[:, None] / 10.0, cmd], -1))
+        x = self.cand(_candidate_inputs(traj)) + ego[:, None]
+        mem = self.scene_in(torch.as_tensor(ctx.scene).float())
+        return self.norm(self.blocks(x, mem))
+
+    def forward(self, traj: torch.Tensor, ctx: SelectionContext) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(logits (B, K, 6), features (B, K, width))``; logits of NC, DAC, TTC, C, EP, aggregate."""
+        f = self.features(traj, ctx)
+        return self.heads(f), f
+
+    @torch.no_grad()
+    def score(self, candidates: Any, context: SelectionContext) -> np.ndarray:
+        self.eval()
+        traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32)
+        logits, _ = self(traj, context)
+        return torch.sigmoid(logits[..., -1]).numpy().astype(np.float64)
+
+
+class FeasibilityGate(nn.Module):
+    """``failure_probability(candidates, context)`` → ``(B, K)`` (a ``trajmem.Gate``), on the
+    frozen features of a trained scorer."""
+
+    def __init__(self, scorer: SceneScorer, hidden: int = 256, heads: int = 4, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.scorer = scorer
+        for p in self.scorer.parameters():
+            p.requires_grad_(False)
+        self.inp = nn.Linear(scorer.cfg.width + 7, hidden)
+        layer = nn.TransformerEncoderLayer(
+            hidden, heads, 2 * hidden, dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.attn = nn.TransformerEncoder(layer, 1, enable_nested_tensor=False)
+        self.out = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, 1))
+
+    def forward(self, traj: torch.Tensor, ctx: SelectionContext) -> torch.Tensor:
+        self.scorer.eval()
+        with torch.no_grad():
+            f = self.scorer.features(traj, ctx)
+        kin = kinematic_features(traj, torch.as_tensor(np.asarray(ctx.speed), dtype=torch.float32))
+        return self.out(self.attn(self.inp(torch.cat([f, kin], -1))))[..., 0]  # logits (B, K)
+
+    @torch.no_grad()
+    def failure_probability(self, candidates: Any, context: SelectionContext) -> np.ndarray:
+        self.eval()
+        traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32)
+        return torch.sigmoid(self(traj, context)).numpy().astype(np.float64)
+
+
+def save_module(module: nn.Module, directory: str | Path, meta: dict[str, Any]) -> Path:
+    """safetensors weights + JSON config (no pickle)."""
+    from safetensors.torch import save_file
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(d / "model.safetensors"))
+    (d / "config.json").write_text(json.dumps(meta, indent=1, default=str))
+    return d
+
+
+def load_scorer(directory: str | Path) -> SceneScorer:
+    from safetensors.torch import load_file
+
+    d = Path(directory)
+    if not (d / "config.json").exists():
+        raise ConfigError(f"{str(d)!r} is not a scorer checkpoint")
+    meta = json.loads((d / "config.json").read_text())
+    model = SceneScorer(ScorerConfig(**meta["config"]))
+    model.load_state_dict(load_file(str(d / "model.safetensors")))
+    return model
+
+
+def load_gate(directory: str | Path, scorer: SceneScorer) -> FeasibilityGate:
+    """A gate saved by :func:`save_module` on top of ``scorer`` (its frozen features)."""
+    from safetensors.torch import load_file
+
+    d = Path(directory)
+    if not (d / "config.json").exists() or not (d / "model.safetensors").exists():
+        raise ConfigError(f"{str(d)!r} is not a gate checkpoint (config.json + model.safetensors)")
+    meta = json.loads((d / "config.json").read_text())
+    gate = FeasibilityGate(scorer, hidden=int(meta.get("hidden", 256)))
+    gate.load_state_dict(load_file(str(d / "model.safetensors")))
+    return gate
