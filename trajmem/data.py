@@ -386,7 +386,9 @@ def write_trajectory_set(out: str | Path, trajectories: np.ndarray, **provenance
     path = Path(out)
     if path.suffix != ".npz":
         raise ConfigError(f"the output must be an .npz trajectory set, got {out!r}")
-    tmp = atomic.temp_sibling(path)
-    with open(tmp, "wb") as fh:
-        np.savez(fh, trajectories=trajectories, **provenance)
-    atomic.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, trajectories=trajectories, **provenance)
+
+    atomic.write_file(path, write)

@@ -115,11 +115,7 @@ def _write_atomic(path: str, text: str, storage_options: dict | None) -> None:
     if is_url(path):
         put(path, text.encode(), storage_options)
         return
-    target = Path(path)
-    tmp = atomic.temp_sibling(target)
-    tmp.write_text(text)
-    atomic.fsync_path(tmp)
-    atomic.replace(tmp, target)
+    atomic.write_text(path, text)
 
 
 def is_sharded(root: str | Path, storage_options: dict | None = None) -> bool:

@@ -16,7 +16,6 @@ refused. It is written to a temporary sibling and renamed into place.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ import torch
 from tqdm.auto import tqdm
 
 from trajmem.errors import ConfigError, FingerprintMismatchError
+from trajmem.storage import atomic
 
 FORMAT = "trajmem-feature-cache"
 VERSION = 1
@@ -94,8 +94,8 @@ def build_feature_cache(
     if len(set(ids)) != len(ids):
         raise ConfigError("sample ids of a feature cache must be unique")
     rng = np.random.default_rng(augment.seed)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+
+    def write(tmp: Path) -> None:
         with h5py.File(tmp, "w") as f:
             tok_ds = keep_ds = erase_ds = None
             for i in tqdm(range(len(ids)), desc="feature cache", disable=not progress):
@@ -117,10 +117,8 @@ def build_feature_cache(
             f.attrs["backbone"] = json.dumps(backbone.identity, sort_keys=True)
             f.attrs["backbone_fingerprint"] = backbone.fingerprint
             f.attrs["augment"] = json.dumps(augment.__dict__)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+
+    atomic.write_file(path, write)
     return path
 
 

@@ -22,6 +22,7 @@ from torch import nn
 
 import trajmem
 from trajmem.errors import ConfigError, FingerprintMismatchError, ShapeError
+from trajmem.storage import atomic
 
 COORD_SCALE = 64.0
 
@@ -200,9 +201,8 @@ class IntentPredictor:
 
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        tmp = d / ".model.safetensors.tmp"
-        save_file({k: v.detach().contiguous() for k, v in self.model.state_dict().items()}, str(tmp))
-        tmp.replace(d / "model.safetensors")
+        weights = {k: v.detach().contiguous() for k, v in self.model.state_dict().items()}
+        atomic.write_file(d / "model.safetensors", lambda p: save_file(weights, str(p)))
         meta = {
             "format": "trajmem-intent-predictor",
             "config": asdict(self.config),
@@ -212,8 +212,7 @@ class IntentPredictor:
             "backbone_pretrained": None if self.backbone is None else bool(self.backbone.get("pretrained")),
             **self.extra,
         }
-        (d / ".config.json.tmp").write_text(json.dumps(meta, indent=1, default=str))
-        (d / ".config.json.tmp").replace(d / "config.json")
+        atomic.write_text(d / "config.json", json.dumps(meta, indent=1, default=str))
         return d
 
     @classmethod

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import ConfigError, StorageError
 from ..keys import check_normalization, normalize
+from ..storage import atomic
 from ..trajectory import as_trajectories
 from .base import CHANNELS, fingerprint_of
 
@@ -317,9 +318,7 @@ class TrajectoryEncoder:
         tensors.update(
             {f"decoder.{k}": v.detach().cpu().numpy() for k, v in self.decoder.state_dict().items()}
         )
-        tmp = directory / "model.safetensors.tmp"
-        save_file(tensors, str(tmp))
-        tmp.replace(directory / "model.safetensors")
+        atomic.write_file(directory / "model.safetensors", lambda p: save_file(tensors, str(p)))
         meta = {
             "class": "trajmem.encoders.TrajectoryEncoder",
             "version": IMPLEMENTATION_VERSION,
@@ -327,9 +326,7 @@ class TrajectoryEncoder:
             "fingerprint": self.fingerprint,
             **(extra or {}),
         }
-        tmpj = directory / "config.json.tmp"
-        tmpj.write_text(json.dumps(meta, indent=2))
-        tmpj.replace(directory / "config.json")
+        atomic.write_text(directory / "config.json", json.dumps(meta, indent=2))
         self.checkpoint = str(directory.resolve())
         return directory
 

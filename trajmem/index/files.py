@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from ..storage import atomic
 from ..storage.schema import BLOCK_BYTES, crc32c
 
 SIDECAR_FORMAT = "trajmem-index"
@@ -49,19 +50,6 @@ def _file_crc(path: Path) -> int:
 
 def _canonical(params: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(params, sort_keys=True, default=str))
-
-
-def _write_atomic(path: Path, write) -> None:
-    from ..storage import atomic
-
-    tmp = atomic.temp_sibling(path)  # process id and a random tag: unique across threads too
-    try:
-        write(tmp)
-        atomic.fsync_path(tmp)
-        atomic.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def load_index(directory: Path, spec: str, digest: str, params: dict[str, Any]):
@@ -110,7 +98,7 @@ def _save_index(directory: Path, spec: str, index: Any, digest: str, params: dic
         data = directory / f"{_slug(spec)}.faiss"
         import faiss
 
-        _write_atomic(data, lambda p: faiss.write_index(index.index, str(p)))
+        atomic.write_file(data, lambda p: faiss.write_index(index.index, str(p)))
         extra = {"factory": index.factory, "alpha": index.alpha}
     elif isinstance(index, ReducedIndex):
         data = directory / f"{_slug(spec)}.npz"
@@ -119,7 +107,7 @@ def _save_index(directory: Path, spec: str, index: Any, digest: str, params: dic
             with open(p, "wb") as f:
                 np.savez(f, mean=index.mean, components=index.components, z=index.z)
 
-        _write_atomic(data, write)
+        atomic.write_file(data, write)
         extra = {"alpha": index.alpha, "tuning": list(index.tuning)}
     else:
         return  # other indexes are cheap to rebuild and are not saved
@@ -137,7 +125,7 @@ def _save_index(directory: Path, spec: str, index: Any, digest: str, params: dic
         **extra,
     }
     side = directory / f"{_slug(spec)}.json"
-    _write_atomic(side, lambda p: p.write_text(json.dumps(meta, indent=1)))
+    atomic.write_file(side, lambda p: p.write_text(json.dumps(meta, indent=1)))
 
 
 def _read(spec: str, data: Path, meta: dict[str, Any]):

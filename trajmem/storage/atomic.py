@@ -1,4 +1,5 @@
-"""Crash-safe file operations: temporary siblings, fsync, atomic replace."""
+"""Crash-safe file operations: temporary siblings, fsync, atomic replace, and :func:`write_file`,
+the one helper every single-file writer of the library goes through."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import contextlib
 import os
 import shutil
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 TMP_TAG = ".trajmem-tmp-"
@@ -70,3 +72,24 @@ def replace(src: Path, dst: Path) -> None:
     """Atomically put ``src`` at ``dst`` (same directory) and make the rename durable."""
     os.replace(src, dst)
     fsync_dir(dst.parent)
+
+
+def write_file(path: str | Path, write: Callable[[Path], object]) -> None:
+    """Put a file at ``path`` atomically: ``write(tmp)`` fills a fresh temporary sibling, which
+    is synced and renamed over ``path``; a reader sees the old file or the new, never a part,
+    and a failed or killed write leaves no temporary behind (a killed one's is removed by the
+    next writer, :func:`remove_stale_temps`)."""
+    path = Path(path)
+    tmp = temp_sibling(path)  # process id and a random tag: unique across threads too
+    try:
+        write(tmp)
+        fsync_path(tmp)
+        replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text(path: str | Path, text: str) -> None:
+    """:func:`write_file` of a text (UTF-8)."""
+    write_file(path, lambda p: p.write_text(text, encoding="utf-8"))

@@ -116,10 +116,10 @@ def write_new(path: Path, header: Header, arrays: dict[str, tuple[np.ndarray, st
     import h5py
 
     atomic.remove_stale_temps(path)
-    tmp = atomic.temp_sibling(path)
     slot = max(1 << 16, 4 * len(header.to_json()) + (1 << 14))
-    try:
-        with h5py.File(tmp, "w", libver="earliest", locking=False, track_order=True) as f:
+
+    def write(tmp_path: Path) -> None:
+        with h5py.File(tmp_path, "w", libver="earliest", locking=False, track_order=True) as f:
             f.attrs["trajmem_format"] = FORMAT_NAME
             f.attrs["trajmem_format_version"] = FORMAT_VERSION
             hdr = f.create_dataset("header", shape=(2, slot), dtype=np.uint8, track_times=False)
@@ -139,12 +139,8 @@ def write_new(path: Path, header: Header, arrays: dict[str, tuple[np.ndarray, st
                 for s in range(0, len(arr), step):
                     e = min(s + step, len(arr))
                     dset[s:e] = arr[s:e]
-        atomic.fsync_path(tmp)
-        atomic.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
+
+    atomic.write_file(path, write)
 
 
 def _offsets(f, header: Header, where: str) -> dict[str, tuple[int, int, np.dtype, tuple[int, ...]]]:

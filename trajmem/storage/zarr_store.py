@@ -74,10 +74,8 @@ def pointer_doc(current: str, header: Header) -> bytes:
 
 
 def _write_root(path: Path, current: str, header: Header) -> None:
-    tmp = atomic.temp_sibling(path / ROOT_META)
-    tmp.write_bytes(pointer_doc(current, header))
-    atomic.fsync_path(tmp)
-    atomic.replace(tmp, path / ROOT_META)
+    doc = pointer_doc(current, header)
+    atomic.write_file(path / ROOT_META, lambda p: p.write_bytes(doc))
 
 
 def read_header(path: Path) -> tuple[Header, Path]:

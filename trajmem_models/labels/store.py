@@ -5,7 +5,6 @@ evaluator version). Written to a temporary sibling and renamed into place."""
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,6 +13,7 @@ import h5py
 import numpy as np
 
 from trajmem.errors import ConfigError
+from trajmem.storage import atomic
 
 from .pdm import FIELDS
 
@@ -37,8 +37,8 @@ class LabelSet:
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        try:
+
+        def write(tmp: Path) -> None:
             with h5py.File(tmp, "w") as f:
                 f.create_dataset("scene", data=np.array(self.scene, dtype=h5py.string_dtype()))
                 f.create_dataset("t", data=self.t)
@@ -51,10 +51,8 @@ class LabelSet:
                 f.attrs["format"] = FORMAT
                 f.attrs["version"] = VERSION
                 f.attrs["provenance"] = json.dumps(self.provenance, sort_keys=True)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+
+        atomic.write_file(path, write)
         return path
 
     @staticmethod

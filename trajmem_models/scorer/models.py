@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trajmem.errors import ConfigError, ShapeError
+from trajmem.storage import atomic
 
 HEADS = ("nc", "dac", "ttc", "c", "ep")
 
@@ -160,8 +161,9 @@ def save_module(module: nn.Module, directory: str | Path, meta: dict[str, Any]) 
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(d / "model.safetensors"))
-    (d / "config.json").write_text(json.dumps(meta, indent=1, default=str))
+    weights = {k: v.contiguous() for k, v in module.state_dict().items()}
+    atomic.write_file(d / "model.safetensors", lambda p: save_file(weights, str(p)))
+    atomic.write_text(d / "config.json", json.dumps(meta, indent=1, default=str))
     return d
 
 
