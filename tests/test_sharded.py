@@ -368,3 +368,37 @@ def test_sharded_search_with_the_reduced_index_on_each_shard(cluster, source, sy
     same = [np.array_equal(a, b) for a, b in zip(red.ids, exact.ids)]
     np.testing.assert_array_equal(red.scores[same], exact.scores[same])
     assert sorted(p.name for p in (tmp_path / "m").iterdir() if p.name.endswith(".indexes"))  # saved beside
+
+
+def test_the_manifest_names_the_query_shape_so_opening_reads_no_shard(tmp_path, monkeypatch):
+    """Format version 2: latent shape and normalisation in the manifest; a search needs no
+    shard header. A version-1 manifest (without them) is still read, from shard 0's header."""
+    from trajmem import sharded
+
+    s = trajmem.synth.generate(300, seed=42)
+    src = tmp_path / "src.zarr"
+    zarr.create_array(src, shape=s.future.shape, dtype="float32", chunks=(100, 8, 3))[:] = s.future
+    enc = trajmem.encoders.FourierEncoder()
+    build_sharded(src, enc, tmp_path / "m", shard_rows=100)
+    manifest = json.loads((tmp_path / "m" / "manifest.json").read_text())
+    assert manifest["version"] == 2 and manifest["normalization"] == "flat"
+    mem = trajmem.TrajectoryMemory.build(s.future, enc, progress=False)
+    assert tuple(manifest["latent_shape"]) == mem.latent_shape
+    q = trajmem.Query(enc.encode(s.future[:5]), enc.fingerprint)
+
+    def no_header(*a, **k):
+        raise AssertionError("opening a version-2 sharded memory read a shard header")
+
+    monkeypatch.setattr(sharded, "inspect", no_header)
+    got = ShardedMemory.open(tmp_path / "m").search(q, 7)
+    np.testing.assert_array_equal(got.ids, mem.search(q, 7).ids)
+    monkeypatch.undo()
+    del manifest["latent_shape"], manifest["normalization"]
+    manifest["version"] = 1
+    (tmp_path / "m" / "manifest.json").write_text(json.dumps(manifest))
+    old = ShardedMemory.open(tmp_path / "m").search(q, 7)
+    np.testing.assert_array_equal(old.ids, got.ids)
+    manifest["version"] = 3
+    (tmp_path / "m" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(trajmem.storage.UnsupportedVersionError, match="manifest version 3"):
+        ShardedMemory.open(tmp_path / "m")

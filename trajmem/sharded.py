@@ -47,12 +47,9 @@ from .index.base import SearchParams
 from .memory import PaddedResult, TrajectoryMemory
 from .query import Query
 from .result import SearchResult
-from .storage import atomic
+from .storage import atomic, inspect
 from .storage.fsspec_store import filesystem, is_url, put
-
-FORMAT = "trajmem-sharded"
-VERSION = 1
-MANIFEST = "manifest.json"
+from .storage.schema import MANIFEST, make_manifest, parse_manifest
 
 
 # -- the encoder as it travels to workers -----------------------------------------------------
@@ -175,7 +172,6 @@ def build_shard(
     its provenance beside it (``<shard>.source.json``, written after the shard). Idempotent: a
     complete shard whose provenance matches (same source, rows, encoder and row digest) is
     kept; any other (stale, damaged, half-written by a killed worker) is rebuilt."""
-    from .storage import inspect
 
     name = out.rstrip("/").rsplit("/", 1)[-1]
     arr = _open_source(source, component, storage_options)
@@ -254,17 +250,15 @@ def build_sharded(
             for a in args
         ]
         results = client.gather(futures)
-    manifest = {
-        "format": FORMAT,
-        "version": VERSION,
-        "fingerprint": encoder.fingerprint,
-        "encoder": spec["config"],
-        "n": n,
-        "shards": [
-            {"path": r["path"], "start": r["start"], "stop": r["stop"], "rows_sha256": r["rows_sha256"]}
-            for r in results
-        ],
-    }
+    info = inspect(join(root, results[0]["path"]), storage_options=storage_options)
+    manifest = make_manifest(
+        fingerprint=encoder.fingerprint,
+        encoder=spec["config"],
+        n=n,
+        latent_shape=info.latent_shape,
+        normalization=info.normalization,
+        shards=results,
+    )
     # written last: the memory exists from this instant
     _write_atomic(join(root, MANIFEST), json.dumps(manifest, indent=1), storage_options)
     built = sum(not r["skipped"] for r in results)
@@ -363,15 +357,7 @@ class ShardedMemory:
                 f"{root!r} has no {MANIFEST}: it is not a sharded memory, or its build did not "
                 "finish (run the build again: it resumes where it stopped)"
             )
-        try:
-            manifest = json.loads(_read_text(mpath, storage_options))
-        except ValueError as exc:
-            raise StorageError(f"{mpath!r} is not valid JSON ({exc})") from None
-        if manifest.get("format") != FORMAT:
-            raise StorageError(f"{str(mpath)!r} is not a trajmem sharded-memory manifest")
-        if int(manifest.get("version", -1)) != VERSION:
-            raise StorageError(f"{str(mpath)!r}: manifest version {manifest.get('version')} is not {VERSION}")
-        check_manifest(manifest, repr(mpath))
+        manifest = parse_manifest(_read_text(mpath, storage_options), repr(mpath))
         for s in manifest["shards"]:
             if not exists(join(root, s["path"]), storage_options):
                 raise StorageError(f"shard {s['path']} named by {mpath!r} is missing")
@@ -381,9 +367,9 @@ class ShardedMemory:
         return int(self.manifest["n"])
 
     def _shape_of_queries(self) -> tuple[tuple[int, int], str]:
-        if self._latent is None:
-            from .storage import inspect
-
+        if self._latent is None and "latent_shape" in self.manifest:  # version 2: in the manifest
+            self._latent = (tuple(self.manifest["latent_shape"]), self.manifest["normalization"])
+        if self._latent is None:  # a version-1 manifest: shard 0's header says
             info = inspect(join(self.root, self.shards[0]["path"]), storage_options=self.storage_options)
             self._latent = (info.latent_shape, info.normalization)
         return self._latent
@@ -448,37 +434,6 @@ class ShardedMemory:
             ]
             parts = self.client.gather(futs)
         return merge_topk(parts, int(k), self.fingerprint)
-
-
-def check_manifest(manifest: dict, where: str) -> None:
-    """The shards of a manifest tile rows ``0 … n`` exactly once, each named once; anything
-    else is refused by name (a shard listed twice would return its rows twice, a gap would
-    silently lose rows)."""
-    try:
-        n = int(manifest["n"])
-        shards = list(manifest["shards"])
-        spans = [(int(s["start"]), int(s["stop"]), str(s["path"])) for s in shards]
-        fp = manifest["fingerprint"]
-    except (KeyError, TypeError, ValueError) as exc:
-        raise StorageError(f"{where}: the manifest is incomplete ({exc!r})") from None
-    if not isinstance(fp, str) or not fp:
-        raise StorageError(f"{where}: the manifest names no encoder fingerprint")
-    if not spans:
-        raise StorageError(f"{where}: the manifest lists no shard")
-    paths = [p for _, _, p in spans]
-    twice = sorted({p for p in paths if paths.count(p) > 1})
-    if twice:
-        raise StorageError(f"{where}: shard(s) {twice} are listed more than once")
-    at = 0
-    for start, stop, path in sorted(spans):
-        if start != at:
-            what = f"rows {at}..{start - 1} are in no shard" if start > at else f"rows {start}.. overlap"
-            raise StorageError(f"{where}: {what} (shard {path} starts at {start})")
-        if stop <= start or "/" in path or path.startswith("."):
-            raise StorageError(f"{where}: shard entry {path!r} ({start}..{stop}) is invalid")
-        at = stop
-    if at != n:
-        raise StorageError(f"{where}: the shards cover rows 0..{at - 1}, the manifest says n = {n}")
 
 
 def merge_topk(parts: Sequence[PaddedResult], k: int, fingerprint: str) -> SearchResult:

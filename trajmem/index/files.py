@@ -20,10 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..storage import atomic
-from ..storage.schema import BLOCK_BYTES, crc32c
-
-SIDECAR_FORMAT = "trajmem-index"
-SIDECAR_VERSION = 1
+from ..storage.schema import BLOCK_BYTES, crc32c, make_sidecar, sidecar_matches
 
 
 def keys_digest(keys: np.ndarray) -> str:
@@ -61,12 +58,7 @@ def load_index(directory: Path, spec: str, digest: str, params: dict[str, Any]):
     try:
         meta = json.loads(side.read_text())
         data = directory / meta["file"]
-        fresh = (
-            meta.get("format") == SIDECAR_FORMAT
-            and meta.get("spec") == spec
-            and meta.get("keys_digest") == digest
-            and meta.get("params") == _canonical(params)
-        )
+        fresh = sidecar_matches(meta, spec=spec, digest=digest, params=_canonical(params))
         if not fresh:
             return None
         if _file_crc(data) != meta["crc32c"]:
@@ -111,21 +103,11 @@ def _save_index(directory: Path, spec: str, index: Any, digest: str, params: dic
         extra = {"alpha": index.alpha, "tuning": list(index.tuning)}
     else:
         return  # other indexes are cheap to rebuild and are not saved
-    from .. import __version__
-
-    meta = {
-        "format": SIDECAR_FORMAT,
-        "version": SIDECAR_VERSION,
-        "spec": spec,
-        "params": _canonical(params),
-        "keys_digest": digest,
-        "file": data.name,
-        "crc32c": _file_crc(data),
-        "trajmem_version": __version__,
-        **extra,
-    }
+    meta = make_sidecar(
+        spec=spec, params=_canonical(params), digest=digest, file=data.name, crc=_file_crc(data), extra=extra
+    )
     side = directory / f"{_slug(spec)}.json"
-    atomic.write_file(side, lambda p: p.write_text(json.dumps(meta, indent=1)))
+    atomic.write_text(side, json.dumps(meta, indent=1))
 
 
 def _read(spec: str, data: Path, meta: dict[str, Any]):

@@ -1,11 +1,24 @@
-"""One schema for memory files, whatever the container (HDF5 or zarr v3).
+"""The self-describing formats of trajmem, in one place: the memory header (whatever the
+container, HDF5 or zarr v3), the index sidecar and the sharded-memory manifest.
 
+**Memory.**
 A memory is the arrays ``keys (N, T·D)`` float32, ``trajectories (N, T, 3)`` float32,
 ``ids (N,)`` int64, optional ``counts (N,)`` int64 and metadata columns ``meta/<name> (N,)``
 (numbers, booleans, or unicode stored as ``(N, W)`` uint32 code points), plus a JSON header
 that describes them: format name and version, encoder config and fingerprint, latent shape,
 normalisation, key dtype, trajmem version, a lineage id and sequence number, and a CRC-32C
 of every block of rows of every array.
+
+**Index sidecar** (``<memory>.indexes/<slug>.json``, :mod:`trajmem.index.files`): format
+``trajmem-index`` version 1, the index spec, its build parameters, the digest of the keys it
+was built over, its data file's name and CRC-32C, the trajmem version, and the index's own
+facts (alpha, FAISS factory, tuning).
+
+**Shard manifest** (``<root>/manifest.json``, :mod:`trajmem.sharded`): format
+``trajmem-sharded`` version 2: encoder fingerprint and configuration, ``n``, latent shape and
+normalisation (so that opening a sharded memory reads no shard), and the shards (path, row
+range, SHA-256 of their trajectories). Version 1 (no latent shape or normalisation) is still
+read.
 """
 
 from __future__ import annotations
@@ -282,3 +295,131 @@ def make_header(mem: MemoryRecord, arrays: Mapping[str, tuple[np.ndarray, str]],
         trajmem_version=__version__,
         **extra,
     )
+
+
+# -- index sidecar ------------------------------------------------------------------------------
+SIDECAR_FORMAT = "trajmem-index"
+SIDECAR_VERSION = 1
+
+
+def make_sidecar(
+    *, spec: str, params: dict[str, Any], digest: str, file: str, crc: int, extra: dict[str, Any]
+) -> dict[str, Any]:
+    """The sidecar document of an index saved as ``file`` (its CRC-32C ``crc``)."""
+    from .. import __version__
+
+    return {
+        "format": SIDECAR_FORMAT,
+        "version": SIDECAR_VERSION,
+        "spec": spec,
+        "params": params,
+        "keys_digest": digest,
+        "file": file,
+        "crc32c": crc,
+        "trajmem_version": __version__,
+        **extra,
+    }
+
+
+def sidecar_matches(meta: dict[str, Any], *, spec: str, digest: str, params: dict[str, Any]) -> bool:
+    """Whether a sidecar describes an index of ``spec`` with ``params`` over keys ``digest``."""
+    return (
+        meta.get("format") == SIDECAR_FORMAT
+        and meta.get("spec") == spec
+        and meta.get("keys_digest") == digest
+        and meta.get("params") == params
+    )
+
+
+# -- shard manifest -----------------------------------------------------------------------------
+SHARDED_FORMAT = "trajmem-sharded"
+SHARDED_VERSION = 2
+SHARDED_READS = (1, 2)
+MANIFEST = "manifest.json"
+
+
+def make_manifest(
+    *,
+    fingerprint: str,
+    encoder: dict[str, Any],
+    n: int,
+    latent_shape: tuple[int, int],
+    normalization: str,
+    shards: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """The manifest document of a sharded memory (``shards``: path, start, stop, rows_sha256)."""
+    return {
+        "format": SHARDED_FORMAT,
+        "version": SHARDED_VERSION,
+        "fingerprint": fingerprint,
+        "encoder": encoder,
+        "n": int(n),
+        "latent_shape": [int(latent_shape[0]), int(latent_shape[1])],
+        "normalization": normalization,
+        "shards": [
+            {"path": s["path"], "start": s["start"], "stop": s["stop"], "rows_sha256": s["rows_sha256"]}
+            for s in shards
+        ],
+    }
+
+
+def parse_manifest(text: str, where: str) -> dict[str, Any]:
+    """A manifest document read from ``text``, its format, version and shard table checked."""
+    try:
+        manifest = json.loads(text)
+    except ValueError as exc:
+        raise StorageError(f"{where} is not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != SHARDED_FORMAT:
+        raise StorageError(f"{where} is not a trajmem sharded-memory manifest")
+    try:
+        version = int(manifest.get("version", -1))
+    except (TypeError, ValueError):
+        version = -1
+    if version not in SHARDED_READS:
+        raise UnsupportedVersionError(
+            f"{where}: manifest version {manifest.get('version')!r} is not one this trajmem reads "
+            f"{SHARDED_READS}"
+        )
+    if version >= 2:
+        try:
+            ls = manifest["latent_shape"]
+            manifest["latent_shape"] = [int(ls[0]), int(ls[1])]
+            if not isinstance(manifest["normalization"], str):
+                raise TypeError("normalization is not a string")
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise StorageError(
+                f"{where}: the manifest's latent shape or normalisation is bad ({exc!r})"
+            ) from None
+    check_manifest(manifest, where)
+    return manifest
+
+
+def check_manifest(manifest: dict, where: str) -> None:
+    """The shards of a manifest tile rows ``0 … n`` exactly once, each named once; anything
+    else is refused by name (a shard listed twice would return its rows twice, a gap would
+    silently lose rows)."""
+    try:
+        n = int(manifest["n"])
+        shards = list(manifest["shards"])
+        spans = [(int(s["start"]), int(s["stop"]), str(s["path"])) for s in shards]
+        fp = manifest["fingerprint"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StorageError(f"{where}: the manifest is incomplete ({exc!r})") from None
+    if not isinstance(fp, str) or not fp:
+        raise StorageError(f"{where}: the manifest names no encoder fingerprint")
+    if not spans:
+        raise StorageError(f"{where}: the manifest lists no shard")
+    paths = [p for _, _, p in spans]
+    twice = sorted({p for p in paths if paths.count(p) > 1})
+    if twice:
+        raise StorageError(f"{where}: shard(s) {twice} are listed more than once")
+    at = 0
+    for start, stop, path in sorted(spans):
+        if start != at:
+            what = f"rows {at}..{start - 1} are in no shard" if start > at else f"rows {start}.. overlap"
+            raise StorageError(f"{where}: {what} (shard {path} starts at {start})")
+        if stop <= start or "/" in path or path.startswith("."):
+            raise StorageError(f"{where}: shard entry {path!r} ({start}..{stop}) is invalid")
+        at = stop
+    if at != n:
+        raise StorageError(f"{where}: the shards cover rows 0..{at - 1}, the manifest says n = {n}")
