@@ -154,3 +154,30 @@ def test_canonical_rescore_refuses_rows_outside_the_memory(mem, bad_row):
     shortlist = np.array([0, 1, 2, bad_row])
     with pytest.raises(E.ConfigError, match=f"row {bad_row}, outside the memory's 50 rows"):
         canonical_topk(keys, [shortlist], keys[:1].astype(np.float64), np.arange(50), 3)
+
+
+def test_a_missing_optional_dependency_names_its_extra(monkeypatch, tmp_path, capsys):
+    """scikit-learn (reduced index, k-means without FAISS), matplotlib (plots) and FAISS are
+    extras: without them, a ConfigError names the extra to install, never an ImportError."""
+    import sys
+
+    import trajmem.construct
+    import trajmem.plots
+    from trajmem.errors import ConfigError
+
+    s = trajmem.synth.generate(300, seed=42)
+    mem = trajmem.TrajectoryMemory.build(s.future, trajmem.encoders.FourierEncoder(), progress=False)
+    for name in ("sklearn", "sklearn.decomposition", "sklearn.cluster", "matplotlib", "faiss"):
+        monkeypatch.setitem(sys.modules, name, None)  # import raises ImportError
+    with pytest.raises(ConfigError, match=r"trajmem\[reduced\]"):
+        mem.add_index("reduced", dim=8, directory=False)
+    with pytest.raises(ConfigError, match=r"trajmem\[reduced\]"):
+        trajmem.construct.kmeans_vocabulary(s.future, 4, backend="sklearn")
+    with pytest.raises(ConfigError, match=r"trajmem\[faiss\]"):
+        trajmem.construct.kmeans_vocabulary(s.future, 4, backend="faiss")
+    with pytest.raises(ConfigError, match=r"trajmem\[plots\]"):
+        trajmem.plots.plot_min_ade_vs_k({"a": ([1, 2], [1.0, 0.5])}, tmp_path / "p.png")
+    from trajmem.cli import main
+
+    assert main(["demo", "--n", "100", "--queries", "5", "--out", str(tmp_path), "--quiet"]) == 2
+    assert "trajmem[plots]" in capsys.readouterr().err

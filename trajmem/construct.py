@@ -124,7 +124,9 @@ def kmeans_vocabulary(
         except ImportError:
             use = "sklearn"
     if use == "faiss":
-        import faiss
+        from ._optional import require
+
+        faiss = require("faiss", "faiss", "k-means with backend='faiss'")
 
         km = faiss.Kmeans(x.shape[1], int(k), niter=niter, seed=seed, verbose=False, spherical=space == "key")
         km.train(x)
@@ -132,7 +134,9 @@ def kmeans_vocabulary(
         _, assign = km.index.search(x, 1)
         assign = assign[:, 0].astype(np.int64)
     elif use == "sklearn":
-        from sklearn.cluster import MiniBatchKMeans
+        from ._optional import require
+
+        MiniBatchKMeans = require("sklearn.cluster", "reduced", "k-means without FAISS").MiniBatchKMeans
 
         km = MiniBatchKMeans(
             n_clusters=int(k), random_state=seed, n_init=3, max_iter=niter * 4, batch_size=2048

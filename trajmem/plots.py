@@ -9,8 +9,9 @@ import numpy as np
 
 
 def _pyplot():
-    import matplotlib
+    from ._optional import require
 
+    matplotlib = require("matplotlib", "plots", "drawing a plot")
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 

@@ -72,8 +72,11 @@ def cmd_augment(args: Any) -> int:
 def cmd_coverage(args: Any) -> int:
     from tqdm.auto import tqdm
 
+    from .._optional import require
     from ..coverage import coverage_report
 
+    if args.plot:
+        require("matplotlib", "plots", "coverage --plot")  # said before any work
     queries = read_scenes(args.queries, args.split).future
     rows = []
     for m in tqdm(args.memories, desc="coverage", disable=args.quiet or args.json, leave=False):

@@ -69,7 +69,9 @@ class ReducedIndex:
         re-scored floats), and its α is multiplied by ``headroom`` (the tuning queries are a sample,
         and holdout rows are not the user's queries); ``tuning`` records every measured pair.
         """
-        from sklearn.decomposition import PCA
+        from .._optional import require
+
+        PCA = require("sklearn.decomposition", "reduced", "the reduced index").PCA
 
         n, d = keys.shape
         if dim is not None and (
