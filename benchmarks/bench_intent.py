@@ -32,8 +32,7 @@ from _common import print_table, write_json  # noqa: E402
 
 import trajmem  # noqa: E402
 from trajmem.cache import cache_dir  # noqa: E402
-from trajmem.query import OracleProducer  # noqa: E402
-from trajmem.producers import ConstantVelocityProducer
+from trajmem.producers import ConstantVelocityProducer, OracleProducer  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 KS = (1, 10, 50, 300)

@@ -24,8 +24,7 @@ from _common import RESULTS, print_table, write_json  # noqa: E402
 import trajmem  # noqa: E402
 from trajmem.cache import cache_dir  # noqa: E402
 from trajmem.plots import plot_candidates_bev, plot_min_ade_vs_k  # noqa: E402
-from trajmem.query import OracleProducer  # noqa: E402
-from trajmem.producers import ConstantVelocityProducer, MedoidProducer
+from trajmem.producers import ConstantVelocityProducer, MedoidProducer, OracleProducer  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 KS = (1, 5, 10, 50, 100, 200, 300)

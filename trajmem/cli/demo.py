@@ -50,8 +50,8 @@ def _demo_scenes(args):
 
 
 def cmd_demo(args: Any) -> int:
-    from ..memory import TrajectoryMemory
     from .._optional import require
+    from ..memory import TrajectoryMemory
     from ..plots import plot_candidates_bev, plot_min_ade_vs_k
 
     require("matplotlib", "plots", "trajmem demo (it draws its results)")  # said before any work
