@@ -30,7 +30,7 @@ from trajmem_models.losses import info_nce, intent_loss  # noqa: E402
 from trajmem_models.occlusion import occlusion_analysis  # noqa: E402
 from trajmem_models.training import IntentSamples, IntentTrainConfig, train_intent  # noqa: E402
 
-from .conftest import DATA_DIR  # noqa: E402
+from tests.conftest import DATA_DIR  # noqa: E402
 
 CROP = 32
 

@@ -22,7 +22,7 @@ from trajmem.errors import ConcurrentWriteError, ConfigError, StorageError
 from trajmem.storage import CorruptedFileError, ForeignFileError
 
 ENC = FourierEncoder(n_bands=4)
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CONTAINERS = ["h5", "zarr"]
 
 

@@ -16,7 +16,7 @@ from trajmem_models.labels import PDMEvaluator, Scene, load_scenes, pdm_score  #
 from trajmem_models.labels.store import LabelSet  # noqa: E402
 from trajmem_models.labels.tracker import reference, track  # noqa: E402
 
-from .conftest import DATA_DIR  # noqa: E402
+from tests.conftest import DATA_DIR  # noqa: E402
 
 SCENES = DATA_DIR / "scenes_nuscenes_mini"
 V = 10.0  # the ego's logged speed in the constructed scenes (m/s)
@@ -279,12 +279,12 @@ def test_builtin_evaluator_imports_neither_navsim_nor_nuplan():
         "import sys\n"
         "sys.modules['navsim'] = None\n"
         "sys.modules['nuplan'] = None\n"
-        "from tests.test_labels import CRUISE, straight_scene, label\n"
+        "from tests.trajmem_models.test_labels import CRUISE, straight_scene, label\n"
         "lab = label(straight_scene(), [CRUISE])\n"
         "assert lab.pdms[0, 0] > 0.9, lab\n"
         "assert not any(m.startswith(('navsim', 'nuplan')) for m in sys.modules if sys.modules[m])\n"
     )
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]

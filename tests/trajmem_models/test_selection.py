@@ -27,7 +27,7 @@ from trajmem_models.scorer import (  # noqa: E402
     two_phase,
 )
 
-from .conftest import DATA_DIR  # noqa: E402
+from tests.conftest import DATA_DIR  # noqa: E402
 
 
 def test_ranking_loss_on_known_inputs():

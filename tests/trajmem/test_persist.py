@@ -18,7 +18,7 @@ from trajmem.storage import CorruptedFileError, ForeignFileError, UnsupportedVer
 
 ENC = FourierEncoder()
 CONTAINERS = ["h5", "zarr"]
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def make_memory(n=600, seed=42, counts=False):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from .conftest import DATA_DIR, VENDOR
+from tests.conftest import DATA_DIR, VENDOR
 
 if not (VENDOR / "navsim").is_dir() or not (VENDOR / "nuplan-devkit").is_dir():
     pytest.skip(

@@ -132,7 +132,7 @@ def test_a_build_killed_inside_a_shard_resumes_with_every_row_once(source, synth
 
     src, traj = source
     root = tmp_path / "m"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     out = subprocess.run([sys.executable, "-c", KILLED_BUILD, src, str(root), str(at)], env=env)
     assert out.returncode == -9
     assert not (root / "manifest.json").exists()

@@ -15,7 +15,7 @@ import pytest
 
 import trajmem
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 WRITER = textwrap.dedent(
     """
