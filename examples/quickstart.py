@@ -4,7 +4,9 @@ import trajmem
 
 s = trajmem.synth.generate(20_000, seed=42)
 enc = trajmem.encoders.FourierEncoder()
-mem = trajmem.TrajectoryMemory.build(s.future, enc, metadata={"log": s.log, "scenario": s.scenario})
+mem = trajmem.TrajectoryMemory.build(
+    s.future, enc, metadata={"log": s.log, "scenario": s.scenario}, progress=False
+)
 
 held = trajmem.synth.generate(200, seed=7)
 for producer in (trajmem.producers.OracleProducer(enc), trajmem.producers.ConstantVelocityProducer(enc)):

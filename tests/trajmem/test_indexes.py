@@ -194,3 +194,44 @@ def test_cli_bench_reports_every_index(tmp_path, synth_set, capsys):
     assert [r["index"] for r in out] == ["flat", "reduced"]
     assert out[0]["recall"] == 1.0 and out[0]["identical"] == 1.0
     assert set(out[1]["latency_ms"]) == {"1", "4"} and out[1]["index_bytes"] < out[0]["index_bytes"]
+
+
+def test_every_index_takes_its_own_typed_search_parameters():
+    """Per-call parameters are one typed object (or a mapping of its fields) of the kind the
+    index takes; another kind, an unknown field or a bad value is refused by name. A larger
+    alpha never lowers recall, and the result never depends on a mapping versus an object."""
+    from trajmem.index import HNSWParams, IVFParams, SearchParams
+
+    s = trajmem.synth.generate(3000, seed=42)
+    enc = FourierEncoder()
+    mem = trajmem.TrajectoryMemory.build(s.future, enc, progress=False)
+    q = trajmem.ConstantVelocityProducer(enc).produce(trajmem.synth.generate(40, seed=7))
+    exact = mem.search(q, 30)
+    kinds = {
+        "reduced": (SearchParams, {"dim": 16, "alpha": 1.0, "directory": False}),
+        "faiss:IVF16,Flat": (IVFParams, {"directory": False}),
+        "faiss:HNSW16": (HNSWParams, {"directory": False}),
+    }
+    for spec, (kind, build) in kinds.items():
+        mem.add_index(spec, **build)
+        assert mem.index(spec).params_type is kind
+        low = mem.search(q, 30, index=spec, params=kind(alpha=1.0))
+        high = mem.search(q, 30, index=spec, params=kind(alpha=4.0))
+        as_map = mem.search(q, 30, index=spec, params={"alpha": 4.0})
+        np.testing.assert_array_equal(high.ids, as_map.ids)
+        assert recall_at_k(high.ids, exact.ids) >= recall_at_k(low.ids, exact.ids)
+        with pytest.raises(ConfigError, match="no search parameter"):
+            mem.search(q, 30, index=spec, params={"bogus": 1})
+    with pytest.raises(ConfigError, match="takes HNSWParams, got IVFParams"):
+        mem.search(q, 30, index="faiss:HNSW16", params=IVFParams(nprobe=2))
+    with pytest.raises(ConfigError, match="takes no search parameters"):
+        mem.search(q, 30, params=SearchParams(alpha=2.0))  # the exact index
+    for bad in (0.5, True, "2"):
+        with pytest.raises(ConfigError, match="alpha must be"):
+            SearchParams(alpha=bad)
+    with pytest.raises(ConfigError, match="nprobe must be"):
+        IVFParams(nprobe=0)
+    with pytest.raises(ConfigError, match="ef_search must be"):
+        HNSWParams(ef_search=2.5)
+    with pytest.raises(TypeError):
+        SearchParams(2.0)  # keyword-only

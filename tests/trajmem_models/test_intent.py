@@ -14,6 +14,7 @@ import torch.nn.functional as F  # noqa: E402
 from transformers import VJEPA2Config  # noqa: E402
 
 import trajmem  # noqa: E402
+from tests.conftest import DATA_DIR  # noqa: E402
 from trajmem.encoders import TrajectoryEncoder, TrajectoryEncoderConfig  # noqa: E402
 from trajmem.errors import ConfigError, FingerprintMismatchError  # noqa: E402
 from trajmem_models import backbones  # noqa: E402
@@ -29,8 +30,6 @@ from trajmem_models.intent import IntentBatch, IntentConfig, IntentPredictor  # 
 from trajmem_models.losses import info_nce, intent_loss  # noqa: E402
 from trajmem_models.occlusion import occlusion_analysis  # noqa: E402
 from trajmem_models.training import IntentSamples, IntentTrainConfig, train_intent  # noqa: E402
-
-from tests.conftest import DATA_DIR  # noqa: E402
 
 CROP = 32
 

@@ -9,6 +9,7 @@ pytest.importorskip("shapely")
 import torch.nn.functional as F  # noqa: E402
 
 import trajmem  # noqa: E402
+from tests.conftest import DATA_DIR  # noqa: E402
 from trajmem.errors import ConfigError, ShapeError  # noqa: E402
 from trajmem_models.planner import RetrievalPlanner  # noqa: E402
 from trajmem_models.scorer import (  # noqa: E402
@@ -26,8 +27,6 @@ from trajmem_models.scorer import (  # noqa: E402
     train_scorer,
     two_phase,
 )
-
-from tests.conftest import DATA_DIR  # noqa: E402
 
 
 def test_ranking_loss_on_known_inputs():

@@ -11,6 +11,7 @@ holds the true top-K, the result is bit-identical to exact search.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -41,6 +42,8 @@ class ReducedIndex:
     name: str = "reduced"
 
     tuning: tuple[dict, ...] = ()
+    #: per-call parameters: ``alpha`` (the shortlist is ``ceil(alpha·K)`` rows)
+    params_type: ClassVar[type[SearchParams]] = SearchParams
 
     @classmethod
     def build(

@@ -1,0 +1,90 @@
+"""Every code block of the user documents runs as written (README.md, docs/, the packages'
+READMEs): ``python`` blocks execute in order, one namespace per document; ``bash`` blocks run
+from the repository root (on ../shared/data, skipped without it); blocks marked ``template``
+(``bash template``, ``python template``) are not run, but every ``trajmem``/``trajmem-models``
+line of them must parse with the real command-line parser, and Python templates must compile."""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import DATA_DIR, REPO
+
+DOCS = [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md")), REPO / "trajmem_models" / "README.md"]
+FENCE = re.compile(r"^```(\w*)([^\n]*)\n(.*?)^```", re.S | re.M)
+
+
+def blocks(path: Path) -> list[tuple[str, bool, str, int]]:
+    """``(language, template, code, line)`` of every fenced block of a document."""
+    text = path.read_text()
+    out = []
+    for m in FENCE.finditer(text):
+        out.append((m.group(1), "template" in m.group(2), m.group(3), text[: m.start()].count("\n") + 1))
+    return out
+
+
+CASES = [
+    pytest.param(doc, i, id=f"{doc.relative_to(REPO)}:{line}")
+    for doc in DOCS
+    for i, (lang, _, _, line) in enumerate(blocks(doc))
+    if lang in ("python", "bash")
+]
+
+
+def _commands(code: str) -> list[list[str]]:
+    """The shell lines of a block (continuations joined, comments dropped), split into words."""
+    joined = re.sub(r"\\\n\s*", " ", code)
+    out = []
+    for line in joined.splitlines():
+        line = line.split(" #", 1)[0].strip()
+        if line and not line.startswith("#"):
+            for part in re.split(r"\s*&&\s*", line):
+                out.append(shlex.split(part))
+    return out
+
+
+def _parse(words: list[str]) -> None:
+    if words[0] == "trajmem":
+        from trajmem.cli import build_parser
+    elif words[0] == "trajmem-models":
+        from trajmem_models.cli import build_parser
+    else:
+        return
+    build_parser().parse_args(words[1:])  # SystemExit on a wrong command or flag
+
+
+@pytest.mark.parametrize(("doc", "index"), CASES)
+def test_code_block_runs_as_written(doc, index, tmp_path, monkeypatch):
+    all_blocks = blocks(doc)
+    lang, template, code, _ = all_blocks[index]
+    if lang == "bash":
+        if template:
+            for words in _commands(code):
+                _parse(words)
+            return
+        if "../shared/data" in code and not DATA_DIR.exists():
+            pytest.skip(f"the block reads ../shared/data, not found at {DATA_DIR}")
+        env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+        out = subprocess.run(["bash", "-euo", "pipefail", "-c", code], cwd=REPO, env=env,
+                             capture_output=True, text=True, timeout=600)  # fmt: skip
+        assert out.returncode == 0, f"{doc.name} block {index} failed:\n{out.stderr[-3000:]}"
+        return
+    if template:
+        compile(code, f"{doc}:{index}", "exec")
+        return
+    if "../shared/data" in code and not DATA_DIR.exists():
+        pytest.skip(f"the block reads ../shared/data, not found at {DATA_DIR}")
+    if "navsim" in code.lower():
+        pytest.importorskip("navsim", reason="NAVSIM's sources (../shared/vendor) are not on the path")
+    monkeypatch.chdir(REPO)  # documents name ../shared/data relative to the repository root
+    namespace: dict = {"__name__": f"doc_{doc.stem}"}
+    for lang_b, template_b, code_b, _ in all_blocks[: index + 1]:  # a document's blocks build on each other
+        if lang_b == "python" and not template_b:
+            exec(compile(code_b, f"{doc}:{index}", "exec"), namespace)
