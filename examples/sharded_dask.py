@@ -18,10 +18,8 @@ if __name__ == "__main__":  # Dask's worker processes import this file
     workers = int(sys.argv[1]) if len(sys.argv) > 1 else 2
     root = Path(tempfile.mkdtemp())
     s = trajmem.synth.generate(20_000, seed=42)
-    src = zarr.create_array(
-        root / "trajectories.zarr", shape=s.future.shape, dtype="float32", chunks=(5_000, 8, 3)
-    )
-    src[:] = s.future
+    src = root / "trajectories.zarr"  # the chunked array the workers read
+    zarr.create_array(src, shape=s.future.shape, dtype="float32", chunks=(5_000, 8, 3))[:] = s.future
     enc = trajmem.encoders.FourierEncoder()
     q = trajmem.OracleProducer(enc).produce(trajmem.synth.generate(32, seed=7))
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None, silence_logs=40)

@@ -19,7 +19,7 @@ from .errors import (
 )
 
 
-def as_float_array(x: object, name: str, dtype: type | None = np.float32) -> np.ndarray:
+def as_float_array(x: object, name: str, dtype: Any = np.float32) -> np.ndarray:
     """Convert ``x`` to a C-contiguous floating array, refusing non-numeric input.
 
     ``dtype=None`` keeps float32/float64 input as it is and widens anything else to float64.
@@ -77,7 +77,9 @@ def check_k(k: object, n: int, what: str = "len(memory)") -> int:
     return int(k)
 
 
-def as_query_batch(x: object, dim: int, *, latent_shape: tuple[int, int] | None = None, name: str = "query"):
+def as_query_batch(
+    x: object, dim: int, *, latent_shape: tuple[int, int] | None = None, name: str = "query"
+) -> np.ndarray:
     """A query batch ``(B, dim)`` (float32 or float64 as given): one row ``(dim,)`` or one latent
     ``latent_shape`` becomes a batch of one, ``(B, T, D)`` is flattened; refused by name when
     not real numbers, empty, of another dimension, or not finite. The one check every search

@@ -9,6 +9,7 @@ keeping provenance, so :mod:`trajmem.coverage` can tell which covers driving bes
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -85,7 +86,7 @@ def kmeans_vocabulary(
     *,
     seed: int = 42,
     space: str = "trajectory",
-    encoder=None,
+    encoder: Any = None,
     niter: int = 25,
     backend: str = "auto",
 ) -> Vocabulary:
@@ -130,7 +131,7 @@ def kmeans_vocabulary(
 
         km = faiss.Kmeans(x.shape[1], int(k), niter=niter, seed=seed, verbose=False, spherical=space == "key")
         km.train(x)
-        cent = km.centroids
+        cent = np.asarray(km.centroids, np.float32)
         _, assign = km.index.search(x, 1)
         assign = assign[:, 0].astype(np.int64)
     elif use == "sklearn":
@@ -142,7 +143,7 @@ def kmeans_vocabulary(
             n_clusters=int(k), random_state=seed, n_init=3, max_iter=niter * 4, batch_size=2048
         )
         assign = km.fit_predict(x).astype(np.int64)
-        cent = km.cluster_centers_.astype(np.float32)
+        cent = np.asarray(km.cluster_centers_, np.float32)
     else:
         raise ConfigError(f"backend must be 'auto', 'faiss' or 'sklearn', got {backend!r}")
     sizes = np.bincount(assign, minlength=k).astype(np.int64)

@@ -389,6 +389,6 @@ def write_trajectory_set(out: str | Path, trajectories: np.ndarray, **provenance
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
-            np.savez(fh, trajectories=trajectories, **provenance)
+            np.savez(fh, trajectories=trajectories, **provenance)  # type: ignore[arg-type]
 
     atomic.write_file(path, write)

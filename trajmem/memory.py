@@ -11,7 +11,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from .keys import check_normalization, normalize
 from .query import Query, query_keys
 from .result import PaddedResult, SearchResult
 from .snapshot import Snapshot, canonical_keys
+
+if TYPE_CHECKING:
+    from .storage import Info
 from .trajectory import as_trajectories, exact_dedup
 
 
@@ -43,6 +46,15 @@ class TrajectoryMemory:
     made elsewhere) or :meth:`load`. :meth:`search` returns the exact top-K by cosine with
     canonical scores. Searches are safe from many threads at once, also while :meth:`add` runs.
     """
+
+    _normalization: str
+    _latent_shape: tuple[int, int]
+    _fingerprint: str
+    _encoder_config: dict[str, Any] | None
+    _lock: threading.Lock
+    _origin: Any  # trajmem.storage.Origin | None: where this memory lives on disk
+    _indexes: AttachedIndexes
+    _store: Snapshot
 
     def __init__(self, *_: object, **__: object) -> None:
         raise TypeError(
@@ -292,7 +304,7 @@ class TrajectoryMemory:
         return mem
 
     @staticmethod
-    def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None):
+    def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) -> Info:
         """The header of a saved memory (:class:`trajmem.storage.Info`); no array is read."""
         from .storage import inspect
 
@@ -448,7 +460,7 @@ class TrajectoryMemory:
         """
         device = _tensor_device(query)
         if device is not None:
-            query = query.detach().cpu().numpy()
+            query = query.detach().cpu().numpy()  # type: ignore[union-attr]  # a torch tensor
         store = self._store
         q32 = self.query_keys(query, fingerprint=fingerprint, unchecked=unchecked)
         b, n = len(q32), len(store.ids)

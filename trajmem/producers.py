@@ -7,6 +7,7 @@ a learned intent predictor (``trajmem_models``) is one too.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -99,7 +100,7 @@ class ConstantVelocityProducer(_ExtrapolatingProducer):
     """Encodes the constant-velocity extrapolation of the ego history."""
 
     name = "constant_velocity"
-    extrapolate = staticmethod(lambda h, v, n: constant_velocity(h, v, n))
+    extrapolate = staticmethod(constant_velocity)
 
 
 def constant_turn_rate(
@@ -134,7 +135,7 @@ class ConstantTurnRateProducer(_ExtrapolatingProducer):
     """Encodes the constant-speed, constant-yaw-rate extrapolation of the ego history."""
 
     name = "constant_turn_rate"
-    extrapolate = staticmethod(lambda h, v, n: constant_turn_rate(h, v, n))
+    extrapolate = staticmethod(constant_turn_rate)
 
 
 def _batch_size(batch: Any) -> int:
@@ -198,7 +199,7 @@ def by_name(name: str, encoder: Any, memory: Any = None) -> QueryProducer:
     ``random`` draw from ``memory`` (a single memory)."""
     if name in ("medoid", "random") and memory is None:
         raise ConfigError(f"the {name} producer needs a single memory, not a sharded one")
-    makers = {
+    makers: dict[str, Callable[[], QueryProducer]] = {
         "oracle": lambda: OracleProducer(encoder),
         "constant_velocity": lambda: ConstantVelocityProducer(encoder),
         "constant_turn_rate": lambda: ConstantTurnRateProducer(encoder),

@@ -66,7 +66,7 @@ def query_keys(
                 "unchecked=True to skip the check); pass a trajmem.Query to carry it"
             )
         fp = fingerprint
-        lat = query
+        lat = query  # type: ignore[assignment]  # checked by as_query_batch below
     if fp is not None and fp != memory_fingerprint:
         raise FingerprintMismatchError(
             f"the query was made by encoder {fp} but the memory was built by "

@@ -68,6 +68,7 @@ def encoder_from_spec(spec: dict[str, Any]) -> Any:
     from .encoders import from_config
 
     cfg = dict(spec["config"])
+    enc: Any
     if spec.get("weights") is not None:
         from .encoders.transformer import TrajectoryEncoder, TrajectoryEncoderConfig
 
@@ -273,6 +274,7 @@ def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None
     """A shard, loaded once per worker process (keyed by its location and its root pointer,
     which names the current version: a rebuilt shard is loaded again)."""
     name, parent = path.rstrip("/").rsplit("/", 1)[-1], path.rstrip("/").rsplit("/", 1)[0]
+    key: tuple[str, str | None]
     try:
         key = (path, _pointer_of(path, storage_options))
     except FileNotFoundError:
@@ -343,7 +345,7 @@ class ShardedMemory:
         self.client = client
         self.fingerprint = manifest["fingerprint"]
         self.shards = manifest["shards"]
-        self._latent = None
+        self._latent: tuple[tuple[int, int], str] | None = None
 
     @classmethod
     def open(
@@ -368,7 +370,8 @@ class ShardedMemory:
 
     def _shape_of_queries(self) -> tuple[tuple[int, int], str]:
         if self._latent is None and "latent_shape" in self.manifest:  # version 2: in the manifest
-            self._latent = (tuple(self.manifest["latent_shape"]), self.manifest["normalization"])
+            ls = self.manifest["latent_shape"]
+            self._latent = ((int(ls[0]), int(ls[1])), str(self.manifest["normalization"]))
         if self._latent is None:  # a version-1 manifest: shard 0's header says
             info = inspect(join(self.root, self.shards[0]["path"]), storage_options=self.storage_options)
             self._latent = (info.latent_shape, info.normalization)
@@ -400,7 +403,7 @@ class ShardedMemory:
             fingerprint=fingerprint,
             unchecked=unchecked,
             memory_fingerprint=self.fingerprint,
-            latent_shape=tuple(latent_shape),
+            latent_shape=latent_shape,
             normalization=norm,
         )
         k = check_k(k, len(self))

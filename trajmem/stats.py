@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -113,7 +114,9 @@ def _greedy_distinct(pair_ade: np.ndarray, radius: float) -> int:
     return len(kept)
 
 
-def nearest_by_ade(memory_trajectories: np.ndarray, queries: np.ndarray, *, chunk: int = 2048):
+def nearest_by_ade(
+    memory_trajectories: np.ndarray, queries: np.ndarray, *, chunk: int = 2048
+) -> tuple[np.ndarray, np.ndarray]:
     """Brute-force nearest memory row by ADE (m) for each query: ``(rows (B,), ade (B,))``.
 
     Computed in memory-row chunks, never a full ``B × N × T`` array. Ties go to the lower row.
@@ -132,7 +135,7 @@ def nearest_by_ade(memory_trajectories: np.ndarray, queries: np.ndarray, *, chun
     return rows, best
 
 
-def neighbour_agreement(memory, query, ground_truth: object) -> dict[str, float]:
+def neighbour_agreement(memory: Any, query: Any, ground_truth: object) -> dict[str, float]:
     """Is a latent space fit for retrieval? For held-out queries (their ``Query`` and their
     ground-truth trajectories ``(B, T, 3)``): how often the nearest memory entry by key cosine
     is also the nearest by ADE (``agreement``; an ADE tie within 1 mm counts), the mean ADE (m)

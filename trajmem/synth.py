@@ -203,7 +203,7 @@ def generate(
     hist_idx = i0 + np.array([-15, -10, -5, 0])
     future = np.stack([ex[:, fut_idx], ey[:, fut_idx], eh[:, fut_idx]], axis=-1).astype(np.float32)
     history = np.stack([ex[:, hist_idx], ey[:, hist_idx], eh[:, hist_idx]], axis=-1).astype(np.float32)
-    acc_now = np.gradient(v, SIM_DT, axis=1)[:, i0]
+    acc_now = np.asarray(np.gradient(v, SIM_DT, axis=1))[:, i0]
     logs = np.array([f"synth-{i // max(int(windows_per_log), 1):05d}" for i in range(n)])
     return SynthSet(
         future=future,

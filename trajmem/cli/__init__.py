@@ -22,13 +22,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_WRITES = {"build": ("output",), "search": ("out",), "dedup": ("output",), "vocab": ("output",),
-           "augment": ("output",), "coverage": ("plot",)}  # fmt: skip
+_WRITES: dict[str, tuple[str, ...]] = {
+    "build": ("output",),
+    "search": ("out",),
+    "dedup": ("output",),
+    "vocab": ("output",),
+    "augment": ("output",),
+    "coverage": ("plot",),
+}
 
 
-def _check_outputs(args) -> None:
+def _check_outputs(args: argparse.Namespace) -> None:
     """Every file a command will write has an existing directory: said before any work."""
-    for attr in _WRITES.get(getattr(args, "command", None), ()):
+    for attr in _WRITES.get(str(getattr(args, "command", "")), ()):
         value = getattr(args, attr, None)
         if not value or "://" in str(value):
             continue

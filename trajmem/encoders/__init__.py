@@ -42,7 +42,7 @@ __all__ = [
 ]
 
 
-def from_config(config: dict):
+def from_config(config: dict) -> Encoder:
     """Rebuild an encoder from its ``config()`` (as recorded in a memory's header): the numpy
     encoders from their parameters, a learned one from its checkpoint."""
     from ..errors import ConfigError

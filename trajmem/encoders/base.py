@@ -55,7 +55,8 @@ def fingerprint_of(config: Mapping[str, Any], weights: Mapping[str, Any] | None 
     h = hashlib.sha256()
     h.update(b"trajmem-encoder\0")
     h.update(canonical_json(dict(config)).encode())
-    for name in sorted(weights or {}):
+    weights = weights or {}
+    for name in sorted(weights):
         arr = np.ascontiguousarray(np.asarray(weights[name]))
         h.update(b"\0" + name.encode() + b"\0" + str(arr.dtype).encode())
         h.update(canonical_json(list(arr.shape)).encode())

@@ -33,14 +33,10 @@ INCREMENT_UNIT = 2.0
 
 
 def _torch():
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - exercised only without the extra
-        raise ImportError(
-            "TrajectoryEncoder needs torch: install the CPU build first (pip install torch==2.13.0 on "
-            "these machines) and then trajmem[torch]"
-        ) from None
-    return torch
+    from .._optional import require
+
+    # install the CPU build first (pip install torch==2.13.0 here), then trajmem[torch]
+    return require("torch", "torch", "TrajectoryEncoder")
 
 
 @dataclass(frozen=True)
@@ -78,7 +74,7 @@ class TrajectoryEncoderConfig:
     @staticmethod
     def small(**overrides: Any) -> TrajectoryEncoderConfig:
         """A CPU-sized variant: width 128, 4 heads, 2 + 2 blocks."""
-        base = dict(width=128, depth=2, heads=4, decoder_depth=2)
+        base: dict[str, Any] = dict(width=128, depth=2, heads=4, decoder_depth=2)
         base.update(overrides)
         return TrajectoryEncoderConfig(**base)
 
@@ -108,7 +104,7 @@ def _modules(cfg: TrajectoryEncoderConfig):
     torch = _torch()
     nn = torch.nn
 
-    def blocks(depth: int) -> nn.Module:
+    def blocks(depth: int) -> Any:
         layer = nn.TransformerEncoderLayer(
             d_model=cfg.width,
             nhead=cfg.heads,
@@ -120,7 +116,7 @@ def _modules(cfg: TrajectoryEncoderConfig):
         )
         return nn.TransformerEncoder(layer, num_layers=depth, enable_nested_tensor=False)
 
-    class Encoder(nn.Module):
+    class Encoder(nn.Module):  # type: ignore[name-defined]  # torch is imported on use
         def __init__(self) -> None:
             super().__init__()
             self.register_buffer(
@@ -132,17 +128,17 @@ def _modules(cfg: TrajectoryEncoderConfig):
             self.blocks = blocks(cfg.depth)
             self.norm = nn.LayerNorm(cfg.width)
 
-        def features(self, xy: torch.Tensor) -> torch.Tensor:
+        def features(self, xy: Any) -> Any:
             s = xy * cfg.scale  # (N, T, C)
             arg = s[..., None] * self.freqs  # (N, T, C, B)
             four = torch.cat([torch.sin(arg), torch.cos(arg)], dim=-1).flatten(-2)
             return torch.cat([s, four], dim=-1)
 
-        def forward(self, xy: torch.Tensor) -> torch.Tensor:
+        def forward(self, xy: Any) -> Any:
             h = self.lift(self.features(xy)) + self.pos
             return self.norm(self.blocks(h))
 
-    class Decoder(nn.Module):
+    class Decoder(nn.Module):  # type: ignore[name-defined]
         def __init__(self) -> None:
             super().__init__()
             self.pos = nn.Parameter(torch.zeros(cfg.horizon, cfg.width))
@@ -153,7 +149,7 @@ def _modules(cfg: TrajectoryEncoderConfig):
             nn.init.zeros_(self.head.weight)  # start at the standstill, not at ±64 m per step
             nn.init.zeros_(self.head.bias)
 
-        def forward(self, z: torch.Tensor) -> torch.Tensor:
+        def forward(self, z: Any) -> Any:
             h = self.norm(self.blocks(z + self.pos))
             # the head and the running sum in float32 even under bf16 autocast: bf16 carries 8
             # bits, i.e. 0.25 m at 50 m, far coarser than the reconstruction error sought
@@ -164,7 +160,9 @@ def _modules(cfg: TrajectoryEncoderConfig):
     return Encoder(), Decoder()
 
 
-def reconstruction_loss(pred, target, weights: tuple[float, float, float, float] = (1.0, 2.0, 0.5, 0.2)):
+def reconstruction_loss(
+    pred: Any, target: Any, weights: tuple[float, float, float, float] = (1.0, 2.0, 0.5, 0.2)
+) -> tuple[Any, dict[str, Any]]:
     """``L_xy + 2·L_end + 0.5·L_vel + 0.2·L_acc`` for ``(N, T, 2)`` tensors in metres.
 
     Every term is a mean Euclidean distance (metres, not squared; ``sqrt(d² + 1e-6)`` for a

@@ -38,7 +38,8 @@ class AttachedIndexes:
         name = spec if name is None else str(name)
         if name == "flat":
             raise ConfigError("'flat' is the built-in exact index; give the new index another name")
-        digest = idx = None
+        digest: str | None = None
+        idx: Index | None = None
         if folder is not None:
             from .files import keys_digest, load_index
 
@@ -46,7 +47,7 @@ class AttachedIndexes:
             idx = load_index(folder, spec, digest, params)
         if idx is None:
             idx = build_index(spec, keys, params)
-            if folder is not None:
+            if folder is not None and digest is not None:
                 from .files import save_index
 
                 save_index(folder, spec, idx, digest, params)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, ClassVar, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -88,8 +88,11 @@ class Index(Protocol):
     :class:`Shortlists` (``B`` int64 row arrays, each holding the top-``k`` after
     ``row_filter``; ``likely`` optional)."""
 
-    name: str
-    params_type: ClassVar[type[SearchParams] | None]
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def params_type(self) -> type[SearchParams] | None: ...
 
     def shortlists(
         self,

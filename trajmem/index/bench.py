@@ -49,7 +49,7 @@ def _median_ms(fn, repeat: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def holdout_queries(mem, n: int = 64, *, seed: int = 42) -> tuple[np.ndarray, np.ndarray]:
+def holdout_queries(mem: Any, n: int = 64, *, seed: int = 42) -> tuple[np.ndarray, np.ndarray]:
     """``(keys (n, d), ids (n,))``: ``n`` memory rows (seeded) to use as queries that exclude
     themselves, when a user has no held-out queries of their own."""
     rng = np.random.default_rng(seed)
@@ -58,7 +58,7 @@ def holdout_queries(mem, n: int = 64, *, seed: int = 42) -> tuple[np.ndarray, np
 
 
 def bench_indexes(
-    mem,
+    mem: Any,
     specs: Sequence[str],
     queries: np.ndarray,
     k: int,
@@ -127,6 +127,6 @@ def _fields(params: Any) -> dict[str, Any]:
     """Per-call parameters as a plain dict for the report (a SearchParams or a mapping)."""
     if params is None:
         return {}
-    if is_dataclass(params):
+    if is_dataclass(params) and not isinstance(params, type):
         return {k: v for k, v in asdict(params).items() if v is not None}
     return dict(params)

@@ -80,8 +80,8 @@ def _dots64(
     parts = [rows] if n_threads <= 1 or len(rows) < 128 else np.array_split(rows, n_threads)
     if len(parts) > 1:
         with one_blas_thread() if not kernels.available() else nullcontext():
-            parts = thread_pool().map(lambda r: _dots64(keys, r, queries64, 1, block_rows), parts)
-            return np.concatenate(list(parts))
+            done = thread_pool().map(lambda r: _dots64(keys, r, queries64, 1, block_rows), parts)
+            return np.concatenate(list(done))
     fast = kernels.gather_dot64(keys, rows, queries64)
     if fast is not None:
         return fast
@@ -196,7 +196,7 @@ def _shared_dots(
             np.take(keys, r, axis=0, out=buf[:m], mode="clip")
             if centre is not None:
                 np.subtract(buf[:m], centre, out=buf[:m])
-                _row_sumsq(buf[:m], norms2[s : s + m])
+                _row_sumsq(buf[:m], norms2[s : s + m])  # type: ignore[index]  # set with centre
             np.dot(buf[:m], q_t, out=table[s : s + m])
 
     starts = np.arange(0, len(union), block)
@@ -239,7 +239,9 @@ def _centred_topk(
     centre = np.asarray(keys[sample], np.float64).mean(0).astype(keys.dtype)
     c64 = centre.astype(np.float64)
     c_norm = float(np.linalg.norm(c64))
-    s32, norms = _shared_dots(keys, union, queries64.astype(np.float32), n_threads, centre)
+    s32, norms_or_none = _shared_dots(keys, union, queries64.astype(np.float32), n_threads, centre)
+    assert norms_or_none is not None  # a centre was given
+    norms = norms_or_none
     kept = []
     for j, r in enumerate(rows):
         at = np.searchsorted(union, r)

@@ -49,7 +49,7 @@ def _canonical(params: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(params, sort_keys=True, default=str))
 
 
-def load_index(directory: Path, spec: str, digest: str, params: dict[str, Any]):
+def load_index(directory: Path, spec: str, digest: str, params: dict[str, Any]) -> Any:
     """The saved index ``spec`` if it was built over keys of ``digest`` with ``params``;
     ``None`` when it is absent, stale or damaged (the caller rebuilds it)."""
     side = directory / f"{_slug(spec)}.json"

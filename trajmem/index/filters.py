@@ -152,7 +152,7 @@ def _excluded_rows(ids: np.ndarray, value: object, batch: int) -> tuple[np.ndarr
         and len(value) == batch
         and all(np.ndim(v) == 1 for v in value)
     )
-    lists = list(value) if per_query else [value] * batch
+    lists: list[Any] = list(value) if per_query else [value] * batch  # type: ignore[call-overload]
     order = np.argsort(ids)
     sorted_ids = ids[order]
     out: list[np.ndarray | None] = []

@@ -56,7 +56,8 @@ class _Pool:
             e = np.empty(0, np.int64)
             return e, e, np.empty(0, np.float32)
         if len(self.parts) > 1:
-            self.parts = [tuple(np.concatenate(x) for x in zip(*self.parts))]
+            q, r, s = (np.concatenate(x) for x in zip(*self.parts))
+            self.parts = [(q, r, s)]
         return self.parts[0]
 
     def prune(self) -> None:

@@ -119,6 +119,7 @@ class ReducedIndex:
                 )
             pick = min(feasible, key=lambda t: t["cost"])
             dim, alpha = pick["dim"], pick["alpha"] if alpha is not None else pick["alpha"] * headroom
+        assert dim is not None and alpha is not None  # given, or chosen by the tuning above
         dim = int(dim)
         return cls(
             mean=mean,
@@ -202,7 +203,7 @@ def _tune(keys, comp, z, dims, k, queries, holdout, target, max_alpha, alpha, se
         if alpha is not None:
             a_use = float(alpha)
         else:
-            a_use = a_needed if a_needed <= max_alpha else None
+            a_use = a_needed if a_needed <= max_alpha else None  # type: ignore[assignment]
         m = int(np.ceil((a_use if a_use is not None else max_alpha) * k))
         out.append(
             {
@@ -216,5 +217,5 @@ def _tune(keys, comp, z, dims, k, queries, holdout, target, max_alpha, alpha, se
             }
         )
     if alpha is not None:
-        out = [t if t["recall"] >= target else {**t, "alpha": None} for t in out]
+        out = [t if t["recall"] >= target else {**t, "alpha": None} for t in out]  # type: ignore[dict-item]
     return tuple(out)

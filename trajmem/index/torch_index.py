@@ -85,7 +85,7 @@ class _TorchIndex:
     """What the torch indexes share: the device, the :class:`Index` protocol (numpy row
     numbers in and out) and the per-call ``alpha``. Subclasses score a block of queries."""
 
-    params_type = SearchParams
+    params_type: type[SearchParams] | None = SearchParams
     name = "torch"
     alpha = 2.0
 
@@ -149,10 +149,17 @@ class TorchFlatIndex(_TorchIndex):
     params_type = None
 
     def __init__(self, keys: np.ndarray, *, device: str = "cpu") -> None:
-        super().__init__(*keys.shape, device)
+        super().__init__(keys.shape[0], keys.shape[1], device)
         self.keys = self._keys_tensor(keys)
 
-    def shortlists(self, queries32, k, *, row_filter=None, params=None) -> Shortlists:
+    def shortlists(
+        self,
+        queries32: np.ndarray,
+        k: int,
+        *,
+        row_filter: RowFilter | None = None,
+        params: SearchParams | None = None,
+    ) -> Shortlists:
         if params is not None:
             raise ConfigError(f"the exact torch index takes no search parameters, got {params!r}")
         return super().shortlists(queries32, k, row_filter=row_filter)
@@ -206,8 +213,9 @@ class TorchBF16Index(_TorchIndex):
     def __init__(
         self, keys: np.ndarray, *, device: str = "cpu", alpha: float | None = None, seed: int = 42
     ) -> None:
-        super().__init__(*keys.shape, device)
-        self.alpha = 1.0 if _as_alpha(alpha) is None else float(alpha)
+        super().__init__(keys.shape[0], keys.shape[1], device)
+        a = _as_alpha(alpha)
+        self.alpha = 1.0 if a is None else a
         self._build_bf16(keys, self._dim, seed)
 
     def _build_bf16(self, keys: np.ndarray, dim: int | None, seed: int) -> None:
@@ -218,16 +226,18 @@ class TorchBF16Index(_TorchIndex):
         torch = self.torch
         mean = np.asarray(keys, np.float64).mean(0) if self.n <= 16384 else _chunked_mean(keys)
         self.mean = torch.as_tensor(mean.astype(np.float32), device=self.device)
-        self.basis = None
-        self._resid = None
+        self.basis: Any = None
+        self._resid: Any = None
         if dim is not None:
             self.basis = torch.as_tensor(_pca_basis(keys, mean, int(dim), seed), device=self.device)
-        width = self.d if self.basis is None else int(dim)
+        width = self.d if dim is None else int(dim)
         self._width = width
         scan = torch.zeros((self.n, width + _PAD), dtype=torch.bfloat16, device=self.device)
         var = torch.zeros(width, dtype=torch.float64, device=self.device)
         norms = torch.empty(self.n, dtype=torch.float32, device=self.device)
-        resid = None if self.basis is None else torch.empty(self.n, dtype=torch.float64, device=self.device)
+        resid: Any = (
+            None if self.basis is None else torch.empty(self.n, dtype=torch.float64, device=self.device)
+        )
         mean64 = torch.as_tensor(mean, device=self.device)
         for s in range(0, self.n, 4096):
             blk = torch.as_tensor(np.asarray(keys[s : s + 4096]), device=self.device)

@@ -124,8 +124,8 @@ def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) 
     ``path`` may be an fsspec URL (``storage_options`` go to fsspec)."""
     if fsspec_store.is_url(path):
         container_of(path)
-        h = fsspec_store.read_header(path, storage_options)
-        nbytes = fsspec_store.size(path, storage_options)
+        h = fsspec_store.read_header(str(path), storage_options)
+        nbytes = fsspec_store.size(str(path), storage_options)
     else:
         path = Path(path)
         h = read_header(path)
@@ -186,7 +186,7 @@ def save(
     if fsspec_store.is_url(path):
         container_of(path)
         arrays = memory_arrays(mem)
-        fsspec_store.write(path, make_header(mem, arrays), arrays, storage_options)
+        fsspec_store.write(str(path), make_header(mem, arrays), arrays, storage_options)
         return None
     container = container_of(path)
     path = Path(os.path.realpath(os.path.abspath(path)))  # through a symbolic link, to its target
@@ -258,11 +258,13 @@ def _save_locked(
         # complete, so the marker goes (a marker may only ever mean "never completed")
         (path / zarr_store.WRITING).unlink()
     where = repr(str(path))
+    ours = False
     if state == "memory":
+        assert current is not None  # _state gives the header of every "memory"
         here = origin is not None and origin.path == path
-        ours = here and (current.lineage, current.seq) == (origin.lineage, origin.seq)
+        ours = origin is not None and here and (current.lineage, current.seq) == (origin.lineage, origin.seq)
         if not ours and not overwrite:
-            if here and current.lineage == origin.lineage:
+            if origin is not None and here and current.lineage == origin.lineage:
                 raise ConcurrentWriteError(
                     f"{where} changed since this memory was loaded or saved (version {origin.seq} with "
                     f"{origin.n} rows then, version {current.seq} with {current.n} rows now: another writer "
@@ -279,7 +281,7 @@ def _save_locked(
             "pass overwrite=True to replace it"
         )
     arrays = memory_arrays(mem)
-    if state == "memory" and ours and origin.n <= len(mem):
+    if ours and origin is not None and current is not None and origin.n <= len(mem):
         done = _append(container, path, current, mem, arrays)
         if done is not None:
             return done
@@ -371,20 +373,19 @@ def load(
     ``verify`` checks every block checksum (turn it off only for speed). ``path`` may be an
     fsspec URL of a ``.zarr`` store."""
     url = fsspec_store.is_url(path)
-    path = path if url else Path(path)
     where = repr(str(path))
     container = container_of(path)
     try:
         if url:
             if mmap:
                 raise ConfigError("a memory at a URL cannot be memory-mapped; load it with mmap=False")
-            header, arrays = fsspec_store.read_arrays(path, storage_options)
+            header, arrays = fsspec_store.read_arrays(str(path), storage_options)
         elif container == "hdf5":
-            header, arrays = hdf5.read_arrays(path, mmap=True if mmap is None else mmap)
+            header, arrays = hdf5.read_arrays(Path(path), mmap=True if mmap is None else mmap)
         else:
             if mmap:
                 raise ConfigError("zarr stores cannot be memory-mapped; use an .h5 file for mmap=True")
-            header, arrays = zarr_store.read_arrays(path)
+            header, arrays = zarr_store.read_arrays(Path(path))
     except (StorageError, ConfigError):
         raise
     except Exception as exc:  # anything a damaged file can make a library raise

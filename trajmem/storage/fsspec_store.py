@@ -45,7 +45,7 @@ def options(url: str, storage_options: dict[str, Any] | None = None) -> dict[str
     return opts
 
 
-def filesystem(url: str, storage_options: dict[str, Any] | None = None):
+def filesystem(url: str, storage_options: dict[str, Any] | None = None) -> tuple[Any, str]:
     """``(fs, path)``: the fsspec file system of ``url`` and the path inside it."""
     try:
         import fsspec

@@ -199,7 +199,7 @@ def _read_open(f, fh, header: Header, where: str, mmap: bool) -> dict[str, np.nd
                 raise TruncatedFileError(
                     f"{where} is truncated: array {name!r} needs {need} bytes, the file has {size}"
                 )
-        arrays = {}
+        arrays: dict[str, np.ndarray] = {}
         for name, (off, _cap, dt, rs) in offsets.items():
             if name == "keys" and mmap:
                 arrays[name] = np.memmap(fh, dtype=dt, mode="r", offset=off, shape=(header.n, *rs))

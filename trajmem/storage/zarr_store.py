@@ -18,6 +18,7 @@ import os
 import shutil
 import uuid
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 
@@ -162,7 +163,7 @@ def _next_version(path: Path) -> str:
     return next_version([p.name for p in path.iterdir() if p.is_dir()] if path.exists() else [])
 
 
-def _open_group(vdir: Path, mode: str):
+def _open_group(vdir: Path, mode: Literal["r", "r+", "a", "w", "w-"]) -> Any:
     import zarr
     from zarr.storage import LocalStore
 
