@@ -161,7 +161,7 @@ SHARED_MIN_ROWS = 2048
 
 
 def _row_sumsq(x: np.ndarray, out: np.ndarray) -> None:
-    """``out[i] = Σⱼ x[i, j]²`` in x's dtype (np.vecdot where numpy has it: 1.5× einsum here)."""
+    """``out[i] = Σⱼ x[i, j]²`` in x's dtype (np.vecdot where numpy has it, faster than einsum)."""
     if hasattr(np, "vecdot"):
         np.vecdot(x, x, out=out)
     else:  # numpy < 2
@@ -226,8 +226,8 @@ def _centred_topk(
     keys): scores closer together than a float32 error bound of a unit key. The float32 pass
     scores ``k − c`` instead, ``c`` a centre of the rows, so each row's error bound shrinks with
     ``‖k − c‖`` (~10⁻³ for standstill keys) and only rows that can still reach the K-th go on to
-    the float64 pass. With the compiled kernel every row of the union goes to float64 at once:
-    8,350 rows for seven standstill queries at batch 256: 45–47 against 78–117 ms here."""
+    the float64 pass. With the compiled kernel every row of the union goes to float64 at once
+    (faster than the float32 pass there: docs/design/rescore.md)."""
     union = np.unique(np.concatenate(rows)) if union is None else union
     if kernels.available():  # float64 scores of every row cost what the float32 pass would
         s64 = _dots64(keys, union, queries64, n_threads).T

@@ -25,8 +25,8 @@ TUNE_DIMS = (16, 32, 64, 128, 256)
 #: Rows within this (relative) distance of the m-th projected score also join the shortlist,
 #: so duplicated keys tying at its edge are all re-scored and ties go to the lowest id.
 TIE_SLACK = 1e-6
-#: How much more a re-scored byte costs than a streamed one: measured here, the projected scan
-#: streams ~28 MB per ms while a re-scored 32 KB row (random gather, float64) takes ~8 µs.
+#: How much more a re-scored byte costs than a streamed one: a re-scored row is a random gather
+#: widened to float64, the projected scan a stream (the measurement: docs/design/rescore.md).
 RESCORE_WEIGHT = 12.0
 
 

@@ -306,9 +306,9 @@ class TorchBF16Index(_TorchIndex):
         c = srt[:, rank(k)]
         c_b = c.to(torch.bfloat16)
         qb[:, w] = -c_b
-        # one query: a matrix-vector product (70–77 ms here against 170–206 ms for a one-column
-        # matmul, N = 110,335); small batches: (N, d) @ (d, b) (its transpose used as a view)
-        # runs ~15 % faster than (b, d) @ (d, N); from ~128 queries the latter is faster
+        # one query: a matrix-vector product (a one-column matmul is ~2.5x slower); small batches:
+        # (N, d) @ (d, b) (its transpose used as a view) beats (b, d) @ (d, N) until ~128
+        # queries (measurements: docs/design/rescore.md)
         if len(qq) == 1:
             scores = torch.mv(self.scan, qb[0])[None]
         else:
