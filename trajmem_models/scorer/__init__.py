@@ -1,6 +1,23 @@
 """The selection stage of a retrieval planner: the scene scorer (a ``trajmem.Reranker``), the
 feasibility gate (a ``trajmem.Gate``), their losses (:mod:`.losses`) and their training
-(:mod:`.training`)."""
+(:mod:`.training`); the models and their checkpoints are in :mod:`.models`.
+
+Scorer: candidate features (an MLP over the 8 poses, x/y divided by 64) and an ego adapter
+(speed, command one-hot), then blocks of self-attention across the candidate set and
+cross-attention to scene tokens (any scene-token backbone), with heads for NC, DAC, TTC, C, EP
+and an aggregate. Loss ``L_comp + 0.5·L_rank``: ``L_comp`` is the binary cross-entropy of every
+head against its label (labels in {0, 0.5, 1}; the aggregate against PDMS; candidates that fail
+comfort weigh 5× in the C term), ``L_rank`` the listwise cross-entropy between the softmax of
+the aggregate at temperature 0.05 and the uniform distribution over the near-optimal candidates
+(PDMS within 0.02 of the best of the set).
+
+Gate: the scorer's frozen candidate features, 7 kinematic features (ego speed, the first two
+candidate speeds, signed and absolute initial speed mismatch, two finite-difference
+accelerations), candidate-set self-attention, hidden 256, dropout 0.1; loss weighted BCE
+(positive = failure, weight 8) + 0.3 × pairwise hinge ranking (margin 1.0) between failing and
+passing candidates of a set. A candidate fails when it fails a multiplicative metric
+(NC < 1 or DAC < 1).
+"""
 
 from .losses import failures, gate_loss, ranking_loss, scorer_loss
 from .models import (
