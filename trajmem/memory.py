@@ -20,26 +20,25 @@ from .encoders.base import Encoder, encode_batched
 from .errors import (
     ConfigError,
     FingerprintMismatchError,
-    InvalidKError,
     MissingFingerprintError,
     ShapeError,
-    StorageError,
 )
 from .index.attached import AttachedIndexes
 from .index.base import Index, SearchParams, as_params
 from .index.canonical import canonical_topk
 from .index.filters import RowFilter
 from .keys import check_normalization, normalize
+from .persistence import PersistentMemory
 from .query import Query, query_keys
 from .result import PaddedResult, SearchResult
 from .snapshot import Snapshot, canonical_keys
 
 if TYPE_CHECKING:
-    from .storage import Info
+    pass
 from .trajectory import as_trajectories, exact_dedup
 
 
-class TrajectoryMemory:
+class TrajectoryMemory(PersistentMemory):
     """A fixed memory of recorded trajectories ``(N, T, 3)`` and their unit keys ``(N, T·D)``.
 
     Build it with :meth:`build` (from trajectories and an encoder), :meth:`from_keys` (keys
@@ -220,96 +219,6 @@ class TrajectoryMemory:
         with self._lock:
             self._store = self._store.appended(new_keys, traj, ids=ids, metadata=metadata, counts=counts)
 
-    # -- persistence --------------------------------------------------------------------
-    def _record(self):
-        from .storage import MemoryRecord
-
-        s = self._store
-        return MemoryRecord(
-            keys=s.keys,
-            trajectories=s.trajectories,
-            ids=s.ids,
-            metadata=s.metadata,
-            counts=s.counts,
-            fingerprint=self._fingerprint,
-            latent_shape=self._latent_shape,
-            normalization=self._normalization,
-            encoder_config=self._encoder_config,
-        )
-
-    def save(
-        self,
-        path: str | Path,
-        *,
-        reserve: int | None = None,
-        storage_options: dict[str, Any] | None = None,
-        overwrite: bool = False,
-    ) -> None:
-        """Save to ``path`` (``.h5``/``.hdf5``: HDF5; ``.zarr``: zarr v3), atomically.
-
-        Saving again to the file this memory was loaded from or saved to, after :meth:`add`,
-        appends the new rows without rewriting the existing keys. ``reserve`` (HDF5) is the
-        room, in rows, kept for such appends (sparse on disk; default ``n/4 + 1024``).
-        A path that holds another memory, or this one changed by another writer since it was
-        loaded or saved, raises :class:`~trajmem.errors.ConcurrentWriteError` unless
-        ``overwrite=True`` (see :func:`trajmem.storage.save`; saves hold a writer lock).
-        ``path`` may also be an fsspec URL of a zarr store (``memory://…/m.zarr``,
-        ``s3://bucket/m.zarr``; ``storage_options`` go to fsspec), always written whole.
-        """
-        from .storage import save
-
-        with self._lock:
-            self._origin = save(
-                self._record(),
-                path,
-                origin=self._origin,
-                reserve=reserve,
-                storage_options=storage_options,
-                overwrite=overwrite,
-            )
-
-    @classmethod
-    def load(
-        cls,
-        path: str | Path,
-        *,
-        mmap: bool | None = None,
-        verify: bool = True,
-        storage_options: dict[str, Any] | None = None,
-    ) -> TrajectoryMemory:
-        """Load a memory saved by :meth:`save`, checking format, version, shapes and (unless
-        ``verify=False``) every block checksum. ``mmap`` (HDF5 only; its default) maps the keys
-        instead of reading them into memory. ``path`` may be an fsspec URL of a zarr store."""
-        from .storage import CorruptedFileError, load
-
-        record, origin = load(path, mmap=mmap, verify=verify, storage_options=storage_options)
-        try:
-            mem = cls._create(
-                record.keys,
-                record.trajectories,
-                fingerprint=record.fingerprint,
-                latent_shape=record.latent_shape,
-                normalization=record.normalization,
-                ids=record.ids,
-                metadata=record.metadata,
-                counts=record.counts,
-                encoder_config=record.encoder_config,
-                trusted=True,
-            )
-        except StorageError:
-            raise
-        except Exception as exc:
-            raise CorruptedFileError(f"{str(path)!r}: the arrays are inconsistent ({exc})") from None
-        mem._origin = origin
-        return mem
-
-    @staticmethod
-    def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) -> Info:
-        """The header of a saved memory (:class:`trajmem.storage.Info`); no array is read."""
-        from .storage import inspect
-
-        return inspect(path, storage_options=storage_options)
-
     # -- properties ---------------------------------------------------------------------
     def __len__(self) -> int:
         return len(self._store.ids)
@@ -465,19 +374,7 @@ class TrajectoryMemory:
         q32 = self.query_keys(query, fingerprint=fingerprint, unchecked=unchecked)
         b, n = len(q32), len(store.ids)
         row_filter = store.row_filter(exclude, b)
-        if row_filter is None:
-            k = check_k(k, n)
-        else:
-            if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
-                raise InvalidKError(f"k must be an integer, got {k!r}")
-            avail = row_filter.available(n, b)
-            worst = int(avail.argmin())
-            if k < 1 or k > avail[worst]:
-                raise InvalidKError(
-                    f"k={k} is outside 1..{int(avail[worst])}: after exclusions query {worst} "
-                    f"can return only {int(avail[worst])} of the memory's {n} rows"
-                )
-            k = int(k)
+        k = check_k(k, n) if row_filter is None else row_filter.check_k(k, n, b)
         if chunk_rows is not None and (
             isinstance(chunk_rows, bool) or not isinstance(chunk_rows, (int, np.integer)) or chunk_rows < 1
         ):

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import MetadataError, ShapeError
+from ..errors import InvalidKError, MetadataError, ShapeError
 
 #: The keys of ``exclude`` that name memory ids rather than a metadata column.
 ID_EXCLUDE_KEYS = ("id", "ids")
@@ -88,6 +88,20 @@ class RowFilter:
     def available(self, n: int, batch: int) -> np.ndarray:
         """``(B,)`` number of rows each query may still return."""
         return np.array([n - int(self.excluded_mask(b, n).sum()) for b in range(batch)])
+
+    def check_k(self, k: object, n: int, batch: int) -> int:
+        """``k`` as an int every query of the batch can reach over ``n`` rows after the
+        exclusions (:class:`InvalidKError` naming the worst query otherwise)."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+            raise InvalidKError(f"k must be an integer, got {k!r}")
+        avail = self.available(n, batch)
+        worst = int(avail.argmin())
+        if k < 1 or k > avail[worst]:
+            raise InvalidKError(
+                f"k={k} is outside 1..{int(avail[worst])}: after exclusions query {worst} "
+                f"can return only {int(avail[worst])} of the memory's {n} rows"
+            )
+        return int(k)
 
 
 def compile_exclude(
