@@ -7,9 +7,8 @@ warm-up, the weights of the lowest validation ADE kept, seed 42 for Python, nump
 
 from __future__ import annotations
 
-import copy
-import random
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -67,23 +66,16 @@ class TrainResult:
 
 
 def bf16_supported(device: str) -> bool:
-    torch = _torch()
-    dev = torch.device(device)
-    if dev.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    if dev.type == "cpu":
-        try:
-            return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-        except AttributeError:  # pragma: no cover
-            return False
-    return False
+    """Whether ``device`` trains in bf16 natively (:func:`trajmem.torch_runtime.bf16_supported`)."""
+    from ..torch_runtime import bf16_supported as supported
+
+    return supported(device)
 
 
 def seed_everything(seed: int) -> None:
-    torch = _torch()
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002 - seeds code that still uses the legacy global RNG
-    torch.manual_seed(seed)
+    from ..torch_runtime import seed_everything as seed_all
+
+    seed_all(seed)
 
 
 def ade_fde(pred: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,30 +101,45 @@ def train_autoencoder(
     encoder: TrajectoryEncoder | None = None,
     device: str = "cpu",
     checkpoint_dir: str | Path | None = None,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    on_epoch_end: Callable[[dict[str, float]], None] | None = None,
     progress: bool = True,
 ) -> TrainResult:
     """Train encoder + decoder to reconstruct ``train`` ``(N, 8, 3|2)``; keep the weights of
-    the lowest ADE on ``val`` (held-out logs). Saves them to ``checkpoint_dir`` if given."""
+    the lowest ADE on ``val`` (held-out logs). Saves them to ``checkpoint_dir`` if given.
+
+    ``device``: ``"cpu"``, ``"cuda[:n]"`` or ``"auto"``; bf16 autocast where it supports it
+    (``TrainConfig.amp``), recorded in the checkpoint. Under ``torchrun`` every process trains
+    on its share of each epoch (a ``DistributedSampler``; ``batch_size`` per process) in DDP,
+    NCCL on CUDA, gloo on the CPU; rank 0 evaluates, logs and saves. ``run_dir`` (default
+    ``checkpoint_dir/train-state``) receives a training state after every epoch (model,
+    optimizer, step, best weights, RNG states); ``resume=True`` continues from the newest one
+    there, exactly as the uninterrupted run would have. ``on_epoch_end(record)`` is called on
+    every process after each epoch with its history record.
+    """
     torch = _torch()
     from tqdm.auto import tqdm
 
+    from .. import torch_runtime as rt
+
     tc = train_config or TrainConfig()
-    seed_everything(tc.seed)
-    enc = encoder or TrajectoryEncoder(config or TrajectoryEncoderConfig(), seed=tc.seed, device=device)
+    dev = rt.resolve_device(device)
+    world = rt.init_distributed(dev)
+    rt.seed_everything(tc.seed)
+    enc = encoder or TrajectoryEncoder(config or TrajectoryEncoderConfig(), seed=tc.seed, device=str(dev))
+    enc.to(dev)
     cfg = enc.cfg
     tr = as_trajectories(train, "train", horizon=cfg.horizon)
     va = as_trajectories(val, "val", horizon=cfg.horizon)
     xy_tr = torch.from_numpy(np.ascontiguousarray(tr[..., : len(cfg.channels)]))
-    use_bf16 = tc.amp == "bf16" or (tc.amp == "auto" and bf16_supported(enc.device))
+    precision = rt.precision_for(dev, tc.amp)
     params = list(enc.encoder.parameters()) + list(enc.decoder.parameters())
+    net = rt.wrap_ddp(torch.nn.Sequential(enc.encoder, enc.decoder), dev)  # what DDP wraps
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
-    steps_per_epoch = max(1, -(-len(tr) // tc.batch_size))
-    total = (
-        tc.epochs * steps_per_epoch
-        if tc.max_steps is None
-        else min(tc.max_steps, tc.epochs * steps_per_epoch)
-    )
-    warm = steps_per_epoch
+    per_epoch = rt.steps_per_epoch(len(tr), tc.batch_size, world)
+    total = tc.epochs * per_epoch if tc.max_steps is None else min(tc.max_steps, tc.epochs * per_epoch)
+    warm = per_epoch
 
     def lr_at(step: int) -> float:
         if tc.schedule == "constant":
@@ -142,27 +149,43 @@ def train_autoencoder(
         frac = (step - warm) / max(1, total - warm)
         return tc.lr * 0.5 * (1 + np.cos(np.pi * min(frac, 1.0)))
 
-    result = TrainResult(encoder=enc, amp="bf16" if use_bf16 else "off")
+    result = TrainResult(encoder=enc, amp="bf16" if precision == "bf16" else "off")
     result.untrained_val_ade = evaluate(enc, va)["ade"]
     best_state = None
-    rng = np.random.default_rng(tc.seed)
+    step, first_epoch = 0, 0
+    states = Path(run_dir) if run_dir is not None else None
+    if states is None and checkpoint_dir is not None:
+        states = Path(checkpoint_dir) / "train-state"
+    if resume:
+        last = None if states is None else rt.latest_state(states)
+        if last is None:
+            raise ConfigError(f"resume=True, but {str(states)!r} holds no training state to resume from")
+        st = rt.load_state(last, device=dev)
+        enc.encoder.load_state_dict(st["encoder"])
+        enc.decoder.load_state_dict(st["decoder"])
+        opt.load_state_dict(st["optimizer"])
+        step, first_epoch = int(st["step"]), int(st["epoch"]) + 1
+        best_state = st["best"]
+        result.history = list(st["history"])
+        result.best_epoch, result.best_val_ade = int(st["best_epoch"]), float(st["best_val_ade"])
+        result.untrained_val_ade = float(st["untrained_val_ade"])
     t0 = time.perf_counter()
-    step = 0
-    bar = tqdm(total=total, desc="train-encoder", unit="step", disable=not progress, leave=False)
-    stop = False
-    for epoch in range(tc.epochs):
+    bar = tqdm(
+        total=total, initial=step, desc="train-encoder", unit="step", disable=not (progress and world.main)
+    )
+    stop = step >= total
+    for epoch in range(first_epoch, tc.epochs):
+        if stop:
+            break
         enc.encoder.train()
         enc.decoder.train()
-        order = torch.from_numpy(rng.permutation(len(tr)))
         running, seen = 0.0, 0
-        for s in range(0, len(tr), tc.batch_size):
-            x = xy_tr[order[s : s + tc.batch_size]].to(enc.device)
+        for rows in rt.epoch_batches(len(tr), tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
+            x = xy_tr[torch.from_numpy(rows)].to(dev)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step)
-            with torch.autocast(
-                device_type=torch.device(enc.device).type, dtype=torch.bfloat16, enabled=use_bf16
-            ):
-                pred = enc.decoder(enc.encoder(x))
+            with rt.autocast(dev, precision):
+                pred = net(x)
             loss, _ = reconstruction_loss(pred.float(), x)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -178,35 +201,58 @@ def train_autoencoder(
                 break
         enc.invalidate_fingerprint()
         ev = evaluate(enc, va)
-        result.history.append(
-            {
-                "epoch": epoch,
-                "steps": step,
-                "train_loss": running / max(seen, 1),
-                "val_ade": ev["ade"],
-                "val_fde": ev["fde"],
-                "seconds": time.perf_counter() - t0,
-            }
-        )
+        record = {
+            "epoch": epoch,
+            "steps": step,
+            "train_loss": rt.all_reduce_mean(running / max(seen, 1), dev),
+            "val_ade": ev["ade"],
+            "val_fde": ev["fde"],
+            "seconds": time.perf_counter() - t0,
+        }
+        result.history.append(record)
         if ev["ade"] < result.best_val_ade:
             result.best_val_ade, result.best_epoch = ev["ade"], epoch
-            best_state = (copy.deepcopy(enc.encoder.state_dict()), copy.deepcopy(enc.decoder.state_dict()))
-        if stop:
-            break
+            best_state = {
+                "encoder": {k: v.detach().clone() for k, v in enc.encoder.state_dict().items()},
+                "decoder": {k: v.detach().clone() for k, v in enc.decoder.state_dict().items()},
+            }
+        if states is not None and world.main:
+            rt.save_state(
+                states / f"epoch-{epoch:04d}",
+                {
+                    "encoder": enc.encoder.state_dict(),
+                    "decoder": enc.decoder.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "step": step,
+                    "epoch": epoch,
+                    "best": best_state,
+                    "best_epoch": result.best_epoch,
+                    "best_val_ade": result.best_val_ade,
+                    "untrained_val_ade": result.untrained_val_ade,
+                    "history": result.history,
+                    "train_config": asdict(tc),
+                    "precision": precision,
+                },
+            )
+        if on_epoch_end is not None:
+            on_epoch_end(record)
     bar.close()
     if best_state is not None:
-        enc.encoder.load_state_dict(best_state[0])
-        enc.decoder.load_state_dict(best_state[1])
+        enc.encoder.load_state_dict(best_state["encoder"])
+        enc.decoder.load_state_dict(best_state["decoder"])
     enc.invalidate_fingerprint()
     result.seconds = time.perf_counter() - t0
     result.steps = step
-    if checkpoint_dir is not None:
+    if checkpoint_dir is not None and world.main:
         enc.save(
             checkpoint_dir,
             extra={
                 "training": {
                     **result.summary(),
                     "train_config": asdict(tc),
+                    "precision": precision,
+                    "device": str(dev),
+                    "world_size": world.size,
                     "n_train": len(tr),
                     "n_val": len(va),
                 }

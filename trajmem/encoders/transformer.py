@@ -256,6 +256,17 @@ class TrajectoryEncoder:
             self._fingerprint = fingerprint_of(self._identity(), self.encoder_weights())
         return self._fingerprint
 
+    def to(self, device: object) -> TrajectoryEncoder:
+        """Move the encoder and decoder to ``device`` (``"cpu"``, ``"cuda[:n]"``, ``"auto"``);
+        ``encode`` then runs there. Returns ``self``."""
+        from ..torch_runtime import resolve_device
+
+        dev = resolve_device(device)
+        self.encoder.to(dev)
+        self.decoder.to(dev)
+        self.device = str(dev)
+        return self
+
     def invalidate_fingerprint(self) -> None:
         """Call after changing weights in place (training does)."""
         self._fingerprint = None
@@ -268,8 +279,18 @@ class TrajectoryEncoder:
         idx = [CHANNELS.index(c) for c in self.cfg.channels]
         return np.ascontiguousarray(traj[..., idx])
 
-    def encode(self, trajectories: object, *, batch_size: int = 4096, progress: bool = False) -> np.ndarray:
-        """Latents ``(N, T, width)`` float32 of ``(N, T, 3|2)`` trajectories (metres)."""
+    def encode(
+        self,
+        trajectories: object,
+        *,
+        batch_size: int = 4096,
+        progress: bool = False,
+        device: object | None = None,
+    ) -> np.ndarray:
+        """Latents ``(N, T, width)`` float32 of ``(N, T, 3|2)`` trajectories (metres), on the
+        encoder's device (``device=`` moves it there first, :meth:`to`)."""
+        if device is not None:
+            self.to(device)
         return self._run(self._xy(trajectories), batch_size, progress, decode=False)
 
     def reconstruct(self, trajectories: object, *, batch_size: int = 4096) -> np.ndarray:
