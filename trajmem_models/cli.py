@@ -71,13 +71,9 @@ def cmd_train_intent(a) -> int:
     tr = np.where(s.sequence == a.train_seq)[0]
     va = np.where(s.sequence != a.train_seq)[0]
     cfg = (
-        IntentConfig.small(
-            scene_dim=cache.tokens.shape[-1], latent_dim=enc.latent_dim, use_images=not a.no_images
-        )
+        IntentConfig.small(scene_dim=cache.token_dim, latent_dim=enc.latent_dim, use_images=not a.no_images)
         if a.size == "small"
-        else IntentConfig(
-            scene_dim=cache.tokens.shape[-1], latent_dim=enc.latent_dim, use_images=not a.no_images
-        )
+        else IntentConfig(scene_dim=cache.token_dim, latent_dim=enc.latent_dim, use_images=not a.no_images)
     )
     r = train_intent(
         IntentSamples(ids=s.ids, history=s.history, command=s.command, future=s.future),

@@ -1,25 +1,29 @@
-"""Training the intent predictor against a frozen trajectory encoder, from cached scene tokens.
+"""Training the intent predictor (Stage 2) against a frozen trajectory encoder, from cached
+scene tokens.
 
-AdamW (lr 1e-5, weight decay 0.05), dropout 0.1 (in the model), bf16 autocast where the CPU or
-GPU supports it, gradient clipping 1.0, seed 42 (Python, numpy, torch), a progress bar with the
-running loss; each step draws, per sample, one of its cached views (clean or augmented, with
-the paired history poses masked). The state of best validation cosine (clean views) is kept.
-Under ``torchrun`` (DDP; gloo on the CPU) every process takes its share of each batch and the
-InfoNCE targets are gathered across processes; process 0 keeps the result.
+The paper's recipe by default: AdamW (lr 1e-5, weight decay 0.05), 8 samples per GPU, 10
+epochs, the last epoch's weights (``keep="best"``: the best validation cosine instead), dropout
+0.1 (in the model), gradient clipping 1.0, bf16 autocast where the device supports it, seed 42.
+Each step draws, per sample, one of its cached views (clean or augmented, with the paired
+history poses masked), from a generator seeded by (seed, epoch, rank). Under ``torchrun`` every
+process trains on its share of each epoch (a ``DistributedSampler``) in DDP — NCCL on CUDA,
+gloo on the CPU — and the InfoNCE targets are gathered across processes; rank 0 logs, shows
+progress and writes the training state after every epoch (``run_dir``; ``resume=True``
+continues exactly).
 """
 
 from __future__ import annotations
 
-import random
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from tqdm.auto import tqdm
 
+from trajmem import torch_runtime as rt
 from trajmem.errors import ConfigError, FingerprintMismatchError
 
 from .feature_cache import FeatureCache
@@ -29,21 +33,30 @@ from .losses import intent_loss
 
 @dataclass(frozen=True)
 class IntentTrainConfig:
+    """``batch_size`` per process; ``epochs`` over the training rows, or ``steps`` optimizer
+    steps in all where given (small data); ``eval_every`` steps (default: every epoch);
+    ``keep``: ``"last"`` (the paper's epoch-10 checkpoint) or ``"best"`` validation cosine."""
+
     lr: float = 1e-5
     weight_decay: float = 0.05
-    batch_size: int = 32
-    steps: int = 1000
+    batch_size: int = 8
+    epochs: int = 10
+    steps: int | None = None
     clip: float = 1.0
     amp: str = "auto"  # "auto" | "bf16" | "off"
-    eval_every: int = 50
+    eval_every: int | None = None
+    keep: str = "last"
     seed: int = 42
 
     def __post_init__(self) -> None:
         if self.amp not in ("auto", "bf16", "off"):
             raise ConfigError(f"amp must be 'auto', 'bf16' or 'off', got {self.amp!r}")
-        for name in ("batch_size", "steps", "eval_every"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.keep not in ("last", "best"):
+            raise ConfigError(f"keep must be 'last' or 'best', got {self.keep!r}")
+        for name in ("batch_size", "epochs", "steps", "eval_every"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
 
 
 @dataclass
@@ -73,28 +86,6 @@ class IntentTrainResult:
         }
 
 
-def _amp_enabled(mode: str) -> bool:
-    if mode == "off":
-        return False
-    if mode == "bf16":
-        return True
-    return (
-        torch.cuda.is_available()
-        and torch.cuda.is_bf16_supported()
-        or bool(
-            getattr(torch.backends, "mkldnn", None)
-            and torch.backends.mkldnn.is_available()
-            and torch.cpu._is_avx512_bf16_supported()
-        )
-    )
-
-
-def _world() -> tuple[int, int]:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
 @torch.no_grad()
 def validation_cosine(
     pred: IntentPredictor,
@@ -102,6 +93,7 @@ def validation_cosine(
     rows: np.ndarray,
     targets: torch.Tensor,
     cache: FeatureCache | None,
+    device: torch.device | str = "cpu",
 ) -> float:
     """Mean token-wise cosine between predictions (clean views) and targets of ``rows``."""
     model = pred.model
@@ -109,8 +101,10 @@ def validation_cosine(
     scene = None
     if pred.config.use_images:
         scene, _ = cache.get(cache.rows([samples.ids[i] for i in rows]), np.zeros(len(rows), np.int64))
-    out = model(torch.as_tensor(samples.history[rows]), torch.as_tensor(samples.command[rows]), scene)
-    return float(torch.nn.functional.cosine_similarity(out, targets[rows], dim=-1).mean())
+        scene = scene.to(device)
+    hist = torch.as_tensor(samples.history[rows], device=device)
+    out = model(hist, torch.as_tensor(samples.command[rows], device=device), scene)
+    return float(torch.nn.functional.cosine_similarity(out.float(), targets[rows].to(device), dim=-1).mean())
 
 
 def train_intent(
@@ -123,17 +117,20 @@ def train_intent(
     config: IntentConfig | None = None,
     train_config: IntentTrainConfig = IntentTrainConfig(),
     init: IntentPredictor | None = None,
+    device: str = "cpu",
+    run_dir: str | Path | None = None,
+    resume: bool = False,
     progress: bool = True,
 ) -> IntentTrainResult:
-    """Train (or continue ``init``) and return the predictor of best validation cosine."""
+    """Train (or continue ``init``) on ``device`` and return the predictor (the last epoch's, or
+    with ``keep="best"`` the best validation cosine's); see the module docstring."""
     tc = train_config
     fp = trajectory_encoder.fingerprint
     if init is not None:
         init.check_space(fp)
-    random.seed(tc.seed)
-    np.random.seed(tc.seed)  # noqa: NPY002  (legacy global state some user code still reads)
-    torch.manual_seed(tc.seed)
-    rank, world = _world()
+    dev = rt.resolve_device(device)
+    world = rt.init_distributed(dev)
+    rt.seed_everything(tc.seed)
     targets = torch.as_tensor(trajectory_encoder.encode(samples.future))  # frozen encoder: fixed targets
     if config is None:
         config = init.config if init is not None else IntentConfig.small()
@@ -144,10 +141,8 @@ def train_intent(
     if config.use_images:
         if cache is None:
             raise ConfigError("a predictor that uses images needs a feature cache")
-        if cache.tokens.shape[-1] != config.scene_dim:
-            raise ConfigError(
-                f"scene_dim {config.scene_dim} is not the cached tokens' {cache.tokens.shape[-1]}"
-            )
+        if cache.token_dim != config.scene_dim:
+            raise ConfigError(f"scene_dim {config.scene_dim} is not the cached tokens' {cache.token_dim}")
     backbone = None if cache is None or not config.use_images else cache.backbone
     pred = init or IntentPredictor.new(
         config,
@@ -156,52 +151,99 @@ def train_intent(
         backbone=backbone,
         backbone_fingerprint=None if backbone is None else cache.backbone_fingerprint,
     )
-    model = pred.model
-    ddp = world > 1
-    net = torch.nn.parallel.DistributedDataParallel(model) if ddp else model
+    model = pred.model.to(dev)
+    targets = targets.to(dev)
+    net = rt.wrap_ddp(model, dev)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    amp = _amp_enabled(tc.amp)
-    rng = np.random.default_rng(tc.seed)  # the same stream on every process
+    precision = rt.precision_for(dev, tc.amp)
     train_rows = np.asarray(train_rows)
-    init_cos = best_cos = validation_cosine(pred, samples, val_rows, targets, cache)
-    best_state = {k: v.clone() for k, v in model.state_dict().items()}
-    best_step, losses = 0, []
+    per_epoch = rt.steps_per_epoch(len(train_rows), tc.batch_size, world)
+    total = tc.steps if tc.steps is not None else tc.epochs * per_epoch
+    epochs = -(-total // per_epoch)
+    eval_every = tc.eval_every or per_epoch
+    init_cos = best_cos = validation_cosine(pred, samples, val_rows, targets, cache, dev)
+    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    best_step, step, first_epoch, losses = 0, 0, 0, []
+    states = None if run_dir is None else Path(run_dir)
+    if resume:
+        last = None if states is None else rt.latest_state(states)
+        if last is None:
+            raise ConfigError(f"resume=True, but {str(states)!r} holds no training state to resume from")
+        st = rt.load_state(last, device=dev)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        step, first_epoch = int(st["step"]), int(st["epoch"]) + 1
+        best_state, best_cos, best_step = st["best"], float(st["best_cos"]), int(st["best_step"])
+        init_cos, losses = float(st["initial_cos"]), list(st["losses"])
     t0 = time.perf_counter()
-    bar = tqdm(range(1, tc.steps + 1), desc="train-intent", disable=not progress or rank != 0)
-    for step in bar:
-        model.train()
-        batch = rng.choice(train_rows, size=min(tc.batch_size, len(train_rows)), replace=False)
-        batch = np.array_split(batch, world)[rank]
-        scene = keep = None
-        if config.use_images:
-            views = rng.integers(0, cache.n_views, size=len(batch))
-            scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)
-        with torch.autocast(
-            "cuda" if torch.cuda.is_available() else "cpu", dtype=torch.bfloat16, enabled=amp
-        ):
-            out = net(
-                torch.as_tensor(samples.history[batch]), torch.as_tensor(samples.command[batch]), scene, keep
-            )
-        loss, parts = intent_loss(out.float(), targets[batch])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.clip)
-        opt.step()
-        losses.append(parts)
-        if rank == 0:
+    bar = tqdm(total=total, initial=step, desc="train-intent", disable=not (progress and world.main))
+    for epoch in range(first_epoch, epochs):
+        if step >= total:
+            break
+        views_rng = np.random.default_rng([tc.seed, epoch, world.rank])
+        for idx in rt.epoch_batches(len(train_rows), tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
+            model.train()
+            batch = train_rows[idx]
+            scene = keep = None
+            if config.use_images:
+                views = views_rng.integers(0, cache.n_views, size=len(batch))
+                scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)
+                scene, keep = scene.to(dev), keep.to(dev)
+            hist = torch.as_tensor(samples.history[batch], device=dev)
+            command = torch.as_tensor(samples.command[batch], device=dev)
+            with rt.autocast(dev, precision):
+                out = net(hist, command, scene, keep)
+            loss, parts = intent_loss(out.float(), targets[torch.as_tensor(batch, device=dev)])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), tc.clip)
+            opt.step()
+            step += 1
+            losses.append(parts)
+            bar.update(1)
             bar.set_postfix(loss=f"{parts['total']:.4f}", best_val_cos=f"{best_cos:.4f}")
-        if step % tc.eval_every == 0 or step == tc.steps:
-            cos = validation_cosine(pred, samples, val_rows, targets, cache)
-            if cos > best_cos:
-                best_cos, best_step = cos, step
-                best_state = {k: v.clone() for k, v in model.state_dict().items()}
-    model.load_state_dict(best_state)
+            if step % eval_every == 0 or step == total:
+                cos = validation_cosine(pred, samples, val_rows, targets, cache, dev)
+                if cos > best_cos:
+                    best_cos, best_step = cos, step
+                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            if step >= total:
+                break
+        if states is not None and world.main:
+            rt.save_state(
+                states / f"epoch-{epoch:04d}",
+                {
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "step": step,
+                    "epoch": epoch,
+                    "best": best_state,
+                    "best_cos": best_cos,
+                    "best_step": best_step,
+                    "initial_cos": init_cos,
+                    "losses": losses,
+                    "train_config": asdict(tc),
+                    "precision": precision,
+                },
+            )
+    bar.close()
+    if tc.keep == "best":
+        model.load_state_dict(best_state)
+    model.to("cpu")  # checkpoints and queries on the host; move it for GPU inference
     pred.extra = {
-        "training": {"best_step": best_step, "best_val_cos": best_cos, "steps": tc.steps, **asdict(tc)}
+        "training": {
+            "best_step": best_step,
+            "best_val_cos": best_cos,
+            "steps": step,
+            "precision": precision,
+            "device": str(dev),
+            "world_size": world.size,
+            **asdict(tc),
+        }
     }
     return IntentTrainResult(
         predictor=pred,
-        steps=tc.steps,
+        steps=step,
         seconds=time.perf_counter() - t0,
         best_step=best_step,
         best_val_cos=best_cos,

@@ -111,10 +111,14 @@ def test_local_weights_random_fallback_and_unknown_names(tmp_path, monkeypatch):
 
 def test_view_masks_and_their_semantics():
     keep, erase = view_masks(4, AugmentConfig(n_augmented=200), np.random.default_rng(42))
-    assert keep[0].all() and erase[0, 0] == -1  # view 0 is the clean view
+    assert keep[0].all() and (erase[0] == -1).all()  # view 0 is the clean view
     masked = (~keep[1:]).sum(1)
     assert masked.max() <= 3 and masked.min() == 0
-    assert 0.2 < np.mean(masked > 0) < 0.4 and 0.1 < np.mean(erase[1:, 0] >= 0) < 0.3
+    erased = erase[1:, 0, 0] >= 0
+    assert 0.2 < np.mean(masked > 0) < 0.4 and 0.1 < np.mean(erased) < 0.3
+    # the paper's random erasing: each frame of an erased view has a box of its own
+    assert ((erase[1:][erased] >= 0).all(-1)).all()
+    assert all(len({tuple(b) for b in view}) == 4 for view in erase[1:][erased])
     px = torch.ones(4, 3, CROP, CROP)
     k = np.array([True, False, True, True])
     out = apply_view(px, k, np.array([-1.0, -1, -1, -1]))
@@ -242,8 +246,9 @@ def test_training_on_real_frames_lowers_the_loss_and_checkpoints_round_trip(
 
 
 def test_feature_cache_is_bound_to_its_backbone(cache, kitti):
-    assert cache.tokens.shape[:2] == (len(kitti.ids), 5) and cache.pretrained is False
-    assert (cache.frame_keep[:, 0]).all()  # the clean view
+    assert (len(cache), cache.n_views) == (len(kitti.ids), 5) and cache.pretrained is False
+    _, keep = cache.get(np.arange(len(cache)), np.zeros(len(cache), np.int64))
+    assert keep.all()  # the clean view
     with pytest.raises(FingerprintMismatchError, match="rebuild the cache"):
         FeatureCache(cache.path, backbone_fingerprint="sha256:" + "0" * 64)
     with pytest.raises(ConfigError, match="not in the feature cache"):
