@@ -92,8 +92,6 @@ def test_dataloader_workers_shards_and_bfloat16_return_the_same_tokens(tmp_path)
     )
     assert bf.token_dtype == "bfloat16"
     exact = bb.tokens(_pixels(int(rows[0]))[None])  # the clean view of the first row
-        torch.stack([_pixels(int(r)) for r in rows[:1]]).mean(0, keepdim=True).expand(1, 4, 3, 8, 8)[0]
-    )
     c, _ = bf.get(rows[:1], np.zeros(1, np.int64))
     torch.testing.assert_close(c[0], exact[0].to(torch.bfloat16).float(), rtol=0, atol=0)
     with pytest.raises(ConfigError, match="dtype must be"):
