@@ -155,15 +155,21 @@ def all_reduce_mean(value: float, device: object = "cpu") -> float:
     return float(t.item()) / world.size
 
 
-def wrap_ddp(model: Any, device: object) -> Any:
-    """``model`` in ``DistributedDataParallel`` when there are several processes, else itself."""
+def wrap_ddp(model: Any, device: object, *, find_unused_parameters: bool = True) -> Any:
+    """``model`` in ``DistributedDataParallel`` when there are several processes, else itself.
+
+    ``find_unused_parameters`` stays on by default: a model with parameters a configuration
+    leaves unused (an image branch without images) would otherwise never complete the gradient
+    bucket those share with used ones, and its gradients would silently not be averaged."""
     world = current_world()
     if not world.distributed:
         return model
     torch = _torch()
     dev = resolve_device(device)
     ids = [dev.index] if dev.type == "cuda" and dev.index is not None else None
-    return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    return torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=ids, find_unused_parameters=find_unused_parameters
+    )
 
 
 # -- batches ----------------------------------------------------------------------------------

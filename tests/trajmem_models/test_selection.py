@@ -19,6 +19,7 @@ from trajmem_models.scorer import (  # noqa: E402
     SelectionContext,
     SelectionData,
     SelectionTrainConfig,
+    failures,
     gate_loss,
     kinematic_features,
     ranking_loss,
@@ -69,8 +70,17 @@ def test_kinematic_features_and_schedule():
     traj[0, 0, :, 0] = torch.arange(1, 9) * 5.0  # 10 m/s
     f = kinematic_features(traj, torch.tensor([8.0]))[0, 0] * 10
     torch.testing.assert_close(f, torch.tensor([8.0, 10.0, 10.0, 2.0, 2.0, 4.0, 0.0]))
-    assert two_phase(0, 100, 0.6) < 1 and two_phase(30, 100, 0.6) == 1.0
-    assert two_phase(99, 100, 0.6) == pytest.approx(0.1, abs=0.01)
+    assert two_phase(0, 100, 5 / 8) == 0 and two_phase(61, 100, 5 / 8) == 0 and two_phase(62, 100, 5 / 8) == 1
+    tc = SelectionTrainConfig()  # the paper's scorer recipe
+    assert tc.epochs == (5, 3) and tc.batch_size == 32 and tc.weight_decay == 0.01
+    assert tc.rates(0) == (1e-5, 1e-4) and tc.rates(1) == (2e-6, 2e-5)
+    with pytest.raises(ConfigError, match="epochs must be"):
+        SelectionTrainConfig(epochs=(0, 0))
+    labels = {"nc": torch.tensor([[1.0, 0.0, 1.0]]), "dac": torch.tensor([[1.0, 1.0, 0.0]])}
+    assert failures(labels).tolist() == [[0.0, 0.0, 1.0]]  # the paper's gate: DAC failures
+    assert failures(labels, "nc+dac").tolist() == [[0.0, 1.0, 1.0]]
+    with pytest.raises(ConfigError, match="gate target"):
+        failures(labels, "ttc")
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +142,8 @@ def test_planner_end_to_end_on_a_real_scene(real_setup):
         tr, va, cfg=ScorerConfig(scene_dim=16, width=16, depth=1, heads=2), tc=tc, progress=False
     )
     assert info["val_selected_pdms"] >= info["initial"]
-    gate, _ = train_gate(scorer, tr, va, tc=tc, progress=False)
+    gate, g_info = train_gate(scorer, tr, va, tc=tc, device="cpu", progress=False)
+    assert g_info["target"] == "dac" and g_info["steps"] == 6 and info["device"] == "cpu"
     assert isinstance(scorer, trajmem.Reranker) and isinstance(gate, trajmem.Gate)
     ctx = SelectionContext(speed=win.speed, command=win.command, scene=tok)
     plan = RetrievalPlanner(producer, mem, k=40, scorer=scorer, gate=gate, tau=0.2).plan(win, ctx)

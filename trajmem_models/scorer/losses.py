@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from trajmem.errors import ShapeError
+from trajmem.errors import ConfigError, ShapeError
 
 from .models import HEADS
 
@@ -69,6 +69,16 @@ def gate_loss(
     return total, {"bce": float(bce.detach()), "rank": float(rank.detach()), "total": float(total.detach())}
 
 
-def failures(labels: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Failure of a multiplicative metric: NC < 1 or DAC < 1."""
-    return ((labels["nc"] < 1) | (labels["dac"] < 1)).float()
+#: What the gate learns to predict: ``"dac"`` (the paper's: leaving the drivable area) or
+#: ``"nc+dac"`` (either multiplicative metric failing).
+GATE_TARGETS = ("dac", "nc+dac")
+
+
+def failures(labels: dict[str, torch.Tensor], target: str = "dac") -> torch.Tensor:
+    """``(B, K)`` float: the gate's positives. ``target="dac"`` (the paper's gate): DAC < 1;
+    ``"nc+dac"``: NC < 1 or DAC < 1."""
+    if target == "dac":
+        return (labels["dac"] < 1).float()
+    if target == "nc+dac":
+        return ((labels["nc"] < 1) | (labels["dac"] < 1)).float()
+    raise ConfigError(f"gate target must be one of {GATE_TARGETS}, got {target!r}")

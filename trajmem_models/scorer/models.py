@@ -76,8 +76,9 @@ class SceneScorer(nn.Module):
 
     def features(self, traj: torch.Tensor, ctx: SelectionContext) -> torch.Tensor:
         """Candidate features ``(B, K, width)`` after the attention blocks."""
-        speed = torch.as_tensor(np.asarray(ctx.speed), dtype=torch.float32)
-        command = torch.as_tensor(np.asarray(ctx.command)).long()
+        dev = traj.device
+        speed = torch.as_tensor(ctx.speed, dtype=torch.float32, device=dev)
+        command = torch.as_tensor(ctx.command, device=dev).long()
         if traj.dim() != 4 or traj.shape[-2:] != (self.cfg.horizon, 3):
             raise ShapeError(f"candidates must be (B, K, {self.cfg.horizon}, 3), got {tuple(traj.shape)}")
         if speed.shape != (len(traj),) or not torch.isfinite(speed).all():
@@ -89,7 +90,7 @@ class SceneScorer(nn.Module):
         cmd = F.one_hot(command, 4).float()
         ego = self.ego_adapter(torch.cat([speed[:, None] / 10.0, cmd], -1))
         x = self.cand(_candidate_inputs(traj)) + ego[:, None]
-        mem = self.scene_in(torch.as_tensor(ctx.scene).float())
+        mem = self.scene_in(torch.as_tensor(ctx.scene, device=dev).float())
         return self.norm(self.blocks(x, mem))
 
     def forward(self, traj: torch.Tensor, ctx: SelectionContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -100,9 +101,10 @@ class SceneScorer(nn.Module):
     @torch.no_grad()
     def score(self, candidates: Any, context: SelectionContext) -> np.ndarray:
         self.eval()
-        traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32)
+        dev = next(self.parameters()).device
+        traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32, device=dev)
         logits, _ = self(traj, context)
-        return torch.sigmoid(logits[..., -1]).numpy().astype(np.float64)
+        return torch.sigmoid(logits[..., -1]).cpu().numpy().astype(np.float64)
 
 
 class FeasibilityGate(nn.Module):
@@ -125,14 +127,15 @@ class FeasibilityGate(nn.Module):
         self.scorer.eval()
         with torch.no_grad():
             f = self.scorer.features(traj, ctx)
-        kin = kinematic_features(traj, torch.as_tensor(np.asarray(ctx.speed), dtype=torch.float32))
+        kin = kinematic_features(traj, torch.as_tensor(ctx.speed, dtype=torch.float32, device=traj.device))
         return self.out(self.attn(self.inp(torch.cat([f, kin], -1))))[..., 0]  # logits (B, K)
 
     @torch.no_grad()
     def failure_probability(self, candidates: Any, context: SelectionContext) -> np.ndarray:
         self.eval()
-        traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32)
-        return torch.sigmoid(self(traj, context)).numpy().astype(np.float64)
+        dev = next(self.parameters()).device
+        traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32, device=dev)
+        return torch.sigmoid(self(traj, context)).cpu().numpy().astype(np.float64)
 
 
 def save_module(module: nn.Module, directory: str | Path, meta: dict[str, Any]) -> Path:

@@ -3,7 +3,6 @@ validation kept (:func:`train_scorer`, :func:`train_gate`)."""
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -13,35 +12,59 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from trajmem import torch_runtime as rt
+from trajmem.errors import ConfigError
+
 from .losses import failures, gate_loss, scorer_loss
 from .models import FeasibilityGate, SceneScorer, ScorerConfig, SelectionContext
 
-
 # -- training -----------------------------------------------------------------------------------
+Rate = float | tuple[float, float]
+
+
 @dataclass(frozen=True)
 class SelectionTrainConfig:
-    steps: int = 400
-    batch_size: int = 16
-    lr: float = 3e-4
-    ego_lr: float = 1e-4
-    weight_decay: float = 1e-2
-    warm_fraction: float = 0.6  # phase 1: warm-up then constant; phase 2: cosine decay to 10 %
+    """The paper's scorer recipe by default: ``epochs`` (5 + 3) in two phases, batch 32,
+    ``lr`` 1e-5 then 2e-6 (the ego adapter's ``ego_lr`` 1e-4 then 2e-5), AdamW with weight decay
+    0.01, clipping 1.0. A rate is one number for both phases or ``(phase 1, phase 2)``.
+    ``steps``: optimizer steps in all instead of epochs (small data; the phases keep their
+    share). ``eval_every`` steps (default: every epoch); the state of best validation is kept."""
+
+    epochs: tuple[int, int] = (5, 3)
+    batch_size: int = 32
+    lr: Rate = (1e-5, 2e-6)
+    ego_lr: Rate = (1e-4, 2e-5)
+    weight_decay: float = 0.01
+    steps: int | None = None
     clip: float = 1.0
-    eval_every: int = 50
+    eval_every: int | None = None
     seed: int = 42
 
+    def __post_init__(self) -> None:
+        e = self.epochs
+        if not (
+            isinstance(e, tuple) and len(e) == 2 and all(isinstance(x, int) and x >= 0 for x in e) and sum(e)
+        ):
+            raise ConfigError(f"epochs must be (phase 1, phase 2) non-negative integers, got {e!r}")
+        for name in ("batch_size", "steps", "eval_every"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
 
-def two_phase(step: int, total: int, warm_fraction: float) -> float:
-    """The learning-rate factor: linear warm-up over 5 % of the steps, constant to
-    ``warm_fraction``, then cosine decay to 0.1."""
-    w = max(1, int(0.05 * total))
-    if step < w:
-        return (step + 1) / w
-    p1 = int(warm_fraction * total)
-    if step < p1:
-        return 1.0
-    x = (step - p1) / max(1, total - p1)
-    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * x))
+    def rates(self, phase: int) -> tuple[float, float]:
+        """``(lr, ego_lr)`` of phase 0 or 1."""
+        pick = [r if isinstance(r, (int, float)) else r[phase] for r in (self.lr, self.ego_lr)]
+        return float(pick[0]), float(pick[1])
+
+
+#: The gate's recipe: AdamW lr 3e-4, weight decay 1e-3, the scorer's 8 epochs in one phase.
+GATE_TRAIN = SelectionTrainConfig(epochs=(8, 0), lr=3e-4, ego_lr=3e-4, weight_decay=1e-3)
+
+
+def two_phase(step: int, total: int, phase1_fraction: float) -> int:
+    """The phase (0 or 1) of optimizer step ``step`` of ``total`` when phase 1 takes the first
+    ``phase1_fraction`` of them."""
+    return 0 if step < round(phase1_fraction * total) else 1
 
 
 @dataclass
@@ -54,8 +77,18 @@ class SelectionData:
     command: torch.Tensor
     scene: torch.Tensor
 
-    def ctx(self, idx) -> SelectionContext:
+    def ctx(self, idx: Any) -> SelectionContext:
         return SelectionContext(speed=self.speed[idx], command=self.command[idx], scene=self.scene[idx])
+
+    def to(self, device: Any) -> SelectionData:
+        """The same sets with every tensor on ``device``."""
+        return SelectionData(
+            traj=self.traj.to(device),
+            labels={k: v.to(device) for k, v in self.labels.items()},
+            speed=torch.as_tensor(self.speed).to(device),
+            command=torch.as_tensor(self.command).to(device),
+            scene=torch.as_tensor(self.scene).to(device),
+        )
 
     def __len__(self) -> int:
         return len(self.traj)
@@ -73,53 +106,49 @@ def train_scorer(
     *,
     cfg: ScorerConfig,
     tc: SelectionTrainConfig = SelectionTrainConfig(),
+    device: str = "cpu",
     progress: bool = True,
 ) -> tuple[SceneScorer, dict[str, Any]]:
-    """Train the scorer; the state of best validation selected PDMS is kept."""
+    """Train the scorer on ``device``; the state of best validation selected PDMS is kept."""
     torch.manual_seed(tc.seed)
-    model = SceneScorer(cfg)
+    dev = rt.resolve_device(device)
+    model = SceneScorer(cfg).to(dev)
     ego = list(model.ego_adapter.parameters())
     ego_ids = {id(p) for p in ego}
+    lr, ego_lr = tc.rates(0)
     opt = torch.optim.AdamW(
         [
-            {"params": [p for p in model.parameters() if id(p) not in ego_ids], "lr": tc.lr},
-            {"params": ego, "lr": tc.ego_lr},
+            {"params": [p for p in model.parameters() if id(p) not in ego_ids], "lr": lr},
+            {"params": ego, "lr": ego_lr},
         ],
         weight_decay=tc.weight_decay,
     )
-    base = [g["lr"] for g in opt.param_groups]
+    val_d, train_d = val.to(dev), train.to(dev)
 
     def evaluate() -> float:
         model.eval()
         with torch.no_grad():
-            logits, _ = model(val.traj, val.ctx(slice(None)))
-        return selected_pdms(torch.sigmoid(logits[..., -1]).numpy(), val.labels["pdms"].numpy())
+            logits, _ = model(val_d.traj, val_d.ctx(slice(None)))
+        return selected_pdms(torch.sigmoid(logits[..., -1]).cpu().numpy(), val_d.labels["pdms"].cpu().numpy())
 
-    def batch_loss(idx):
-        logits, _ = model(train.traj[idx], train.ctx(idx))
-        return scorer_loss(logits, {k: v[idx] for k, v in train.labels.items()})[0]
+    def batch_loss(idx: torch.Tensor) -> torch.Tensor:
+        logits, _ = model(train_d.traj[idx], train_d.ctx(idx))
+        return scorer_loss(logits, {k: v[idx] for k, v in train_d.labels.items()})[0]
 
-    def schedule(step: int) -> None:
-        for g, lr in zip(opt.param_groups, base):
-            g["lr"] = lr * two_phase(step, tc.steps, tc.warm_fraction)
+    def schedule(phase: int) -> None:
+        for g, rate in zip(opt.param_groups, tc.rates(phase)):
+            g["lr"] = rate
 
-    fit = _fit(
-        model,
-        list(model.parameters()),
-        opt,
-        batch_loss,
-        evaluate,
-        len(train),
-        tc,
-        "train-scorer",
-        progress,
-        schedule,
-    )
+    fit = _fit(model, list(model.parameters()), opt, batch_loss, evaluate, len(train), tc, "train-scorer",
+               progress, schedule, dev)  # fmt: skip
+    model.to("cpu")
     return model, {
         "val_selected_pdms": fit["best"],
         "initial": fit["initial"],
         "best_step": fit["best_step"],
+        "steps": fit["steps"],
         "seconds": fit["seconds"],
+        "device": str(dev),
         **asdict(tc),
     }
 
@@ -127,38 +156,57 @@ def train_scorer(
 def _fit(
     module: nn.Module,
     params: list,
-    opt,
-    batch_loss,
-    evaluate,
+    opt: Any,
+    batch_loss: Any,
+    evaluate: Any,
     n_train: int,
     tc: SelectionTrainConfig,
     desc: str,
     progress: bool,
-    schedule=None,
+    schedule: Any,
+    device: Any,
 ) -> dict[str, Any]:
-    """The loop both selection models share: seeded batches, clipping, periodic validation, and
-    the state of best validation score restored at the end."""
-    rng = np.random.default_rng(tc.seed)
+    """The loop both selection models share: epochs of seeded batches in two phases (or
+    ``tc.steps`` in all), clipping, validation every epoch (or ``eval_every`` steps), and the
+    state of best validation restored at the end."""
+    per_epoch = rt.steps_per_epoch(n_train, tc.batch_size, rt.World())
+    n_epochs = sum(tc.epochs)
+    total = tc.steps if tc.steps is not None else n_epochs * per_epoch
+    frac = tc.epochs[0] / n_epochs
+    eval_every = tc.eval_every or per_epoch
     best = init = evaluate()
     best_state, best_step = {k: v.clone() for k, v in module.state_dict().items()}, 0
     t0 = time.perf_counter()
-    for step in tqdm(range(tc.steps), desc=desc, disable=not progress):
-        if schedule is not None:
-            schedule(step)
-        module.train()
-        idx = torch.as_tensor(rng.choice(n_train, size=min(tc.batch_size, n_train), replace=False))
-        loss = batch_loss(idx)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, tc.clip)
-        opt.step()
-        if (step + 1) % tc.eval_every == 0 or step + 1 == tc.steps:
-            v = evaluate()
-            if v > best:
-                best, best_step = v, step + 1
-                best_state = {k: t.clone() for k, t in module.state_dict().items()}
+    step, epoch = 0, 0
+    bar = tqdm(total=total, desc=desc, disable=not progress)
+    while step < total:
+        for rows in rt.epoch_batches(n_train, tc.batch_size, epoch=epoch, seed=tc.seed, world=rt.World()):
+            schedule(two_phase(step, total, frac))
+            module.train()
+            loss = batch_loss(torch.as_tensor(rows, device=device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, tc.clip)
+            opt.step()
+            step += 1
+            bar.update(1)
+            if step % eval_every == 0 or step == total:
+                v = evaluate()
+                if v > best:
+                    best, best_step = v, step
+                    best_state = {k: t.clone() for k, t in module.state_dict().items()}
+            if step >= total:
+                break
+        epoch += 1
+    bar.close()
     module.load_state_dict(best_state)
-    return {"best": best, "initial": init, "best_step": best_step, "seconds": time.perf_counter() - t0}
+    return {
+        "best": best,
+        "initial": init,
+        "best_step": best_step,
+        "steps": step,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def train_gate(
@@ -167,34 +215,49 @@ def train_gate(
     val: SelectionData,
     *,
     tau: float = 0.2,
-    tc: SelectionTrainConfig = SelectionTrainConfig(lr=3e-4, weight_decay=1e-3),
+    target: str = "dac",
+    tc: SelectionTrainConfig = GATE_TRAIN,
+    device: str = "cpu",
     progress: bool = True,
 ) -> tuple[FeasibilityGate, dict[str, Any]]:
-    """Train the gate (AdamW lr 3e-4, weight decay 1e-3, clipping 1.0); the state of best
-    validation recall of failures at ``tau`` plus utility (mean PDMS of the candidates kept) is kept."""
+    """Train the gate on ``device`` (AdamW lr 3e-4, weight decay 1e-3, clipping 1.0) to predict
+    ``target`` failures (``"dac"``, the paper's; or ``"nc+dac"``); the state of best validation
+    recall of failures at ``tau`` plus utility (mean PDMS of the candidates kept) is kept."""
     torch.manual_seed(tc.seed)
-    gate = FeasibilityGate(scorer)
+    dev = rt.resolve_device(device)
+    scorer.to(dev)
+    gate = FeasibilityGate(scorer).to(dev)
     params = [p for p in gate.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
-    fv = failures(val.labels).numpy()
+    opt = torch.optim.AdamW(params, lr=tc.rates(0)[0], weight_decay=tc.weight_decay)
+    val_d, train_d = val.to(dev), train.to(dev)
+    fv = failures(val_d.labels, target).cpu().numpy()
 
     def evaluate() -> float:
         gate.eval()
         with torch.no_grad():
-            p = torch.sigmoid(gate(val.traj, val.ctx(slice(None)))).numpy()
+            p = torch.sigmoid(gate(val_d.traj, val_d.ctx(slice(None)))).cpu().numpy()
         rejected = p > tau
         recall = (rejected & (fv > 0)).sum() / max(1, (fv > 0).sum())
         kept = ~rejected
-        utility = (val.labels["pdms"].numpy() * kept).sum() / max(1, kept.sum())
+        utility = (val_d.labels["pdms"].cpu().numpy() * kept).sum() / max(1, kept.sum())
         return float(recall + utility)
 
-    def batch_loss(idx):
-        logits = gate(train.traj[idx], train.ctx(idx))
-        return gate_loss(logits, failures({k: v[idx] for k, v in train.labels.items()}))[0]
+    def batch_loss(idx: torch.Tensor) -> torch.Tensor:
+        logits = gate(train_d.traj[idx], train_d.ctx(idx))
+        return gate_loss(logits, failures({k: v[idx] for k, v in train_d.labels.items()}, target))[0]
 
-    fit = _fit(gate, params, opt, batch_loss, evaluate, len(train), tc, "train-gate", progress)
+    def schedule(phase: int) -> None:
+        for g in opt.param_groups:
+            g["lr"] = tc.rates(phase)[0]
+
+    fit = _fit(gate, params, opt, batch_loss, evaluate, len(train), tc, "train-gate", progress, schedule, dev)
+    gate.to("cpu")
+    scorer.to("cpu")
     return gate, {
         "val_recall_plus_utility": fit["best"],
         "best_step": fit["best_step"],
+        "steps": fit["steps"],
         "seconds": fit["seconds"],
+        "target": target,
+        "device": str(dev),
     }
