@@ -71,15 +71,24 @@ class SceneBackbone(Protocol):
     def tokens(self, inputs: Any) -> torch.Tensor: ...
 
 
-def preprocess_frames(frames: object, *, crop_size: int = 256) -> torch.Tensor:
-    """Camera frames → ``(B, F, 3, S, S)`` float32 pixel values, as V-JEPA 2's video processor
-    prepares them: bilinear resize of the shortest edge to ``crop_size·256/224``, centre crop to
-    ``crop_size``, rescale by 1/255, ImageNet mean and std. Grayscale frames are repeated to
-    three channels.
+#: How frames become squares: ``"crop"`` (V-JEPA 2's video processor: the shortest edge
+#: resized, then a centre crop, which keeps about half of a 1920-wide frame) or ``"resize"``
+#: (the paper's plain resize of the whole frame to S × S).
+RESIZE_MODES = ("crop", "resize")
+
+
+def preprocess_frames(frames: object, *, crop_size: int = 256, mode: str = "crop") -> torch.Tensor:
+    """Camera frames → ``(B, F, 3, S, S)`` float32 pixel values. ``mode="crop"``: as V-JEPA 2's
+    video processor prepares them — bilinear resize of the shortest edge to ``crop_size·256/224``,
+    centre crop to ``crop_size``; ``mode="resize"``: the paper's bilinear resize of the whole
+    frame to ``crop_size × crop_size``. Then rescale by 1/255, ImageNet mean and std. Grayscale
+    frames are repeated to three channels.
 
     ``frames``: ``(B, F, H, W)`` grayscale or ``(B, F, H, W, 3)`` RGB, uint8 (0..255) or float
     in 0..255, numpy or torch.
     """
+    if mode not in RESIZE_MODES:
+        raise ConfigError(f"mode must be one of {RESIZE_MODES}, got {mode!r}")
     x = frames if isinstance(frames, torch.Tensor) else torch.as_tensor(np.asarray(frames))
     if x.dim() == 4:
         x = x[..., None]
@@ -96,12 +105,18 @@ def preprocess_frames(frames: object, *, crop_size: int = 256) -> torch.Tensor:
     x = x.permute(0, 1, 4, 2, 3).reshape(b * f, c, h, w)
     if c == 1:
         x = x.expand(-1, 3, -1, -1)
-    short = int(crop_size * 256 / 224)
-    scale = short / min(h, w)
-    size = (max(crop_size, round(h * scale)), max(crop_size, round(w * scale)))
-    x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
-    top, left = (size[0] - crop_size) // 2, (size[1] - crop_size) // 2
-    x = x[:, :, top : top + crop_size, left : left + crop_size] / 255.0
+    if mode == "resize":
+        x = F.interpolate(
+            x, size=(crop_size, crop_size), mode="bilinear", align_corners=False, antialias=True
+        )
+        x = x / 255.0
+    else:
+        short = int(crop_size * 256 / 224)
+        scale = short / min(h, w)
+        size = (max(crop_size, round(h * scale)), max(crop_size, round(w * scale)))
+        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+        top, left = (size[0] - crop_size) // 2, (size[1] - crop_size) // 2
+        x = x[:, :, top : top + crop_size, left : left + crop_size] / 255.0
     mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
     return ((x - mean) / std).reshape(b, f, 3, crop_size, crop_size).contiguous()

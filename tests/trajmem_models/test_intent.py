@@ -85,6 +85,16 @@ def test_preprocessing_matches_the_published_defaults():
     np.testing.assert_allclose(px[0, 0, :, 5, 5].numpy(), (1 - mean) / std, rtol=1e-5)
     with pytest.raises(trajmem.errors.ShapeError):
         preprocess_frames(np.zeros((4, 40, 120)))
+    # the paper's plain resize keeps the whole frame: a bright right half stays half the image
+    half = np.zeros((1, 4, 40, 120), np.uint8)
+    half[..., 60:] = 255
+    whole = preprocess_frames(half, crop_size=CROP, mode="resize")
+    lit = whole[0, 0, 0] > 0
+    assert abs(float(lit.float().mean()) - 0.5) < 0.05
+    cropped = preprocess_frames(half, crop_size=CROP)  # the centre crop sees the middle only
+    assert whole.shape == cropped.shape
+    with pytest.raises(ConfigError, match="mode must be"):
+        preprocess_frames(half, mode="stretch")
 
 
 def test_local_weights_random_fallback_and_unknown_names(tmp_path, monkeypatch):
@@ -283,3 +293,52 @@ def test_occlusion_analysis_on_a_constructed_case():
     assert rep.mean_random < rep.mean_given and rep.ratio > 1 and rep.share_given_larger >= 0.8
     with pytest.raises(trajmem.errors.ShapeError):
         occlusion_analysis(pred, RegionBackbone(), px, masks[:, :2], hist, np.ones(6, np.int64))
+    # the random masks: drawn independently per sample and frame, each of the given area
+    from trajmem_models.occlusion import random_like
+
+    given = np.zeros((3, 4, 32, 32), bool)
+    given[:, :, 2:9, 3:12] = True
+    given[1, 2] = False
+    rand = random_like(given, np.random.default_rng(42))
+    np.testing.assert_array_equal(rand.sum((2, 3)), given.sum((2, 3)))
+    assert len({rand[b, f].tobytes() for b in range(3) for f in range(4) if given[b, f].any()}) == 11
+
+
+def test_occlusion_measures_the_final_selection_after_scorer_and_gate():
+    """With a gate that rejects every candidate but the worst-ranked, the selection is not the
+    top-1 retrieval: the report follows what the planner would drive."""
+    pred = IntentPredictor.new(
+        IntentConfig.small(width=16, depth=1, heads=2, scene_dim=4, latent_dim=8, dropout=0.0),
+        trajectory_fingerprint="sha256:t",
+    )
+    rng = np.random.default_rng(0)
+    px = torch.as_tensor(rng.normal(1.0, 0.1, size=(3, 4, 3, 32, 32)).astype(np.float32))
+    masks = np.zeros((3, 4, 32, 32), bool)
+    masks[:, :, :8, :8] = True
+    traj = trajmem.synth.generate(50, seed=1).future
+    keys = np.random.default_rng(2).normal(size=(50, 8, 8))
+    mem = trajmem.TrajectoryMemory.from_keys(keys, traj, fingerprint="sha256:t")
+
+    class LastOnly:
+        def failure_probability(self, candidates, context):
+            p = np.ones(candidates.ids.shape)
+            p[:, -1] = 0.0
+            return p
+
+    args = (pred, RegionBackbone(), px, masks, np.zeros((3, 4, 3), np.float32), np.ones(3, np.int64))
+    plain = occlusion_analysis(*args, memory=mem)
+    gated = occlusion_analysis(*args, memory=mem, gate=LastOnly(), k=10)
+    np.testing.assert_array_equal(plain.selected_change_m, plain.top1_change_m)  # no gate: the top-1
+    np.testing.assert_array_equal(gated.top1_change_m, plain.top1_change_m)
+    assert gated.selected_change_m.shape == (3,) and gated.selected_changed.dtype == bool
+    # what the gate leaves: the 10th candidate of the clean and of the masked frames
+    bb, hist, cmd = RegionBackbone(), args[4], args[5]
+    blanked = px.clone()
+    blanked[torch.as_tensor(masks)[:, :, None].expand_as(blanked)] = 0.0
+    z = [
+        pred.predict(IntentBatch(history=hist, command=cmd, scene=bb.tokens(x))).numpy()
+        for x in (px, blanked)
+    ]
+    r0, rg = (mem.search(zz, 10, fingerprint="sha256:t") for zz in z)
+    expect = trajmem.trajectory.ade(r0.trajectories[:, -1], rg.trajectories[:, -1])
+    np.testing.assert_allclose(gated.selected_change_m, expect)
