@@ -51,6 +51,12 @@ def _commands(code: str) -> list[list[str]]:
 
 
 def _parse(words: list[str]) -> None:
+    if words[0] == "torchrun" and "-m" in words:  # torchrun ... -m MODULE ARGS: the module's parser
+        at = words.index("-m")
+        module = {"trajmem.cli": "trajmem", "trajmem_models.cli": "trajmem-models"}.get(words[at + 1])
+        if module is None:
+            raise AssertionError(f"torchrun runs an unknown module: {words[at + 1]}")
+        words = [module, *words[at + 2 :]]
     if words[0] == "trajmem":
         from trajmem.cli import build_parser
     elif words[0] == "trajmem-models":

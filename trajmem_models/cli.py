@@ -42,9 +42,17 @@ def cmd_features(a) -> int:
 
     s = load_kitti_frames(a.frames)
     bb = _backbone(a.backbone)
-    px = preprocess_frames(s.frames, crop_size=bb.crop_size)
+    px = preprocess_frames(s.frames, crop_size=bb.crop_size, mode=a.resize)
     build_feature_cache(
-        a.out, bb, s.ids, lambda i: px[i], augment=AugmentConfig(n_augmented=a.views), progress=not a.quiet
+        a.out,
+        bb,
+        s.ids,
+        lambda i: px[i],
+        augment=AugmentConfig(n_augmented=a.views),
+        dtype=a.dtype,
+        shard_size=a.shard_size,
+        device=a.device,
+        progress=not a.quiet,
     )
     print(
         f"{len(s.ids)} samples x {a.views + 1} views -> {a.out} "
@@ -56,6 +64,7 @@ def cmd_features(a) -> int:
 def cmd_train_intent(a) -> int:
     import torch.distributed as dist
 
+    from trajmem import torch_runtime as rt
     from trajmem.encoders import TrajectoryEncoder
 
     from .feature_cache import FeatureCache
@@ -63,8 +72,7 @@ def cmd_train_intent(a) -> int:
     from .kitti import load_kitti_frames
     from .training import IntentSamples, IntentTrainConfig, train_intent
 
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-        dist.init_process_group("gloo")
+    rt.init_distributed(a.device)  # under torchrun: NCCL on CUDA, gloo on the CPU
     s = load_kitti_frames(a.frames)
     enc = TrajectoryEncoder.load(a.encoder)
     cache = FeatureCache(a.features)
@@ -82,7 +90,12 @@ def cmd_train_intent(a) -> int:
         trajectory_encoder=enc,
         cache=cache,
         config=cfg,
-        train_config=IntentTrainConfig(lr=a.lr, steps=a.steps, batch_size=a.batch_size, amp=a.amp),
+        train_config=IntentTrainConfig(
+            lr=a.lr, epochs=a.epochs, steps=a.steps, batch_size=a.batch_size, amp=a.amp, keep=a.keep
+        ),
+        device=a.device,
+        run_dir=Path(a.out) / "train-state",
+        resume=a.resume,
         progress=not a.quiet,
     )
     rank = dist.get_rank() if dist.is_initialized() else 0
@@ -195,14 +208,18 @@ def cmd_train_selection(a) -> int:
 
     val = labels.scene == val_scene
     tr, va = data(~val), data(val)
-    tc = SelectionTrainConfig(steps=a.steps, batch_size=8)
+    tc = SelectionTrainConfig(steps=a.steps, batch_size=a.batch_size)
     cfg = ScorerConfig(scene_dim=vec.token_dim, width=a.width)
-    scorer, s_info = train_scorer(tr, va, cfg=cfg, tc=tc, progress=not a.quiet)
+    scorer, s_info = train_scorer(tr, va, cfg=cfg, tc=tc, device=a.device, progress=not a.quiet)
     gate, g_info = train_gate(
         scorer,
         tr,
         va,
-        tc=SelectionTrainConfig(steps=a.steps, batch_size=8, lr=3e-4, weight_decay=1e-3),
+        target=a.gate_target,
+        tc=SelectionTrainConfig(
+            steps=a.steps, batch_size=a.batch_size, epochs=(8, 0), lr=3e-4, ego_lr=3e-4, weight_decay=1e-3
+        ),
+        device=a.device,
         progress=not a.quiet,
     )
     out = Path(a.out) if a.out else cache_dir("selection", Path(a.labels).stem)
@@ -232,6 +249,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--backbone", default="small", help="'small' (random) or a V-JEPA 2 checkpoint name / path"
     )
     f.add_argument("--views", type=int, default=4, help="augmented views per sample (default 4)")
+    f.add_argument(
+        "--resize",
+        choices=("crop", "resize"),
+        default="crop",
+        help="crop: V-JEPA 2's shortest-edge resize + centre crop; resize: the paper's plain resize",
+    )
+    f.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    f.add_argument("--shard-size", type=int, default=None, help="samples per cache file (a sharded cache)")
+    f.add_argument("--device", default="cpu", help="where the backbone runs: cpu, cuda[:n] or auto")
     f.add_argument("--out", required=True)
     f.add_argument("--quiet", action="store_true")
     f.set_defaults(func=cmd_features)
@@ -243,9 +269,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--train-seq", default="06", help="KITTI sequence to train on; the other validates")
     t.add_argument("--size", choices=("small", "paper"), default="small")
     t.add_argument("--no-images", action="store_true")
-    t.add_argument("--steps", type=int, default=300)
+    t.add_argument("--epochs", type=int, default=10, help="the paper's 10 (default)")
+    t.add_argument("--steps", type=int, default=None, help="optimizer steps in all, instead of epochs")
     t.add_argument("--lr", type=float, default=1e-5)
-    t.add_argument("--batch-size", type=int, default=16)
+    t.add_argument("--batch-size", type=int, default=8, help="per process (the paper's 8 per GPU)")
+    t.add_argument("--keep", choices=("last", "best"), default="last")
+    t.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto (under torchrun: each rank's GPU)")
+    t.add_argument("--resume", action="store_true", help="continue from the newest state in OUT/train-state")
     t.add_argument("--amp", choices=("auto", "bf16", "off"), default="auto")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train_intent)
@@ -277,7 +307,10 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument(
         "--val-scene", default=None, help="scene that chooses the checkpoints (default: the last)"
     )
-    ts.add_argument("--steps", type=int, default=400)
+    ts.add_argument("--steps", type=int, default=None, help="optimizer steps in all (default: the epochs)")
+    ts.add_argument("--batch-size", type=int, default=32)
+    ts.add_argument("--gate-target", choices=("dac", "nc+dac"), default="dac")
+    ts.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto")
     ts.add_argument("--width", type=int, default=64)
     ts.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/selection/<labels name>")
     ts.add_argument("--quiet", action="store_true")

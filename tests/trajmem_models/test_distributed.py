@@ -169,3 +169,39 @@ def test_every_training_entry_point_takes_a_step_on_the_cpu(tmp_path):
         progress=False,
     )
     assert FeatureCache(path).n_views == 2
+
+
+def _torchrun_worker(rank, port, out):
+    """What torchrun gives each process: RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR/PORT."""
+    import os
+
+    from safetensors.torch import save_file
+
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
+    r = train_intent(
+        _samples(), np.arange(48), np.arange(48, 64), trajectory_encoder=_Enc(), config=CFG,
+        train_config=IntentTrainConfig(lr=1e-3, epochs=1, batch_size=4, amp="off"), device="cpu",
+        run_dir=f"{out}/run", progress=False,
+    )  # fmt: skip
+    assert rt.current_world() == rt.World(rank, 2) and r.steps == 6  # 48 rows: 24 per process, 4 each
+    save_file(
+        {k: v.contiguous() for k, v in r.predictor.model.state_dict().items()}, f"{out}/{rank}.safetensors"
+    )
+    torch.distributed.destroy_process_group()
+
+
+def test_stage_2_under_a_torchrun_environment_keeps_the_replicas_equal(tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+    from safetensors.torch import load_file
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_torchrun_worker, args=(port, str(tmp_path)), nprocs=2, join=True)
+    a, b = (load_file(str(tmp_path / f"{r}.safetensors")) for r in (0, 1))
+    assert all(torch.equal(a[k], b[k]) for k in a)  # DDP: one model on both processes
+    assert rt.latest_state(tmp_path / "run").name == "epoch-0000"  # written by rank 0

@@ -38,7 +38,14 @@ def cmd_train_encoder(args: Any) -> int:
     )
     out = Path(args.out) if args.out else cache_dir("encoders", f"stage1-{args.size}")
     r = train_autoencoder(
-        train, w.future[val_idx], config=cfg, train_config=tc, checkpoint_dir=out, progress=not args.quiet
+        train,
+        w.future[val_idx],
+        config=cfg,
+        train_config=tc,
+        device=args.device,
+        checkpoint_dir=out,
+        resume=args.resume,
+        progress=not args.quiet,
     )
     val = w.subset(val_idx)
     per_source = {}
@@ -84,6 +91,10 @@ def register(sub: Any) -> None:
     t.add_argument("--dropout", type=float, default=None, help="default 0.1")
     t.add_argument("--mirror", action="store_true", help="add the mirror image of every trajectory")
     t.add_argument("--seed", type=int, default=42)
+    t.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto (under torchrun: each rank's GPU)")
+    t.add_argument(
+        "--resume", action="store_true", help="continue from the newest epoch state in OUT/train-state"
+    )
     t.add_argument(
         "--out", default=None, help="checkpoint directory (default: $TRAJMEM_CACHE/encoders/stage1-SIZE)"
     )

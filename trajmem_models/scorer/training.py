@@ -1,5 +1,6 @@
 """Training the scorer and the gate: AdamW, the two-phase schedule, the state of best
-validation kept (:func:`train_scorer`, :func:`train_gate`)."""
+validation kept (:func:`train_scorer`, :func:`train_gate`), on any device, and in DDP under
+``torchrun`` (every process its share of each epoch, ``batch_size`` per process)."""
 
 from __future__ import annotations
 
@@ -112,7 +113,9 @@ def train_scorer(
     """Train the scorer on ``device``; the state of best validation selected PDMS is kept."""
     torch.manual_seed(tc.seed)
     dev = rt.resolve_device(device)
+    rt.init_distributed(dev)
     model = SceneScorer(cfg).to(dev)
+    net = rt.wrap_ddp(model, dev)
     ego = list(model.ego_adapter.parameters())
     ego_ids = {id(p) for p in ego}
     lr, ego_lr = tc.rates(0)
@@ -132,7 +135,7 @@ def train_scorer(
         return selected_pdms(torch.sigmoid(logits[..., -1]).cpu().numpy(), val_d.labels["pdms"].cpu().numpy())
 
     def batch_loss(idx: torch.Tensor) -> torch.Tensor:
-        logits, _ = model(train_d.traj[idx], train_d.ctx(idx))
+        logits, _ = net(train_d.traj[idx], train_d.ctx(idx))
         return scorer_loss(logits, {k: v[idx] for k, v in train_d.labels.items()})[0]
 
     def schedule(phase: int) -> None:
@@ -169,7 +172,8 @@ def _fit(
     """The loop both selection models share: epochs of seeded batches in two phases (or
     ``tc.steps`` in all), clipping, validation every epoch (or ``eval_every`` steps), and the
     state of best validation restored at the end."""
-    per_epoch = rt.steps_per_epoch(n_train, tc.batch_size, rt.World())
+    world = rt.current_world()  # under torchrun: every process its share of each epoch
+    per_epoch = rt.steps_per_epoch(n_train, tc.batch_size, world)
     n_epochs = sum(tc.epochs)
     total = tc.steps if tc.steps is not None else n_epochs * per_epoch
     frac = tc.epochs[0] / n_epochs
@@ -178,9 +182,9 @@ def _fit(
     best_state, best_step = {k: v.clone() for k, v in module.state_dict().items()}, 0
     t0 = time.perf_counter()
     step, epoch = 0, 0
-    bar = tqdm(total=total, desc=desc, disable=not progress)
+    bar = tqdm(total=total, desc=desc, disable=not (progress and world.main))
     while step < total:
-        for rows in rt.epoch_batches(n_train, tc.batch_size, epoch=epoch, seed=tc.seed, world=rt.World()):
+        for rows in rt.epoch_batches(n_train, tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
             schedule(two_phase(step, total, frac))
             module.train()
             loss = batch_loss(torch.as_tensor(rows, device=device))
@@ -225,8 +229,10 @@ def train_gate(
     recall of failures at ``tau`` plus utility (mean PDMS of the candidates kept) is kept."""
     torch.manual_seed(tc.seed)
     dev = rt.resolve_device(device)
+    rt.init_distributed(dev)
     scorer.to(dev)
     gate = FeasibilityGate(scorer).to(dev)
+    net = rt.wrap_ddp(gate, dev)
     params = [p for p in gate.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tc.rates(0)[0], weight_decay=tc.weight_decay)
     val_d, train_d = val.to(dev), train.to(dev)
@@ -243,7 +249,7 @@ def train_gate(
         return float(recall + utility)
 
     def batch_loss(idx: torch.Tensor) -> torch.Tensor:
-        logits = gate(train_d.traj[idx], train_d.ctx(idx))
+        logits = net(train_d.traj[idx], train_d.ctx(idx))
         return gate_loss(logits, failures({k: v[idx] for k, v in train_d.labels.items()}, target))[0]
 
     def schedule(phase: int) -> None:
