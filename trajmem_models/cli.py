@@ -238,6 +238,21 @@ def cmd_train_selection(a) -> int:
     return 0
 
 
+def cmd_sim(a) -> int:
+    from .sim import generate_scenes
+
+    envs = list(a.env)
+    written = []
+    for env in envs:
+        out = None if a.out is None else Path(a.out) / env
+        written += generate_scenes(
+            env, a.scenes, seed=a.seed, out=out, duration_s=a.duration, progress=not a.quiet
+        )
+    folders = sorted({str(p.parent) for p in written})
+    print(json.dumps({"scenes": len(written), "envs": envs, "seed": a.seed, "folders": folders}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajmem-models", description="trajmem's learned components")
     sub = p.add_subparsers(dest="command", required=True)
@@ -301,6 +316,20 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--out", required=True)
     lb.add_argument("--quiet", action="store_true")
     lb.set_defaults(func=cmd_label)
+    sm = sub.add_parser("sim", help="simulate scenes in highway-env and write them as trajmem scenes")
+    sm.add_argument(
+        "--env",
+        action="append",
+        required=True,
+        choices=("highway", "merge", "roundabout", "intersection"),
+        help="an environment (repeat for several)",
+    )
+    sm.add_argument("--scenes", type=int, required=True, help="scenes per environment (seeds SEED..SEED+N-1)")
+    sm.add_argument("--seed", type=int, default=0)
+    sm.add_argument("--duration", type=float, default=20.0, help="seconds per scene (10 Hz)")
+    sm.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/sim/<env>")
+    sm.add_argument("--quiet", action="store_true")
+    sm.set_defaults(func=cmd_sim)
     ts = sub.add_parser("train-selection", help="train the scene scorer and the feasibility gate from labels")
     ts.add_argument("--scenes", required=True, help="the scene-*.npz directory the labels were made from")
     ts.add_argument("--labels", required=True, help="a label file written by `trajmem-models label`")

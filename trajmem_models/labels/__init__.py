@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 from .pdm import FIELDS, VERSION, Labels, PDMEvaluator, epdm_score, pdm_score
-from .scene import Scene, load_scene, load_scenes
+from .scene import Scene, load_scene, load_scenes, save_scene
 
 
 def __getattr__(name: str) -> Any:
@@ -45,6 +45,7 @@ __all__ = [
     "PDMEvaluator",
     "Scene",
     "load_scene",
+    "save_scene",
     "load_scenes",
     "epdm_score",
     "pdm_score",

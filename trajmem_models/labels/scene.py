@@ -19,6 +19,7 @@ extended 50 m straight ahead), and the logged ego states at the rear axle
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -68,6 +69,7 @@ class Scene:
     boundaries: list[np.ndarray]
     map_name: str = ""
     lane_ids: list[str] | None = None
+    meta: dict | None = None  # where the scene came from (a simulator's environment, config, seed)
     _cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -287,11 +289,56 @@ def load_scene(path: str | Path) -> Scene:
             boundaries=[r for r, i in zip(rings, rl_ids) if i.startswith("boundary_")],
             map_name=str(z["map_name"]),
             lane_ids=[str(i) for i in z["lane_id"]] if "lane_id" in z else None,
+            meta=json.loads(str(z["meta_json"])) if "meta_json" in z else None,
         )
     except KeyError as exc:
         raise ConfigError(
             f"{str(path)!r} is not a scene file of the expected schema (missing {exc})"
         ) from None
+
+
+def save_scene(scene: Scene, path: str | Path) -> Path:
+    """Write ``scene`` as a ``scene-XXXX.npz`` of the schema :func:`load_scene` reads (no
+    pickle; atomically). Road boundaries are stored as road lines ``boundary_N``."""
+    from trajmem.storage import atomic
+
+    def packed(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        offsets = np.concatenate([[0], np.cumsum([len(a) for a in arrays])]).astype(np.int64)
+        flat = (
+            np.concatenate([np.asarray(a, np.float64).reshape(-1, 2) for a in arrays])
+            if arrays
+            else np.zeros((0, 2))
+        )
+        return flat, offsets
+
+    lanes, lane_off = packed(scene.lanes)
+    polys, poly_off = packed(scene.lane_polygons)
+    rings, ring_off = packed(scene.boundaries)
+    arrays = {
+        "scene": np.array(scene.name),
+        "ts": np.asarray(scene.ts),
+        "ego": np.asarray(scene.ego, np.float64),
+        "agents": np.asarray(scene.agents, np.float64),
+        "agent_type": np.asarray(scene.agent_type).astype(str),
+        "lanes": lanes,
+        "lane_offsets": lane_off,
+        "lane_polygons": polys,
+        "lane_polygon_offsets": poly_off,
+        "road_lines": rings,
+        "road_line_offsets": ring_off,
+        "road_line_id": np.array([f"boundary_{i}" for i in range(len(scene.boundaries))], dtype=str),
+        "map_name": np.array(scene.map_name),
+        "lane_id": np.array(scene.lane_ids or [f"lane_{i}" for i in range(len(scene.lanes))], dtype=str),
+        "meta_json": np.array(json.dumps(scene.meta or {}, sort_keys=True)),
+    }
+    path = Path(path)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+    atomic.write_file(path, write)
+    return path
 
 
 def load_scenes(directory: str | Path) -> list[Scene]:

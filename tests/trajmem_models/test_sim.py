@@ -1,0 +1,69 @@
+"""Simulated scenes from highway-env: valid trajmem Scenes, deterministic for a seed, the logged
+driver clean on the straight roads, and the command that writes them."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("highway_env", reason="simulated scenes need the sim extra (highway-env)")
+shapely = pytest.importorskip("shapely")
+
+from trajmem_models.labels import PDMEvaluator, load_scene  # noqa: E402
+from trajmem_models.sim import ENVS, config_for, generate_scenes, simulate_scene, split_of  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return {env: simulate_scene(env, 3, duration_s=8.0) for env in ENVS}
+
+
+def test_generated_scenes_are_valid_scenes(scenes):
+    for env, sc in scenes.items():
+        assert sc.ego.shape == (81, 7) and sc.agents.shape[1:] == (81, 7) and len(sc.agents) >= 3
+        assert np.isfinite(sc.ego).all() and sc.meta["env"] == env and sc.meta["seed"] == 3
+        speed = np.hypot(sc.ego[:, 3], sc.ego[:, 4])
+        moving = speed > 1.0
+        along = np.arctan2(sc.ego[moving, 4], sc.ego[moving, 3])  # heading = direction of motion
+        assert np.abs(np.angle(np.exp(1j * (along - sc.ego[moving, 2])))).max() < 1e-6
+        # lanes run in driving direction: the ego's heading agrees with its nearest lane's
+        lane = sc.lanes[
+            int(np.argmin([shapely.LineString(c).distance(shapely.Point(sc.ego[0, :2])) for c in sc.lanes]))
+        ]
+        i = int(np.argmin(np.linalg.norm(lane - sc.ego[0, :2], axis=1)))
+        d = lane[min(i + 1, len(lane) - 1)] - lane[max(i - 1, 0)]
+        assert abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - sc.ego[0, 2])))) < 0.3, env
+        start = [a[0, :2] for a in sc.agents if np.isfinite(a[0, 0])] + [sc.ego[0, :2]]
+        assert all(sc.drivable_area.contains(shapely.Point(p)) for p in start), env
+
+
+def test_the_export_is_deterministic_for_a_seed_and_varies_across_seeds(tmp_path):
+    a, b = simulate_scene("merge", 11, duration_s=6.0), simulate_scene("merge", 11, duration_s=6.0)
+    np.testing.assert_array_equal(a.ego, b.ego)
+    np.testing.assert_array_equal(a.agents, b.agents)
+    assert not np.array_equal(a.ego, simulate_scene("merge", 12, duration_s=6.0).ego)
+    assert config_for("highway", 5) == config_for("highway", 5)
+    assert {split_of(s) for s in range(16)} == {"train", "test"} and split_of(8) == "test"
+    path = generate_scenes("merge", 2, seed=11, out=tmp_path, duration_s=6.0, progress=False)[0]
+    back = load_scene(path)  # the written scene reads back as it was made (no pickle)
+    np.testing.assert_array_equal(back.ego, a.ego)
+    assert back.meta == json.loads(json.dumps(a.meta)) and back.name == "merge-000011"
+
+
+@pytest.mark.parametrize("env", ["highway", "merge"])
+def test_the_logged_driver_scores_nc_and_dac_1_on_straight_roads(env, scenes):
+    sc = scenes[env]
+    ev = PDMEvaluator([sc])
+    for t in sc.eligible_times()[::10]:
+        lab = ev.label_one(sc, int(t), sc.window(int(t))[1][None])
+        assert lab["nc"][0] == 1 and lab["dac"][0] == 1, (env, int(t), lab)
+
+
+def test_the_sim_command_writes_scenes(tmp_path, capsys):
+    from trajmem_models.cli import main
+
+    args = ["sim", "--env", "merge", "--env", "roundabout", "--scenes", "2", "--seed", "4", "--duration", "5"]
+    rc = main([*args, "--out", str(tmp_path), "--quiet"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["scenes"] == 4 and len(list(tmp_path.rglob("scene-*.npz"))) == 4

@@ -1,0 +1,246 @@
+"""Scenes with scale from highway-env (gymnasium; IDM/MOBIL drivers, no downloads).
+
+:func:`simulate_scene` runs one of highway-env's environments (:data:`ENVS`: highway, merge,
+roundabout, intersection) with every vehicle driven by highway-env's IDM/MOBIL model (the
+controlled vehicle too, replaced by an IDM vehicle of the same state), at 10 Hz for
+``duration_s``, and exports it as a trajmem :class:`~trajmem_models.labels.Scene` (the schema of
+the nuScenes scenes): agents ``[x, y, heading, vx, vy, length, width]`` at 10 Hz (NaN before a
+vehicle enters and after it leaves), lane centre lines in driving direction sampled every metre
+near the traffic, lane polygons from the lane widths, and road boundaries (the outlines of the
+union of the lanes). One recorded driver that never crashed and stayed for the whole scene is
+chosen (seeded) as the ego. The driver model (IDM, aggressive, defensive), traffic density and
+vehicle count are drawn from the seed, and recorded with the environment, its configuration
+and the seed in the scene's ``meta``.
+
+highway-env's y axis points down its screen; trajmem's world frame is y up (x forward, y left
+in the ego frame), so positions and headings are mirrored on export (y → −y, heading →
+−heading): right-hand traffic stays right-hand traffic.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from trajmem._optional import require
+from trajmem.errors import ConfigError
+
+from ..labels.scene import HZ, Scene
+
+#: trajmem's names of the environments and highway-env's ids.
+ENVS = {
+    "highway": "highway-v0",
+    "merge": "merge-v0",
+    "roundabout": "roundabout-v0",
+    "intersection": "intersection-v0",
+}
+DRIVERS = {
+    "idm": "highway_env.vehicle.behavior.IDMVehicle",
+    "aggressive": "highway_env.vehicle.behavior.AggressiveVehicle",
+    "defensive": "highway_env.vehicle.behavior.DefensiveVehicle",
+}
+#: Lanes are sampled this far beyond the traffic (m); highway-env's highway lanes are 10 km long.
+LANE_MARGIN = 80.0
+#: A lane leaving the map goes on straight this far (m).
+DEAD_END_EXTENSION = 150.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """What one scene is made of (drawn from its seed by :func:`config_for`)."""
+
+    env: str
+    seed: int
+    duration_s: float = 20.0
+    driver: str = "idm"
+    density: float = 1.0
+    vehicles: int = 20
+
+    def highway_env_config(self) -> dict[str, Any]:
+        cfg: dict[str, Any] = {
+            "simulation_frequency": HZ,
+            "policy_frequency": HZ,
+            "duration": self.duration_s + 5,
+            "other_vehicles_type": DRIVERS[self.driver],
+            "offroad_terminal": False,
+        }
+        if self.env == "highway":
+            cfg.update(vehicles_count=self.vehicles, vehicles_density=self.density, lanes_count=4)
+        return cfg
+
+
+def config_for(env: str, seed: int, *, duration_s: float = 20.0) -> SimConfig:
+    """The seeded variation of scene ``seed`` of ``env``: driver model, density, vehicle count."""
+    if env not in ENVS:
+        raise ConfigError(f"unknown environment {env!r}: use one of {sorted(ENVS)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    rng = np.random.default_rng([int(seed), sorted(ENVS).index(env)])
+    driver = str(rng.choice(sorted(DRIVERS)))
+    density = float(np.round(rng.uniform(0.7, 1.6), 2))
+    vehicles = int(rng.integers(12, 30))
+    return SimConfig(
+        env=env, seed=int(seed), duration_s=duration_s, driver=driver, density=density, vehicles=vehicles
+    )
+
+
+def _gym() -> Any:
+    require("highway_env", "sim", "simulated scenes")
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    return gym
+
+
+def _state(v: Any) -> list[float]:
+    x, y = (float(c) for c in v.position)
+    vx, vy = (float(c) for c in v.velocity)
+    return [x, -y, -float(v.heading), vx, -vy, float(v.LENGTH), float(v.WIDTH)]
+
+
+def _lanes(road: Any, x_lo: float, x_hi: float, y_lo: float, y_hi: float) -> tuple[list, list]:
+    """Centre lines (driving direction) and polygons of every lane, sampled every metre where
+    they come within :data:`LANE_MARGIN` of the traffic's bounding box; mirrored to y up. A lane
+    that leads nowhere (a road leaving the map) goes on straight for :data:`DEAD_END_EXTENSION`,
+    as highway-env's vehicles do past its end."""
+    centres, polys = [], []
+    graph = road.network.graph
+    for _from, tos in graph.items():
+        for _to, lanes in tos.items():
+            dead_end = not graph.get(_to)
+            for lane in lanes:
+                c, p = _sample(lane, dead_end, x_lo, x_hi, y_lo, y_hi)
+                if c is not None:
+                    centres.append(c)
+                    polys.append(p)
+    return centres, polys
+
+
+def _sample(lane: Any, dead_end: bool, x_lo: float, x_hi: float, y_lo: float, y_hi: float) -> tuple:
+    length = float(lane.length)
+    s = np.arange(0.0, length + 1e-9, 1.0)
+    if s[-1] < length:
+        s = np.append(s, length)
+    end, heading = np.asarray(lane.position(length, 0.0), np.float64), float(lane.heading_at(length))
+    ahead = np.arange(1.0, DEAD_END_EXTENSION + 1e-9, 1.0) if dead_end else np.zeros(0)
+
+    def position(si: float, lateral: float) -> np.ndarray:
+        if si <= length:
+            return np.asarray(lane.position(si, lateral), np.float64)
+        d = np.array([np.cos(heading), np.sin(heading)])
+        return end + (si - length) * d + lateral * np.array([-d[1], d[0]])
+
+    s = np.concatenate([s, length + ahead])
+    pts = np.array([position(si, 0.0) for si in s], np.float64)
+    near = (
+        (pts[:, 0] > x_lo - LANE_MARGIN)
+        & (pts[:, 0] < x_hi + LANE_MARGIN)
+        & (pts[:, 1] > y_lo - LANE_MARGIN)
+        & (pts[:, 1] < y_hi + LANE_MARGIN)
+    )
+    if near.sum() < 2:
+        return None, None
+    idx = np.flatnonzero(near)
+    s = s[idx[0] : idx[-1] + 1]
+    half = np.array([lane.width_at(min(si, length)) / 2 for si in s])
+    centre = np.array([position(si, 0.0) for si in s])
+    left = np.array([position(si, -w) for si, w in zip(s, half)])
+    right = np.array([position(si, w) for si, w in zip(s, half)])
+    mirror = np.array([1.0, -1.0])
+    return centre * mirror, np.concatenate([left, right[::-1]]) * mirror
+
+
+#: Gaps narrower than twice this between lane polygons (where lanes of highway-env's junctions
+#: meet at an angle) are closed in the road boundaries (a morphological closing, m).
+JUNCTION_CLOSING = 2.0
+#: The road surface beyond the outermost lane edges (m): highway-env's drivers swing up to about
+#: a metre out of their lanes through the curves of roundabouts and junctions, as real drivers
+#: use a road's shoulder; the road boundaries lie this far outside the lanes.
+SHOULDER = 1.5
+
+
+def _boundaries(polys: list[np.ndarray]) -> list[np.ndarray]:
+    """The closed outlines (exteriors and holes) of the road: the union of the lane polygons,
+    the gaps of junctions closed (:data:`JUNCTION_CLOSING`), with a :data:`SHOULDER`."""
+    import shapely
+
+    lanes = [shapely.make_valid(shapely.Polygon(p)) for p in polys if len(p) >= 3]
+    area = shapely.union_all(lanes).buffer(JUNCTION_CLOSING).buffer(SHOULDER - JUNCTION_CLOSING)
+    rings = []
+    for geom in getattr(area, "geoms", [area]):
+        if geom.geom_type != "Polygon":
+            continue
+        rings.append(np.asarray(geom.exterior.coords, np.float64))
+        rings += [np.asarray(r.coords, np.float64) for r in geom.interiors]
+    return rings
+
+
+def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
+    """One seeded scene of ``env`` (:data:`ENVS`), ``duration_s`` at 10 Hz, as a ``Scene``;
+    the same ``(env, seed, duration_s)`` gives the same scene."""
+    cfg = config_for(env, seed, duration_s=duration_s)
+    gym = _gym()
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # highway-env's deprecation notices of older env ids
+        genv = gym.make(ENVS[env], config=cfg.highway_env_config())
+        genv.reset(seed=int(seed))
+    base = genv.unwrapped
+    road = base.road
+    road.np_random = np.random.default_rng(int(seed))  # the drivers' own randomness, seeded too
+    for i, v in enumerate(list(road.vehicles)):  # every driver is IDM/MOBIL, the controlled one too
+        if not isinstance(v, IDMVehicle):
+            road.vehicles[i] = IDMVehicle.create_from(v)
+    n = int(round(duration_s * HZ)) + 1
+    tracks: dict[int, np.ndarray] = {}
+    crashed: set[int] = set()
+    for t in range(n):
+        for v in road.vehicles:
+            key = id(v)
+            if key not in tracks:
+                tracks[key] = np.full((n, 7), np.nan)
+            tracks[key][t] = _state(v)
+            if v.crashed:
+                crashed.add(key)
+        if t + 1 < n:
+            road.act()
+            road.step(1.0 / HZ)
+    genv.close()
+    keys = list(tracks)
+    full = [k for k in keys if k not in crashed and np.isfinite(tracks[k][:, 0]).all()]
+    moving = [k for k in full if np.nanmean(np.hypot(tracks[k][:, 3], tracks[k][:, 4])) > 2.0]
+    pool = moving or full
+    if not pool:
+        raise ConfigError(f"{env} seed {seed}: no vehicle drove the whole scene without a crash")
+    ego_key = pool[int(np.random.default_rng(int(seed)).integers(len(pool)))]
+    ego = tracks[ego_key]
+    agents = np.stack([tracks[k] for k in keys if k != ego_key]) if len(keys) > 1 else np.zeros((0, n, 7))
+    allxy = np.concatenate([tr[:, :2] for tr in tracks.values()])
+    allxy = allxy[np.isfinite(allxy[:, 0])]
+    (x_lo, y_lo), (x_hi, y_hi) = allxy.min(0), allxy.max(0)
+    lanes, polys = _lanes(road, x_lo, x_hi, -y_hi, -y_lo)  # lanes sampled in highway-env's frame
+    scene = Scene(
+        name=f"{env}-{int(seed):06d}",
+        ts=(np.arange(n) * (1e6 / HZ)).astype(np.int64),  # microseconds, as the nuScenes scenes
+        ego=ego,
+        agents=agents,
+        agent_type=np.array(["VEHICLE"] * len(agents)),
+        lanes=lanes,
+        lane_polygons=polys,
+        boundaries=_boundaries(polys),
+        map_name=f"highway-env:{ENVS[env]}",
+        lane_ids=[f"lane_{i}" for i in range(len(lanes))],
+    )
+    scene.meta = {"source": "highway-env", "env": env, "env_id": ENVS[env], "seed": int(seed),
+                  "config": cfg.highway_env_config(), "driver": cfg.driver, "ego_crashed": False}  # fmt: skip
+    return scene
+
+
+def split_of(seed: int, *, test_every: int = 8) -> str:
+    """``"test"`` for every ``test_every``-th seed, else ``"train"``: a split by seed, so no
+    scene (nor any time of it) is in both."""
+    return "test" if int(seed) % int(test_every) == 0 else "train"
