@@ -347,6 +347,7 @@ class TrajectoryMemory(PersistentMemory):
         k: int,
         *,
         exclude: Mapping[str, Any] | None = None,
+        where: Mapping[str, Any] | None = None,
         fingerprint: str | None = None,
         unchecked: bool = False,
         chunk_rows: int | None = None,
@@ -373,7 +374,7 @@ class TrajectoryMemory(PersistentMemory):
         store = self._store
         q32 = self.query_keys(query, fingerprint=fingerprint, unchecked=unchecked)
         b, n = len(q32), len(store.ids)
-        row_filter = store.row_filter(exclude, b)
+        row_filter = store.row_filter(exclude, b, where)
         k = check_k(k, n) if row_filter is None else row_filter.check_k(k, n, b)
         if chunk_rows is not None and (
             isinstance(chunk_rows, bool) or not isinstance(chunk_rows, (int, np.integer)) or chunk_rows < 1
@@ -413,6 +414,7 @@ class TrajectoryMemory(PersistentMemory):
         k: int,
         *,
         exclude: Mapping[str, Any] | None = None,
+        where: Mapping[str, Any] | None = None,
         index: str = "flat",
         params: SearchParams | Mapping[str, Any] | None = None,
     ) -> PaddedResult:
@@ -425,7 +427,7 @@ class TrajectoryMemory(PersistentMemory):
         if q32.ndim != 2 or q32.shape[1] != self.dim:
             raise ShapeError(f"keys must have shape (B, {self.dim}), got {q32.shape}")
         b, n = len(q32), len(store.ids)
-        row_filter = store.row_filter(exclude, b)
+        row_filter = store.row_filter(exclude, b, where)
         avail = np.full(b, n) if row_filter is None else row_filter.available(n, b)
         kk = np.minimum(int(k), avail).astype(np.int64)
         width = int(kk.max(initial=0))

@@ -72,8 +72,12 @@ class Snapshot:
                 self._codes[column] = (uniq, inv.astype(np.int64).reshape(-1))
             return self._codes[column]
 
-    def row_filter(self, exclude: Mapping[str, Any] | None, batch: int) -> RowFilter | None:
-        return compile_exclude(exclude, ids=self.ids, metadata=self.metadata, codes=self.codes, batch=batch)
+    def row_filter(
+        self, exclude: Mapping[str, Any] | None, batch: int, where: Mapping[str, Any] | None = None
+    ) -> RowFilter | None:
+        return compile_exclude(
+            exclude, ids=self.ids, metadata=self.metadata, codes=self.codes, batch=batch, where=where
+        )
 
     @classmethod
     def of(

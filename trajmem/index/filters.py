@@ -30,6 +30,8 @@ class RowFilter:
 
     columns: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     rows: tuple[np.ndarray | None, ...] | None = None
+    #: ``(values (N,), lo (B,), hi (B,))``: query ``b`` may return only rows with lo ≤ value ≤ hi
+    ranges: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
 
     def apply(self, scores: Any, start: int, queries: int = 0) -> None:
         """Set excluded entries of a ``(b, C)`` score block to −inf, in place. The block covers
@@ -45,6 +47,9 @@ class RowFilter:
         for codes, qcodes in self.columns:
             mask = codes[None, start:stop] == qcodes[q0 : q0 + b, None]
             scores[mask] = -np.inf
+        for vals, lo, hi in self.ranges:
+            v = vals[None, start:stop]
+            scores[(v < lo[q0 : q0 + b, None]) | (v > hi[q0 : q0 + b, None])] = -np.inf
         if self.rows is not None:
             for i in range(b):
                 rows = self.rows[q0 + i]
@@ -61,6 +66,11 @@ class RowFilter:
             c = torch.as_tensor(codes[start:stop], device=scores.device)
             qc = torch.as_tensor(qcodes[q0 : q0 + b], device=scores.device)
             scores[c[None, :] == qc[:, None]] = -float("inf")
+        for vals, lo, hi in self.ranges:
+            v = torch.as_tensor(vals[start:stop], device=scores.device)[None, :]
+            lo_t = torch.as_tensor(lo[q0 : q0 + b], device=scores.device)[:, None]
+            hi_t = torch.as_tensor(hi[q0 : q0 + b], device=scores.device)[:, None]
+            scores[(v < lo_t) | (v > hi_t)] = -float("inf")
         if self.rows is not None:
             for i in range(b):
                 rows = self.rows[q0 + i]
@@ -73,7 +83,8 @@ class RowFilter:
         """The filter of the queries ``queries`` (indices into this batch), in that order."""
         cols = tuple((codes, qcodes[queries]) for codes, qcodes in self.columns)
         rows = None if self.rows is None else tuple(self.rows[int(i)] for i in queries)
-        return RowFilter(columns=cols, rows=rows)
+        ranges = tuple((vals, lo[queries], hi[queries]) for vals, lo, hi in self.ranges)
+        return RowFilter(columns=cols, rows=rows, ranges=ranges)
 
     def excluded_mask(self, b: int, n: int) -> np.ndarray:
         """``(n,)`` bool: the rows query ``b`` excludes."""
@@ -83,6 +94,8 @@ class RowFilter:
                 mask |= codes == qcodes[b]
         if self.rows is not None and self.rows[b] is not None:
             mask[self.rows[b]] = True
+        for vals, lo, hi in self.ranges:
+            mask |= (vals < lo[b]) | (vals > hi[b])
         return mask
 
     def available(self, n: int, batch: int) -> np.ndarray:
@@ -104,6 +117,49 @@ class RowFilter:
         return int(k)
 
 
+def compile_where(
+    where: Mapping[str, Any] | None, *, metadata: Mapping[str, np.ndarray], batch: int
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]:
+    """The ranges of ``where``: a numeric metadata column name to ``(lo, hi)``, each bound one
+    number or ``(B,)`` per query (inclusive; ``-inf``/``inf`` for none)."""
+    if where is None:
+        return ()
+    if not isinstance(where, Mapping):
+        raise MetadataError(f"where must be a mapping of column to (lo, hi), got {type(where).__name__}")
+    out = []
+    for name, bounds in where.items():
+        if name not in metadata:
+            raise MetadataError(
+                f"cannot filter by {name!r}: the memory has no such metadata column "
+                f"(columns: {sorted(metadata)})"
+            )
+        col = metadata[name]
+        if col.dtype.kind not in "iuf":
+            raise MetadataError(f"where[{name!r}] needs a numeric column, {name!r} is {col.dtype}")
+        if not (isinstance(bounds, (tuple, list)) and len(bounds) == 2):
+            raise MetadataError(f"where[{name!r}] must be (lo, hi), got {bounds!r:.80}")
+        pair = []
+        for which, v in zip(("lo", "hi"), bounds):
+            try:
+                arr = np.asarray(v, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise MetadataError(f"where[{name!r}] {which} must be numbers, got {v!r:.80}") from None
+            if arr.ndim == 0:
+                arr = np.full(batch, float(arr))
+            if arr.shape != (batch,):
+                raise ShapeError(
+                    f"where[{name!r}] {which} must be one number or ({batch},), got shape {arr.shape}"
+                )
+            if np.isnan(arr).any():
+                raise MetadataError(f"where[{name!r}] {which} holds NaN (use -inf/inf for no bound)")
+            pair.append(arr)
+        if (pair[0] > pair[1]).any():
+            bad = int(np.argmax(pair[0] > pair[1]))
+            raise MetadataError(f"where[{name!r}]: query {bad} has lo {pair[0][bad]} > hi {pair[1][bad]}")
+        out.append((col.astype(np.float64), pair[0], pair[1]))
+    return tuple(out)
+
+
 def compile_exclude(
     exclude: Mapping[str, Any] | None,
     *,
@@ -111,18 +167,18 @@ def compile_exclude(
     metadata: Mapping[str, np.ndarray],
     codes: Callable[[str], tuple[np.ndarray, np.ndarray]],
     batch: int,
+    where: Mapping[str, Any] | None = None,
 ) -> RowFilter | None:
     """The :class:`RowFilter` of ``exclude`` for a batch of ``batch`` queries over rows with
     memory ``ids (N,)`` and ``metadata`` columns ``(N,)``; ``codes(column)`` gives a column's
     sorted unique values and ``(N,)`` int64 codes (cached by the caller). ``None``: nothing
     excluded. ``exclude`` maps ``"ids"`` to memory ids (one array for all queries, or one per
     query) and a column name to a value (one for all, or ``(B,)``)."""
-    if exclude is None:
-        return None
+    ranges = compile_where(where, metadata=metadata, batch=batch)
+    if exclude is None or (isinstance(exclude, Mapping) and len(exclude) == 0):
+        return RowFilter(ranges=ranges) if ranges else None
     if not isinstance(exclude, Mapping):
         raise MetadataError(f"exclude must be a mapping, got {type(exclude).__name__}")
-    if len(exclude) == 0:
-        return None
     columns: list[tuple[np.ndarray, np.ndarray]] = []
     rows: tuple[np.ndarray | None, ...] | None = None
     for name, value in exclude.items():
@@ -155,7 +211,7 @@ def compile_exclude(
         pos = np.clip(np.searchsorted(uniq, vals), 0, len(uniq) - 1)
         qcodes = np.where(uniq[pos] == vals, pos, -1).astype(np.int64)
         columns.append((col_codes, qcodes))
-    return RowFilter(columns=tuple(columns), rows=rows)
+    return RowFilter(columns=tuple(columns), rows=rows, ranges=ranges)
 
 
 def _excluded_rows(ids: np.ndarray, value: object, batch: int) -> tuple[np.ndarray | None, ...]:
