@@ -67,3 +67,50 @@ def test_the_sim_command_writes_scenes(tmp_path, capsys):
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["scenes"] == 4 and len(list(tmp_path.rglob("scene-*.npz"))) == 4
+
+
+def test_one_closed_loop_episode_runs_end_to_end_with_a_retrieval_planner():
+    """The retrieval planner drives the ego in highway-env (replanning every 0.5 s, tracked by
+    NAVSIM's tracker, the others reacting); highway-env's IDM driver is the reference."""
+    import trajmem
+    from trajmem_models.planner import RetrievalPlanner
+    from trajmem_models.sim.closed_loop import RetrievalDriver, drive
+
+    train = [simulate_scene("highway", s, duration_s=10.0) for s in (1, 2)]
+    fut = np.concatenate([np.stack([sc.window(int(t))[1] for t in sc.eligible_times()]) for sc in train])
+    enc = trajmem.encoders.FourierEncoder()
+    mem = trajmem.TrajectoryMemory.build(fut, enc, progress=False)
+    planner = RetrievalPlanner(trajmem.ConstantVelocityProducer(enc), mem, k=5)
+    ep = drive("highway", 8, RetrievalDriver(planner), duration_s=4.0, render=True, name="cv-retrieval")
+    ref = drive("highway", 8, "idm", duration_s=4.0)
+    for e in (ep, ref):
+        assert 0 < e.seconds <= 4.0 and e.distance_m > 10 and 0 <= e.completed <= 1
+        assert e.collisions in (0, 1) and e.offroad_s >= 0 and 0 <= e.uncomfortable_plans <= 1
+    assert ep.driver == "cv-retrieval" and len(ep.frames) == 8 and ep.frames[0].ndim == 3
+    with pytest.raises(trajmem.errors.ConfigError, match="finite"):
+        drive("merge", 1, lambda h, v: np.zeros((7, 3)), duration_s=1.0)
+
+
+def test_a_tiny_training_run_on_generated_scenes_lowers_its_validation_loss():
+    import trajmem
+    from trajmem_models.intent import IntentConfig
+    from trajmem_models.labels.job import SceneWindows
+    from trajmem_models.training import IntentSamples, IntentTrainConfig, train_intent
+
+    made = [simulate_scene("highway", s, duration_s=10.0) for s in range(1, 7)]
+    windows = [SceneWindows(sc, sc.eligible_times()[::4]) for sc in made]
+    hist = np.concatenate([w.history for w in windows])
+    command = np.concatenate([w.command for w in windows])
+    future = np.concatenate([w.future for w in windows])
+    samples = IntentSamples(
+        ids=[str(i) for i in range(len(hist))], history=hist, command=command, future=future
+    )
+    n = len(hist)
+    enc = trajmem.encoders.FourierEncoder()
+    cfg = IntentConfig.small(
+        width=32, depth=1, heads=2, latent_dim=enc.latent_dim, use_images=False, dropout=0.0
+    )
+    tc = IntentTrainConfig(lr=2e-3, epochs=6, batch_size=8, keep="best", amp="off")
+    tr, va = np.arange(n * 3 // 4), np.arange(n * 3 // 4, n)
+    r = train_intent(samples, tr, va, trajectory_encoder=enc, config=cfg, train_config=tc, progress=False)
+    assert r.best_val_cos > r.initial_val_cos + 0.05, (r.initial_val_cos, r.best_val_cos)

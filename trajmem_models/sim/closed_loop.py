@@ -1,0 +1,241 @@
+"""Closed-loop driving in highway-env: a planner controls the ego, the other drivers react.
+
+NAVSIM scores one plan per scene time against replayed agents. Here the planner drives: every
+``replan_s`` (0.5 s) it gets the ego's history (4 poses at t−1.5 … t, rear-axle ego frame) and
+speed and returns a trajectory ``(8, 3)`` in that frame; NAVSIM's tracker (the LQR + kinematic
+bicycle model of :mod:`trajmem_models.labels.tracker`) follows it from the ego's current state
+at 10 Hz until the next plan, and highway-env's IDM/MOBIL drivers react to where the ego really
+is. ``driver="idm"`` lets highway-env's own IDM/MOBIL model drive the ego instead: the
+reference.
+
+Reported per episode (:class:`Episode`): distance driven, collisions (highway-env's own
+collision test; an episode ends at the first), collisions per km, time off the road
+(highway-env's ``on_road``), the share of plans its tracked execution found uncomfortable
+(NAVSIM's comfort bounds), and completion: the share of the planned duration driven before a
+collision.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from trajmem.errors import ConfigError
+
+from ..labels.comfort import is_comfortable
+from ..labels.scene import HZ
+from ..labels.tracker import N_STATE, reference, simulate
+from ..labels.vehicle import PACIFICA
+from .highway import ENVS, _gym, config_for
+
+
+class Driver(Protocol):
+    """Anything that plans: ``plan(history (4, 3), speed m/s) -> (8, 3)`` rear-axle ego frame."""
+
+    def plan(self, history: np.ndarray, speed: float) -> np.ndarray: ...
+
+
+@dataclass
+class Episode:
+    env: str
+    seed: int
+    driver: str
+    seconds: float
+    distance_m: float
+    collisions: int
+    offroad_s: float
+    uncomfortable_plans: float
+    completed: float
+    frames: list[np.ndarray] = field(default_factory=list, repr=False)
+
+    @property
+    def collisions_per_km(self) -> float:
+        return self.collisions / max(self.distance_m / 1000.0, 1e-9)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "env": self.env,
+            "seed": self.seed,
+            "driver": self.driver,
+            "seconds": self.seconds,
+            "distance_m": self.distance_m,
+            "collisions": self.collisions,
+            "collisions_per_km": self.collisions_per_km,
+            "offroad_s": self.offroad_s,
+            "uncomfortable_plans": self.uncomfortable_plans,
+            "completed": self.completed,
+        }
+
+
+def _rear_axle(v: Any) -> np.ndarray:
+    """The vehicle's rear-axle pose in trajmem's frame (y up): ``(x, y, heading)``."""
+    x, y, h = float(v.position[0]), -float(v.position[1]), -float(v.heading)
+    d = PACIFICA.rear_axle_to_center
+    return np.array([x - d * np.cos(h), y - d * np.sin(h), h])
+
+
+def _place(v: Any, pose: np.ndarray, speed: float) -> None:
+    """Put highway-env's vehicle at the rear-axle ``pose`` (trajmem frame) with ``speed``."""
+    d = PACIFICA.rear_axle_to_center
+    x, y, h = pose
+    v.position = np.array([x + d * np.cos(h), -(y + d * np.sin(h))])
+    v.heading = -float(h)
+    v.speed = float(speed)
+
+
+def _to_local(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    x0, y0, h0 = origin
+    c, s = np.cos(h0), np.sin(h0)
+    d = poses[..., :2] - (x0, y0)
+    out = np.empty(poses.shape[:-1] + (3,))
+    out[..., 0] = c * d[..., 0] + s * d[..., 1]
+    out[..., 1] = -s * d[..., 0] + c * d[..., 1]
+    out[..., 2] = np.unwrap(poses[..., 2] - h0)
+    return out
+
+
+def _to_world(origin: np.ndarray, local: np.ndarray) -> np.ndarray:
+    x0, y0, h0 = origin
+    c, s = np.cos(h0), np.sin(h0)
+    out = np.empty_like(local[..., :3])
+    out[..., 0] = x0 + c * local[..., 0] - s * local[..., 1]
+    out[..., 1] = y0 + s * local[..., 0] + c * local[..., 1]
+    out[..., 2] = h0 + local[..., 2]
+    return out
+
+
+def drive(
+    env: str,
+    seed: int,
+    driver: Driver | Callable[[np.ndarray, float], np.ndarray] | str,
+    *,
+    duration_s: float = 20.0,
+    replan_s: float = 0.5,
+    render: bool = False,
+    name: str | None = None,
+) -> Episode:
+    """One closed-loop episode of scene ``seed`` of ``env`` (:data:`ENVS`) with ``driver``
+    controlling the ego (highway-env's controlled vehicle); see the module docstring.
+    ``render=True`` keeps a top-down frame per replan in :attr:`Episode.frames`."""
+    if env not in ENVS:
+        raise ConfigError(f"unknown environment {env!r}: use one of {sorted(ENVS)}")
+    steps_per_plan = int(round(replan_s * HZ))
+    if steps_per_plan < 1:
+        raise ConfigError(f"replan_s must be at least one 10 Hz step, got {replan_s!r}")
+    gym = _gym()
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+
+    cfg = config_for(env, seed, duration_s=duration_s)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        genv = gym.make(
+            ENVS[env], config=cfg.highway_env_config(), render_mode="rgb_array" if render else None
+        )
+        genv.reset(seed=int(seed))
+    road = genv.unwrapped.road
+    road.np_random = np.random.default_rng(int(seed))
+    controlled = genv.unwrapped.vehicle
+    idm = driver == "idm"
+    for i, v in enumerate(list(road.vehicles)):
+        if v is controlled:
+            ego = IDMVehicle.create_from(v) if idm else Vehicle(road, v.position, v.heading, v.speed)
+            road.vehicles[i] = ego
+        elif not isinstance(v, IDMVehicle):
+            road.vehicles[i] = IDMVehicle.create_from(v)
+    genv.unwrapped.vehicle = ego  # what highway-env renders centred
+    plan_fn = None if idm else (driver.plan if hasattr(driver, "plan") else driver)
+    n = int(round(duration_s * HZ))
+    dt = 1.0 / HZ
+    pose = _rear_axle(ego)
+    hist = [
+        pose - k * dt * ego.speed * np.array([np.cos(pose[2]), np.sin(pose[2]), 0.0])
+        for k in range(15, 0, -1)
+    ]
+    hist.append(pose)
+    state = np.zeros(N_STATE)
+    state[3] = ego.speed
+    distance, collisions, offroad, plans, uncomfortable, frames = 0.0, 0, 0, 0, 0, []
+    executed = None
+    step = 0
+    while step < n:
+        if plan_fn is not None:
+            origin = hist[-1]
+            past = _to_local(origin, np.array([hist[-16], hist[-11], hist[-6], hist[-1]]))
+            traj = np.asarray(plan_fn(past.astype(np.float32), float(state[3])), np.float64)
+            if traj.shape != (8, 3) or not np.isfinite(traj).all():
+                raise ConfigError(f"the driver must return a finite (8, 3) trajectory, got {traj.shape}")
+            init = state.copy()
+            init[:3] = 0.0
+            tracked = simulate(reference(traj[None]), init)  # (1, 41, 11) in the plan's frame
+            plans += 1
+            uncomfortable += int(not bool(is_comfortable(tracked)[0]))
+            executed = (origin, tracked[0])
+        if render:
+            frames.append(genv.render())
+        for j in range(1, steps_per_plan + 1):
+            if step >= n:
+                break
+            before = _rear_axle(ego)
+            if executed is not None:
+                origin, tracked = executed
+                world = _to_world(origin, tracked[j - 1, :3])
+                _place(ego, world, tracked[j - 1, 3])
+                ego.action = {"steering": 0.0, "acceleration": 0.0}
+            road.act() if idm else [v.act() for v in road.vehicles if v is not ego]
+            road.step(dt)
+            if executed is not None:
+                _place(ego, _to_world(origin, tracked[j, :3]), tracked[j, 3])
+                state = tracked[j].copy()
+            else:
+                state[3] = ego.speed
+            pose = _rear_axle(ego)
+            hist.append(pose)
+            distance += float(np.hypot(*(pose[:2] - before[:2])))
+            offroad += int(not ego.on_road)
+            step += 1
+            if ego.crashed:
+                collisions = 1
+                break
+        if collisions:
+            break
+    genv.close()
+    return Episode(
+        env=env,
+        seed=int(seed),
+        driver=name or ("idm" if idm else type(driver).__name__),
+        seconds=step * dt,
+        distance_m=distance,
+        collisions=collisions,
+        offroad_s=offroad * dt,
+        uncomfortable_plans=uncomfortable / plans if plans else 0.0,
+        completed=step / n,
+        frames=frames,
+    )
+
+
+class RetrievalDriver:
+    """A :class:`Driver` from a query producer and a memory (and optionally a scorer and a
+    gate): every plan is a search of the memory (``trajmem_models.planner.RetrievalPlanner``)."""
+
+    def __init__(self, planner: Any, context: Callable[[np.ndarray, float], Any] | None = None) -> None:
+        self.planner = planner
+        self.context = context
+
+    def plan(self, history: np.ndarray, speed: float) -> np.ndarray:
+        from trajmem.data import Windows
+
+        batch = Windows(
+            future=np.zeros((1, 8, 3), np.float32),
+            history=history[None].astype(np.float32),
+            speed=np.array([speed], np.float32),
+            source=np.array(["closed-loop"]),
+            log=np.array(["closed-loop"]),
+            t=np.zeros(1),
+        )
+        ctx = None if self.context is None else self.context(history, speed)
+        return self.planner.plan(batch, ctx).trajectory[0]
