@@ -222,20 +222,25 @@ class RetrievalDriver:
     """A :class:`Driver` from a query producer and a memory (and optionally a scorer and a
     gate): every plan is a search of the memory (``trajmem_models.planner.RetrievalPlanner``)."""
 
-    def __init__(self, planner: Any, context: Callable[[np.ndarray, float], Any] | None = None) -> None:
+    def __init__(
+        self,
+        planner: Any,
+        context: Callable[[np.ndarray, float], Any] | None = None,
+        command: int = 1,
+    ) -> None:
         self.planner = planner
         self.context = context
+        self.command = int(command)  # NAVSIM's driving command (0 left, 1 straight, 2 right)
 
     def plan(self, history: np.ndarray, speed: float) -> np.ndarray:
-        from trajmem.data import Windows
+        from types import SimpleNamespace
 
-        batch = Windows(
-            future=np.zeros((1, 8, 3), np.float32),
+        batch = SimpleNamespace(  # what the producers read: history, speed, command, (no) scene tokens
             history=history[None].astype(np.float32),
             speed=np.array([speed], np.float32),
-            source=np.array(["closed-loop"]),
-            log=np.array(["closed-loop"]),
-            t=np.zeros(1),
+            command=np.array([self.command]),
+            scene=None,
+            history_keep=None,
         )
         ctx = None if self.context is None else self.context(history, speed)
         return self.planner.plan(batch, ctx).trajectory[0]
