@@ -38,24 +38,18 @@ def _peak(torch, dev) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KB -> GB (Linux)
 
 
-def stage1(torch, dev, steps: int, batch: int, precision: str) -> dict:
-    from trajmem.encoders import TrajectoryEncoder, TrajectoryEncoderConfig
-    from trajmem.encoders.transformer import reconstruction_loss
-
-    enc = TrajectoryEncoder(TrajectoryEncoderConfig(), seed=42).to(dev)  # paper size: 1,024 x 4
-    net = torch.nn.Sequential(enc.encoder, enc.decoder)
-    opt = torch.optim.AdamW(net.parameters(), lr=2e-4, weight_decay=0.05)
-    x = torch.as_tensor(trajmem.synth.generate(batch, seed=42).future[..., :2], device=dev)
+def _train_steps(torch, dev, steps: int, precision: str, model, opt, forward_loss) -> dict:
+    """``steps`` timed optimizer steps after one warm-up step; steps/s, loss, peak memory."""
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
     losses = []
+    t0 = time.perf_counter()
     for i in range(steps + 1):  # the first step warms up (allocations, kernels) and is not timed
         if i == 1:
             _sync(torch, dev)
             t0 = time.perf_counter()
         with rt.autocast(dev, precision):
-            pred = net(x)
-        loss, _ = reconstruction_loss(pred.float(), x)
+            loss = forward_loss()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -68,6 +62,19 @@ def stage1(torch, dev, steps: int, batch: int, precision: str) -> dict:
         "loss_last": losses[-1],
         "peak_GB": _peak(torch, dev),
     }
+
+
+def stage1(torch, dev, steps: int, batch: int, precision: str) -> dict:
+    from trajmem.encoders import TrajectoryEncoder, TrajectoryEncoderConfig
+    from trajmem.encoders.transformer import reconstruction_loss
+
+    enc = TrajectoryEncoder(TrajectoryEncoderConfig(), seed=42).to(dev)  # paper size: 1,024 x 4
+    net = torch.nn.Sequential(enc.encoder, enc.decoder)
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-4, weight_decay=0.05)
+    x = torch.as_tensor(trajmem.synth.generate(batch, seed=42).future[..., :2], device=dev)
+    return _train_steps(
+        torch, dev, steps, precision, net, opt, lambda: reconstruction_loss(net(x).float(), x)[0]
+    )
 
 
 def stage2(torch, dev, steps: int, batch: int, precision: str) -> dict:
@@ -82,28 +89,15 @@ def stage2(torch, dev, steps: int, batch: int, precision: str) -> dict:
     cmd = torch.randint(0, 4, (batch,), generator=g).to(dev)
     scene = torch.randn(batch, 512, cfg.scene_dim, generator=g).to(dev)
     target = torch.randn(batch, 8, cfg.latent_dim, generator=g).to(dev)
-    if dev.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(dev)
-    losses = []
-    for i in range(steps + 1):
-        if i == 1:
-            _sync(torch, dev)
-            t0 = time.perf_counter()
-        with rt.autocast(dev, precision):
-            out = model(hist, cmd, scene)
-        loss, _ = intent_loss(out.float(), target)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-    _sync(torch, dev)
-    dt = time.perf_counter() - t0
-    return {
-        "steps_per_s": steps / dt,
-        "loss_first": losses[0],
-        "loss_last": losses[-1],
-        "peak_GB": _peak(torch, dev),
-    }
+    return _train_steps(
+        torch,
+        dev,
+        steps,
+        precision,
+        model,
+        opt,
+        lambda: intent_loss(model(hist, cmd, scene).float(), target)[0],
+    )
 
 
 def encode(torch, dev, n: int) -> dict:

@@ -120,9 +120,16 @@ def main(argv: list[str] | None = None) -> dict:
     order = rng.permutation(n)
     cfg = IntentConfig.small(latent_dim=enc.latent_dim, use_images=False, width=64, depth=2, heads=4)
     t0 = time.perf_counter()
-    ir = train_intent(samples, order[val_n:], order[:val_n], trajectory_encoder=enc, config=cfg,
-                      train_config=IntentTrainConfig(lr=1e-3, epochs=a.epochs, batch_size=64, keep="best", amp="off"),
-                      progress=True)  # fmt: skip
+    itc = IntentTrainConfig(lr=1e-3, epochs=a.epochs, batch_size=64, keep="best", amp="off")
+    ir = train_intent(
+        samples,
+        order[val_n:],
+        order[:val_n],
+        trajectory_encoder=enc,
+        config=cfg,
+        train_config=itc,
+        progress=True,
+    )
     intent_s = time.perf_counter() - t0
     print(
         f"intent: val cos {ir.initial_val_cos:.3f} -> {ir.best_val_cos:.3f} in {intent_s:.0f} s", flush=True
@@ -214,8 +221,13 @@ def main(argv: list[str] | None = None) -> dict:
         for kk in KS:
             if kk > K:
                 continue
-            sub = trajmem.SearchResult(ids=res.ids[:, :kk], scores=res.scores[:, :kk], trajectories=res.trajectories[:, :kk],
-                                       rows=res.rows[:, :kk], fingerprint=res.fingerprint)  # fmt: skip
+            sub = trajmem.SearchResult(
+                ids=res.ids[:, :kk],
+                scores=res.scores[:, :kk],
+                trajectories=res.trajectories[:, :kk],
+                rows=res.rows[:, :kk],
+                fingerprint=res.fingerprint,
+            )
             idx = trajmem.select(sub, scores=s[:, :kk], failure_probability=fp[:, :kk], tau=0.2).index
             add(f"full planner, K={kk}", p, *pick(p, idx))
         v = w.speed.astype(float)

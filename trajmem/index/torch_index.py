@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError
+from ..torch_runtime import resolve_device
 from .base import SearchParams, Shortlists
 from .filters import RowFilter
 from .rounding import float32_error_bound, float64_error_bound, shortlist_slack
@@ -59,18 +60,6 @@ def _torch():
     except ImportError:
         raise ConfigError("the torch backend needs the 'torch' extra: pip install trajmem[torch]") from None
     return torch
-
-
-def _device(torch, device: object):
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise ConfigError(f"unknown device {device!r}: use 'cpu' or 'cuda[:n]' ({exc})") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r} was asked for but torch sees no CUDA device here")
-    if dev.type not in ("cpu", "cuda"):
-        raise ConfigError(f"device {device!r} is not supported: use 'cpu' or 'cuda[:n]'")
-    return dev
 
 
 def _as_alpha(alpha: object) -> float | None:
@@ -91,7 +80,7 @@ class _TorchIndex:
 
     def __init__(self, n: int, d: int, device: object) -> None:
         self.torch = _torch()
-        self.device = _device(self.torch, device)
+        self.device = resolve_device(device)
         self.n, self.d = n, d
 
     def shortlists(
