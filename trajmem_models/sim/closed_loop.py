@@ -186,7 +186,12 @@ def drive(
                 world = _to_world(origin, tracked[j - 1, :3])
                 _place(ego, world, tracked[j - 1, 3])
                 ego.action = {"steering": 0.0, "acceleration": 0.0}
-            road.act() if idm else [v.act() for v in road.vehicles if v is not ego]
+            if idm:
+                road.act()
+            else:
+                for v in road.vehicles:
+                    if v is not ego:  # the ego's motion comes from the tracked plan
+                        v.act()
             road.step(dt)
             if executed is not None:
                 _place(ego, _to_world(origin, tracked[j, :3]), tracked[j, 3])
