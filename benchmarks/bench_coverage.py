@@ -63,9 +63,8 @@ def main(argv: list[str] | None = None) -> dict:
         s[0].append(r["size"])
         s[1].append(r["coverage@1m"])
     RESULTS.mkdir(parents=True, exist_ok=True)
-    plot = plot_coverage_vs_size(
-        series, RESULTS / "coverage_vs_size.png", title=f"coverage of {len(queries)} held-out real windows"
-    )
+    plot = RESULTS / "coverage_vs_size.png"
+    plot_coverage_vs_size(series, plot, title=f"coverage of {len(queries)} held-out real windows")
     print(
         f"\n{len(queries)} held-out windows ({len(set(w.log_keys[te]))} logs); "
         f"{len(train):,} training windows, {len(aug.trajectories):,} augmentations\n"

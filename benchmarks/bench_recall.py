@@ -80,15 +80,15 @@ def main(argv: list[str] | None = None) -> dict:
                 if example is None and prod.name == "constant_velocity" and mem_name.startswith("real"):
                     example = res
     RESULTS.mkdir(parents=True, exist_ok=True)
-    p1 = plot_min_ade_vs_k(
-        curves, RESULTS / "recall_min_ade_vs_k.png", title=f"minADE@K on {len(test)} held-out real windows"
-    )
+    p1 = RESULTS / "recall_min_ade_vs_k.png"
+    plot_min_ade_vs_k(curves, p1, title=f"minADE@K on {len(test)} held-out real windows")
     scene = int(np.argmax(np.abs(test.future[:, -1, 1])))  # the most lateral scene: a turn
     chosen = example.trajectories[scene, 0]
-    p2 = plot_candidates_bev(
+    p2 = RESULTS / "recall_bev.png"
+    plot_candidates_bev(
         example.trajectories[scene, :50],
         test.future[scene],
-        RESULTS / "recall_bev.png",
+        p2,
         chosen=chosen,
         history=test.history[scene],
         title="constant-velocity query: top-50, chosen = top-1",

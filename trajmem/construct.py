@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from ._progress import bar_disable
 from .errors import ConfigError
 from .kinematics import COMFORT, ComfortBounds, from_poses
 from .trajectory import as_trajectories, derive_heading
@@ -49,7 +50,7 @@ def merge_near_duplicates(trajectories: object, tolerance: float, *, progress: b
     grid: dict[tuple[int, int], list[int]] = {}
     assign = np.empty(n, dtype=np.int64)
     kept: list[int] = []
-    for i in tqdm(range(n), desc="merging", disable=not progress, leave=False):
+    for i in tqdm(range(n), desc="merging", disable=bar_disable(progress), leave=False):
         cx, cy = keys[i]
         cands = [j for dx in (-1, 0, 1) for dy in (-1, 0, 1) for j in grid.get((cx + dx, cy + dy), ())]
         target = -1

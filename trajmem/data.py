@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from ._progress import bar_disable
 from .errors import ConfigError, DataFileError, EmptyInputError, ShapeError
 from .trajectory import HORIZON
 
@@ -266,7 +267,7 @@ def from_navsim_scene_list(scenes: Iterable[Any], *, split: str, progress: bool 
             "split), never from the scenes you evaluate on"
         )
     fut, hist, speed, log, ts = [], [], [], [], []
-    for scene in tqdm(scenes, desc="navsim scenes", unit="scene", disable=not progress):
+    for scene in tqdm(scenes, desc="navsim scenes", unit="scene", disable=bar_disable(progress)):
         try:
             meta = scene.scene_metadata
             f = np.asarray(scene.get_future_trajectory(HORIZON).poses, np.float64)

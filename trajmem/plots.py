@@ -1,29 +1,45 @@
-"""Matplotlib figures (written to files; the Agg backend, no display needed)."""
+"""Figures of candidate sets and memories, on matplotlib's object API: no backend is chosen or
+switched (a notebook's stays as it is), every function draws into ``ax=`` when given (else a new
+figure) and returns the ``Figure``; ``path=`` saves it too. The ``plots`` extra."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 
-def _pyplot():
+def _axes(ax: Any, size: tuple[float, float]) -> tuple[Any, Any]:
+    """``(figure, axes)``: the given axes' figure, or a new figure of ``size`` inches."""
     from ._optional import require
 
-    matplotlib = require("matplotlib", "plots", "drawing a plot")
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    require("matplotlib", "plots", "drawing a plot")
+    if ax is not None:
+        return ax.figure, ax
+    from matplotlib.figure import Figure
 
-    return plt
+    fig = Figure(figsize=size)
+    return fig, fig.add_subplot()
+
+
+def _finish(fig: Any, path: str | Path | None) -> Any:
+    if path is not None:
+        fig.tight_layout()
+        fig.savefig(Path(path), dpi=120)
+    return fig
 
 
 def plot_min_ade_vs_k(
-    curves: Mapping[str, tuple[Sequence[int], Sequence[float]]], path: str | Path, title: str = ""
-) -> Path:
-    """minADE@K (m) against K (log axis), one line per producer."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    curves: Mapping[str, tuple[Sequence[int], Sequence[float]]],
+    path: str | Path | None = None,
+    title: str = "",
+    *,
+    ax: Any = None,
+) -> Any:
+    """minADE@K (m) against K (log axis), one line per producer. Returns the Figure."""
+    fig, ax = _axes(ax, (5.5, 4))
     for name, (ks, vals) in curves.items():
         ax.plot(ks, vals, marker="o", label=name)
     ax.set_xscale("log")
@@ -31,65 +47,60 @@ def plot_min_ade_vs_k(
     ax.set_ylabel("minADE@K (m)")
     ax.set_title(title or "What the top-K can reach")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)  # the curves fall from the left
+    return _finish(fig, path)
 
 
 def plot_candidates_bev(
     candidates: np.ndarray,
     ground_truth: np.ndarray,
-    path: str | Path,
+    path: str | Path | None = None,
     *,
     chosen: np.ndarray | None = None,
     history: np.ndarray | None = None,
     title: str = "",
-) -> Path:
-    """Bird's-eye view of one scene: ``candidates (K, T, 3)`` (grey, best rank darkest), the
-    ground truth ``(T, 3)``, an optional chosen trajectory and the ego history. x forward is
-    drawn upward, y left to the left, as drivers see it."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(4.5, 6))
+    k_searched: int | None = None,
+    ax: Any = None,
+) -> Any:
+    """Bird's-eye view of one scene in the ego frame (x forward along the horizontal axis, y left
+    upward; values as they are): ``candidates (K, T, 3)`` (grey, best rank darkest), the ground
+    truth ``(T, 3)``, an optional chosen trajectory and the ego history. The title names the K
+    searched (``k_searched``, default the candidates drawn). Returns the Figure."""
+    fig, ax = _axes(ax, (6.5, 4.5))
     k = len(candidates)
     for i in range(k - 1, -1, -1):
         c = candidates[i]
         shade = 0.35 + 0.6 * i / max(k - 1, 1)
-        ax.plot(-c[:, 1], c[:, 0], color=str(shade), lw=0.8, zorder=1)
+        ax.plot(c[:, 0], c[:, 1], color=str(shade), lw=0.8, zorder=1)
+    ax.plot([], [], color="0.5", lw=0.8, label=f"candidates (top {k}, darker = better ranked)")
     gt = np.concatenate([np.zeros((1, 3)), ground_truth])
-    ax.plot(-gt[:, 1], gt[:, 0], color="tab:green", lw=2.2, label="ground truth", zorder=3)
+    ax.plot(gt[:, 0], gt[:, 1], color="tab:green", lw=2.2, label="ground truth", zorder=3)
     if chosen is not None:
         ch = np.concatenate([np.zeros((1, 3)), chosen])
-        ax.plot(-ch[:, 1], ch[:, 0], color="tab:red", lw=1.8, ls="--", label="chosen", zorder=4)
+        ax.plot(ch[:, 0], ch[:, 1], color="tab:red", lw=1.8, ls="--", label="chosen", zorder=4)
     if history is not None:
-        ax.plot(-history[:, 1], history[:, 0], color="tab:blue", lw=1.5, label="history", zorder=2)
-    ax.scatter([0], [0], marker="^", color="black", zorder=5, label="ego")
+        ax.plot(history[:, 0], history[:, 1], color="tab:blue", lw=1.5, label="history", zorder=2)
+    ax.scatter([0], [0], marker=">", color="black", zorder=5, label="ego (rear axle)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("−y (m): the ego's left is drawn on the left")
-    ax.set_ylabel("x forward (m)")
-    ax.set_title(title or f"top-{k} candidates")
-    ax.legend(loc="lower right", fontsize=8)
+    ax.set_xlabel("x forward (m)")
+    ax.set_ylabel("y left (m)")
+    ax.set_title(title or f"top-{k_searched or k} candidates")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)  # beside, never on the ego
     ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _finish(fig, path)
 
 
 def plot_coverage_vs_size(
     series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
-    path: str | Path,
+    path: str | Path | None = None,
     *,
     radius: float = 1.0,
     title: str = "",
-) -> Path:
+    ax: Any = None,
+) -> Any:
     """Coverage at ``radius`` (share of held-out queries) against memory size (log axis), one
-    line or point set per kind of memory."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    line or point set per kind of memory. Returns the Figure."""
+    fig, ax = _axes(ax, (7.0, 4))
     for name, (sizes, cov) in series.items():
         ax.plot(sizes, cov, marker="o", label=name)
     ax.set_xscale("log")
@@ -98,9 +109,5 @@ def plot_coverage_vs_size(
     ax.set_ylim(0, 1.02)
     ax.set_title(title or "Which memory covers held-out driving")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)  # off the curves
+    return _finish(fig, path)

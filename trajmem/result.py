@@ -45,6 +45,12 @@ class SearchResult:
     def __len__(self) -> int:
         return self.ids.shape[0]
 
+    def __repr__(self) -> str:
+        meta = f", metadata={sorted(self.metadata)}" if self.metadata else ""
+        counts = ", counts" if self.counts is not None else ""
+        fp = self.fingerprint[:20]
+        return f"SearchResult(queries={len(self)}, k={self.k}, fingerprint={fp!r}{meta}{counts})"
+
     @property
     def k(self) -> int:
         return self.ids.shape[1]

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from trajmem._progress import bar_disable
 from trajmem.errors import ConfigError, FingerprintMismatchError
 from trajmem.storage import atomic
 
@@ -145,7 +146,7 @@ def build_feature_cache(
     if hasattr(backbone, "to"):
         backbone.to(dev)
     rng = np.random.default_rng(augment.seed)
-    bar = tqdm(total=len(ids), desc="feature cache", disable=not progress)
+    bar = tqdm(total=len(ids), desc="feature cache", disable=bar_disable(progress))
 
     def write_part(tmp: Path, rows: range) -> None:
         with h5py.File(tmp, "w") as f:

@@ -24,6 +24,7 @@ import torch
 from tqdm.auto import tqdm
 
 from trajmem import torch_runtime as rt
+from trajmem._progress import bar_disable
 from trajmem.errors import ConfigError, FingerprintMismatchError
 
 from .feature_cache import FeatureCache
@@ -176,7 +177,7 @@ def train_intent(
         best_state, best_cos, best_step = st["best"], float(st["best_cos"]), int(st["best_step"])
         init_cos, losses = float(st["initial_cos"]), list(st["losses"])
     t0 = time.perf_counter()
-    bar = tqdm(total=total, initial=step, desc="train-intent", disable=not (progress and world.main))
+    bar = tqdm(total=total, initial=step, desc="train-intent", disable=bar_disable(progress and world.main))
     for epoch in range(first_epoch, epochs):
         if step >= total:
             break

@@ -86,21 +86,17 @@ def cmd_demo(args: Any) -> int:
         report["producers"][producer.name] = stats
         curves[producer.name] = (ks, [stats[f"minADE@{x}"] for x in ks])
         results[producer.name] = res
-    plots = {
-        "min_ade_vs_k": str(
-            plot_min_ade_vs_k(curves, out_dir / "min_ade_vs_k.png", title=f"minADE@K, {args.encoder} keys")
-        ),
-    }
+    plots = {"min_ade_vs_k": str(out_dir / "min_ade_vs_k.png"), "bev": str(out_dir / "candidates_bev.png")}
+    plot_min_ade_vs_k(curves, plots["min_ade_vs_k"], title=f"minADE@K, {args.encoder} keys")
     res = results["oracle"]
-    plots["bev"] = str(
-        plot_candidates_bev(
-            res.trajectories[0][: min(k, 50)],
-            scenes.future[0],
-            out_dir / "candidates_bev.png",
-            chosen=res.trajectories[0][0],
-            history=scenes.history[0],
-            title=f"scene 0: oracle top-{min(k, 50)}",
-        )
+    plot_candidates_bev(
+        res.trajectories[0][: min(k, 50)],
+        scenes.future[0],
+        plots["bev"],
+        chosen=res.trajectories[0][0],
+        history=scenes.history[0],
+        k_searched=k,
+        title=f"scene 0: oracle query, {min(k, 50)} best of the top-{k} drawn",
     )
     report["plots"] = plots
     (out_dir / "demo.json").write_text(json.dumps(report, indent=2))

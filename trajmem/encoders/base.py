@@ -16,6 +16,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from tqdm.auto import tqdm
 
+from .._progress import bar_disable
 from ..errors import ConfigError, ShapeError
 from ..keys import normalize
 from ..trajectory import as_trajectories
@@ -134,7 +135,9 @@ def encode_batched(encoder: Encoder, traj: np.ndarray, batch_size: int, progress
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
     parts = []
-    with tqdm(total=len(traj), desc="encoding", unit="traj", disable=not progress, leave=False) as bar:
+    with tqdm(
+        total=len(traj), desc="encoding", unit="traj", disable=bar_disable(progress), leave=False
+    ) as bar:
         for start in range(0, len(traj), batch_size):
             lat = np.asarray(encoder.encode(traj[start : start + batch_size]), dtype=np.float32)
             if lat.ndim != 3 or len(lat) != len(traj[start : start + batch_size]):

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from .._progress import bar_disable
 from ..errors import ConfigError
 from ..trajectory import as_trajectories
 from .transformer import TrajectoryEncoder, TrajectoryEncoderConfig, _torch, reconstruction_loss
@@ -171,7 +172,11 @@ def train_autoencoder(
         result.untrained_val_ade = float(st["untrained_val_ade"])
     t0 = time.perf_counter()
     bar = tqdm(
-        total=total, initial=step, desc="train-encoder", unit="step", disable=not (progress and world.main)
+        total=total,
+        initial=step,
+        desc="train-encoder",
+        unit="step",
+        disable=bar_disable(progress and world.main),
     )
     stop = step >= total
     for epoch in range(first_epoch, tc.epochs):

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from .._progress import bar_disable
 from ..errors import ConfigError, StorageError
 from ..keys import check_normalization, normalize
 from ..storage import atomic
@@ -311,7 +312,7 @@ class TrajectoryEncoder:
         try:
             with torch.inference_mode():
                 for s in tqdm(
-                    range(0, len(xy), batch_size), desc="encoding", disable=not progress, leave=False
+                    range(0, len(xy), batch_size), desc="encoding", disable=bar_disable(progress), leave=False
                 ):
                     x = torch.from_numpy(xy[s : s + batch_size]).to(self.device)
                     z = self.encoder(x)

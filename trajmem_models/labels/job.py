@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from trajmem._progress import bar_disable
+
 from .pdm import FIELDS, PDMEvaluator
 from .scene import Scene
 from .store import LabelSet
@@ -50,7 +52,7 @@ def label_scenes(
     scores = {f: [] for f in FIELDS}
     human = {f: [] for f in FIELDS}
     label_s = 0.0
-    bar = tqdm(total=len(plan), desc="label", unit="scene-time", disable=not progress)
+    bar = tqdm(total=len(plan), desc="label", unit="scene-time", disable=bar_disable(progress))
     for scene in scenes:
         times = [t for s, t in plan if s is scene]
         if not times:

@@ -14,6 +14,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from trajmem import torch_runtime as rt
+from trajmem._progress import bar_disable
 from trajmem.errors import ConfigError
 
 from .losses import failures, gate_loss, scorer_loss
@@ -182,7 +183,7 @@ def _fit(
     best_state, best_step = {k: v.clone() for k, v in module.state_dict().items()}, 0
     t0 = time.perf_counter()
     step, epoch = 0, 0
-    bar = tqdm(total=total, desc=desc, disable=not (progress and world.main))
+    bar = tqdm(total=total, desc=desc, disable=bar_disable(progress and world.main))
     while step < total:
         for rows in rt.epoch_batches(n_train, tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
             schedule(two_phase(step, total, frac))

@@ -8,6 +8,8 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from trajmem._progress import bar_disable
+
 from ..labels.scene import Scene, save_scene
 from .highway import ENVS, SimConfig, config_for, simulate_scene, split_of
 
@@ -34,7 +36,7 @@ def generate_scenes(
     folder = Path(out) if out is not None else cache_dir("sim", env)
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
-    for s in tqdm(range(seed, seed + n), desc=f"sim {env}", unit="scene", disable=not progress):
+    for s in tqdm(range(seed, seed + n), desc=f"sim {env}", unit="scene", disable=bar_disable(progress)):
         path = folder / f"scene-{env}-{s:06d}.npz"
         if not path.exists():
             scene: Scene = simulate_scene(env, s, duration_s=duration_s)
