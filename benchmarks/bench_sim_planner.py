@@ -237,8 +237,7 @@ def main(argv: list[str] | None = None) -> dict:
         win = mem.search(intent_query(w), K, where={"speed0": (v - r, v + r)})
         labs = [ev.label_one(sc, int(t), win.trajectories[i]) for i, t in enumerate(times)]
         wl = {f: np.stack([x[f] for x in labs]) for f in SUB}
-        ctxw = ctx
-        sw, fw = scorer.score(win, ctxw), gate.failure_probability(win, ctxw)
+        sw, fw = scorer.score(win, ctx), gate.failure_probability(win, ctx)
         idx = trajmem.select(win, scores=sw, failure_probability=fw, tau=0.2).index
         b = np.arange(len(idx))
         add("full planner, speed window ±2 m/s", p, {f: wl[f][b, idx] for f in SUB}, win.trajectories[b, idx])

@@ -114,3 +114,9 @@ def test_a_tiny_training_run_on_generated_scenes_lowers_its_validation_loss():
     tr, va = np.arange(n * 3 // 4), np.arange(n * 3 // 4, n)
     r = train_intent(samples, tr, va, trajectory_encoder=enc, config=cfg, train_config=tc, progress=False)
     assert r.best_val_cos > r.initial_val_cos + 0.05, (r.initial_val_cos, r.best_val_cos)
+
+
+def test_a_cached_scene_of_another_duration_is_made_again(tmp_path):
+    short = load_scene(generate_scenes("merge", 1, seed=21, out=tmp_path, duration_s=4.0, progress=False)[0])
+    longer = load_scene(generate_scenes("merge", 1, seed=21, out=tmp_path, duration_s=6.0, progress=False)[0])
+    assert short.n_steps == 41 and longer.n_steps == 61 and longer.meta["duration_s"] == 6.0

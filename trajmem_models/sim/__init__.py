@@ -10,7 +10,7 @@ from tqdm.auto import tqdm
 
 from trajmem._progress import bar_disable
 
-from ..labels.scene import Scene, save_scene
+from ..labels.scene import Scene, load_scene, save_scene
 from .highway import ENVS, SimConfig, config_for, simulate_scene, split_of
 
 __all__ = ["ENVS", "SimConfig", "config_for", "simulate_scene", "split_of", "generate_scenes"]
@@ -27,7 +27,8 @@ def generate_scenes(
 ) -> list[Path]:
     """Simulate scenes ``seed .. seed+n-1`` of ``env`` and write each as
     ``<out>/scene-<env>-<seed>.npz`` (default ``out``: ``$TRAJMEM_CACHE/sim/<env>``). A scene
-    already there is kept (the export is deterministic for its seed). Returns the paths."""
+    already there of the same duration is kept (the export is deterministic for its seed and
+    duration); one of another duration is made again. Returns the paths."""
     from trajmem.cache import cache_dir
     from trajmem.errors import ConfigError
 
@@ -38,7 +39,7 @@ def generate_scenes(
     paths = []
     for s in tqdm(range(seed, seed + n), desc=f"sim {env}", unit="scene", disable=bar_disable(progress)):
         path = folder / f"scene-{env}-{s:06d}.npz"
-        if not path.exists():
+        if not path.exists() or (load_scene(path).meta or {}).get("duration_s") != float(duration_s):
             scene: Scene = simulate_scene(env, s, duration_s=duration_s)
             save_scene(scene, path)
         paths.append(path)

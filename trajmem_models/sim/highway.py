@@ -144,9 +144,8 @@ def _sample(lane: Any, dead_end: bool, x_lo: float, x_hi: float, y_lo: float, y_
     if near.sum() < 2:
         return None, None
     idx = np.flatnonzero(near)
-    s = s[idx[0] : idx[-1] + 1]
+    s, centre = s[idx[0] : idx[-1] + 1], pts[idx[0] : idx[-1] + 1]
     half = np.array([lane.width_at(min(si, length)) / 2 for si in s])
-    centre = np.array([position(si, 0.0) for si in s])
     left = np.array([position(si, -w) for si, w in zip(s, half)])
     right = np.array([position(si, w) for si, w in zip(s, half)])
     mirror = np.array([1.0, -1.0])
@@ -235,8 +234,16 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
         map_name=f"highway-env:{ENVS[env]}",
         lane_ids=[f"lane_{i}" for i in range(len(lanes))],
     )
-    scene.meta = {"source": "highway-env", "env": env, "env_id": ENVS[env], "seed": int(seed),
-                  "config": cfg.highway_env_config(), "driver": cfg.driver, "ego_crashed": False}  # fmt: skip
+    scene.meta = {
+        "source": "highway-env",
+        "env": env,
+        "env_id": ENVS[env],
+        "seed": int(seed),
+        "duration_s": float(duration_s),
+        "config": cfg.highway_env_config(),
+        "driver": cfg.driver,
+        "ego_crashed": False,
+    }
     return scene
 
 
