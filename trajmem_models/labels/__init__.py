@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 from .pdm import FIELDS, VERSION, Labels, PDMEvaluator, epdm_score, pdm_score
-from .scene import Scene, load_scene, load_scenes, save_scene
+from .scene import Scene, load_scene, load_scenes, save_scene, scene_from_av2, scenes_from_scenarionet
 
 
 def __getattr__(name: str) -> Any:
@@ -47,6 +47,8 @@ __all__ = [
     "load_scene",
     "save_scene",
     "load_scenes",
+    "scene_from_av2",
+    "scenes_from_scenarionet",
     "epdm_score",
     "pdm_score",
 ]

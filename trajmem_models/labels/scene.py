@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
+from trajmem.data import Recording
 from trajmem.errors import ConfigError, ShapeError
 
 from .vehicle import PACIFICA
@@ -84,6 +85,31 @@ class Scene:
                 f"scene {self.name!r} has no road geometry (no lane polygon, no road boundary): its "
                 "drivable area, and so DAC, cannot be computed"
             )
+
+    @classmethod
+    def from_recording(cls, rec: Recording) -> Scene:
+        """The scene of a :class:`trajmem.data.Recording` (ScenarioNet, Argoverse 2, …). The ego
+        poses become box centres: a recording whose ego pose is the rear axle
+        (``meta["ego_reference"] == "rear_axle"``, Argoverse 2) is moved forward by the vehicle's
+        rear-axle-to-centre distance along its heading. The recording's meta is kept."""
+        ego = np.array(rec.ego, np.float64)
+        if (rec.meta or {}).get("ego_reference") == "rear_axle":
+            d = PACIFICA.rear_axle_to_center
+            ego[:, 0] += d * np.cos(ego[:, 2])
+            ego[:, 1] += d * np.sin(ego[:, 2])
+        return cls(
+            name=rec.name,
+            ts=np.asarray(rec.ts, np.float64),
+            ego=ego,
+            agents=np.asarray(rec.agents, np.float64),
+            agent_type=np.asarray(rec.agent_type).astype(str),
+            lanes=list(rec.lanes),
+            lane_polygons=list(rec.lane_polygons),
+            boundaries=list(rec.boundaries),
+            map_name=rec.map_name,
+            lane_ids=list(rec.lane_ids),
+            meta={"source": rec.source, **(rec.meta or {})},
+        )
 
     @property
     def n_steps(self) -> int:
@@ -341,7 +367,23 @@ def save_scene(scene: Scene, path: str | Path) -> Path:
     return path
 
 
+def scenes_from_scenarionet(path: str | Path, *, progress: bool = True) -> list[Scene]:
+    """The scenes of a ScenarioNet ``.pkl`` or directory (:func:`trajmem.data.read_scenarionet`,
+    read through its restricted unpickler)."""
+    from trajmem.data import read_scenarionet
+
+    return [Scene.from_recording(r) for r in read_scenarionet(path, progress=progress)]
+
+
+def scene_from_av2(parquet: str | Path, map_json: str | Path | None = None) -> Scene:
+    """The scene of one Argoverse 2 motion-forecasting scenario (:func:`trajmem.data.read_av2_scenario`)."""
+    from trajmem.data import read_av2_scenario
+
+    return Scene.from_recording(read_av2_scenario(parquet, map_json))
+
+
 def load_scenes(directory: str | Path) -> list[Scene]:
+    """Every ``scene-*.npz`` of a directory (sorted by name)."""
     files = sorted(Path(directory).glob("scene-*.npz"))
     if not files:
         raise ConfigError(f"no scene-*.npz files in {str(directory)!r}")
