@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            bb = VJEPA2Backbone.from_pretrained(a.backbone)
+            bb = VJEPA2Backbone.from_pretrained(a.backbone, random_init=True)  # says so
         for w in caught:
             print(f"WARNING: {w.message}")
     path = cache_dir("features") / f"kitti-{bb.fingerprint[7:23]}.h5"

@@ -11,6 +11,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
+# no test ever downloads from a hub: Hugging Face's own offline switch, set before any import
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
 REPO = Path(__file__).resolve().parents[1]
 DATA_DIR = Path(os.environ.get("TRAJMEM_DATA", REPO.parent / "shared" / "data"))
 WINDOWS = DATA_DIR / "real_windows.npz"

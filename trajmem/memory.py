@@ -290,16 +290,35 @@ class TrajectoryMemory(PersistentMemory):
         ``"torch:bfloat16-pca"``, ``"torch:reduced"``). Search with
         ``mem.search(q, k, index=name)``; results are re-scored canonically.
 
-        Reduced and FAISS indexes are saved beside the memory's file (``<file>.indexes/``,
-        or ``directory=``; ``directory=False``: never), bound to the checksum of the keys: a
-        saved index built over the same keys with the same parameters is loaded instead of
-        rebuilt, and a stale one is rebuilt and replaced.
+        Reduced and FAISS index files are written only when asked: ``directory=True`` beside
+        the memory's file (``<file>.indexes/``), ``directory=PATH`` there, or later
+        :meth:`save_index`. A saved copy built over the same keys with the same parameters is
+        loaded instead of rebuilt (from ``directory``, or by default from beside the file;
+        ``directory=False``: never); files are bound to the checksum of the keys, so a stale
+        one is rebuilt (and, where writing was asked, replaced).
         """
         from .index.registry import check_spec, persists
 
         spec = check_spec(spec)
-        folder = self._index_directory(directory) if persists(spec) else None
-        return self._indexes.add(spec, self._store.keys, name=name, folder=folder, params=params)
+        load_from = save_to = None
+        if persists(spec) and directory is not False:
+            load_from = self._index_directory(directory)
+            save_to = load_from if directory is not None else None
+        return self._indexes.add(
+            spec, self._store.keys, name=name, load_from=load_from, save_to=save_to, params=params
+        )
+
+    def save_index(self, name: str, directory: str | Path | None = None) -> Path:
+        """Write the attached index ``name`` beside the memory's file (``<file>.indexes/``) or
+        to ``directory``; returns the folder. Only reduced and FAISS indexes have files."""
+        from .index.registry import persists
+
+        spec = self._indexes.spec_of(name)
+        if not persists(spec):
+            raise ConfigError(f"index {name!r} ({spec}) has no file form: it is rebuilt on load")
+        folder = self._index_directory(True if directory is None else directory)
+        assert folder is not None
+        return self._indexes.save(name, self._store.keys, folder)
 
     def drop_index(self, name: str) -> None:
         """Detach the index ``name`` (its saved copy, if any, stays beside the file)."""

@@ -323,7 +323,7 @@ def search_shard(
     beside a shard on a local path, kept in the worker's memory for a URL)."""
     mem = _load_shard(path, fingerprint, storage_options)
     if index != "flat" and index not in mem.indexes:
-        mem.add_index(index, directory=False if is_url(path) else None, **(index_params or {}))
+        mem.add_index(index, directory=False if is_url(path) else True, **(index_params or {}))
     res = mem.search_available(q32, k, exclude=exclude, index=index, params=params)
     rows = np.where(res.rows >= 0, res.rows + start, -1)
     return replace(res, rows=rows)

@@ -206,6 +206,68 @@ def steps_per_epoch(n: int, batch_size: int, world: World | None = None) -> int:
 
 
 # -- RNG states -------------------------------------------------------------------------------
+class Pace:
+    """What a training run says about its length on stderr (rank 0, when ``enabled``): the plan
+    up front (steps, epochs), the expected duration once the first ``after`` steps are timed,
+    and, on Ctrl-C, where its last epoch checkpoint lies. Never decides anything."""
+
+    def __init__(
+        self,
+        desc: str,
+        total: int,
+        *,
+        done: int = 0,
+        epochs: int | None = None,
+        states: Path | None = None,
+        enabled: bool = True,
+        after: int = 5,
+    ) -> None:
+        import sys
+        import time
+
+        self.desc, self.total, self.done, self.states = desc, int(total), int(done), states
+        self.enabled, self.after, self._seen, self._t0 = enabled, int(after), 0, time.perf_counter()
+        self._out = sys.stderr
+        if enabled:
+            where = f"; a checkpoint every epoch in {states}" if states is not None else ""
+            of = f" in {epochs} epochs" if epochs else ""
+            print(f"{desc}: {self.total - self.done:,} steps to go{of}{where}", file=self._out, flush=True)
+
+    def step(self) -> None:
+        """Call after every optimizer step."""
+        import time
+
+        self._seen += 1
+        if self.enabled and self._seen == self.after:
+            per = (time.perf_counter() - self._t0) / self._seen
+            left = per * (self.total - self.done - self._seen)
+            print(
+                f"{self.desc}: about {_duration(left)} to go ({per:.3g} s/step over the first {self._seen})",
+                file=self._out,
+                flush=True,
+            )
+
+    def interrupted(self, step: int) -> None:
+        """Say, on Ctrl-C, what was kept and how to go on."""
+        if not self.enabled:
+            return
+        last = None if self.states is None else latest_state(self.states)
+        kept = (
+            f"the last checkpoint is {last} (resume with --resume; the unfinished epoch is redone)"
+            if last is not None
+            else "no epoch had finished, so nothing was kept"
+        )
+        print(f"{self.desc}: interrupted at step {step:,}; {kept}", file=self._out, flush=True)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 def seed_everything(seed: int) -> None:
     """Seed Python, numpy's legacy global RNG and torch (CPU and every CUDA device)."""
     torch = _torch()

@@ -9,7 +9,7 @@ small protocols (``QueryProducer``, ``Reranker``, ``Gate``).
 - :mod:`.feature_cache`: cached backbone tokens (clean and augmented views);
 - :mod:`.intent`, :mod:`.losses`, :mod:`.training`: the JEPA intent predictor;
 - :mod:`.occlusion`: the semantic occlusion analysis;
-- :mod:`.kitti`: the real camera samples of ``../shared/data/kitti_frames``.
+- :mod:`.kitti`: the real camera samples of a ``kitti_frames`` directory (docs/data.md).
 
 Everything here needs the ``models`` extra (torch, transformers); names are imported on first
 use, so ``import trajmem_models`` itself needs neither.

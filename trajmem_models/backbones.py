@@ -12,6 +12,7 @@ records.
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from typing import Any, Protocol, runtime_checkable
 
@@ -148,33 +149,57 @@ class VJEPA2Backbone:
         self._fingerprint: str | None = None
 
     @classmethod
-    def from_pretrained(cls, name_or_path: str, *, cache_dir: str | None = None) -> VJEPA2Backbone:
-        """Load local weights (a directory, or a checkpoint name already in the local Hugging
-        Face cache). No download is attempted. Without local weights: a randomly initialised
-        model of the checkpoint's published size (seed 42), with a :class:`RandomBackboneWarning`."""
+    def from_pretrained(
+        cls,
+        name_or_path: str,
+        *,
+        cache_dir: str | None = None,
+        local_files_only: bool | None = None,
+        random_init: bool = False,
+    ) -> VJEPA2Backbone:
+        """Load V-JEPA 2 weights through transformers' ``VJEPA2Model.from_pretrained``: a local
+        directory, or a checkpoint name resolved the way Hugging Face resolves it — from the local
+        cache, and from the hub unless ``HF_HUB_OFFLINE=1`` is set or ``local_files_only=True``
+        (``None``: Hugging Face's own setting decides).
+
+        Weights that cannot be found raise :class:`~trajmem.errors.ConfigError`, never a silent
+        random backbone. ``random_init=True`` asks for one instead: a randomly initialised model
+        of the checkpoint's published size (seed 42), with a :class:`RandomBackboneWarning`, and
+        ``pretrained: false`` recorded in every cache and checkpoint made with it."""
         from transformers import VJEPA2Config, VJEPA2Model
 
+        kwargs: dict[str, Any] = {"cache_dir": cache_dir}
+        if local_files_only is not None:
+            kwargs["local_files_only"] = bool(local_files_only)
         try:
-            model = VJEPA2Model.from_pretrained(name_or_path, local_files_only=True, cache_dir=cache_dir)
-            return cls(model, name=str(name_or_path), pretrained=True, source="local weights")
+            model = VJEPA2Model.from_pretrained(name_or_path, **kwargs)
+            return cls(model, name=str(name_or_path), pretrained=True, source="pretrained weights")
         except (OSError, ValueError) as exc:
-            reason = str(exc).splitlines()[0][:200]
+            reason = " ".join(str(exc).split())[:240]
         sizes = VJEPA2_SIZES.get(str(name_or_path))
+        if not random_init:
+            offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("", "0")
+            offline_note = "HF_HUB_OFFLINE is set; " if offline else ""
+            raise ConfigError(
+                f"no V-JEPA 2 weights found for {name_or_path!r} ({offline_note}{reason}); give a local "
+                "directory or a reachable checkpoint name, or pass random_init=True for a randomly "
+                "initialised backbone of the published size"
+            )
         if sizes is None:
             raise ConfigError(
-                f"no local V-JEPA 2 weights at {name_or_path!r} ({reason}) and no published size is "
-                f"known for that name; known names: {sorted(VJEPA2_SIZES)}"
+                f"no V-JEPA 2 weights for {name_or_path!r} ({reason}) and no published size is known "
+                f"for that name to initialise randomly; known names: {sorted(VJEPA2_SIZES)}"
             )
         warnings.warn(
-            f"V-JEPA 2 weights {name_or_path!r} are not available locally ({reason}); the backbone is "
-            "RANDOMLY INITIALISED (seed 42) and its tokens carry no learned visual meaning. Put the "
-            "checkpoint in a local directory or the Hugging Face cache to use the real weights.",
+            f"V-JEPA 2 weights {name_or_path!r} are not available ({reason}); the backbone is "
+            "RANDOMLY INITIALISED (seed 42, random_init=True) and its tokens carry no learned visual "
+            "meaning.",
             RandomBackboneWarning,
             stacklevel=2,
         )
         torch.manual_seed(42)
         model = VJEPA2Model(VJEPA2Config(**sizes))
-        return cls(model, name=str(name_or_path), pretrained=False, source="random init (no local weights)")
+        return cls(model, name=str(name_or_path), pretrained=False, source="random init (random_init=True)")
 
     @classmethod
     def from_config(cls, config: Any, *, seed: int = 42, name: str = "vjepa2-from-config") -> VJEPA2Backbone:

@@ -1,7 +1,7 @@
 """The ``trajmem-models`` command: feature caches and intent-predictor training.
 
-    trajmem-models features --frames ../shared/data/kitti_frames --out kitti.h5
-    trajmem-models train-intent --frames ../shared/data/kitti_frames --features kitti.h5 \\
+    trajmem-models features --frames DATA/kitti_frames --out kitti.h5
+    trajmem-models train-intent --frames DATA/kitti_frames --features kitti.h5 \\
         --encoder ~/.cache/trajmem/encoders/stage1-small --out ckpt/
     torchrun --nproc_per_node 2 -m trajmem_models.cli train-intent ...   # DDP, gloo on the CPU
 """
@@ -18,10 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from trajmem.cli import version_text
+from trajmem.cli._common import emit, finish_parser, run, table
 from trajmem.errors import ConfigError, TrajmemError
+from trajmem.producers import PRODUCERS
 
 
-def _backbone(name: str):
+def _backbone(name: str, random_init: bool = False):
 
     from .backbones import VJEPA2Backbone
 
@@ -29,7 +32,7 @@ def _backbone(name: str):
         return VJEPA2Backbone.small()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        bb = VJEPA2Backbone.from_pretrained(name)
+        bb = VJEPA2Backbone.from_pretrained(name, random_init=random_init)
     for w in caught:
         print(f"WARNING: {w.message}", file=sys.stderr)
     return bb
@@ -41,7 +44,7 @@ def cmd_features(a) -> int:
     from .kitti import load_kitti_frames
 
     s = load_kitti_frames(a.frames)
-    bb = _backbone(a.backbone)
+    bb = _backbone(a.backbone, a.random_init)
     px = preprocess_frames(s.frames, crop_size=bb.crop_size, mode=a.resize)
     build_feature_cache(
         a.out,
@@ -54,11 +57,10 @@ def cmd_features(a) -> int:
         device=a.device,
         progress=not a.quiet,
     )
-    print(
-        f"{len(s.ids)} samples x {a.views + 1} views -> {a.out} "
-        f"(backbone {bb.name}, pretrained {bb.pretrained})"
-    )
-    return 0
+    report = {"samples": len(s.ids), "views": a.views + 1, "out": str(a.out), "backbone": bb.name,
+              "pretrained": bb.pretrained}  # fmt: skip
+    return emit(args=a, report=report, text=f"{len(s.ids)} samples x {a.views + 1} views -> {a.out} "
+                f"(backbone {bb.name}, pretrained {bb.pretrained})")  # fmt: skip
 
 
 def cmd_train_intent(a) -> int:
@@ -101,7 +103,8 @@ def cmd_train_intent(a) -> int:
     rank = dist.get_rank() if dist.is_initialized() else 0
     if rank == 0:
         r.predictor.save(a.out)
-        print(json.dumps({**r.summary(), "checkpoint": str(a.out), "backbone_pretrained": cache.pretrained}))
+        report = {**r.summary(), "checkpoint": str(a.out), "backbone_pretrained": cache.pretrained}
+        print(json.dumps(report, default=str) if a.json else table(report))
     if dist.is_initialized():
         dist.destroy_process_group()
     return 0
@@ -123,7 +126,7 @@ def default_memory(data: str | Path) -> tuple[Any, Any]:
 
 def cmd_label(a) -> int:
     import trajmem
-    from trajmem.producers import ConstantVelocityProducer, OracleProducer
+    from trajmem.producers import by_name as producer_by_name
 
     from .labels import load_scenes
     from .labels.job import label_scenes
@@ -136,7 +139,7 @@ def cmd_label(a) -> int:
         if not a.data:
             raise ConfigError("label needs --memory, or --data DIR holding the default memory's files")
         mem, enc = default_memory(a.data)
-    producer = {"cv": ConstantVelocityProducer, "oracle": OracleProducer}[a.producer](enc)
+    producer = producer_by_name(a.producer, enc, mem)
     if a.evaluator == "navsim":
         from .labels.navsim_scorer import NavsimScorer
 
@@ -154,7 +157,8 @@ def cmd_label(a) -> int:
         producer_name=a.producer,
     )
     labels.save(a.out)
-    print(json.dumps({"out": a.out, "scene_times": len(labels.t), **timing}))
+    report = {"out": a.out, "scene_times": len(labels.t), "k": a.k, "producer": a.producer, **timing}
+    print(json.dumps(report, default=str) if a.json else table(report))
     return 0
 
 
@@ -222,7 +226,7 @@ def cmd_train_selection(a) -> int:
         device=a.device,
         progress=not a.quiet,
     )
-    out = Path(a.out) if a.out else cache_dir("selection", Path(a.labels).stem)
+    out = Path(a.out) if a.out else cache_dir("selection", Path(a.labels).stem, create=False)
     prov = {
         "labels": str(a.labels),
         "label_provenance": labels.provenance,
@@ -234,7 +238,8 @@ def cmd_train_selection(a) -> int:
 
     save_module(scorer, out / "scorer", {"config": asdict(cfg), "training": s_info, **prov})
     save_module(gate, out / "gate", {"hidden": 256, "training": g_info, **prov})
-    print(json.dumps({"out": str(out), "scorer": s_info, "gate": g_info}, default=str))
+    report = {"out": str(out), "scorer": s_info, "gate": g_info}
+    print(json.dumps(report, default=str) if a.json else table(report))
     return 0
 
 
@@ -249,12 +254,15 @@ def cmd_sim(a) -> int:
             env, a.scenes, seed=a.seed, out=out, duration_s=a.duration, progress=not a.quiet
         )
     folders = sorted({str(p.parent) for p in written})
-    print(json.dumps({"scenes": len(written), "envs": envs, "seed": a.seed, "folders": folders}))
+    report = {"scenes": len(written), "envs": envs, "seed": a.seed, "folders": folders}
+    print(json.dumps(report) if a.json else f"{len(written)} scenes ({', '.join(envs)}, seed {a.seed}) -> "
+          + ", ".join(folders))  # fmt: skip
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajmem-models", description="trajmem's learned components")
+    p.add_argument("--version", action="version", version=version_text("trajmem-models"))
     sub = p.add_subparsers(dest="command", required=True)
     f = sub.add_parser(
         "features", help="cache frozen-backbone tokens of camera samples (clean + augmented views)"
@@ -263,6 +271,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument(
         "--backbone", default="small", help="'small' (random) or a V-JEPA 2 checkpoint name / path"
     )
+    f.add_argument(
+        "--random-init",
+        action="store_true",
+        help="where the named weights cannot be found: a random backbone of their size (else an error)",
+    )
     f.add_argument("--views", type=int, default=4, help="augmented views per sample (default 4)")
     f.add_argument(
         "--resize",
@@ -270,29 +283,39 @@ def build_parser() -> argparse.ArgumentParser:
         default="crop",
         help="crop: V-JEPA 2's shortest-edge resize + centre crop; resize: the paper's plain resize",
     )
-    f.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    f.add_argument(
+        "--dtype",
+        choices=("float16", "bfloat16", "float32"),
+        default="float16",
+        help="dtype of the cached tokens",
+    )
     f.add_argument("--shard-size", type=int, default=None, help="samples per cache file (a sharded cache)")
     f.add_argument("--device", default="cpu", help="where the backbone runs: cpu, cuda[:n] or auto")
-    f.add_argument("--out", required=True)
-    f.add_argument("--quiet", action="store_true")
+    f.add_argument("--out", required=True, help="the feature cache to write (.h5)")
     f.set_defaults(func=cmd_features)
     t = sub.add_parser("train-intent", help="train the intent predictor (runs under torchrun too)")
-    t.add_argument("--frames", required=True)
-    t.add_argument("--features", required=True)
+    t.add_argument("--frames", required=True, help="a kitti_frames directory")
+    t.add_argument("--features", required=True, help="its feature cache (trajmem-models features)")
     t.add_argument("--encoder", required=True, help="a Stage-1 checkpoint directory")
-    t.add_argument("--out", required=True)
+    t.add_argument("--out", required=True, help="checkpoint directory (training states in OUT/train-state)")
     t.add_argument("--train-seq", default="06", help="KITTI sequence to train on; the other validates")
-    t.add_argument("--size", choices=("small", "paper"), default="small")
-    t.add_argument("--no-images", action="store_true")
+    t.add_argument("--size", choices=("small", "paper"), default="small", help="predictor size")
+    t.add_argument("--no-images", action="store_true", help="history and command only (no image tokens)")
     t.add_argument("--epochs", type=int, default=10, help="the paper's 10 (default)")
     t.add_argument("--steps", type=int, default=None, help="optimizer steps in all, instead of epochs")
-    t.add_argument("--lr", type=float, default=1e-5)
+    t.add_argument("--lr", type=float, default=1e-5, help="AdamW learning rate (the paper's)")
     t.add_argument("--batch-size", type=int, default=8, help="per process (the paper's 8 per GPU)")
-    t.add_argument("--keep", choices=("last", "best"), default="last")
+    t.add_argument(
+        "--keep",
+        choices=("last", "best"),
+        default="last",
+        help="checkpoint kept: the last epoch's (the paper's) or the best",
+    )
     t.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto (under torchrun: each rank's GPU)")
     t.add_argument("--resume", action="store_true", help="continue from the newest state in OUT/train-state")
-    t.add_argument("--amp", choices=("auto", "bf16", "off"), default="auto")
-    t.add_argument("--quiet", action="store_true")
+    t.add_argument(
+        "--amp", choices=("auto", "bf16", "off"), default="auto", help="bf16 autocast where supported"
+    )
     t.set_defaults(func=cmd_train_intent)
     lb = sub.add_parser("label", help="label the top-K candidates of every eligible scene time (PDM-style)")
     lb.add_argument("--scenes", required=True, help="a directory of scene-*.npz files")
@@ -302,10 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument(
         "--data",
         default=os.environ.get("TRAJMEM_DATA"),
-        help="the data directory of the default memory (e.g. ../shared/data; default $TRAJMEM_DATA)",
+        help="the data directory holding the default memory's real_windows.npz and "
+        "vocab_nuplan_8192.npy (default: $TRAJMEM_DATA)",
     )
-    lb.add_argument("--producer", choices=("cv", "oracle"), default="cv")
-    lb.add_argument("--k", type=int, default=300)
+    lb.add_argument(
+        "--producer", choices=PRODUCERS, default="constant_velocity", help="how a scene time becomes a query"
+    )
+    lb.add_argument("--k", type=int, default=300, help="neighbours (candidates) per scene time")
     lb.add_argument("--stride", type=int, default=1, help="label every STRIDE-th eligible time")
     lb.add_argument(
         "--evaluator",
@@ -313,8 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="builtin",
         help="builtin: trajmem's port of NAVSIM's scorer (fast, no NAVSIM needed); navsim: NAVSIM's own",
     )
-    lb.add_argument("--out", required=True)
-    lb.add_argument("--quiet", action="store_true")
+    lb.add_argument("--out", required=True, help="the label file to write (.h5)")
     lb.set_defaults(func=cmd_label)
     sm = sub.add_parser("sim", help="simulate scenes in highway-env and write them as trajmem scenes")
     sm.add_argument(
@@ -325,10 +350,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="an environment (repeat for several)",
     )
     sm.add_argument("--scenes", type=int, required=True, help="scenes per environment (seeds SEED..SEED+N-1)")
-    sm.add_argument("--seed", type=int, default=0)
+    sm.add_argument("--seed", type=int, default=0, help="first seed (the split by seed follows it)")
     sm.add_argument("--duration", type=float, default=20.0, help="seconds per scene (10 Hz)")
     sm.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/sim/<env>")
-    sm.add_argument("--quiet", action="store_true")
+
     sm.set_defaults(func=cmd_sim)
     ts = sub.add_parser("train-selection", help="train the scene scorer and the feasibility gate from labels")
     ts.add_argument("--scenes", required=True, help="the scene-*.npz directory the labels were made from")
@@ -337,23 +362,24 @@ def build_parser() -> argparse.ArgumentParser:
         "--val-scene", default=None, help="scene that chooses the checkpoints (default: the last)"
     )
     ts.add_argument("--steps", type=int, default=None, help="optimizer steps in all (default: the epochs)")
-    ts.add_argument("--batch-size", type=int, default=32)
-    ts.add_argument("--gate-target", choices=("dac", "nc+dac"), default="dac")
+    ts.add_argument("--batch-size", type=int, default=32, help="the paper's batch")
+    ts.add_argument(
+        "--gate-target",
+        choices=("dac", "nc+dac"),
+        default="dac",
+        help="what the gate learns to reject (paper: DAC)",
+    )
     ts.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto")
-    ts.add_argument("--width", type=int, default=64)
+    ts.add_argument("--width", type=int, default=64, help="width of the vector scene encoder and the scorer")
     ts.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/selection/<labels name>")
-    ts.add_argument("--quiet", action="store_true")
     ts.set_defaults(func=cmd_train_selection)
+    finish_parser(p, sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except TrajmemError as exc:
-        print(f"trajmem-models {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    return run("trajmem-models", args)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The real front-camera samples of ``../shared/data/kitti_frames`` (62 KITTI samples)."""
+"""The real front-camera samples of a ``kitti_frames`` directory (docs/data.md) (62 KITTI samples)."""
 
 from __future__ import annotations
 

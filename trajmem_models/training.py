@@ -178,55 +178,64 @@ def train_intent(
         init_cos, losses = float(st["initial_cos"]), list(st["losses"])
     t0 = time.perf_counter()
     bar = tqdm(total=total, initial=step, desc="train-intent", disable=bar_disable(progress and world.main))
-    for epoch in range(first_epoch, epochs):
-        if step >= total:
-            break
-        views_rng = np.random.default_rng([tc.seed, epoch, world.rank])
-        for idx in rt.epoch_batches(len(train_rows), tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
-            model.train()
-            batch = train_rows[idx]
-            scene = keep = None
-            if config.use_images:
-                views = views_rng.integers(0, cache.n_views, size=len(batch))
-                scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)
-                scene, keep = scene.to(dev), keep.to(dev)
-            hist = torch.as_tensor(samples.history[batch], device=dev)
-            command = torch.as_tensor(samples.command[batch], device=dev)
-            with rt.autocast(dev, precision):
-                out = net(hist, command, scene, keep)
-            loss, parts = intent_loss(out.float(), targets[torch.as_tensor(batch, device=dev)])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), tc.clip)
-            opt.step()
-            step += 1
-            losses.append(parts)
-            bar.update(1)
-            bar.set_postfix(loss=f"{parts['total']:.4f}", best_val_cos=f"{best_cos:.4f}")
-            if step % eval_every == 0 or step == total:
-                cos = validation_cosine(pred, samples, val_rows, targets, cache, dev)
-                if cos > best_cos:
-                    best_cos, best_step = cos, step
-                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    pace = rt.Pace("train-intent", total, done=step, epochs=epochs - first_epoch, states=states,
+                   enabled=progress and world.main)  # fmt: skip
+    try:
+        for epoch in range(first_epoch, epochs):
             if step >= total:
                 break
-        if states is not None and world.main:
-            rt.save_state(
-                states / f"epoch-{epoch:04d}",
-                {
-                    "model": model.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "step": step,
-                    "epoch": epoch,
-                    "best": best_state,
-                    "best_cos": best_cos,
-                    "best_step": best_step,
-                    "initial_cos": init_cos,
-                    "losses": losses,
-                    "train_config": asdict(tc),
-                    "precision": precision,
-                },
-            )
+            views_rng = np.random.default_rng([tc.seed, epoch, world.rank])
+            for idx in rt.epoch_batches(
+                len(train_rows), tc.batch_size, epoch=epoch, seed=tc.seed, world=world
+            ):
+                model.train()
+                batch = train_rows[idx]
+                scene = keep = None
+                if config.use_images:
+                    views = views_rng.integers(0, cache.n_views, size=len(batch))
+                    scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)
+                    scene, keep = scene.to(dev), keep.to(dev)
+                hist = torch.as_tensor(samples.history[batch], device=dev)
+                command = torch.as_tensor(samples.command[batch], device=dev)
+                with rt.autocast(dev, precision):
+                    out = net(hist, command, scene, keep)
+                loss, parts = intent_loss(out.float(), targets[torch.as_tensor(batch, device=dev)])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.clip)
+                opt.step()
+                step += 1
+                losses.append(parts)
+                bar.update(1)
+                pace.step()
+                bar.set_postfix(loss=f"{parts['total']:.4f}", best_val_cos=f"{best_cos:.4f}")
+                if step % eval_every == 0 or step == total:
+                    cos = validation_cosine(pred, samples, val_rows, targets, cache, dev)
+                    if cos > best_cos:
+                        best_cos, best_step = cos, step
+                        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                if step >= total:
+                    break
+            if states is not None and world.main:
+                rt.save_state(
+                    states / f"epoch-{epoch:04d}",
+                    {
+                        "model": model.state_dict(),
+                        "optimizer": opt.state_dict(),
+                        "step": step,
+                        "epoch": epoch,
+                        "best": best_state,
+                        "best_cos": best_cos,
+                        "best_step": best_step,
+                        "initial_cos": init_cos,
+                        "losses": losses,
+                        "train_config": asdict(tc),
+                        "precision": precision,
+                    },
+                )
+    except KeyboardInterrupt:
+        pace.interrupted(step)
+        raise
     bar.close()
     if tc.keep == "best":
         model.load_state_dict(best_state)

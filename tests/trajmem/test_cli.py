@@ -14,7 +14,7 @@ from trajmem.cli import main
 
 
 def test_demo_on_generated_trajectories(tmp_path, capsys):
-    rc = main(["demo", "--n", "3000", "--queries", "40", "--k", "50", "--out", str(tmp_path), "--quiet"])
+    rc = main(["demo", "--n", "3000", "--n-queries", "40", "--k", "50", "--out", str(tmp_path), "--quiet"])
     assert rc == 0
     out = capsys.readouterr().out
     assert "| oracle |" in out and "| constant_velocity |" in out
@@ -26,7 +26,7 @@ def test_demo_on_generated_trajectories(tmp_path, capsys):
 
 
 def test_demo_json_output(tmp_path, capsys):
-    args = ["demo", "--n", "500", "--queries", "10", "--k", "20", "--out", str(tmp_path)]
+    args = ["demo", "--n", "500", "--n-queries", "10", "--k", "20", "--out", str(tmp_path)]
     rc = main([*args, "--quiet", "--json"])
     assert rc == 0
     report = json.loads(capsys.readouterr().out)
@@ -35,7 +35,7 @@ def test_demo_json_output(tmp_path, capsys):
 
 def test_demo_on_real_windows(tmp_path, capsys):
     require(WINDOWS)
-    rc = main(["demo", "--data", str(WINDOWS), "--queries", "100", "--out", str(tmp_path), "--quiet"])
+    rc = main(["demo", "--data", str(WINDOWS), "--n-queries", "100", "--out", str(tmp_path), "--quiet"])
     assert rc == 0
     assert "held-out logs" in capsys.readouterr().out
 
@@ -145,7 +145,7 @@ def test_build_search_stats_end_to_end(tmp_path, capsys):
                 "3",
                 "--k",
                 "5",
-                "--exclude-own-log",
+                "--no-exclude-own-log",
                 "--json",
             ]
         )
@@ -179,16 +179,16 @@ def test_cli_error_paths(tmp_path, capsys):
 def test_construction_commands(tmp_path, capsys):
     require(WINDOWS)
     d, v, a = tmp_path / "d.npz", tmp_path / "v.npz", tmp_path / "a.npz"
-    assert main(["dedup", str(WINDOWS), str(d), "--tolerance", "0.5", "--json", "--quiet"]) == 0
+    assert main(["dedup", str(d), "--data", str(WINDOWS), "--tolerance", "0.5", "--json", "--quiet"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["kept"] < rep["input"] == 4460
     with np.load(d) as z:
         assert z["counts"].sum() == 4460 and len(z["trajectories"]) == rep["kept"]
-    assert main(["vocab", str(WINDOWS), str(v), "--k", "32", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["k"] == 32
-    assert main(["vocab", str(WINDOWS), str(tmp_path / "big.npz"), "--k", "500"]) == 2
+    assert main(["vocab", str(v), "--data", str(WINDOWS), "--centres", "32", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["centres"] == 32
+    assert main(["vocab", str(tmp_path / "big.npz"), "--data", str(WINDOWS), "--centres", "500"]) == 2
     assert "39 per centre" in capsys.readouterr().err
-    assert main(["augment", str(d), str(a), "--include-original", "--json"]) == 0
+    assert main(["augment", str(a), "--data", str(d), "--include-original", "--json"]) == 0
     capsys.readouterr()
     mem = tmp_path / "m.h5"
     assert main(["build", str(mem), "--data", str(v), "--quiet"]) == 0  # a trajectory set builds too
@@ -207,7 +207,7 @@ def test_construction_commands(tmp_path, capsys):
             str(v),
             str(a),
             str(mem),
-            "--queries",
+            "--data",
             str(WINDOWS),
             "--plot",
             str(png),
@@ -216,11 +216,13 @@ def test_construction_commands(tmp_path, capsys):
         ]
     )
     assert rc == 0
-    rows = json.loads(capsys.readouterr().out)
+    report = json.loads(capsys.readouterr().out)
+    rows = report["memories"]
+    assert report["plot"] == str(png)  # it says which file it wrote
     cov = {Path(r["memory"]).name: r["coverage@1m"] for r in rows}
     assert cov["v.npz"] == cov["m.h5"] and cov["a.npz"] >= cov["d.npz"]
     assert png.stat().st_size > 1000
-    assert main(["dedup", str(WINDOWS), str(tmp_path / "x.txt")]) == 2  # outputs are .npz sets
+    assert main(["dedup", str(tmp_path / "x.txt"), "--data", str(WINDOWS)]) == 2  # outputs are .npz sets
 
 
 @pytest.fixture
@@ -241,10 +243,10 @@ def cli_files(tmp_path):
     [
         ("build {d}/nodir/m.h5 --data {d}/traj.npy --split all", "does not exist"),
         ("search {d}/m.h5 --data {d}/traj.npy --split all --out {d}/nodir/x.npz", "does not exist"),
-        ("dedup {d}/traj.npy {d}/nodir/d.npz", "does not exist"),
-        ("vocab {d}/traj.npy {d}/nodir/v.npz --k 4", "does not exist"),
+        ("dedup {d}/nodir/d.npz --data {d}/traj.npy", "does not exist"),
+        ("vocab {d}/nodir/v.npz --data {d}/traj.npy --centres 4", "does not exist"),
         (
-            "coverage {d}/traj.npy {d}/traj.npy --queries {d}/traj.npy --plot {d}/nodir/c.png",
+            "coverage {d}/traj.npy --data {d}/traj.npy --plot {d}/nodir/c.png",
             "does not exist",
         ),
         ("build {d}/x.h5 --data {d}/obj.npy --split all", "cannot read"),

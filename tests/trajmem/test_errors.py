@@ -179,5 +179,5 @@ def test_a_missing_optional_dependency_names_its_extra(monkeypatch, tmp_path, ca
         trajmem.plots.plot_min_ade_vs_k({"a": ([1, 2], [1.0, 0.5])}, tmp_path / "p.png")
     from trajmem.cli import main
 
-    assert main(["demo", "--n", "100", "--queries", "5", "--out", str(tmp_path), "--quiet"]) == 2
+    assert main(["demo", "--n", "100", "--n-queries", "5", "--out", str(tmp_path), "--quiet"]) == 2
     assert "trajmem[plots]" in capsys.readouterr().err

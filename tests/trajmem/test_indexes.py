@@ -1,5 +1,7 @@
 """Approximate indexes on real-data keys: the reduced (PCA) index and FAISS backends."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -114,9 +116,12 @@ def test_index_files_live_beside_the_memory_and_are_reused(tmp_path, synth_set, 
     pytest.importorskip("faiss")
     mem, path = _mem_on_disk(tmp_path, synth_set)
     q = trajmem.Query(FourierEncoder().encode(synth_set.future[700:710]), mem.fingerprint)
+    folder = tmp_path / "m.h5.indexes"
     a = mem.add_index("faiss:IVF16,Flat")
     mem.add_index("reduced", dim=16, alpha=4.0)
-    folder = tmp_path / "m.h5.indexes"
+    assert not folder.exists()  # files only when asked
+    assert mem.save_index("faiss:IVF16,Flat") == folder
+    mem.add_index("reduced", dim=16, alpha=4.0, directory=True)
     # (hidden .<name>.lock files are the sidecars' writer locks)
     assert sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")) == [
         "faiss_IVF16_Flat.faiss",
@@ -143,7 +148,7 @@ def test_index_files_live_beside_the_memory_and_are_reused(tmp_path, synth_set, 
 def test_stale_or_damaged_index_files_are_rebuilt(tmp_path, synth_set):
     pytest.importorskip("faiss")
     mem, path = _mem_on_disk(tmp_path, synth_set)
-    mem.add_index("faiss:IVF16,Flat")
+    mem.add_index("faiss:IVF16,Flat", directory=True)
     side = tmp_path / "m.h5.indexes" / "faiss_IVF16_Flat.json"
     import json
 
@@ -151,7 +156,7 @@ def test_stale_or_damaged_index_files_are_rebuilt(tmp_path, synth_set):
     mem.add(synth_set.future[600:650], FourierEncoder(), progress=False)
     mem.save(path)
     grown = trajmem.TrajectoryMemory.load(path)
-    idx = grown.add_index("faiss:IVF16,Flat")  # the keys changed: the saved index is stale
+    idx = grown.add_index("faiss:IVF16,Flat", directory=True)  # the keys changed: the saved one is stale
     assert idx.index.ntotal == 650 and json.loads(side.read_text())["keys_digest"] != old
     data = tmp_path / "m.h5.indexes" / "faiss_IVF16_Flat.faiss"
     raw = bytearray(data.read_bytes())
@@ -190,7 +195,9 @@ def test_cli_bench_reports_every_index(tmp_path, synth_set, capsys):
         ]
     )
     assert rc == 0
-    out = json.loads(capsys.readouterr().out)
+    report = json.loads(capsys.readouterr().out)
+    out = report["indexes"]
+    assert report["index_files"] is None and not Path(str(path) + ".indexes").exists()  # not asked
     assert [r["index"] for r in out] == ["flat", "reduced"]
     assert out[0]["recall"] == 1.0 and out[0]["identical"] == 1.0
     assert set(out[1]["latency_ms"]) == {"1", "4"} and out[1]["index_bytes"] < out[0]["index_bytes"]

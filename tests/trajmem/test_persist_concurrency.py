@@ -356,7 +356,7 @@ def test_threads_adding_the_same_index_to_a_saved_memory(tmp_path):
 
     def add(m):
         barrier.wait()  # all four at once
-        m.add_index("faiss:HNSW32")
+        m.add_index("faiss:HNSW32", directory=True)
         return m.search(trajmem.Query(m.keys[:3], m.fingerprint), 10, index="faiss:HNSW32").ids
 
     with ThreadPoolExecutor(4) as pool:

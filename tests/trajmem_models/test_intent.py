@@ -112,11 +112,15 @@ def test_local_weights_random_fallback_and_unknown_names(tmp_path, monkeypatch):
         "facebook/vjepa2-tiny-test",
         {"hidden_size": 32, "num_hidden_layers": 1, "num_attention_heads": 2, "crop_size": CROP},
     )
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # Hugging Face's own switch; and no download in tests
+    empty = {"cache_dir": str(tmp_path / "empty"), "local_files_only": True}
+    with pytest.raises(ConfigError, match=r"HF_HUB_OFFLINE is set.*random_init=True"):
+        VJEPA2Backbone.from_pretrained("facebook/vjepa2-tiny-test", **empty)  # never a silent random one
     with pytest.warns(RandomBackboneWarning, match="RANDOMLY INITIALISED"):
-        rnd = VJEPA2Backbone.from_pretrained("facebook/vjepa2-tiny-test", cache_dir=str(tmp_path / "empty"))
+        rnd = VJEPA2Backbone.from_pretrained("facebook/vjepa2-tiny-test", random_init=True, **empty)
     assert rnd.pretrained is False and rnd.identity["pretrained"] is False
     with pytest.raises(ConfigError, match="known names"):
-        VJEPA2Backbone.from_pretrained("someone/not-a-vjepa", cache_dir=str(tmp_path / "empty"))
+        VJEPA2Backbone.from_pretrained("someone/not-a-vjepa", random_init=True, **empty)
 
 
 def test_view_masks_and_their_semantics():

@@ -9,16 +9,25 @@ import sys
 from pathlib import Path
 
 from .. import __version__
-from ..errors import ConfigError, TrajmemError
+from ..errors import ConfigError
 from . import bench, demo, memory, sets, train
+from ._common import finish_parser, run
+
+
+def version_text(prog: str = "trajmem") -> str:
+    """``--version``: the version and whether the compiled re-score kernel is active."""
+    from ..index.kernels import status
+
+    return f"{prog} {__version__} (re-score kernel: {status()})"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajmem", description="Trajectory memory for retrieval-based planners.")
-    p.add_argument("--version", action="version", version=f"trajmem {__version__}")
+    p.add_argument("--version", action="version", version=version_text())
     sub = p.add_subparsers(dest="command", required=True)
     for group in (demo, memory, sets, train, bench):
         group.register(sub)
+    finish_parser(p, sub)
     return p
 
 
@@ -50,22 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "command", None) == "bench" and args.batch is None:
         args.batch = [1, 64]
-    try:
-        _check_outputs(args)
-        return int(args.func(args) or 0)
-    except TrajmemError as exc:
-        print(f"trajmem {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # one line, never a traceback (TRAJMEM_DEBUG=1 shows it)
-        if os.environ.get("TRAJMEM_DEBUG"):
-            raise
-        detail = f"{os.strerror(exc.errno)}: " if isinstance(exc, OSError) and exc.errno else ""
-        msg = " ".join(str(exc).split()) or type(exc).__name__
-        print(f"trajmem {args.command}: error: {detail}{msg} ({type(exc).__name__})", file=sys.stderr)
-        return 2
+    return run("trajmem", args, lambda: _check_outputs(args))
 
 
 if __name__ == "__main__":

@@ -11,7 +11,13 @@ from ..index.base import IVFParams
 
 
 def _default_bench_indexes() -> list[str]:
-    specs = ["flat", "reduced"]
+    specs = ["flat"]
+    try:
+        import sklearn  # noqa: F401  (the reduced index's PCA)
+
+        specs.append("reduced")
+    except ImportError:
+        pass
     try:
         import faiss  # noqa: F401
 
@@ -33,8 +39,8 @@ def cmd_bench(args: Any) -> int:
 
     mem = TrajectoryMemory.load(args.memory)
     specs = args.index or _default_bench_indexes()
-    if args.queries:
-        q = np.load(args.queries, allow_pickle=False)
+    if args.query_latents:
+        q = np.load(args.query_latents, allow_pickle=False)
         q = mem.query_keys(q, unchecked=True)
         excl = None
     else:
@@ -44,13 +50,14 @@ def cmd_bench(args: Any) -> int:
     names = list(specs)
     for spec in names:
         if spec != "flat" and spec not in mem.indexes:
-            mem.add_index(spec, directory=None if not args.no_save else False, **build.get(spec, {}))
+            mem.add_index(spec, directory=True if args.save_indexes else None, **build.get(spec, {}))
+    saved = str(args.memory) + ".indexes" if args.save_indexes else None
     params = {s: IVFParams(nprobe=args.nprobe) for s in names if s.startswith("faiss:IVF")}
     reports = bench_indexes(
         mem, names, q, k, exclude_ids=excl, batches=tuple(args.batch), repeat=args.repeat, params=params
     )
     if args.json:
-        print(json.dumps([r.as_dict() for r in reports], indent=2))
+        print(json.dumps({"indexes": [r.as_dict() for r in reports], "index_files": saved}, indent=2))
         return 0
     what = "held-out memory rows" if excl is not None else "queries"
     print(f"{len(q)} {what}, k = {k}, memory of {len(mem):,}")
@@ -65,6 +72,8 @@ def cmd_bench(args: Any) -> int:
         ]
         cells.append(f"{r.index_bytes / 1e6:.1f}")
         print("  ".join(f"{c:>14}" for c in cells))
+    if saved:
+        print(f"index files: {saved}/")
     return 0
 
 
@@ -79,17 +88,26 @@ def register(sub: Any) -> None:
         "default: all that the installed extras allow",
     )
     bn.add_argument(
-        "--queries",
+        "--query-latents",
         default=None,
-        help="(Q, T, D) or (Q, T*D) .npy query latents; default: "
-        "held-out memory rows that exclude themselves",
+        help="(Q, T, D) or (Q, T*D) .npy query latents; default: held-out memory rows that exclude "
+        "themselves",
     )
-    bn.add_argument("--n-queries", type=int, default=64)
-    bn.add_argument("--k", type=int, default=300)
-    bn.add_argument("--batch", type=int, action="append", default=None)
-    bn.add_argument("--repeat", type=int, default=3)
-    bn.add_argument("--nprobe", type=int, default=16)
-    bn.add_argument("--no-save", action="store_true", help="do not save built indexes beside the memory")
-    bn.add_argument("--seed", type=int, default=42)
-    bn.add_argument("--json", action="store_true")
+    bn.add_argument("--n-queries", type=int, default=64, help="held-out memory rows used as queries")
+    bn.add_argument("--k", type=int, default=300, help="neighbours per query")
+    bn.add_argument(
+        "--batch",
+        type=int,
+        action="append",
+        default=None,
+        help="query batch sizes to time (repeat; 1 and 64)",
+    )
+    bn.add_argument("--repeat", type=int, default=3, help="timed repetitions (the median counts)")
+    bn.add_argument("--nprobe", type=int, default=16, help="IVF lists probed")
+    bn.add_argument(
+        "--save-indexes",
+        action="store_true",
+        help="write the built indexes beside the memory (MEMORY.indexes/) for the next run",
+    )
+    bn.add_argument("--seed", type=int, default=42, help="seed of the held-out rows")
     bn.set_defaults(func=cmd_bench)

@@ -20,14 +20,14 @@ def _demo_scenes(args):
         from .. import synth
 
         mem = synth.generate(args.n, seed=args.seed)
-        queries = synth.generate(args.queries, seed=args.seed + 1)  # held out: another seed
+        queries = synth.generate(args.n_queries, seed=args.seed + 1)  # held out: another seed
         return (
             mem.future,
             {"scenario": mem.scenario, "log": mem.log},
             queries,
             (
                 f"trajmem.synth: {args.n:,} generated memory trajectories (seed {args.seed}), "
-                f"{args.queries:,} held-out queries (seed {args.seed + 1})"
+                f"{args.n_queries:,} held-out queries (seed {args.seed + 1})"
             ),
         )
     from ..data import load_windows, split_by_log
@@ -35,8 +35,8 @@ def _demo_scenes(args):
     w = load_windows(args.data)
     train, test = split_by_log(w.log_keys, groups=w.source, seed=args.seed)
     mem_w, q_w = w.subset(train), w.subset(test)
-    if args.queries < len(q_w):
-        pick = np.random.default_rng(args.seed).choice(len(q_w), args.queries, replace=False)
+    if args.n_queries < len(q_w):
+        pick = np.random.default_rng(args.seed).choice(len(q_w), args.n_queries, replace=False)
         q_w = q_w.subset(np.sort(pick))
     return (
         mem_w.future,
@@ -122,13 +122,13 @@ def register(sub: Any) -> None:
     d.add_argument(
         "--data",
         default=None,
-        help="a windows .npz (e.g. ../shared/data/real_windows.npz); default: generated trajectories",
+        help="a windows .npz (the real_windows.npz schema, docs/data.md); default: generated trajectories",
     )
-    d.add_argument("--n", type=int, default=20000, help="generated memory size (default 20000)")
-    d.add_argument("--queries", type=int, default=500, help="number of held-out queries (default 500)")
-    d.add_argument("--k", type=int, default=300, help="candidates per query (default 300)")
-    d.add_argument("--encoder", choices=ENCODERS, default="fourier")
-    d.add_argument("--seed", type=int, default=42)
+    d.add_argument("--n", type=int, default=20000, help="generated memory size")
+    d.add_argument("--n-queries", type=int, default=500, help="number of held-out queries")
+    d.add_argument("--k", type=int, default=300, help="neighbours per query")
+    d.add_argument("--encoder", choices=ENCODERS, default="fourier", help="the key encoder")
+    d.add_argument("--seed", type=int, default=42, help="seed of the generated trajectories and the split")
     d.add_argument("--out", default="trajmem-demo", help="directory for plots and demo.json")
     d.add_argument("--json", action="store_true", help="print the report as JSON")
     d.add_argument("--quiet", action="store_true", help="no progress bars")

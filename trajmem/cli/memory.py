@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..data import is_trajectory_set, read_scenes
+from ..data import is_trajectory_set
 from ..encoders import by_name
 from ..errors import ConfigError, TrajmemError
 from ..producers import PRODUCERS
 from ..producers import by_name as producer_by_name
-from ._common import dask_client, memory_encoder
+from ._common import add_data_args, dask_client, data_name, memory_encoder, read_data
 
 
 def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
@@ -68,13 +70,13 @@ def cmd_build(args: Any) -> int:
             raise ConcurrentWriteError(
                 f"{args.output!r} already holds a memory; pass --overwrite to replace it"
             )
-    scenes = read_scenes(args.data, args.split, hz=args.hz)
+    scenes = read_data(args)
     enc = by_name(args.encoder)
     if args.dask:
         return cmd_build_sharded(args, scenes, enc)
-    meta = {"source": scenes.source, "log": scenes.log_keys, "t": scenes.t}
+    meta = scenes.metadata()
     counts = None
-    if Path(args.data).suffix == ".npz" and is_trajectory_set(Path(args.data)):
+    if args.data and Path(args.data).suffix == ".npz" and is_trajectory_set(Path(args.data)):
         # provenance of dedup / vocab / augment sets travels as metadata (counts as counts)
         with np.load(args.data, allow_pickle=False) as z:
             n = len(scenes.future)
@@ -98,6 +100,7 @@ def cmd_build(args: Any) -> int:
     mem.save(args.output, overwrite=args.overwrite)
     info = {
         "output": args.output,
+        "data": data_name(args),
         "n": len(mem),
         "dim": mem.dim,
         "fingerprint": mem.fingerprint,
@@ -111,10 +114,42 @@ def cmd_build(args: Any) -> int:
     return 0
 
 
+def _warn(args: Any, text: str) -> None:
+    print(f"trajmem {args.command}: warning: {text}", file=sys.stderr)
+
+
+def _check_own_rows(args: Any, mem: Any, scenes: Any, exclude: Any) -> None:
+    """Warn when the queries' own trajectories can be retrieved: their logs are in the memory
+    and not excluded, or (without a log column) their futures are rows of the memory."""
+    if exclude is not None:
+        return
+    if "log" in mem.metadata:
+        shared = np.isin(scenes.log_keys, np.asarray(mem.metadata["log"]).astype(str))
+        if shared.any():
+            _warn(
+                args,
+                f"{int(shared.sum())} of {len(scenes)} queries come from logs in the memory "
+                "and --no-exclude-own-log lets them retrieve themselves (minADE then measures recall)",
+            )
+        return
+    rows = np.ascontiguousarray(np.asarray(mem.trajectories, np.float32)).reshape(len(mem), -1)
+    q = np.ascontiguousarray(scenes.future.astype(np.float32)).reshape(len(scenes), -1)
+    if rows.shape[1] != q.shape[1]:
+        return
+    view = np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))
+    same = np.isin(q.view(view).ravel(), rows.view(view).ravel())
+    if same.any():
+        _warn(
+            args,
+            f"{int(same.sum())} of {len(scenes)} queries are rows of the memory (it has no log "
+            "column to exclude them by): they retrieve themselves",
+        )
+
+
 def _run_queries(args):
     from ..memory import TrajectoryMemory
 
-    scenes = read_scenes(args.data, args.split, hz=args.hz)
+    scenes = read_data(args)
     if args.limit and args.limit < len(scenes):
         scenes = scenes.subset(np.arange(args.limit))
     from ..sharded import is_sharded
@@ -130,7 +165,8 @@ def _run_queries(args):
             sm = ShardedMemory.open(args.memory, client=client)
             enc = by_name(args.encoder) if args.encoder else from_config(sm.manifest["encoder"])
             query = producer_by_name(args.producer, enc, None).produce(scenes)
-            return sm, scenes, sm.search(query, min(args.k, len(sm)))
+            exclude = {"log": scenes.log_keys} if args.exclude_own_log else None
+            return sm, scenes, sm.search(query, args.k, exclude=exclude)
         finally:
             if client is not None:
                 client.close()
@@ -138,13 +174,21 @@ def _run_queries(args):
     enc = memory_encoder(mem, args.encoder)
     query = producer_by_name(args.producer, enc, mem).produce(scenes)
     exclude = {"log": scenes.log_keys} if args.exclude_own_log and "log" in mem.metadata else None
-    return mem, scenes, mem.search(query, min(args.k, len(mem)), exclude=exclude)
+    if not args.quiet:
+        _check_own_rows(args, mem, scenes, exclude)
+    return mem, scenes, mem.search(query, args.k, exclude=exclude)
 
 
 def cmd_search(args: Any) -> int:
     mem, scenes, res = _run_queries(args)
     if args.out:
-        np.savez(args.out, ids=res.ids, scores=res.scores, trajectories=res.trajectories)
+        from ..storage import atomic
+
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, ids=res.ids, scores=res.scores, trajectories=res.trajectories)
+
+        atomic.write_file(Path(args.out), write)
     if args.json:
         print(json.dumps({"ids": res.ids.tolist(), "scores": res.scores.tolist()}))
         return 0
@@ -170,11 +214,12 @@ def cmd_stats(args: Any) -> int:
 
 
 def cmd_info(args: Any) -> int:
+    from ..index.kernels import status as kernel_status
     from ..storage import inspect
 
     info = inspect(args.path)
     if args.json:
-        print(json.dumps(info.as_dict(), indent=2))
+        print(json.dumps({**info.as_dict(), "rescore_kernel": kernel_status()}, indent=2))
         return 0
     enc = info.encoder or {}
     rows = [
@@ -196,6 +241,7 @@ def cmd_info(args: Any) -> int:
         ("metadata", ", ".join(info.metadata_columns) or "-"),
         ("duplicate counts", "yes" if info.has_counts else "no"),
         ("on disk", f"{info.bytes_on_disk / 1e6:,.1f} MB"),
+        ("re-score kernel", kernel_status()),
     ]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
@@ -206,21 +252,12 @@ def cmd_info(args: Any) -> int:
 def register(sub: Any) -> None:
     i = sub.add_parser("info", help="describe a saved memory from its header (no keys are read)")
     i.add_argument("path", help="a memory file (.h5, .hdf5) or store (.zarr)")
-    i.add_argument("--json", action="store_true", help="print the header facts as JSON")
     i.set_defaults(func=cmd_info)
     b = sub.add_parser("build", help="encode trajectories and save a memory (.h5 or .zarr)")
     b.add_argument("output", help="memory file to write (.h5, .hdf5 or .zarr)")
-    b.add_argument(
-        "--data", required=True, help="windows .npz, or trajectories .npy ((N,8,3), or (N,40,3) at 10 Hz)"
-    )
-    b.add_argument(
-        "--split",
-        choices=("train", "test", "all"),
-        default="train",
-        help="for windows files: which part of the split by log (default train)",
-    )
+    add_data_args(b, split="train", what="trajectories of the memory")
     b.add_argument("--encoder", default="fourier", help="fourier, coordinate, or a checkpoint directory")
-    b.add_argument("--dedup", choices=("exact",), default=None)
+    b.add_argument("--dedup", choices=("exact",), default=None, help="merge exact duplicates into counts")
     b.add_argument(
         "--dask",
         default=None,
@@ -228,12 +265,9 @@ def register(sub: Any) -> None:
         "s3://bucket/m) on this Dask scheduler address, or local:N for N local worker processes",
     )
     b.add_argument("--shard-rows", type=int, default=100_000, help="rows per shard with --dask")
-    b.add_argument("--hz", type=float, default=10.0, help="sampling rate of an (N, 40, 3) vocabulary")
     b.add_argument(
         "--overwrite", action="store_true", help="replace a memory already at OUTPUT (refused otherwise)"
     )
-    b.add_argument("--json", action="store_true")
-    b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=cmd_build)
     for name, func, helptext in (
         ("search", cmd_search, "query a saved memory and print the top-K"),
@@ -241,18 +275,25 @@ def register(sub: Any) -> None:
     ):
         c = sub.add_parser(name, help=helptext)
         c.add_argument("memory", help="a saved memory (.h5, .hdf5, .zarr; .zarr and sharded: also a URL)")
-        c.add_argument("--data", required=True, help="scenes: a windows .npz (or trajectories .npy)")
-        c.add_argument("--split", choices=("train", "test", "all"), default="test")
-        c.add_argument("--producer", choices=PRODUCERS, default="oracle")
-        c.add_argument("--k", type=int, default=300)
-        c.add_argument("--limit", type=int, default=0, help="use only the first N scenes")
+        add_data_args(c, split="test", what="the scenes whose queries are searched")
+        c.add_argument(
+            "--producer",
+            choices=PRODUCERS,
+            default="constant_velocity",
+            help="how a scene becomes a query (oracle: the logged future itself, an upper bound)",
+        )
+        c.add_argument("--k", type=int, default=300, help="neighbours per query (at most the memory's size)")
+        c.add_argument("--limit", type=int, default=0, help="use only the first N scenes (0: all)")
         c.add_argument("--encoder", default=None, help="override the memory's recorded encoder")
-        c.add_argument("--exclude-own-log", action="store_true", help="never retrieve a scene's own log")
+        c.add_argument(
+            "--exclude-own-log",
+            action=argparse.BooleanOptionalAction,
+            default=True,
+            help="never retrieve rows of a query's own log (needs a log column in the memory)",
+        )
         c.add_argument(
             "--dask", default=None, help="search a sharded memory on this Dask scheduler (or local:N)"
         )
-        c.add_argument("--hz", type=float, default=10.0)
-        c.add_argument("--json", action="store_true")
         if name == "search":
             c.add_argument("--out", default=None, help="write ids, scores, trajectories to this .npz")
             c.add_argument("--show", type=int, default=5, help="queries to print")

@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from ..data import read_scenes, read_trajectories
+from ..data import read_trajectories
 from ..encoders import by_name
-from ._common import transform_set
+from ._common import add_data_args, data_name, read_data, transform_set
 
 
 def cmd_dedup(args: Any) -> int:
@@ -37,15 +37,15 @@ def cmd_vocab(args: Any) -> int:
 
     def work(traj: np.ndarray):
         enc = by_name(args.encoder) if args.space == "key" else None
-        v = kmeans_vocabulary(traj, args.k, seed=args.seed, space=args.space, encoder=enc)
+        v = kmeans_vocabulary(traj, args.centres, seed=args.seed, space=args.space, encoder=enc)
         report = {
-            "k": args.k,
+            "centres": args.centres,
             "backend": v.backend,
             "smallest_cluster": int(v.sizes.min()),
             "largest_cluster": int(v.sizes.max()),
         }
         text = (
-            f"{args.k} k-means centres ({v.backend}, {args.space} space, "
+            f"{args.centres} k-means centres ({v.backend}, {args.space} space, "
             f"clusters of {v.sizes.min()}..{v.sizes.max()}) of {len(traj):,} trajectories"
         )
         return v.centres, {"cluster_size": v.sizes}, report, text
@@ -77,7 +77,7 @@ def cmd_coverage(args: Any) -> int:
 
     if args.plot:
         require("matplotlib", "plots", "coverage --plot")  # said before any work
-    queries = read_scenes(args.queries, args.split).future
+    queries = read_data(args).future
     rows = []
     for m in tqdm(args.memories, desc="coverage", disable=args.quiet or args.json, leave=False):
         traj = read_trajectories(m, "train")
@@ -89,10 +89,10 @@ def cmd_coverage(args: Any) -> int:
             {Path(r["memory"]).name: ([r["size"]], [r["coverage@1m"]]) for r in rows}, args.plot
         )
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(json.dumps({"memories": rows, "plot": args.plot}, indent=2))
         return 0
     cols = ["size", "ade_mean", "ade_median", "fde_mean", "coverage@0.5m", "coverage@1m", "coverage@2m"]
-    print(f"{len(queries):,} queries from {args.queries} ({args.split})")
+    print(f"{len(queries):,} queries from {data_name(args)} ({args.split})")
     print("| memory | " + " | ".join(cols) + " |\n" + "|---" * (len(cols) + 1) + "|")
     for r in rows:
         print(
@@ -100,6 +100,8 @@ def cmd_coverage(args: Any) -> int:
             + " | ".join(f"{r[c]:.3f}" if c != "size" else f"{int(r[c]):,}" for c in cols)
             + " |"
         )
+    if args.plot:
+        print(f"plot: {args.plot}")
     return 0
 
 
@@ -110,26 +112,22 @@ def register(sub: Any) -> None:
         ("augment", cmd_augment, "kinematic augmentation inside the comfort bounds"),
     ):
         c = sub.add_parser(name, help=helptext)
-        c.add_argument("input", help="windows .npz, trajectory set .npz or trajectories .npy")
         c.add_argument("output", help="trajectory set to write (.npz, with provenance)")
-        c.add_argument("--split", choices=("train", "test", "all"), default="train")
-        c.add_argument("--json", action="store_true")
-        c.add_argument("--quiet", action="store_true")
+        add_data_args(c, split="train", what="the input trajectories")
         if name == "dedup":
-            c.add_argument("--tolerance", type=float, default=0.1, help="ADE in metres (default 0.1)")
+            c.add_argument("--tolerance", type=float, default=0.1, help="ADE in metres")
         if name == "vocab":
-            c.add_argument("--k", type=int, required=True)
-            c.add_argument("--space", choices=("trajectory", "key"), default="trajectory")
-            c.add_argument("--encoder", default="fourier", help="for --space key")
-            c.add_argument("--seed", type=int, default=42)
+            c.add_argument("--centres", type=int, required=True, help="number of k-means centres")
+            c.add_argument(
+                "--space", choices=("trajectory", "key"), default="trajectory", help="where k-means runs"
+            )
+            c.add_argument("--encoder", default="fourier", help="the key encoder for --space key")
+            c.add_argument("--seed", type=int, default=42, help="k-means seed")
         if name == "augment":
-            c.add_argument("--include-original", action="store_true")
+            c.add_argument("--include-original", action="store_true", help="write the input trajectories too")
         c.set_defaults(func=func)
     cv = sub.add_parser("coverage", help="nearest-memory ADE/FDE and coverage of held-out queries")
     cv.add_argument("memories", nargs="+", help="memories: .h5/.zarr, trajectory sets, windows (train split)")
-    cv.add_argument("--queries", required=True, help="windows .npz of the queries")
-    cv.add_argument("--split", choices=("train", "test", "all"), default="test")
+    add_data_args(cv, split="test", what="the scenes whose logged futures are the queries")
     cv.add_argument("--plot", default=None, help="write coverage@1m against memory size to this PNG")
-    cv.add_argument("--json", action="store_true")
-    cv.add_argument("--quiet", action="store_true")
     cv.set_defaults(func=cmd_coverage)

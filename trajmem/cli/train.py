@@ -36,7 +36,7 @@ def cmd_train_encoder(args: Any) -> int:
         max_seconds=args.max_seconds,
         seed=args.seed,
     )
-    out = Path(args.out) if args.out else cache_dir("encoders", f"stage1-{args.size}")
+    out = Path(args.out) if args.out else cache_dir("encoders", f"stage1-{args.size}", create=False)
     r = train_autoencoder(
         train,
         w.future[val_idx],
@@ -81,16 +81,18 @@ def register(sub: Any) -> None:
     t = sub.add_parser("train-encoder", help="train the Stage-1 trajectory autoencoder (needs torch)")
     t.add_argument("--data", required=True, help="windows .npz (split by log for validation)")
     t.add_argument("--vocab", default=None, help="optional (N, 8, 3) .npy joining the training set")
-    t.add_argument("--size", choices=("small", "paper"), default="small")
-    t.add_argument("--epochs", type=int, default=40)
-    t.add_argument("--max-steps", type=int, default=None)
-    t.add_argument("--max-seconds", type=float, default=None)
-    t.add_argument("--amp", choices=("auto", "bf16", "off"), default="auto")
-    t.add_argument("--lr", type=float, default=None, help="AdamW learning rate (default 2e-4)")
-    t.add_argument("--batch-size", type=int, default=None, help="default 256")
-    t.add_argument("--dropout", type=float, default=None, help="default 0.1")
+    t.add_argument("--size", choices=("small", "paper"), default="small", help="encoder size")
+    t.add_argument("--epochs", type=int, default=40, help="the paper's 40 (best validation ADE kept)")
+    t.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
+    t.add_argument("--max-seconds", type=float, default=None, help="stop after this many seconds")
+    t.add_argument(
+        "--amp", choices=("auto", "bf16", "off"), default="auto", help="bf16 autocast where supported"
+    )
+    t.add_argument("--lr", type=float, default=2e-4, help="AdamW learning rate (the paper's)")
+    t.add_argument("--batch-size", type=int, default=256, help="the paper's batch")
+    t.add_argument("--dropout", type=float, default=None, help="dropout (None: the size's default, 0.1)")
     t.add_argument("--mirror", action="store_true", help="add the mirror image of every trajectory")
-    t.add_argument("--seed", type=int, default=42)
+    t.add_argument("--seed", type=int, default=42, help="seed of the split and the initialisation")
     t.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto (under torchrun: each rank's GPU)")
     t.add_argument(
         "--resume", action="store_true", help="continue from the newest epoch state in OUT/train-state"
@@ -98,6 +100,4 @@ def register(sub: Any) -> None:
     t.add_argument(
         "--out", default=None, help="checkpoint directory (default: $TRAJMEM_CACHE/encoders/stage1-SIZE)"
     )
-    t.add_argument("--json", action="store_true")
-    t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train_encoder)

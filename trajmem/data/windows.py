@@ -61,7 +61,7 @@ class Windows:
 
 
 def load_windows(path: str | Path) -> Windows:
-    """Load a windows file (``real_windows.npz`` schema; see ``../shared/data/README.md``).
+    """Load a windows file (``real_windows.npz`` schema; docs/data.md and docs/conventions.md).
 
     ``history`` is ``past[1:]`` plus the origin (docs/conventions.md); headings are unwrapped from 0 at
     t (the file wraps them to [-π, π)). Raises :class:`DataFileError`

@@ -179,68 +179,77 @@ def train_autoencoder(
         disable=bar_disable(progress and world.main),
     )
     stop = step >= total
-    for epoch in range(first_epoch, tc.epochs):
-        if stop:
-            break
-        enc.encoder.train()
-        enc.decoder.train()
-        running, seen = 0.0, 0
-        for rows in rt.epoch_batches(len(tr), tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
-            x = xy_tr[torch.from_numpy(rows)].to(dev)
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step)
-            with rt.autocast(dev, precision):
-                pred = net(x)
-            loss, _ = reconstruction_loss(pred.float(), x)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
-            opt.step()
-            step += 1
-            running += float(loss.detach()) * len(x)
-            seen += len(x)
-            bar.update(1)
-            bar.set_postfix(loss=f"{running / seen:.4f}", best_val_ade=f"{result.best_val_ade:.4f}")
-            if step >= total or (tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds):
-                stop = True
+    pace = rt.Pace("train-encoder", total, done=step, epochs=tc.epochs - first_epoch, states=states,
+                   enabled=progress and world.main)  # fmt: skip
+    try:
+        for epoch in range(first_epoch, tc.epochs):
+            if stop:
                 break
-        enc.invalidate_fingerprint()
-        ev = evaluate(enc, va)
-        record = {
-            "epoch": epoch,
-            "steps": step,
-            "train_loss": rt.all_reduce_mean(running / max(seen, 1), dev),
-            "val_ade": ev["ade"],
-            "val_fde": ev["fde"],
-            "seconds": time.perf_counter() - t0,
-        }
-        result.history.append(record)
-        if ev["ade"] < result.best_val_ade:
-            result.best_val_ade, result.best_epoch = ev["ade"], epoch
-            best_state = {
-                "encoder": {k: v.detach().clone() for k, v in enc.encoder.state_dict().items()},
-                "decoder": {k: v.detach().clone() for k, v in enc.decoder.state_dict().items()},
+            enc.encoder.train()
+            enc.decoder.train()
+            running, seen = 0.0, 0
+            for rows in rt.epoch_batches(len(tr), tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
+                x = xy_tr[torch.from_numpy(rows)].to(dev)
+                for g in opt.param_groups:
+                    g["lr"] = lr_at(step)
+                with rt.autocast(dev, precision):
+                    pred = net(x)
+                loss, _ = reconstruction_loss(pred.float(), x)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
+                opt.step()
+                step += 1
+                running += float(loss.detach()) * len(x)
+                seen += len(x)
+                bar.update(1)
+                pace.step()
+                bar.set_postfix(loss=f"{running / seen:.4f}", best_val_ade=f"{result.best_val_ade:.4f}")
+                if step >= total or (
+                    tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds
+                ):
+                    stop = True
+                    break
+            enc.invalidate_fingerprint()
+            ev = evaluate(enc, va)
+            record = {
+                "epoch": epoch,
+                "steps": step,
+                "train_loss": rt.all_reduce_mean(running / max(seen, 1), dev),
+                "val_ade": ev["ade"],
+                "val_fde": ev["fde"],
+                "seconds": time.perf_counter() - t0,
             }
-        if states is not None and world.main:
-            rt.save_state(
-                states / f"epoch-{epoch:04d}",
-                {
-                    "encoder": enc.encoder.state_dict(),
-                    "decoder": enc.decoder.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "step": step,
-                    "epoch": epoch,
-                    "best": best_state,
-                    "best_epoch": result.best_epoch,
-                    "best_val_ade": result.best_val_ade,
-                    "untrained_val_ade": result.untrained_val_ade,
-                    "history": result.history,
-                    "train_config": asdict(tc),
-                    "precision": precision,
-                },
-            )
-        if on_epoch_end is not None:
-            on_epoch_end(record)
+            result.history.append(record)
+            if ev["ade"] < result.best_val_ade:
+                result.best_val_ade, result.best_epoch = ev["ade"], epoch
+                best_state = {
+                    "encoder": {k: v.detach().clone() for k, v in enc.encoder.state_dict().items()},
+                    "decoder": {k: v.detach().clone() for k, v in enc.decoder.state_dict().items()},
+                }
+            if states is not None and world.main:
+                rt.save_state(
+                    states / f"epoch-{epoch:04d}",
+                    {
+                        "encoder": enc.encoder.state_dict(),
+                        "decoder": enc.decoder.state_dict(),
+                        "optimizer": opt.state_dict(),
+                        "step": step,
+                        "epoch": epoch,
+                        "best": best_state,
+                        "best_epoch": result.best_epoch,
+                        "best_val_ade": result.best_val_ade,
+                        "untrained_val_ade": result.untrained_val_ade,
+                        "history": result.history,
+                        "train_config": asdict(tc),
+                        "precision": precision,
+                    },
+                )
+            if on_epoch_end is not None:
+                on_epoch_end(record)
+    except KeyboardInterrupt:
+        pace.interrupted(step)
+        raise
     bar.close()
     if best_state is not None:
         enc.encoder.load_state_dict(best_state["encoder"])

@@ -36,6 +36,15 @@ def _lib():
     return _LIB
 
 
+def status() -> str:
+    """One line: whether the compiled re-score kernel is active, and if not, why."""
+    if os.environ.get("TRAJMEM_NO_KERNELS"):
+        return "off (TRAJMEM_NO_KERNELS is set): numpy re-score"
+    if available():
+        return "compiled (trajmem/index/_kernels.c)"
+    return "not built (no C compiler when trajmem was installed): numpy re-score, same results"
+
+
 def available() -> bool:
     """Whether the compiled kernel is there (and not switched off by ``TRAJMEM_NO_KERNELS``)."""
     return _lib() is not None

@@ -1,5 +1,5 @@
 """Scenes described by agent tracks and road geometry (the schema of
-``../shared/data/scenes_nuscenes_mini/``): world frame, 10 Hz, metres and radians.
+``scenes_nuscenes_mini/``, docs/data.md): world frame, 10 Hz, metres and radians.
 
 The drivable area is the union of the lane polygons and of the closed road-boundary rings
 (ids ``boundary_N``), built once per scene with shapely. Logged poses are box centres; the ego

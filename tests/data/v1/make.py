@@ -29,7 +29,7 @@ def main() -> None:
     mem.save(HERE / "memory.h5", reserve=0, overwrite=True)  # no room for appends: a small file
     mem.save(HERE / "memory.zarr", overwrite=True)
     again = trajmem.TrajectoryMemory.load(HERE / "memory.h5")
-    again.add_index("reduced", dim=12, alpha=4.0)  # saved in memory.h5.indexes/
+    again.add_index("reduced", dim=12, alpha=4.0, directory=True)  # saved in memory.h5.indexes/
     held = trajmem.synth.generate(6, seed=7)
     q = trajmem.producers.ConstantVelocityProducer(enc).produce(held)
     exact = mem.search(q, 20)
