@@ -89,6 +89,8 @@ def test_code_block_runs_as_written(doc, index, tmp_path, monkeypatch):
         pytest.skip(f"the block reads ../shared/data, not found at {DATA_DIR}")
     if "navsim" in code.lower():
         pytest.importorskip("navsim", reason="NAVSIM's sources (../shared/vendor) are not on the path")
+    if "av2" in code:
+        pytest.importorskip("av2", reason="the av2 package is not installed (pip install 'trajmem[av2]')")
     monkeypatch.chdir(REPO)  # documents name ../shared/data relative to the repository root
     namespace: dict = {"__name__": f"doc_{doc.stem}"}
     for lang_b, template_b, code_b, _ in all_blocks[: index + 1]:  # a document's blocks build on each other

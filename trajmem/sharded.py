@@ -368,6 +368,15 @@ class ShardedMemory:
     def __len__(self) -> int:
         return int(self.manifest["n"])
 
+    @property
+    def metadata_columns(self) -> list[str]:
+        """The metadata columns of the shards (read from shard 0's header; every shard of a
+        build has the same ones)."""
+        if not self.shards:
+            return []
+        info = inspect(join(self.root, self.shards[0]["path"]), storage_options=self.storage_options)
+        return list(info.metadata_columns)
+
     def _shape_of_queries(self) -> tuple[tuple[int, int], str]:
         if self._latent is None and "latent_shape" in self.manifest:  # version 2: in the manifest
             ls = self.manifest["latent_shape"]

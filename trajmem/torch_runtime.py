@@ -252,12 +252,72 @@ class Pace:
         if not self.enabled:
             return
         last = None if self.states is None else latest_state(self.states)
-        kept = (
-            f"the last checkpoint is {last} (resume with --resume; the unfinished epoch is redone)"
-            if last is not None
-            else "no epoch had finished, so nothing was kept"
-        )
+        if last is not None and last.name.endswith(INTERRUPTED):
+            kept = f"its state is saved in {last} (--resume continues exactly from there)"
+        elif last is not None:
+            kept = f"the last checkpoint is {last} (--resume redoes the unfinished epoch)"
+        else:
+            kept = "nothing was kept"
+
         print(f"{self.desc}: interrupted at step {step:,}; {kept}", file=self._out, flush=True)
+
+
+class DeferredInterrupt:
+    """Ctrl-C deferred to the next step boundary (``with DeferredInterrupt(on) as ctl``): a
+    first SIGINT sets ``ctl.requested`` and the loop saves a state of where it is before it
+    raises :class:`KeyboardInterrupt`; a second one interrupts at once. Only in the main thread
+    of a single process (``enabled``); otherwise Ctrl-C behaves as usual."""
+
+    def __init__(self, enabled: bool = True) -> None:
+        import threading
+
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.requested = False
+        self._old: Any = None
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def install(self) -> DeferredInterrupt:
+        """Take over SIGINT (where enabled)."""
+        if self.enabled:
+            import signal
+
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def restore(self) -> None:
+        """Give SIGINT back to whoever had it."""
+        if self.enabled and self._old is not None:
+            import signal
+
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+    def __enter__(self) -> DeferredInterrupt:
+        return self.install()
+
+    def __exit__(self, *exc: object) -> None:
+        self.restore()
+
+
+INTERRUPTED = "-interrupted"
+
+
+def interrupted_name(epoch: int) -> str:
+    """The state of an epoch interrupted part-way: it sorts after the last finished epoch
+    (``epoch-NNNN`` of the one before) and is removed once its epoch finishes."""
+    return f"epoch-{epoch:04d}{INTERRUPTED}"
+
+
+def drop_interrupted(run_dir: str | Path) -> None:
+    """Remove the part-way states under ``run_dir`` (a finished epoch supersedes them)."""
+    import shutil
+
+    for p in Path(run_dir).glob(f"epoch-*{INTERRUPTED}"):
+        shutil.rmtree(p, ignore_errors=True)
 
 
 def _duration(seconds: float) -> str:

@@ -131,13 +131,16 @@ def cmd_label(a) -> int:
     from .labels import load_scenes
     from .labels.job import label_scenes
 
+    if not a.memory and not a.data:  # said before any work
+        raise ConfigError(
+            "label needs --memory MEMORY, or --data DIR (or $TRAJMEM_DATA) holding the default memory's "
+            "real_windows.npz and vocab_nuplan_8192.npy"
+        )
     scenes = load_scenes(a.scenes)
     if a.memory:
         mem = trajmem.TrajectoryMemory.load(a.memory)
         enc = trajmem.encoders.from_config(mem.encoder_config)
     else:
-        if not a.data:
-            raise ConfigError("label needs --memory, or --data DIR holding the default memory's files")
         mem, enc = default_memory(a.data)
     producer = producer_by_name(a.producer, enc, mem)
     if a.evaluator == "navsim":
@@ -170,6 +173,7 @@ def cmd_train_selection(a) -> int:
     import torch
 
     from trajmem.cache import cache_dir
+    from trajmem.torch_runtime import latest_state as rt_latest
 
     from .labels import load_scenes
     from .labels.job import SceneWindows
@@ -214,7 +218,10 @@ def cmd_train_selection(a) -> int:
     tr, va = data(~val), data(val)
     tc = SelectionTrainConfig(steps=a.steps, batch_size=a.batch_size)
     cfg = ScorerConfig(scene_dim=vec.token_dim, width=a.width)
-    scorer, s_info = train_scorer(tr, va, cfg=cfg, tc=tc, device=a.device, progress=not a.quiet)
+    out = Path(a.out) if a.out else cache_dir("selection", Path(a.labels).stem, create=False)
+    states = out / "train-state"
+    scorer, s_info = train_scorer(tr, va, cfg=cfg, tc=tc, device=a.device, run_dir=states / "scorer",
+                                  resume=a.resume, progress=not a.quiet)  # fmt: skip
     gate, g_info = train_gate(
         scorer,
         tr,
@@ -224,9 +231,10 @@ def cmd_train_selection(a) -> int:
             steps=a.steps, batch_size=a.batch_size, epochs=(8, 0), lr=3e-4, ego_lr=3e-4, weight_decay=1e-3
         ),
         device=a.device,
+        run_dir=states / "gate",
+        resume=a.resume and rt_latest(states / "gate") is not None,
         progress=not a.quiet,
     )
-    out = Path(a.out) if a.out else cache_dir("selection", Path(a.labels).stem, create=False)
     prov = {
         "labels": str(a.labels),
         "label_provenance": labels.provenance,
@@ -370,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="what the gate learns to reject (paper: DAC)",
     )
     ts.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto")
+    ts.add_argument(
+        "--resume", action="store_true", help="continue from the newest states in OUT/train-state"
+    )
     ts.add_argument("--width", type=int, default=64, help="width of the vector scene encoder and the scorer")
     ts.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/selection/<labels name>")
     ts.set_defaults(func=cmd_train_selection)

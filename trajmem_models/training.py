@@ -166,6 +166,7 @@ def train_intent(
     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     best_step, step, first_epoch, losses = 0, 0, 0, []
     states = None if run_dir is None else Path(run_dir)
+    skip = 0
     if resume:
         last = None if states is None else rt.latest_state(states)
         if last is None:
@@ -174,25 +175,46 @@ def train_intent(
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         step, first_epoch = int(st["step"]), int(st["epoch"]) + 1
+        if "batch" in st:  # saved part-way through its epoch: continue inside it
+            first_epoch, skip = int(st["epoch"]), int(st["batch"])
         best_state, best_cos, best_step = st["best"], float(st["best_cos"]), int(st["best_step"])
         init_cos, losses = float(st["initial_cos"]), list(st["losses"])
     t0 = time.perf_counter()
     bar = tqdm(total=total, initial=step, desc="train-intent", disable=bar_disable(progress and world.main))
     pace = rt.Pace("train-intent", total, done=step, epochs=epochs - first_epoch, states=states,
                    enabled=progress and world.main)  # fmt: skip
+
+    def state(epoch: int) -> dict[str, Any]:
+        return {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": step,
+            "epoch": epoch,
+            "best": best_state,
+            "best_cos": best_cos,
+            "best_step": best_step,
+            "initial_cos": init_cos,
+            "losses": losses,
+            "train_config": asdict(tc),
+            "precision": precision,
+        }
+
+    ctl = rt.DeferredInterrupt(states is not None and world.size == 1).install()
     try:
         for epoch in range(first_epoch, epochs):
             if step >= total:
                 break
             views_rng = np.random.default_rng([tc.seed, epoch, world.rank])
-            for idx in rt.epoch_batches(
-                len(train_rows), tc.batch_size, epoch=epoch, seed=tc.seed, world=world
-            ):
-                model.train()
+            batches = rt.epoch_batches(len(train_rows), tc.batch_size, epoch=epoch, seed=tc.seed, world=world)
+            for b, idx in enumerate(batches):
                 batch = train_rows[idx]
-                scene = keep = None
                 if config.use_images:
                     views = views_rng.integers(0, cache.n_views, size=len(batch))
+                if epoch == first_epoch and b < skip:
+                    continue  # done before the interruption this run resumes from
+                model.train()
+                scene = keep = None
+                if config.use_images:
                     scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)
                     scene, keep = scene.to(dev), keep.to(dev)
                 hist = torch.as_tensor(samples.history[batch], device=dev)
@@ -214,28 +236,19 @@ def train_intent(
                     if cos > best_cos:
                         best_cos, best_step = cos, step
                         best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                if ctl.requested and states is not None:  # Ctrl-C: keep where we are, then stop
+                    rt.save_state(states / rt.interrupted_name(epoch), {**state(epoch), "batch": b + 1})
+                    raise KeyboardInterrupt
                 if step >= total:
                     break
             if states is not None and world.main:
-                rt.save_state(
-                    states / f"epoch-{epoch:04d}",
-                    {
-                        "model": model.state_dict(),
-                        "optimizer": opt.state_dict(),
-                        "step": step,
-                        "epoch": epoch,
-                        "best": best_state,
-                        "best_cos": best_cos,
-                        "best_step": best_step,
-                        "initial_cos": init_cos,
-                        "losses": losses,
-                        "train_config": asdict(tc),
-                        "precision": precision,
-                    },
-                )
+                rt.save_state(states / f"epoch-{epoch:04d}", state(epoch))
+                rt.drop_interrupted(states)
     except KeyboardInterrupt:
         pace.interrupted(step)
         raise
+    finally:
+        ctl.restore()
     bar.close()
     if tc.keep == "best":
         model.load_state_dict(best_state)

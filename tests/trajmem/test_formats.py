@@ -5,6 +5,7 @@ Argoverse 2 motion-forecasting scenarios (through the ``av2`` package), on the o
 from __future__ import annotations
 
 import builtins
+import json
 import os
 import pickle
 
@@ -190,3 +191,25 @@ def test_a_recording_checks_its_shapes():
         Recording(**base).windows()
     with pytest.raises(ConfigError, match="tracks must be"):
         Recording(**base).windows(tracks="all")
+
+
+def test_build_takes_the_field_formats_directly(tmp_path, capsys, parquet):
+    from trajmem.cli import main
+
+    out = tmp_path / "sn.h5"
+    assert main(["build", str(out), "--scenarionet", str(SCENARIONET), "--split", "all", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    mem = trajmem.TrajectoryMemory.load(out)
+    assert report["n"] == len(mem) == len(from_scenarionet(SCENARIONET, progress=False))
+    assert set(mem.metadata["log"]) == {f"scenarionet/nuscenes/{r}" for r in sorted(p.stem[-10:] for p in
+                                         SCENARIONET.glob("*.pkl"))}  # fmt: skip
+    av = tmp_path / "av2.h5"
+    assert (
+        main(["build", str(av), "--av2", str(AV2), "--split", "all", "--tracks", "vehicles", "--quiet"]) == 0
+    )
+    m2 = trajmem.TrajectoryMemory.load(av)
+    assert (m2.metadata["track"] == "ego").sum() == 10 and len(m2) > 10
+    # one scenario holds no held-out log: the default split says so instead of building nothing
+    assert main(["build", str(tmp_path / "x.h5"), "--av2", str(AV2), "--quiet"]) == 0
+    assert main(["search", str(av), "--av2", str(AV2), "--k", "3"]) == 2
+    assert "--split all" in capsys.readouterr().err

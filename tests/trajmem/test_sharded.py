@@ -266,6 +266,8 @@ def test_cli_build_and_search_on_dask(tmp_path, synth_set, capsys):
             "all",
             "--k",
             "7",
+            "--producer",
+            "oracle",
             "--dask",
             "local:2",
             "--json",

@@ -55,6 +55,41 @@ def test_an_interrupted_training_resumed_reproduces_the_uninterrupted_run(tmp_pa
         train_autoencoder(tr, va, config=TINY, train_config=tc, run_dir=tmp_path / "c", resume=True)
 
 
+def test_ctrl_c_mid_epoch_keeps_a_state_that_resumes_exactly(tmp_path, monkeypatch, capsys):
+    """A first Ctrl-C is deferred to the end of the step: the state of that very step is saved
+    (``epoch-NNNN-interrupted``) before KeyboardInterrupt; --resume continues inside the epoch
+    and reproduces the uninterrupted run bit for bit; the finished epoch supersedes the state."""
+    import signal
+
+    tr, va = _data()
+    tc = TrainConfig(epochs=2, batch_size=32, lr=2e-3, amp="off")
+    whole = train_autoencoder(tr, va, config=TINY, train_config=tc, run_dir=tmp_path / "a", progress=False)
+    real = rt.epoch_batches
+
+    def ctrl_c_in_epoch_1(n, batch_size, *, epoch, **kw):
+        for i, rows in enumerate(real(n, batch_size, epoch=epoch, **kw)):
+            if epoch == 1 and i == 3:
+                signal.raise_signal(signal.SIGINT)  # the user presses Ctrl-C during batch 3
+            yield rows
+
+    monkeypatch.setattr(rt, "epoch_batches", ctrl_c_in_epoch_1)
+    with pytest.raises(KeyboardInterrupt):
+        train_autoencoder(tr, va, config=TINY, train_config=tc, run_dir=tmp_path / "b", progress=True)
+    assert "its state is saved in" in capsys.readouterr().err
+    assert rt.latest_state(tmp_path / "b").name == "epoch-0001-interrupted"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
+    monkeypatch.setattr(rt, "epoch_batches", real)
+    torch.manual_seed(99)
+    again = train_autoencoder(
+        tr, va, config=TINY, train_config=tc, run_dir=tmp_path / "b", resume=True, progress=False
+    )
+    for a, b in zip(whole.encoder.encoder.state_dict().values(), again.encoder.encoder.state_dict().values()):
+        assert torch.equal(a, b)
+    assert [h["val_ade"] for h in whole.history] == [h["val_ade"] for h in again.history]
+    assert [h["train_loss"] for h in whole.history] == [h["train_loss"] for h in again.history]
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["epoch-0000", "epoch-0001"]
+
+
 def test_a_bf16_trained_checkpoint_loads_and_predicts_in_float32(tmp_path):
     tr, va = _data()
     r = train_autoencoder(

@@ -98,6 +98,35 @@ def test_stage_2_resumed_from_its_epoch_state_reproduces_the_longer_run(tmp_path
     assert [x["total"] for x in whole.losses] == [x["total"] for x in again.losses]
 
 
+def test_stage_2_ctrl_c_mid_epoch_resumes_exactly(tmp_path, monkeypatch):
+    """Ctrl-C during an epoch: the state of that step is kept and --resume continues inside the
+    epoch, reproducing the uninterrupted run bit for bit."""
+    import signal
+
+    samples, tr, va = _samples(), np.arange(48), np.arange(48, 64)
+    kw = dict(trajectory_encoder=_Enc(), config=CFG, progress=False)
+    tc2 = IntentTrainConfig(lr=1e-3, epochs=2, batch_size=8, amp="off")
+    whole = train_intent(samples, tr, va, train_config=tc2, run_dir=tmp_path / "a", **kw)
+    real = rt.epoch_batches
+
+    def ctrl_c(n, batch_size, *, epoch, **k):
+        for i, rows in enumerate(real(n, batch_size, epoch=epoch, **k)):
+            if epoch == 1 and i == 2:
+                signal.raise_signal(signal.SIGINT)
+            yield rows
+
+    monkeypatch.setattr(rt, "epoch_batches", ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        train_intent(samples, tr, va, train_config=tc2, run_dir=tmp_path / "b", **kw)
+    assert rt.latest_state(tmp_path / "b").name == "epoch-0001-interrupted"
+    monkeypatch.setattr(rt, "epoch_batches", real)
+    again = train_intent(samples, tr, va, train_config=tc2, run_dir=tmp_path / "b", resume=True, **kw)
+    for a, b in zip(whole.predictor.model.state_dict().values(), again.predictor.model.state_dict().values()):
+        assert torch.equal(a, b)
+    assert [x["total"] for x in whole.losses] == [x["total"] for x in again.losses]
+    assert rt.latest_state(tmp_path / "b").name == "epoch-0001"
+
+
 def test_every_training_entry_point_takes_a_step_on_the_cpu(tmp_path):
     from trajmem.encoders import TrajectoryEncoderConfig
     from trajmem.encoders.training import TrainConfig, train_autoencoder

@@ -237,6 +237,7 @@ def test_label_command(real_scenes, tmp_path, capsys):
             "--out",
             str(tmp_path / "l.h5"),
             "--quiet",
+            "--json",
         ]
     )
     assert rc == 0

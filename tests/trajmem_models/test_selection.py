@@ -215,11 +215,21 @@ def test_train_selection_command_and_checkpoints(real_setup, tmp_path, capsys):
             "--out",
             str(tmp_path / "sel"),
             "--quiet",
+            "--json",
         ]
     )
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["out"] == str(tmp_path / "sel")
+    assert (tmp_path / "sel" / "train-state" / "scorer" / "epoch-0000").is_dir()  # a state per epoch
+    # --resume continues from the newest states: the same scorer again, and a table without --json
+    args = ["train-selection", "--scenes", str(d), "--labels", str(tmp_path / "labels.h5"), "--steps", "3",
+            "--width", "16", "--out", str(tmp_path / "sel"), "--quiet"]  # fmt: skip
+    before = load_scorer(tmp_path / "sel" / "scorer").state_dict()
+    assert main([*args, "--resume"]) == 0
+    assert "scorer.val_selected_pdms" in capsys.readouterr().out
+    for k, v in load_scorer(tmp_path / "sel" / "scorer").state_dict().items():
+        assert torch.equal(v, before[k]), k
     scorer = load_scorer(tmp_path / "sel" / "scorer")
     gate = load_gate(tmp_path / "sel" / "gate", scorer)
     assert isinstance(gate, FeasibilityGate)

@@ -63,7 +63,7 @@ def test_the_sim_command_writes_scenes(tmp_path, capsys):
     from trajmem_models.cli import main
 
     args = ["sim", "--env", "merge", "--env", "roundabout", "--scenes", "2", "--seed", "4", "--duration", "5"]
-    rc = main([*args, "--out", str(tmp_path), "--quiet"])
+    rc = main([*args, "--out", str(tmp_path), "--quiet", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["scenes"] == 4 and len(list(tmp_path.rglob("scene-*.npz"))) == 4

@@ -49,4 +49,14 @@ def use(tmp: Path) -> None:
     err: type[trajmem.TrajmemError] = trajmem.TrajmemError
     gate: trajmem.Gate | None = None
     reranker: trajmem.Reranker | None = None
-    print(n, res2.k, err, gate, reranker, trajmem.__version__)
+    folder: Path = mem.save_index("reduced")
+    w: trajmem.data.Windows = trajmem.data.load_windows(tmp / "w.npz")
+    recs: list[trajmem.data.Recording] = list(trajmem.data.read_scenarionet(tmp / "db", progress=False))
+    sn: trajmem.data.Windows = trajmem.data.from_scenarionet(tmp / "db", tracks="vehicles")
+    rec: trajmem.data.Recording = trajmem.data.read_av2_scenario(tmp / "s.parquet")
+    av: trajmem.data.Windows = trajmem.data.from_av2_scenario(tmp / "s.parquet", tracks="ego")
+    both: trajmem.data.Windows = trajmem.data.concat_windows(
+        [w, sn, av, rec.windows(), *(r.windows() for r in recs)]
+    )
+    cols: dict[str, np.ndarray] = both.metadata()
+    print(n, res2.k, err, gate, reranker, trajmem.__version__, folder, cols, sharded.metadata_columns)

@@ -165,7 +165,8 @@ def _run_queries(args):
             sm = ShardedMemory.open(args.memory, client=client)
             enc = by_name(args.encoder) if args.encoder else from_config(sm.manifest["encoder"])
             query = producer_by_name(args.producer, enc, None).produce(scenes)
-            exclude = {"log": scenes.log_keys} if args.exclude_own_log else None
+            own = args.exclude_own_log and "log" in sm.metadata_columns
+            exclude = {"log": scenes.log_keys} if own else None
             return sm, scenes, sm.search(query, args.k, exclude=exclude)
         finally:
             if client is not None:

@@ -73,13 +73,15 @@ def cmd_coverage(args: Any) -> int:
     from tqdm.auto import tqdm
 
     from .._optional import require
+    from .._progress import bar_disable
     from ..coverage import coverage_report
 
     if args.plot:
         require("matplotlib", "plots", "coverage --plot")  # said before any work
     queries = read_data(args).future
     rows = []
-    for m in tqdm(args.memories, desc="coverage", disable=args.quiet or args.json, leave=False):
+    disable = bar_disable(not (args.quiet or args.json))
+    for m in tqdm(args.memories, desc="coverage", disable=disable, leave=False):
         traj = read_trajectories(m, "train")
         rows.append({"memory": m, **coverage_report(traj, queries)})
     if args.plot:

@@ -11,11 +11,12 @@ import numpy as np
 
 def cmd_train_encoder(args: Any) -> int:
     from ..cache import cache_dir
-    from ..data import load_windows, split_by_log
+    from ..data import split_by_log
     from ..encoders.training import TrainConfig, evaluate, train_autoencoder
     from ..encoders.transformer import TrajectoryEncoderConfig
+    from ._common import read_data
 
-    w = load_windows(args.data)
+    w = read_data(args)
     train_idx, val_idx = split_by_log(w.log_keys, groups=w.source, seed=args.seed)
     train = w.future[train_idx]
     if args.vocab:
@@ -78,8 +79,10 @@ def cmd_train_encoder(args: Any) -> int:
 
 
 def register(sub: Any) -> None:
+    from ._common import add_data_args
+
     t = sub.add_parser("train-encoder", help="train the Stage-1 trajectory autoencoder (needs torch)")
-    t.add_argument("--data", required=True, help="windows .npz (split by log for validation)")
+    add_data_args(t, split="all", what="the trajectories (their logs split 80/20 for validation)")
     t.add_argument("--vocab", default=None, help="optional (N, 8, 3) .npy joining the training set")
     t.add_argument("--size", choices=("small", "paper"), default="small", help="encoder size")
     t.add_argument("--epochs", type=int, default=40, help="the paper's 40 (best validation ADE kept)")

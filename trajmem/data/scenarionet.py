@@ -137,7 +137,7 @@ def recording_from_scenario(scenario: dict, *, name: str = "scenario") -> Record
     sdc = md.get("sdc_id")
     if sdc not in tracks:
         raise DataFileError(f"{name}: the ego track sdc_id={sdc!r} is not among the tracks")
-    ts = np.asarray(md.get("ts", []), np.float64).reshape(-1)
+    ts: np.ndarray = np.asarray(md.get("ts", []), np.float64).reshape(-1)
     t = len(ts) if len(ts) else int(scenario.get("length", 0))
     if t < 2:
         raise DataFileError(f"{name}: the scenario has {t} steps")
@@ -196,14 +196,15 @@ def recording_from_scenario(scenario: dict, *, name: str = "scenario") -> Record
 
 
 def scenario_files(path: str | Path) -> list[Path]:
-    """The ``.pkl`` scenarios of a ScenarioNet file or directory (sorted; ScenarioNet's
+    """The ``.pkl`` scenarios of a ScenarioNet file or database directory, searched recursively
+    (a converted database keeps them in sub-folders; sorted by name; ScenarioNet's
     ``dataset_summary.pkl`` and ``dataset_mapping.pkl`` index files are not scenarios)."""
     p = Path(path)
     if p.is_file():
         return [p]
     if not p.is_dir():
         raise DataFileError(f"ScenarioNet path {str(p)!r} does not exist")
-    files = sorted(f for f in p.glob("*.pkl") if not f.name.startswith("dataset_"))
+    files = sorted((f for f in p.rglob("*.pkl") if not f.name.startswith("dataset_")), key=lambda f: f.name)
     if not files:
         raise EmptyInputError(f"no ScenarioNet scenarios (*.pkl) in {str(p)!r}")
     return files

@@ -3,7 +3,7 @@ and cutting them out of a world-frame log."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,11 +36,15 @@ class Windows:
 
     def subset(self, index: np.ndarray) -> Windows:
         """Rows ``index`` (integer indices or a boolean mask) of every array."""
+        track = None if self.track is None else self.track[index]
         return Windows(
-            **{
-                f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[index]
-                for f in fields(self)
-            }
+            future=self.future[index],
+            history=self.history[index],
+            speed=self.speed[index],
+            source=self.source[index],
+            log=self.log[index],
+            t=self.t[index],
+            track=track,
         )
 
     def with_track(self, track: str) -> Windows:

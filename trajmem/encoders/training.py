@@ -153,7 +153,7 @@ def train_autoencoder(
     result = TrainResult(encoder=enc, amp="bf16" if precision == "bf16" else "off")
     result.untrained_val_ade = evaluate(enc, va)["ade"]
     best_state = None
-    step, first_epoch = 0, 0
+    step, first_epoch, skip, partial = 0, 0, 0, (0.0, 0)
     states = Path(run_dir) if run_dir is not None else None
     if states is None and checkpoint_dir is not None:
         states = Path(checkpoint_dir) / "train-state"
@@ -166,6 +166,8 @@ def train_autoencoder(
         enc.decoder.load_state_dict(st["decoder"])
         opt.load_state_dict(st["optimizer"])
         step, first_epoch = int(st["step"]), int(st["epoch"]) + 1
+        if "batch" in st:  # saved part-way through its epoch: continue inside it
+            first_epoch, skip, partial = int(st["epoch"]), int(st["batch"]), (st["running"], int(st["seen"]))
         best_state = st["best"]
         result.history = list(st["history"])
         result.best_epoch, result.best_val_ade = int(st["best_epoch"]), float(st["best_val_ade"])
@@ -181,14 +183,35 @@ def train_autoencoder(
     stop = step >= total
     pace = rt.Pace("train-encoder", total, done=step, epochs=tc.epochs - first_epoch, states=states,
                    enabled=progress and world.main)  # fmt: skip
+
+    def state(epoch: int) -> dict[str, Any]:
+        return {
+            "encoder": enc.encoder.state_dict(),
+            "decoder": enc.decoder.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": step,
+            "epoch": epoch,
+            "best": best_state,
+            "best_epoch": result.best_epoch,
+            "best_val_ade": result.best_val_ade,
+            "untrained_val_ade": result.untrained_val_ade,
+            "history": result.history,
+            "train_config": asdict(tc),
+            "precision": precision,
+        }
+
+    ctl = rt.DeferredInterrupt(states is not None and world.size == 1).install()
     try:
         for epoch in range(first_epoch, tc.epochs):
             if stop:
                 break
             enc.encoder.train()
             enc.decoder.train()
-            running, seen = 0.0, 0
-            for rows in rt.epoch_batches(len(tr), tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
+            running, seen = partial if epoch == first_epoch else (0.0, 0)
+            batches = rt.epoch_batches(len(tr), tc.batch_size, epoch=epoch, seed=tc.seed, world=world)
+            for b, rows in enumerate(batches):
+                if epoch == first_epoch and b < skip:
+                    continue  # done before the interruption this run resumes from
                 x = xy_tr[torch.from_numpy(rows)].to(dev)
                 for g in opt.param_groups:
                     g["lr"] = lr_at(step)
@@ -205,6 +228,10 @@ def train_autoencoder(
                 bar.update(1)
                 pace.step()
                 bar.set_postfix(loss=f"{running / seen:.4f}", best_val_ade=f"{result.best_val_ade:.4f}")
+                if ctl.requested and states is not None:  # Ctrl-C: keep where we are, then stop
+                    where = {"batch": b + 1, "running": running, "seen": seen}
+                    rt.save_state(states / rt.interrupted_name(epoch), {**state(epoch), **where})
+                    raise KeyboardInterrupt
                 if step >= total or (
                     tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds
                 ):
@@ -228,28 +255,15 @@ def train_autoencoder(
                     "decoder": {k: v.detach().clone() for k, v in enc.decoder.state_dict().items()},
                 }
             if states is not None and world.main:
-                rt.save_state(
-                    states / f"epoch-{epoch:04d}",
-                    {
-                        "encoder": enc.encoder.state_dict(),
-                        "decoder": enc.decoder.state_dict(),
-                        "optimizer": opt.state_dict(),
-                        "step": step,
-                        "epoch": epoch,
-                        "best": best_state,
-                        "best_epoch": result.best_epoch,
-                        "best_val_ade": result.best_val_ade,
-                        "untrained_val_ade": result.untrained_val_ade,
-                        "history": result.history,
-                        "train_config": asdict(tc),
-                        "precision": precision,
-                    },
-                )
+                rt.save_state(states / f"epoch-{epoch:04d}", state(epoch))
+                rt.drop_interrupted(states)
             if on_epoch_end is not None:
                 on_epoch_end(record)
     except KeyboardInterrupt:
         pace.interrupted(step)
         raise
+    finally:
+        ctl.restore()
     bar.close()
     if best_state is not None:
         enc.encoder.load_state_dict(best_state["encoder"])

@@ -280,7 +280,7 @@ def _save_locked(
             f"{where} holds a damaged memory ({why}); saving over it would lose what is left of it: "
             "pass overwrite=True to replace it"
         )
-    arrays = memory_arrays(mem)
+    arrays = memory_arrays(mem, "utf8" if container == "hdf5" else "codepoints")
     if ours and origin is not None and current is not None and origin.n <= len(mem):
         done = _append(container, path, current, mem, arrays)
         if done is not None:

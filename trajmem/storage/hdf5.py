@@ -4,13 +4,19 @@ Layout: root attributes ``trajmem_format`` / ``trajmem_format_version`` (for peo
 the file); dataset ``header`` (2, S) uint8 holding two copies of the JSON header, each behind a
 magic, a sequence number, a length and a CRC-32C; one contiguous, unfiltered dataset per array
 (``keys``, ``trajectories``, ``ids``, ``counts``, ``meta/<name>``) with room for more rows than
-the header's ``n``, so that keys can be memory-mapped and rows appended in place.
+the header's ``n``, so that keys can be memory-mapped and rows appended in place. Strings are
+HDF5 fixed-width UTF-8 strings. For an h5py user, every dataset and the root carry an
+attribute ``n_rows``: the rows in use (the rest of a dataset is room reserved for appends).
 
 A full save writes a temporary sibling and renames it into place. An append writes the new
 rows into the reserved room with plain ``pwrite`` (HDF5's own metadata is never touched after
 the file is first closed, so the file stays valid HDF5 at every instant), then the header into
 the slot not in use, fsyncs, and then into the other slot: a crash leaves either the old
-header (old memory) or the new one (new memory) valid.
+header (old memory) or the new one (new memory) valid. The ``n_rows`` attributes follow last,
+written in place at the byte offsets of their values (found once, when the file is made, from a
+random sentinel, and recorded in the root attribute ``trajmem_n_rows_at``); they are advisory —
+the header is what trajmem reads — and after a crash between the two they still describe a
+consistent, older set of rows.
 """
 
 from __future__ import annotations
@@ -111,36 +117,114 @@ def _dataset_path(name: str) -> str:
     return name  # "meta/<col>" makes a group "meta", as intended
 
 
+N_ROWS = "n_rows"
+N_ROWS_AT = "trajmem_n_rows_at"
+
+
 def write_new(path: Path, header: Header, arrays: dict[str, tuple[np.ndarray, str]], reserve: int) -> None:
     """Write a complete memory file at ``path`` (a temporary sibling is renamed into place)."""
     import h5py
 
     atomic.remove_stale_temps(path)
     slot = max(1 << 16, 4 * len(header.to_json()) + (1 << 14))
+    # random sentinels mark where the values of the n_rows attributes (and of their offsets) lie
+    rng = np.random.default_rng()
+    mark, mark_at = (np.int64(rng.integers(1 << 62, 1 << 63, dtype=np.int64)) for _ in range(2))
 
     def write(tmp_path: Path) -> None:
-        with h5py.File(tmp_path, "w", libver="earliest", locking=False, track_order=True) as f:
+        with h5py.File(tmp_path, "w", libver="earliest", locking=False) as f:
             f.attrs["trajmem_format"] = FORMAT_NAME
             f.attrs["trajmem_format_version"] = FORMAT_VERSION
+            f.attrs.create(N_ROWS, mark, dtype="<i8")
+            f.attrs.create(N_ROWS_AT, np.full(len(arrays) + 1, mark_at, np.int64), dtype="<i8")
             hdr = f.create_dataset("header", shape=(2, slot), dtype=np.uint8, track_times=False)
             packed = _pack(header, slot)
             hdr[0] = packed
             hdr[1] = packed
-            for name, (arr, _) in arrays.items():
+            for name, (arr, kind) in arrays.items():
                 cap = len(arr) + reserve
+                dtype = h5py.string_dtype("utf-8", arr.dtype.itemsize) if kind == "utf8" else arr.dtype
                 dset = f.create_dataset(
                     _dataset_path(name),
                     shape=(cap, *arr.shape[1:]),
-                    dtype=arr.dtype,
+                    dtype=dtype,
                     track_times=False,  # no fill value: the reserved room stays sparse
                 )
+                dset.attrs.create(N_ROWS, mark, dtype="<i8")
                 # contiguous, unfiltered, allocated: memory-mappable at a fixed offset
                 step = max(1, (64 << 20) // max(arr[:1].nbytes, 1))
                 for s in range(0, len(arr), step):
                     e = min(s + step, len(arr))
-                    dset[s:e] = arr[s:e]
+                    dset[s:e] = arr[s:e].astype(dtype) if kind == "utf8" else arr[s:e]
+        _place_n_rows(tmp_path, mark, mark_at, len(arrays) + 1, header.n)
 
     atomic.write_file(path, write)
+
+
+def _find(raw: bytes, value: np.int64) -> list[int]:
+    pat, out, i = (
+        np.int64(value).astype("<i8").tobytes(),
+        [],
+        raw.find(np.int64(value).astype("<i8").tobytes()),
+    )
+    while i >= 0:
+        out.append(i)
+        i = raw.find(pat, i + 1)
+    return out
+
+
+def _place_n_rows(path: Path, mark: np.int64, mark_at: np.int64, count: int, n: int) -> None:
+    """Replace the sentinels of a freshly written (not yet renamed) file: every ``n_rows``
+    value becomes ``n`` and ``trajmem_n_rows_at`` their byte offsets. Where the file's layout
+    does not show exactly the expected sentinels, the attributes are removed instead."""
+    import h5py
+
+    raw = path.read_bytes()
+    at, where = _find(raw, mark), _find(raw, mark_at)
+    fine = (
+        len(at) == count and len(where) == count and where == list(range(where[0], where[0] + 8 * count, 8))
+    )
+    if fine:
+        with open(path, "r+b") as fh:
+            for off in at:
+                fh.seek(off)
+                fh.write(np.int64(n).astype("<i8").tobytes())
+            fh.seek(where[0])
+            fh.write(np.asarray(at, "<i8").tobytes())
+    with h5py.File(path, "r+" if not fine else "r", locking=False) as f:
+        if fine:
+            fine = int(f.attrs[N_ROWS]) == n and [int(x) for x in f.attrs[N_ROWS_AT]] == at
+        if not fine:  # never leave a sentinel an h5py user could read as a row count
+            f.close()
+            _drop_n_rows(path)
+
+
+def _drop_n_rows(path: Path) -> None:
+    import h5py
+
+    with h5py.File(path, "r+", locking=False) as f:
+        for obj in [f, *(f[k] for k in _all_datasets(f))]:
+            for name in (N_ROWS, N_ROWS_AT):
+                if name in obj.attrs:
+                    del obj.attrs[name]
+
+
+def _all_datasets(f) -> list[str]:
+    import h5py
+
+    names: list[str] = []
+    f.visititems(lambda k, v: names.append(k) if isinstance(v, h5py.Dataset) else None)
+    return names
+
+
+def _update_n_rows(fd: int, f, old_n: int, n: int) -> None:
+    """Write ``n`` over the ``n_rows`` values at their recorded offsets, each only where it
+    still holds ``old_n`` (anything else there is left alone)."""
+    offsets = [int(x) for x in np.atleast_1d(f.attrs.get(N_ROWS_AT, np.zeros(0, np.int64)))]
+    old = np.int64(old_n).astype("<i8").tobytes()
+    for off in offsets:
+        if os.pread(fd, 8, off) == old:
+            os.pwrite(fd, np.int64(n).astype("<i8").tobytes(), off)
 
 
 def _offsets(f, header: Header, where: str) -> dict[str, tuple[int, int, np.dtype, tuple[int, ...]]]:
@@ -215,6 +299,8 @@ def _read_open(f, fh, header: Header, where: str, mmap: bool) -> dict[str, np.nd
 def append(path: Path, old: Header, new: Header, arrays: dict[str, tuple[np.ndarray, str]]) -> bool:
     """Append rows ``old.n..`` in place. Returns False (nothing written) when the reserved room,
     a string width or the header slot is too small, so the caller must rewrite the file."""
+    if not hasattr(os, "pwrite"):  # Windows: no positional writes, so the file is rewritten
+        return False
     where = repr(str(path))
     header, f = read_header(path)
     try:
@@ -226,6 +312,8 @@ def append(path: Path, old: Header, new: Header, arrays: dict[str, tuple[np.ndar
         f.close()
     for name, (arr, _) in arrays.items():
         if name not in offsets or offsets[name][1] < len(arr) or offsets[name][3] != arr.shape[1:]:
+            return False
+        if offsets[name][2] != arr.dtype:  # e.g. longer strings than the stored width
             return False
     try:
         packed = _pack(new, slot_bytes)
@@ -246,6 +334,9 @@ def append(path: Path, old: Header, new: Header, arrays: dict[str, tuple[np.ndar
         for slot in (1 - cur, cur):
             os.pwrite(fd, packed.tobytes(), hdr_off + slot * slot_bytes)
             os.fsync(fd)
+        with _open(path) as fh:
+            _update_n_rows(fd, fh, old.n, new.n)
+        os.fsync(fd)
     finally:
         os.close(fd)
     return True

@@ -4,7 +4,9 @@ container, HDF5 or zarr v3), the index sidecar and the sharded-memory manifest.
 **Memory.**
 A memory is the arrays ``keys (N, T·D)`` float32, ``trajectories (N, T, 3)`` float32,
 ``ids (N,)`` int64, optional ``counts (N,)`` int64 and metadata columns ``meta/<name> (N,)``
-(numbers, booleans, or unicode stored as ``(N, W)`` uint32 code points), plus a JSON header
+(numbers, booleans, or strings: HDF5 fixed-width UTF-8 strings, zarr ``(N, W)`` uint32 code
+points; HDF5 files written before strings were HDF5 strings hold code points and still load),
+plus a JSON header
 that describes them: format name and version, encoder config and fingerprint, latent shape,
 normalisation, key dtype, trajmem version, a lineage id and sequence number, and a CRC-32C
 of every block of rows of every array.
@@ -73,7 +75,7 @@ class ArraySpec:
     row_shape: tuple[int, ...]
     block_rows: int
     checksums: tuple[int, ...]
-    kind: str = "array"  # "array" or "unicode" (uint32 code points)
+    kind: str = "array"  # "array", "unicode" (uint32 code points) or "utf8" (fixed-width UTF-8)
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -216,9 +218,15 @@ def verify_blocks(arr: np.ndarray, spec: ArraySpec, name: str, where: str) -> No
             )
 
 
-def encode_column(col: np.ndarray) -> tuple[np.ndarray, str]:
-    """A metadata column as stored: unicode becomes ``(N, W)`` uint32 code points."""
+def encode_column(col: np.ndarray, strings: str = "codepoints") -> tuple[np.ndarray, str]:
+    """A metadata column as stored. Unicode becomes fixed-width UTF-8 bytes ``(N,)`` ``S{W}``
+    (``strings="utf8"``, kind ``"utf8"``: HDF5 strings) or ``(N, W)`` uint32 code points
+    (``"codepoints"``, kind ``"unicode"``: zarr, and HDF5 files of trajmem 0.1 before this)."""
     if col.dtype.kind == "U":
+        if strings == "utf8":
+            raw = np.char.encode(col, "utf-8")
+            width = max(1, raw.dtype.itemsize)
+            return np.ascontiguousarray(raw.astype(f"S{width}")), "utf8"
         width = max(1, col.dtype.itemsize // 4)
         return np.ascontiguousarray(col.astype(f"<U{width}")).view(np.uint32).reshape(
             len(col), width
@@ -230,6 +238,8 @@ def decode_column(stored: np.ndarray, kind: str) -> np.ndarray:
     if kind == "unicode":
         width = stored.shape[1]
         return np.ascontiguousarray(stored, dtype=np.uint32).view(f"<U{width}").reshape(len(stored))
+    if kind == "utf8":
+        return np.char.decode(np.asarray(stored).astype(f"S{max(1, stored.dtype.itemsize)}"), "utf-8")
     return np.asarray(stored)
 
 
@@ -256,8 +266,8 @@ class MemoryRecord:
         return len(self.ids)
 
 
-def memory_arrays(mem: MemoryRecord) -> dict[str, tuple[np.ndarray, str]]:
-    """Every array of a memory as stored, with its kind."""
+def memory_arrays(mem: MemoryRecord, strings: str = "codepoints") -> dict[str, tuple[np.ndarray, str]]:
+    """Every array of a memory as stored, with its kind (``strings``: see :func:`encode_column`)."""
     out: dict[str, tuple[np.ndarray, str]] = {
         "keys": (mem.keys, "array"),
         "trajectories": (mem.trajectories, "array"),
@@ -266,7 +276,7 @@ def memory_arrays(mem: MemoryRecord) -> dict[str, tuple[np.ndarray, str]]:
     if mem.counts is not None:
         out["counts"] = (mem.counts, "array")
     for name, col in mem.metadata.items():
-        out[f"meta/{name}"] = encode_column(col)
+        out[f"meta/{name}"] = encode_column(col, strings)
     return out
 
 

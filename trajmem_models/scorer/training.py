@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -109,9 +110,13 @@ def train_scorer(
     cfg: ScorerConfig,
     tc: SelectionTrainConfig = SelectionTrainConfig(),
     device: str = "cpu",
+    run_dir: str | Path | None = None,
+    resume: bool = False,
     progress: bool = True,
 ) -> tuple[SceneScorer, dict[str, Any]]:
-    """Train the scorer on ``device``; the state of best validation selected PDMS is kept."""
+    """Train the scorer on ``device``; the state of best validation selected PDMS is kept.
+    ``run_dir``: a training state per epoch (and on Ctrl-C); ``resume=True`` continues from the
+    newest exactly."""
     torch.manual_seed(tc.seed)
     dev = rt.resolve_device(device)
     rt.init_distributed(dev)
@@ -144,7 +149,7 @@ def train_scorer(
             g["lr"] = rate
 
     fit = _fit(model, list(model.parameters()), opt, batch_loss, evaluate, len(train), tc, "train-scorer",
-               progress, schedule, dev)  # fmt: skip
+               progress, schedule, dev, None if run_dir is None else Path(run_dir), resume)  # fmt: skip
     model.to("cpu")
     return model, {
         "val_selected_pdms": fit["best"],
@@ -169,40 +174,82 @@ def _fit(
     progress: bool,
     schedule: Any,
     device: Any,
+    run_dir: Path | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """The loop both selection models share: epochs of seeded batches in two phases (or
     ``tc.steps`` in all), clipping, validation every epoch (or ``eval_every`` steps), and the
-    state of best validation restored at the end."""
+    state of best validation restored at the end. With ``run_dir`` a training state after every
+    epoch (and, on a first Ctrl-C, of the step reached); ``resume`` continues from the newest
+    one exactly."""
     world = rt.current_world()  # under torchrun: every process its share of each epoch
     per_epoch = rt.steps_per_epoch(n_train, tc.batch_size, world)
     n_epochs = sum(tc.epochs)
     total = tc.steps if tc.steps is not None else n_epochs * per_epoch
     frac = tc.epochs[0] / n_epochs
     eval_every = tc.eval_every or per_epoch
-    best = init = evaluate()
-    best_state, best_step = {k: v.clone() for k, v in module.state_dict().items()}, 0
+    step, epoch, skip = 0, 0, 0
+    if resume:
+        last = None if run_dir is None else rt.latest_state(run_dir)
+        if last is None:
+            raise ConfigError(f"resume=True, but {str(run_dir)!r} holds no training state to resume from")
+        st = rt.load_state(last, device=device)
+        module.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        step, epoch = int(st["step"]), int(st["epoch"]) + 1
+        if "batch" in st:  # saved part-way through its epoch: continue inside it
+            epoch, skip = int(st["epoch"]), int(st["batch"])
+        best, init = float(st["best"]), float(st["initial"])
+        best_step, best_state = int(st["best_step"]), st["best_state"]
+    else:
+        best = init = evaluate()
+        best_state, best_step = {k: v.clone() for k, v in module.state_dict().items()}, 0
+
+    def state(at_epoch: int) -> dict[str, Any]:
+        return {"model": module.state_dict(), "optimizer": opt.state_dict(), "step": step, "epoch": at_epoch,
+                "best": best, "initial": init, "best_step": best_step, "best_state": best_state,
+                "train_config": asdict(tc)}  # fmt: skip
+
     t0 = time.perf_counter()
-    step, epoch = 0, 0
-    bar = tqdm(total=total, desc=desc, disable=bar_disable(progress and world.main))
-    while step < total:
-        for rows in rt.epoch_batches(n_train, tc.batch_size, epoch=epoch, seed=tc.seed, world=world):
-            schedule(two_phase(step, total, frac))
-            module.train()
-            loss = batch_loss(torch.as_tensor(rows, device=device))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, tc.clip)
-            opt.step()
-            step += 1
-            bar.update(1)
-            if step % eval_every == 0 or step == total:
-                v = evaluate()
-                if v > best:
-                    best, best_step = v, step
-                    best_state = {k: t.clone() for k, t in module.state_dict().items()}
-            if step >= total:
-                break
-        epoch += 1
+    bar = tqdm(total=total, initial=step, desc=desc, disable=bar_disable(progress and world.main))
+    pace = rt.Pace(desc, total, done=step, states=run_dir, enabled=progress and world.main)
+    ctl = rt.DeferredInterrupt(run_dir is not None and world.size == 1).install()
+    try:
+        while step < total:
+            batches = rt.epoch_batches(n_train, tc.batch_size, epoch=epoch, seed=tc.seed, world=world)
+            for b, rows in enumerate(batches):
+                if b < skip:
+                    continue  # done before the interruption this run resumes from
+                schedule(two_phase(step, total, frac))
+                module.train()
+                loss = batch_loss(torch.as_tensor(rows, device=device))
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, tc.clip)
+                opt.step()
+                step += 1
+                bar.update(1)
+                pace.step()
+                if step % eval_every == 0 or step == total:
+                    v = evaluate()
+                    if v > best:
+                        best, best_step = v, step
+                        best_state = {k: t.clone() for k, t in module.state_dict().items()}
+                if ctl.requested and run_dir is not None:  # Ctrl-C: keep where we are, then stop
+                    rt.save_state(run_dir / rt.interrupted_name(epoch), {**state(epoch), "batch": b + 1})
+                    raise KeyboardInterrupt
+                if step >= total:
+                    break
+            skip = 0
+            if run_dir is not None and world.main:
+                rt.save_state(run_dir / f"epoch-{epoch:04d}", state(epoch))
+                rt.drop_interrupted(run_dir)
+            epoch += 1
+    except KeyboardInterrupt:
+        pace.interrupted(step)
+        raise
+    finally:
+        ctl.restore()
     bar.close()
     module.load_state_dict(best_state)
     return {
@@ -223,6 +270,8 @@ def train_gate(
     target: str = "dac",
     tc: SelectionTrainConfig = GATE_TRAIN,
     device: str = "cpu",
+    run_dir: str | Path | None = None,
+    resume: bool = False,
     progress: bool = True,
 ) -> tuple[FeasibilityGate, dict[str, Any]]:
     """Train the gate on ``device`` (AdamW lr 3e-4, weight decay 1e-3, clipping 1.0) to predict
@@ -257,7 +306,8 @@ def train_gate(
         for g in opt.param_groups:
             g["lr"] = tc.rates(phase)[0]
 
-    fit = _fit(gate, params, opt, batch_loss, evaluate, len(train), tc, "train-gate", progress, schedule, dev)
+    fit = _fit(gate, params, opt, batch_loss, evaluate, len(train), tc, "train-gate", progress, schedule, dev,
+               None if run_dir is None else Path(run_dir), resume)  # fmt: skip
     gate.to("cpu")
     scorer.to("cpu")
     return gate, {
