@@ -1,31 +1,40 @@
 """The retrieval planner and the paper's ablations on simulated scenes with scale (highway-env),
-open loop (NAVSIM's protocol) and closed loop.
+open loop (NAVSIM's protocol) and closed loop, and what transfers to real nuScenes logs.
 
     python benchmarks/bench_sim_planner.py                       # 2,000 train / 300 test scenes
-    python benchmarks/bench_sim_planner.py --train 200 --test 40 --closed-loop 4   # a quick look
+    python benchmarks/bench_sim_planner.py --train 200 --test 40 --closed-loop 2   # a quick look
 
 Scenes: ``trajmem_models.sim`` (highway, merge, roundabout, intersection; seeds split by
-``split_of``), cached in ``$TRAJMEM_CACHE/sim``. Memory: the ego futures of the training scenes
-(every eligible time, 2 s history, 4 s future), Fourier keys, with each row's initial speed as
-metadata (``speed0``). Intent predictor: history + command (no scene tokens), trained on the
-training scenes' windows. Scorer and gate: the vector scene encoder's tokens (frozen at its
-seeded initialisation), trained on the built-in evaluator's labels of the candidates the
-trained predictor itself retrieves on the training scenes (as the paper does), every
-``--label-stride``-th time. Evaluation: every ``--stride``-th eligible time of the held-out
-scenes; 95 % bootstrap intervals over scenes (1,000 resamples, seed 42). Rows: medoid query,
-constant velocity K = 1, intent K = 1, scorer without gate, gate without scorer, the full
-planner (and with a speed window ``where={"speed0": (v − 2, v + 2)}``), the K sweep, the
-oracle-best candidate, the logged driver; minADE@1 of the chosen trajectory. Closed loop: held-
-out scenes of each environment driven by constant-velocity retrieval, the intent predictor at
-K = 1 and highway-env's IDM/MOBIL driver. Writes ``benchmarks/results/bench_sim_planner.json``
-and a plot of PDMS against K.
+``split_of``), cached in ``$TRAJMEM_CACHE/sim`` (made in two processes). Memory: the ego
+futures of the training scenes (every eligible time, 2 s history, 4 s future), Fourier keys,
+with each row's initial speed as metadata (``speed0``); the real windows and the nuPlan
+vocabulary of ``--data`` as further memories to compare. Intent predictors: one on history +
+command only, and the paper's, on scene tokens as well: the vector scene encoder (agents and
+lanes; :mod:`trajmem_models.vector_scene`) trained end to end with it. Scorer and gate: on
+the tokens of that trained encoder, trained on the built-in evaluator's labels of the
+candidates the scene-token predictor itself retrieves on the training scenes (as the paper
+does), every ``--label-stride``-th time; the gate's checkpoint is chosen by recall plus
+specificity of DAC failures on validation. Evaluation: every ``--stride``-th eligible time of
+the held-out scenes; 95 % bootstrap intervals over scenes (1,000 resamples, seed 42). Rows:
+medoid query, constant velocity K = 1, both intent predictors at K = 1, scorer without gate,
+gate without scorer, the full planner (and with a speed window ``where={"speed0": (v − 2, v +
+2)}``), the K sweep, the other memories, the oracle-best candidate, the logged driver;
+minADE@1 of the chosen trajectory. NAVSIM's own scorer labels the candidates of ``--navsim``
+held-out scene times too (agreement with the built-in one). The same models then run on the
+seven real nuScenes scenes of ``--data``. Closed loop: held-out scenes of each environment
+driven by constant-velocity retrieval, the scene-token intent predictor at K = 1, the full
+planner (K = 50) and highway-env's IDM/MOBIL driver, with an image strip of one full-planner
+episode per environment. Labels are computed in two processes. Writes
+``benchmarks/results/bench_sim_planner.json``, a plot of PDMS against K and the strips.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -37,13 +46,64 @@ import trajmem  # noqa: E402
 
 SUB = ("nc", "dac", "ttc", "c", "ep", "pdms")
 KS = (1, 10, 50, 100, 200, 300)
+ROOT = Path(__file__).resolve().parents[2] / "shared"
+CLOSED_LOOP_K = 50
+
+# -- labelling in worker processes ------------------------------------------------------------
+_SCENES: dict = {}
+_PATHS: dict[str, str] = {}
+
+
+def _init_worker(paths: dict[str, str]) -> None:
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    _PATHS.update(paths)
+
+
+def _label_job(job: tuple[str, np.ndarray, np.ndarray]) -> dict:
+    from trajmem_models.labels import PDMEvaluator, load_scene
+
+    name, times, cands = job
+    if name not in _SCENES:
+        _SCENES.clear()  # one scene at a time per worker: memory stays flat
+        _SCENES[name] = load_scene(_PATHS[name])
+    sc = _SCENES[name]
+    ev = PDMEvaluator([sc])
+    labs = [ev.label_one(sc, int(t), cands[i]) for i, t in enumerate(times)]
+    return {
+        "labels": {f: np.stack([x[f] for x in labs]) for f in SUB},
+        "human": {f: np.array([x["_human"][f] for x in labs]) for f in SUB},
+    }
+
+
+class Labeller:
+    """The built-in evaluator over a pool of processes; counts candidates and seconds."""
+
+    def __init__(self, paths: dict[str, str], workers: int) -> None:
+        self.pool = ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(paths,))
+        self.n, self.seconds = 0, 0.0
+
+    def __call__(self, jobs: list[tuple[str, np.ndarray, np.ndarray]]) -> list[dict]:
+        t0 = time.perf_counter()
+        out = list(self.pool.map(_label_job, jobs, chunksize=4))
+        self.seconds += time.perf_counter() - t0
+        self.n += sum(int(np.prod(c.shape[:2])) for _, _, c in jobs)
+        return out
+
+
+def _gen(job: tuple[str, list[int], float]) -> list[str]:
+    from trajmem_models.sim import generate_scenes
+
+    env, seeds, duration = job
+    return [str(generate_scenes(env, 1, seed=s, duration_s=duration, progress=False)[0]) for s in seeds]
 
 
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
     from trajmem_models.intent import IntentBatch, IntentConfig
-    from trajmem_models.labels import PDMEvaluator, load_scene
+    from trajmem_models.labels import load_scene, load_scenes
     from trajmem_models.labels.job import SceneWindows
     from trajmem_models.planner import RetrievalPlanner
     from trajmem_models.scorer import (
@@ -54,49 +114,61 @@ def main(argv: list[str] | None = None) -> dict:
         train_gate,
         train_scorer,
     )
-    from trajmem_models.sim import ENVS, generate_scenes, split_of
-    from trajmem_models.sim.closed_loop import RetrievalDriver, drive
-    from trajmem_models.training import IntentSamples, IntentTrainConfig, train_intent
+    from trajmem_models.sim import ENVS, split_of
+    from trajmem_models.sim.closed_loop import RetrievalDriver, SceneRetrievalDriver, drive
+    from trajmem_models.training import IntentSamples, IntentTrainConfig, VectorScenes, train_intent
     from trajmem_models.vector_scene import VectorSceneConfig, VectorSceneEncoder
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=2000, help="training scenes in all (split over the envs)")
     ap.add_argument("--test", type=int, default=300, help="held-out scenes in all")
     ap.add_argument("--duration", type=float, default=12.0)
-    ap.add_argument("--stride", type=int, default=10, help="evaluate every STRIDE-th eligible time")
+    ap.add_argument("--stride", type=int, default=20, help="evaluate every STRIDE-th eligible time")
     ap.add_argument("--label-stride", type=int, default=20, help="label every N-th training time")
     ap.add_argument("--k", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=4)
-    ap.add_argument("--closed-loop", type=int, default=10, help="episodes per environment and driver")
+    ap.add_argument("--closed-loop", type=int, default=8, help="episodes per environment and driver")
+    ap.add_argument("--navsim", type=int, default=40, help="held-out scene times NAVSIM's scorer labels too")
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="labelling processes")
+    ap.add_argument("--data", default=str(ROOT / "data"), help="real data: windows, vocabulary, nuScenes")
+    ap.add_argument("--vendor", default=str(ROOT / "vendor"), help="NAVSIM's sources")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     torch.manual_seed(42)
     t_start = time.perf_counter()
+    timing: dict[str, float] = {}
     envs = sorted(ENVS)
-    # -- scenes, split by seed --------------------------------------------------------------
-    per_env_train, per_env_test = -(-a.train // len(envs)), -(-a.test // len(envs))
-    split: dict[str, list] = {"train": [], "test": []}
+    # -- scenes, split by seed (made in parallel, cached) ---------------------------------------
+    per_env = {"train": -(-a.train // len(envs)), "test": -(-a.test // len(envs))}
+    seeds: dict[tuple[str, str], list[int]] = {}
     for env in envs:
-        need = {"train": per_env_train, "test": per_env_test}
-        seed = 1
-        while need["train"] or need["test"]:
-            which = split_of(seed)
-            if need[which]:
-                path = generate_scenes(env, 1, seed=seed, duration_s=a.duration, progress=False)[0]
-                split[which].append(load_scene(path))
-                need[which] -= 1
-            seed += 1
-        print(f"{env}: scenes ready", flush=True)
+        s = 1
+        while any(len(seeds.get((env, w), [])) < per_env[w] for w in ("train", "test")):
+            w = split_of(s)
+            if len(seeds.setdefault((env, w), [])) < per_env[w]:
+                seeds[(env, w)].append(s)
+            s += 1
+    jobs = [(env, seeds[(env, w)][i :: a.workers], a.duration) for env in envs for w in ("train", "test")
+            for i in range(a.workers)]  # fmt: skip
+    with ProcessPoolExecutor(a.workers) as pool:
+        made = list(pool.map(_gen, jobs))
+    paths = [p for part in made for p in part]
+    scenes = {}
+    for p in paths:
+        sc = load_scene(p)
+        scenes[sc.name] = sc
+    split = {
+        w: [scenes[f"{env}-{s:06d}"] for env in envs for s in seeds[(env, w)]] for w in ("train", "test")
+    }
     train, test = split["train"], split["test"]
     env_of = {sc.name: sc.meta["env"] for sc in train + test}
-    print(
-        f"{len(train)} training and {len(test)} held-out scenes ({time.perf_counter() - t_start:.0f} s)",
-        flush=True,
-    )
+    timing["scenes"] = time.perf_counter() - t_start
+    print(f"{len(train)} training and {len(test)} held-out scenes ({timing['scenes']:.0f} s)", flush=True)
+    label = Labeller({sc.name: p for sc, p in zip(scenes.values(), paths)}, a.workers)
 
-    def windows(scenes, stride):
+    def windows(scene_list, stride):
         out = []
-        for sc in scenes:
+        for sc in scene_list:
             times = sc.eligible_times()[::stride]
             if len(times):
                 out.append((sc, times, SceneWindows(sc, times)))
@@ -108,60 +180,83 @@ def main(argv: list[str] | None = None) -> dict:
     speed0 = np.linalg.norm(fut[:, 0, :2], axis=1) / 0.5  # each row's initial speed (m/s)
     logs = np.concatenate([[sc.name] * len(t) for sc, t, _ in tr_w])
     mem = trajmem.TrajectoryMemory.build(fut, enc, metadata={"log": logs, "speed0": speed0}, progress=False)
-    print(f"memory: {len(mem):,} training windows", flush=True)
     K = min(a.k, len(mem))
-    # -- intent predictor (history + command) ------------------------------------------------
+    others = {}
+    data = Path(a.data)
+    if (data / "real_windows.npz").exists():
+        rw = trajmem.data.load_windows(data / "real_windows.npz")
+        others["real windows"] = trajmem.TrajectoryMemory.build(rw.future, enc, progress=False)
+    if (data / "vocab_nuplan_8192.npy").exists():
+        vocab = trajmem.data.from_navsim_poses(np.load(data / "vocab_nuplan_8192.npy"))
+        others["nuPlan vocabulary"] = trajmem.TrajectoryMemory.build(vocab, enc, progress=False)
+    print(
+        f"memory: {len(mem):,} training windows; others: {[(k, len(m)) for k, m in others.items()]}",
+        flush=True,
+    )
+    # -- vector scene inputs of every training window -------------------------------------------
+    vcfg = VectorSceneConfig(width=64, max_agents=16, max_lanes=24)
+    vec = VectorSceneEncoder(vcfg)
+    t0 = time.perf_counter()
+    feats = [vec.featurize(sc, times) for sc, times, _ in tr_w]
+    agents = np.concatenate([f[0].numpy() for f in feats])
+    lanes = np.concatenate([f[1].numpy() for f in feats])
+    timing["featurize"] = time.perf_counter() - t0
+    # -- intent predictors: history + command, and + scene tokens trained end to end -------------
     hist = np.concatenate([w.history for _, _, w in tr_w])
     cmd = np.concatenate([w.command for _, _, w in tr_w])
     samples = IntentSamples(ids=[str(i) for i in range(len(hist))], history=hist, command=cmd, future=fut)
     n = len(hist)
     val_n = max(64, n // 20)
-    rng = np.random.default_rng(42)
-    order = rng.permutation(n)
-    cfg = IntentConfig.small(latent_dim=enc.latent_dim, use_images=False, width=64, depth=2, heads=4)
-    t0 = time.perf_counter()
+    order = np.random.default_rng(42).permutation(n)
     itc = IntentTrainConfig(lr=1e-3, epochs=a.epochs, batch_size=64, keep="best", amp="off")
-    ir = train_intent(
-        samples,
-        order[val_n:],
-        order[:val_n],
-        trajectory_encoder=enc,
-        config=cfg,
-        train_config=itc,
-        progress=True,
-    )
-    intent_s = time.perf_counter() - t0
+    base = dict(trajectory_encoder=enc, train_config=itc, progress=True)
+    t0 = time.perf_counter()
+    cfg_h = IntentConfig.small(latent_dim=enc.latent_dim, use_images=False, width=64, depth=2, heads=4)
+    ir_h = train_intent(samples, order[val_n:], order[:val_n], config=cfg_h, **base)
+    timing["intent_history"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cfg_s = IntentConfig.small(latent_dim=enc.latent_dim, scene_dim=vec.token_dim, width=64, depth=2, heads=4)
+    ir = train_intent(samples, order[val_n:], order[:val_n], config=cfg_s,
+                      vector_scenes=VectorScenes(vec, agents, lanes), **base)  # fmt: skip
+    timing["intent_scene"] = time.perf_counter() - t0
+    vec.eval()
     print(
-        f"intent: val cos {ir.initial_val_cos:.3f} -> {ir.best_val_cos:.3f} in {intent_s:.0f} s", flush=True
+        f"intent (history): val cos {ir_h.initial_val_cos:.3f} -> {ir_h.best_val_cos:.3f}; "
+        f"(+ scene, end to end): {ir.initial_val_cos:.3f} -> {ir.best_val_cos:.3f}",
+        flush=True,
     )
-    pred = ir.predictor
+    pred, pred_h = ir.predictor, ir_h.predictor
+    del agents, lanes
 
-    def intent_query(w):
-        return pred.produce(IntentBatch(history=w.history, command=w.command))
+    def tokens(sc, times):
+        with torch.no_grad():
+            return vec.tokens(vec.featurize(sc, times)).numpy()
 
-    # -- scorer and gate on labels of the predictor's own candidates ------------------------
-    ev = PDMEvaluator(train + test)
-    vec = VectorSceneEncoder(VectorSceneConfig(width=64, max_agents=16, max_lanes=24))
+    def intent_query(w, tok):
+        return pred.produce(IntentBatch(history=w.history, command=w.command, scene=tok))
 
-    def labelled(items, query, k, exclude_own=True):
-        out, n_lab, secs = [], 0, 0.0
+    # -- scorer and gate on labels of the predictor's own candidates --------------------------
+    def retrieve(items, k, memory=mem, exclude_own=True):
+        out = []
         for sc, times, w in items:
-            with torch.no_grad():
-                tok = vec.tokens(vec.featurize(sc, times)).numpy()
-            q = query(w)
-            res = mem.search(q, k, exclude={"log": np.array([sc.name] * len(times))} if exclude_own else None)
-            t1 = time.perf_counter()
-            labs = [ev.label_one(sc, int(t), res.trajectories[i]) for i, t in enumerate(times)]
-            secs += time.perf_counter() - t1
-            n_lab += len(times) * k
-            out.append({"scene": sc, "times": times, "win": w, "tok": tok, "res": res,
-                        "labels": {f: np.stack([x[f] for x in labs]) for f in SUB},
-                        "human": {f: np.array([x["_human"][f] for x in labs]) for f in SUB}})  # fmt: skip
-        return out, n_lab, secs
+            tok = tokens(sc, times)
+            excl = {"log": np.array([sc.name] * len(times))} if exclude_own and memory is mem else None
+            out.append({"scene": sc, "times": times, "win": w, "tok": tok,
+                        "res": memory.search(intent_query(w, tok), k, exclude=excl)})  # fmt: skip
+        return out
+
+    def with_labels(items, field="res"):
+        got = label([(p["scene"].name, p["times"], p[field].trajectories) for p in items])
+        for p, g in zip(items, got):
+            p["labels" if field == "res" else f"labels_{field}"] = g["labels"]
+            p["human"] = g["human"]
+        return items
 
     k_train = min(64, K)
-    lab_tr, n_lab, lab_s = labelled(windows(train, a.label_stride), intent_query, k_train)
-    print(f"training labels: {n_lab:,} candidates ({n_lab / lab_s:.0f}/s)", flush=True)
+    t0 = time.perf_counter()
+    lab_tr = with_labels(retrieve(windows(train, a.label_stride), k_train))
+    timing["training_labels"] = time.perf_counter() - t0
+    print(f"training labels: {label.n:,} candidates ({label.n / label.seconds:.0f}/s)", flush=True)
 
     def sel_data(items):
         return SelectionData(
@@ -182,73 +277,109 @@ def main(argv: list[str] | None = None) -> dict:
                                   tc=SelectionTrainConfig(epochs=(5, 3), batch_size=32, lr=(3e-4, 6e-5),
                                                           ego_lr=(1e-3, 2e-4)), progress=False)  # fmt: skip
     gate, g_info = train_gate(scorer, sel_data(lab_tr[cut:]), sel_data(lab_tr[:cut]), progress=False)
-    sel_s = time.perf_counter() - t0
+    timing["selection"] = time.perf_counter() - t0
+    del lab_tr
     # -- held-out evaluation -------------------------------------------------------------------
-    te_w = windows(test, a.stride)
-    lab_te, n_te, s_te = labelled(te_w, intent_query, K, exclude_own=False)
     cv = trajmem.ConstantVelocityProducer(enc)
     medoid = trajmem.MedoidProducer(mem)
     rows: dict[str, dict[str, list]] = {}
 
-    def add(name, p, lab, chosen_traj):
-        r = rows.setdefault(name, {"scene": [], "env": [], "ade1": [], **{f: [] for f in SUB}})
+    def add(name, p, lab, chosen_traj, store=rows):
+        r = store.setdefault(name, {"scene": [], "env": [], "ade1": [], **{f: [] for f in SUB}})
         m = len(lab["pdms"])
         r["scene"] += [p["scene"].name] * m
-        r["env"] += [env_of[p["scene"].name]] * m
+        r["env"] += [env_of.get(p["scene"].name, "nuscenes")] * m
         for f in SUB:
             r[f] += list(np.asarray(lab[f], float))
         r["ade1"] += list(np.linalg.norm(chosen_traj[..., :2] - p["win"].future[..., :2], axis=-1).mean(-1))
 
-    def pick(p, idx):
+    def pick(lab, res, idx):
         b = np.arange(len(idx))
-        return {f: p["labels"][f][b, idx] for f in SUB}, p["res"].trajectories[b, idx]
+        return {f: lab[f][b, idx] for f in SUB}, res.trajectories[b, idx]
 
-    def first(sc, times, res):
-        labs = [ev.label_one(sc, int(t), res.trajectories[i, :1]) for i, t in enumerate(times)]
-        return {f: np.array([x[f][0] for x in labs]) for f in SUB}, res.trajectories[:, 0]
+    def head(res, kk):
+        return trajmem.SearchResult(ids=res.ids[:, :kk], scores=res.scores[:, :kk],
+                                    trajectories=res.trajectories[:, :kk], rows=res.rows[:, :kk],
+                                    fingerprint=res.fingerprint)  # fmt: skip
 
-    for p in lab_te:
-        sc, times, w, res = p["scene"], p["times"], p["win"], p["res"]
-        ctx = SelectionContext(speed=torch.as_tensor(w.speed), command=torch.as_tensor(w.command),
-                               scene=torch.as_tensor(p["tok"]))  # fmt: skip
+    def choose(res, ctx):
+        """The full planner's choice among ``res``: scorer and gate (tau = 0.2)."""
         s, fp = scorer.score(res, ctx), gate.failure_probability(res, ctx)
-        add("medoid query, K=1", p, *first(sc, times, mem.search(medoid.produce(w), 1)))
-        add("constant velocity, K=1", p, *first(sc, times, mem.search(cv.produce(w), 1)))
-        zero = np.zeros(len(times), int)
-        add("intent, K=1", p, *pick(p, zero))
-        add("scorer, no gate", p, *pick(p, s.argmax(1)))
-        add("gate, no scorer", p, *pick(p, trajmem.select(res, failure_probability=fp, tau=0.2).index))
-        for kk in KS:
-            if kk > K:
-                continue
-            sub = trajmem.SearchResult(
-                ids=res.ids[:, :kk],
-                scores=res.scores[:, :kk],
-                trajectories=res.trajectories[:, :kk],
-                rows=res.rows[:, :kk],
-                fingerprint=res.fingerprint,
-            )
-            idx = trajmem.select(sub, scores=s[:, :kk], failure_probability=fp[:, :kk], tau=0.2).index
-            add(f"full planner, K={kk}", p, *pick(p, idx))
-        v = w.speed.astype(float)
-        # ±2 m/s, widened to the K rows nearest in speed where fewer than K lie inside
-        gap = np.sort(np.abs(speed0[None, :] - v[:, None]), axis=1)[:, K - 1]
-        r = np.maximum(2.0, gap)
-        win = mem.search(intent_query(w), K, where={"speed0": (v - r, v + r)})
-        labs = [ev.label_one(sc, int(t), win.trajectories[i]) for i, t in enumerate(times)]
-        wl = {f: np.stack([x[f] for x in labs]) for f in SUB}
-        sw, fw = scorer.score(win, ctx), gate.failure_probability(win, ctx)
-        idx = trajmem.select(win, scores=sw, failure_probability=fw, tau=0.2).index
-        b = np.arange(len(idx))
-        add("full planner, speed window ±2 m/s", p, {f: wl[f][b, idx] for f in SUB}, win.trajectories[b, idx])
-        add("oracle-best candidate", p, *pick(p, p["labels"]["pdms"].argmax(1)))
-        add("logged driver", p, p["human"], w.future)
+        return trajmem.select(res, scores=s, failure_probability=fp, tau=0.2).index
+
+    def planner_rows(items, store, *, ks=KS, windowed=True, memories=others, prefix=""):
+        """Every row of the table for ``items`` (labelled retrievals of the scene-token predictor)."""
+        for p in items:
+            w, res = p["win"], p["res"]
+            ctx = SelectionContext(speed=torch.as_tensor(w.speed), command=torch.as_tensor(w.command),
+                                   scene=torch.as_tensor(p["tok"]))  # fmt: skip
+            s, fp = scorer.score(res, ctx), gate.failure_probability(res, ctx)
+            p["extra"] = {
+                "medoid": mem.search(medoid.produce(w), 1),
+                "cv": mem.search(cv.produce(w), 1),
+                "intent_h": mem.search(pred_h.produce(IntentBatch(history=w.history, command=w.command)), 1),
+            }
+            if windowed:
+                v = w.speed.astype(float)
+                gap = np.sort(np.abs(speed0[None, :] - v[:, None]), axis=1)[:, K - 1]
+                rad = np.maximum(2.0, gap)  # ±2 m/s, widened to the K rows nearest in speed
+                p["extra"]["window"] = mem.search(
+                    intent_query(w, p["tok"]), K, where={"speed0": (v - rad, v + rad)}
+                )
+            for name, m in memories.items():
+                p["extra"][name] = m.search(intent_query(w, p["tok"]), min(50, len(m)))
+            p["fp"], p["s"] = fp, s
+        keys = list(items[0]["extra"]) if items else []
+        got = {
+            k: label([(p["scene"].name, p["times"], p["extra"][k].trajectories) for p in items]) for k in keys
+        }
+        for i, p in enumerate(items):
+            res, lab, s, fp, w = p["res"], p["labels"], p["s"], p["fp"], p["win"]
+            zero = np.zeros(len(p["times"]), int)
+            ctx = SelectionContext(speed=torch.as_tensor(w.speed), command=torch.as_tensor(w.command),
+                                   scene=torch.as_tensor(p["tok"]))  # fmt: skip
+            for key, name in (("medoid", "medoid query, K=1"), ("cv", "constant velocity, K=1"),
+                              ("intent_h", "intent (history + command), K=1")):  # fmt: skip
+                add(prefix + name, p, *pick(got[key][i]["labels"], p["extra"][key], zero), store=store)
+            add(prefix + "intent (+ scene tokens), K=1", p, *pick(lab, res, zero), store=store)
+            add(prefix + "scorer, no gate", p, *pick(lab, res, s.argmax(1)), store=store)
+            gi = trajmem.select(res, failure_probability=fp, tau=0.2).index
+            add(prefix + "gate, no scorer", p, *pick(lab, res, gi), store=store)
+            for kk in ks:
+                if kk <= res.k:
+                    idx = trajmem.select(head(res, kk), scores=s[:, :kk], failure_probability=fp[:, :kk],
+                                         tau=0.2).index  # fmt: skip
+                    add(prefix + f"full planner, K={kk}", p, *pick(lab, res, idx), store=store)
+            if "window" in got:
+                wr = p["extra"]["window"]
+                idx = choose(wr, ctx)
+                add(
+                    prefix + "full planner, speed window ±2 m/s",
+                    p,
+                    *pick(got["window"][i]["labels"], wr, idx),
+                    store=store,
+                )
+            for name in memories:
+                mr, ml = p["extra"][name], got[name][i]["labels"]
+                add(prefix + f"intent, K=1, memory: {name}", p, *pick(ml, mr, zero), store=store)
+                idx = choose(mr, ctx)
+                add(prefix + f"full planner, K={mr.k}, memory: {name}", p, *pick(ml, mr, idx), store=store)
+                add(prefix + f"oracle-best of {mr.k}, memory: {name}", p, *pick(ml, mr, ml["pdms"].argmax(1)),
+                    store=store)  # fmt: skip
+            add(prefix + "oracle-best candidate", p, *pick(lab, res, lab["pdms"].argmax(1)), store=store)
+            add(prefix + "logged driver", p, p["human"], w.future, store=store)
+            p.pop("extra")
+
+    t0 = time.perf_counter()
+    lab_te = with_labels(retrieve(windows(test, a.stride), K, exclude_own=False))
+    planner_rows(lab_te, rows)
+    timing["evaluation"] = time.perf_counter() - t0
     # -- tables ----------------------------------------------------------------------------------
     rng = np.random.default_rng(42)
 
-    def table(mask_env=None):
+    def table(store, mask_env=None):
         out = []
-        for name, r in rows.items():
+        for name, r in store.items():
             scn = np.array(r["scene"])
             keep = np.ones(len(scn), bool) if mask_env is None else np.array(r["env"]) == mask_env
             names = np.unique(scn[keep])
@@ -271,9 +402,61 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"\nheld-out scenes, every {a.stride}-th time, K = {K}")
     for env in [None, *envs]:
         print(f"\n{env or 'pooled'}")
-        tables[env or "pooled"] = table(env)
+        tables[env or "pooled"] = table(rows, env)
         print_table(tables[env or "pooled"], cols)
+    # -- NAVSIM's own scorer on simulated scenes ---------------------------------------------------
+    navsim = None
+    vendor = Path(a.vendor)
+    if a.navsim and (vendor / "navsim").is_dir():
+        for sub in ("navsim", "nuplan-devkit"):
+            if str(vendor / sub) not in sys.path:
+                sys.path.append(str(vendor / sub))
+        import warnings
+
+        from trajmem_models.labels.navsim_scorer import NavsimScorer
+
+        t0 = time.perf_counter()
+        picks = lab_te[:: max(1, len(lab_te) // a.navsim)][: a.navsim]
+        eq = {f: [] for f in ("nc", "dac", "ttc", "c")}
+        dp, n_nav = [], 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for p in picks:
+                sc, t = p["scene"], int(p["times"][0])
+                cands = p["res"].trajectories[0, :32]
+                got = NavsimScorer([sc]).label_one(sc, t, cands)
+                ours = {f: p["labels"][f][0, :32] for f in SUB}
+                for f in eq:
+                    eq[f] += list(np.asarray(got[f]) == ours[f])
+                dp += list(np.abs(np.asarray(got["pdms"]) - ours["pdms"]))
+                n_nav += len(cands)
+        navsim = {"candidates": n_nav, "scene_times": len(picks),
+                  **{f"{f}_equal": float(np.mean(v)) for f, v in eq.items()},
+                  "mean_abs_dpdms": float(np.mean(dp)), "max_abs_dpdms": float(np.max(dp)),
+                  "seconds": time.perf_counter() - t0}  # fmt: skip
+        print(f"\nNAVSIM's scorer vs the built-in one on {n_nav} simulated candidates: {navsim}", flush=True)
+    # -- transfer to the seven real nuScenes scenes ---------------------------------------------------
+    transfer = None
+    if (data / "scenes_nuscenes_mini").is_dir():
+        t0 = time.perf_counter()
+        real = load_scenes(data / "scenes_nuscenes_mini")
+        label.pool.shutdown()
+        done = (label.n, label.seconds)
+        label = Labeller(
+            {sc.name: str(data / "scenes_nuscenes_mini" / f"{sc.name}.npz") for sc in real}, a.workers
+        )
+        label.n, label.seconds = done
+        real_items = with_labels(retrieve(windows(real, 10), K, exclude_own=False))
+        t_rows: dict[str, dict[str, list]] = {}
+        planner_rows(real_items, t_rows, ks=(1, 50, 300), windowed=False,
+                     memories={k: m for k, m in others.items() if k == "real windows"})  # fmt: skip
+        transfer = table(t_rows)
+        timing["transfer"] = time.perf_counter() - t0
+        print("\nthe same models on the seven nuScenes scenes (every 10th eligible time)")
+        print_table(transfer, cols)
+    label.pool.shutdown()
     # -- PDMS against K ----------------------------------------------------------------------
+    plot = None
     try:
         import matplotlib.pyplot as plt
 
@@ -285,50 +468,79 @@ def main(argv: list[str] | None = None) -> dict:
         ax.set_xscale("log")
         ax.set_xlabel("K (candidates)")
         ax.set_ylabel("PDMS of the full planner")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="lower right")
         fig.tight_layout()
         plot = RESULTS / "sim_planner_pdms_vs_k.png"
         plot.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(plot, dpi=120)
         plt.close(fig)
     except ImportError:
-        plot = None
+        plt = None
     # -- closed loop -----------------------------------------------------------------------------
-    cl_rows = []
+    cl_rows, strips = [], {}
     if a.closed_loop:
+        t0 = time.perf_counter()
+        full = RetrievalPlanner(
+            pred, mem, k=CLOSED_LOOP_K, scorer=scorer, gate=gate, tau=0.2, exclude_column=None
+        )
         drivers = {
             "constant-velocity retrieval": RetrievalDriver(
                 RetrievalPlanner(cv, mem, k=1, exclude_column=None)
             ),
-            "intent, K=1": RetrievalDriver(RetrievalPlanner(pred, mem, k=1, exclude_column=None)),
+            "intent (+ scene tokens), K=1": SceneRetrievalDriver(
+                RetrievalPlanner(pred, mem, k=1, exclude_column=None), vec
+            ),  # fmt: skip
+            f"full planner, K={CLOSED_LOOP_K}": SceneRetrievalDriver(full, vec),
             "IDM/MOBIL (highway-env)": "idm",
         }
         for env in envs:
-            seeds = [sc.meta["seed"] for sc in test if sc.meta["env"] == env][: a.closed_loop]
+            env_seeds = [sc.meta["seed"] for sc in test if sc.meta["env"] == env][: a.closed_loop]
             for name, drv in drivers.items():
-                eps = [drive(env, s, drv, duration_s=a.duration, name=name) for s in seeds]
+                eps = [drive(env, s, drv, duration_s=a.duration, name=name) for s in env_seeds]
                 dist = sum(e.distance_m for e in eps)
                 cl_rows.append({"env": env, "driver": name, "episodes": len(eps),
                                 "collisions_per_km": sum(e.collisions for e in eps) / max(dist / 1000, 1e-9),
+                                "collided": float(np.mean([e.collisions for e in eps])),
                                 "offroad_s": float(np.mean([e.offroad_s for e in eps])),
                                 "progress_m": float(np.mean([e.distance_m for e in eps])),
                                 "uncomfortable_plans": float(np.mean([e.uncomfortable_plans for e in eps])),
                                 "completion": float(np.mean([e.completed for e in eps]))})  # fmt: skip
+            if plt is not None and env_seeds:  # one full-planner episode per environment, as images
+                shown = drivers[f"full planner, K={CLOSED_LOOP_K}"]
+                ep = drive(env, env_seeds[0], shown, duration_s=a.duration, render=True)
+                frames = ep.frames[:: max(1, len(ep.frames) // 6)][:6]
+                fig, axes = plt.subplots(1, len(frames), figsize=(2.6 * len(frames), 2.2))
+                for i, (axi, fr) in enumerate(zip(np.atleast_1d(axes), frames)):
+                    axi.imshow(fr)
+                    axi.set_axis_off()
+                    axi.set_title(f"t = {i * max(1, len(ep.frames) // 6) * 0.5:.1f} s", fontsize=8)
+                what = (
+                    f"{env}, seed {env_seeds[0]}: the full planner driving (collided: {bool(ep.collisions)})"
+                )
+                fig.suptitle(what, fontsize=9)
+                fig.tight_layout()
+                strips[env] = str(RESULTS / f"sim_closed_loop_{env}.png")
+                fig.savefig(strips[env], dpi=100)
+                plt.close(fig)
+        timing["closed_loop"] = time.perf_counter() - t0
         print("\nclosed loop")
-        print_table(cl_rows, ["env", "driver", "episodes", "collisions_per_km", "offroad_s", "progress_m",
-                              "uncomfortable_plans", "completion"])  # fmt: skip
+        print_table(cl_rows, ["env", "driver", "episodes", "collisions_per_km", "collided", "offroad_s",
+                              "progress_m", "uncomfortable_plans", "completion"])  # fmt: skip
     payload = {
         "tables": tables,
+        "transfer_nuscenes": transfer,
+        "navsim_agreement": navsim,
         "closed_loop": cl_rows,
+        "closed_loop_strips": strips,
         "train_scenes": len(train),
         "test_scenes": len(test),
         "memory": len(mem),
         "intent": ir.summary(),
-        "intent_seconds": intent_s,
+        "intent_history_only": ir_h.summary(),
         "scorer": s_info,
         "gate": g_info,
-        "selection_seconds": sel_s,
-        "label_throughput": (n_lab + n_te) / max(lab_s + s_te, 1e-9),
+        "label_throughput": label.n / max(label.seconds, 1e-9),
+        "timing_s": timing,
         "plot": None if plot is None else str(plot),
         "seconds": time.perf_counter() - t_start,
         "args": vars(a),

@@ -72,6 +72,41 @@ class IntentSamples:
 
 
 @dataclass
+class VectorScenes:
+    """Scene tokens from a vector scene encoder trained with the predictor, end to end:
+    ``encoder`` (a :class:`~trajmem_models.vector_scene.VectorSceneEncoder`, updated in place)
+    and its inputs per sample, ``agents (N, A, Fa)`` and ``lanes (N, L, Fl)`` float32 aligned
+    with the samples (``VectorSceneEncoder.featurize``). ``chunk`` samples go through the
+    encoder at once outside training (validation)."""
+
+    encoder: torch.nn.Module
+    agents: np.ndarray
+    lanes: np.ndarray
+    chunk: int = 4096
+
+    def tokens(self, rows: np.ndarray, device: Any) -> torch.Tensor:
+        """``(len(rows), A + L, width)`` tokens of the samples ``rows``."""
+        parts = []
+        for s in range(0, len(rows), self.chunk):
+            r = rows[s : s + self.chunk]
+            a = torch.as_tensor(self.agents[r], device=device)
+            m = torch.as_tensor(self.lanes[r], device=device)
+            parts.append(self.encoder(a, m))
+        return torch.cat(parts)
+
+
+class _WithSceneEncoder(torch.nn.Module):
+    """The predictor with the scene encoder in front of it: one module for DDP and AdamW."""
+
+    def __init__(self, model: torch.nn.Module, scene_encoder: torch.nn.Module) -> None:
+        super().__init__()
+        self.model, self.scene_encoder = model, scene_encoder
+
+    def forward(self, history: Any, command: Any, agents: Any, lanes: Any, keep: Any = None) -> Any:
+        return self.model(history, command, self.scene_encoder(agents, lanes), keep)
+
+
+@dataclass
 class IntentTrainResult:
     predictor: IntentPredictor
     steps: int
@@ -95,12 +130,18 @@ def validation_cosine(
     targets: torch.Tensor,
     cache: FeatureCache | None,
     device: torch.device | str = "cpu",
+    vector: VectorScenes | None = None,
 ) -> float:
     """Mean token-wise cosine between predictions (clean views) and targets of ``rows``."""
     model = pred.model
     model.eval()
     scene = None
-    if pred.config.use_images:
+    if vector is not None:
+        was = vector.encoder.training
+        vector.encoder.eval()
+        scene = vector.tokens(np.asarray(rows), device)
+        vector.encoder.train(was)
+    elif pred.config.use_images:
         scene, _ = cache.get(cache.rows([samples.ids[i] for i in rows]), np.zeros(len(rows), np.int64))
         scene = scene.to(device)
     hist = torch.as_tensor(samples.history[rows], device=device)
@@ -115,6 +156,7 @@ def train_intent(
     *,
     trajectory_encoder: Any,
     cache: FeatureCache | None = None,
+    vector_scenes: VectorScenes | None = None,
     config: IntentConfig | None = None,
     train_config: IntentTrainConfig = IntentTrainConfig(),
     init: IntentPredictor | None = None,
@@ -124,7 +166,11 @@ def train_intent(
     progress: bool = True,
 ) -> IntentTrainResult:
     """Train (or continue ``init``) on ``device`` and return the predictor (the last epoch's, or
-    with ``keep="best"`` the best validation cosine's); see the module docstring."""
+    with ``keep="best"`` the best validation cosine's); see the module docstring.
+
+    Scene tokens come from ``cache`` (a frozen backbone's cached tokens) or, with
+    ``vector_scenes``, from a vector scene encoder trained jointly with the predictor (its
+    weights are updated in place and kept with the predictor's: last or best)."""
     tc = train_config
     fp = trajectory_encoder.fingerprint
     if init is not None:
@@ -139,7 +185,19 @@ def train_intent(
         raise ConfigError(
             f"latent_dim {config.latent_dim} is not the trajectory encoder's {targets.shape[-1]}"
         )
-    if config.use_images:
+    if vector_scenes is not None:
+        if cache is not None or not config.use_images:
+            raise ConfigError("vector_scenes feed the scene tokens: give no cache, and use_images=True")
+        width = int(getattr(vector_scenes.encoder, "token_dim", -1))
+        if width != config.scene_dim:
+            raise ConfigError(f"scene_dim {config.scene_dim} is not the vector scene encoder's {width}")
+        n = len(samples.history)
+        if len(vector_scenes.agents) != n or len(vector_scenes.lanes) != n:
+            raise ConfigError(
+                f"vector_scenes hold {len(vector_scenes.agents)} agent and {len(vector_scenes.lanes)} lane "
+                f"rows for {n} samples"
+            )
+    elif config.use_images:
         if cache is None:
             raise ConfigError("a predictor that uses images needs a feature cache")
         if cache.token_dim != config.scene_dim:
@@ -153,17 +211,20 @@ def train_intent(
         backbone_fingerprint=None if backbone is None else cache.backbone_fingerprint,
     )
     model = pred.model.to(dev)
+    vector = vector_scenes
+    # what the optimizer trains: the predictor, with the vector scene encoder in front of it
+    trained = model if vector is None else _WithSceneEncoder(model, vector.encoder).to(dev)
     targets = targets.to(dev)
-    net = rt.wrap_ddp(model, dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    net = rt.wrap_ddp(trained, dev)
+    opt = torch.optim.AdamW(trained.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     precision = rt.precision_for(dev, tc.amp)
     train_rows = np.asarray(train_rows)
     per_epoch = rt.steps_per_epoch(len(train_rows), tc.batch_size, world)
     total = tc.steps if tc.steps is not None else tc.epochs * per_epoch
     epochs = -(-total // per_epoch)
     eval_every = tc.eval_every or per_epoch
-    init_cos = best_cos = validation_cosine(pred, samples, val_rows, targets, cache, dev)
-    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    init_cos = best_cos = validation_cosine(pred, samples, val_rows, targets, cache, dev, vector_scenes)
+    best_state = {k: v.detach().clone() for k, v in trained.state_dict().items()}
     best_step, step, first_epoch, losses = 0, 0, 0, []
     states = None if run_dir is None else Path(run_dir)
     skip = 0
@@ -172,7 +233,7 @@ def train_intent(
         if last is None:
             raise ConfigError(f"resume=True, but {str(states)!r} holds no training state to resume from")
         st = rt.load_state(last, device=dev)
-        model.load_state_dict(st["model"])
+        trained.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         step, first_epoch = int(st["step"]), int(st["epoch"]) + 1
         if "batch" in st:  # saved part-way through its epoch: continue inside it
@@ -186,7 +247,7 @@ def train_intent(
 
     def state(epoch: int) -> dict[str, Any]:
         return {
-            "model": model.state_dict(),
+            "model": trained.state_dict(),
             "optimizer": opt.state_dict(),
             "step": step,
             "epoch": epoch,
@@ -208,23 +269,28 @@ def train_intent(
             batches = rt.epoch_batches(len(train_rows), tc.batch_size, epoch=epoch, seed=tc.seed, world=world)
             for b, idx in enumerate(batches):
                 batch = train_rows[idx]
-                if config.use_images:
+                if cache is not None and config.use_images:
                     views = views_rng.integers(0, cache.n_views, size=len(batch))
                 if epoch == first_epoch and b < skip:
                     continue  # done before the interruption this run resumes from
-                model.train()
+                trained.train()
                 scene = keep = None
-                if config.use_images:
+                if vector is None and config.use_images:
                     scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)
                     scene, keep = scene.to(dev), keep.to(dev)
                 hist = torch.as_tensor(samples.history[batch], device=dev)
                 command = torch.as_tensor(samples.command[batch], device=dev)
                 with rt.autocast(dev, precision):
-                    out = net(hist, command, scene, keep)
+                    if vector is not None:
+                        agents = torch.as_tensor(vector.agents[batch], device=dev)
+                        lanes = torch.as_tensor(vector.lanes[batch], device=dev)
+                        out = net(hist, command, agents, lanes)
+                    else:
+                        out = net(hist, command, scene, keep)
                 loss, parts = intent_loss(out.float(), targets[torch.as_tensor(batch, device=dev)])
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.clip)
+                torch.nn.utils.clip_grad_norm_(trained.parameters(), tc.clip)
                 opt.step()
                 step += 1
                 losses.append(parts)
@@ -232,10 +298,10 @@ def train_intent(
                 pace.step()
                 bar.set_postfix(loss=f"{parts['total']:.4f}", best_val_cos=f"{best_cos:.4f}")
                 if step % eval_every == 0 or step == total:
-                    cos = validation_cosine(pred, samples, val_rows, targets, cache, dev)
+                    cos = validation_cosine(pred, samples, val_rows, targets, cache, dev, vector)
                     if cos > best_cos:
                         best_cos, best_step = cos, step
-                        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                        best_state = {k: v.detach().clone() for k, v in trained.state_dict().items()}
                 if ctl.requested and states is not None:  # Ctrl-C: keep where we are, then stop
                     rt.save_state(states / rt.interrupted_name(epoch), {**state(epoch), "batch": b + 1})
                     raise KeyboardInterrupt
@@ -251,8 +317,9 @@ def train_intent(
         ctl.restore()
     bar.close()
     if tc.keep == "best":
-        model.load_state_dict(best_state)
-    model.to("cpu")  # checkpoints and queries on the host; move it for GPU inference
+        trained.load_state_dict(best_state)
+    trained.to("cpu")  # checkpoints and queries on the host; move it for GPU inference
+    trained.eval()
     pred.extra = {
         "training": {
             "best_step": best_step,
@@ -264,6 +331,12 @@ def train_intent(
             **asdict(tc),
         }
     }
+    if vector is not None and hasattr(vector.encoder, "fingerprint"):  # trained with it: named
+        pred.extra["training"]["scene_encoder"] = {
+            **getattr(vector.encoder, "identity", {}),
+            "fingerprint": vector.encoder.fingerprint,
+            "trained_with_the_predictor": True,
+        }
     return IntentTrainResult(
         predictor=pred,
         steps=step,
@@ -279,6 +352,7 @@ __all__ = [
     "IntentSamples",
     "IntentTrainConfig",
     "IntentTrainResult",
+    "VectorScenes",
     "train_intent",
     "FingerprintMismatchError",
 ]

@@ -141,7 +141,7 @@ def test_bad_inputs_get_clear_errors():
     with pytest.raises(ConfigError, match="no road geometry"):
         Scene(
             name="bare",
-            ts=np.zeros(50),
+            ts=np.arange(50) / 10,
             ego=np.zeros((50, 7)),
             agents=np.zeros((0, 50, 7)),
             agent_type=np.array([]),
@@ -149,7 +149,11 @@ def test_bad_inputs_get_clear_errors():
             lane_polygons=[],
             boundaries=[],
         )
-    ev = PDMEvaluator([straight_scene()])
+    good = straight_scene()
+    with pytest.raises(ConfigError, match=r"ts must be seconds at 10 Hz.*100000"):  # microseconds
+        Scene(**{**{k: getattr(good, k) for k in ("name", "ego", "agents", "agent_type", "lanes",
+                                                    "lane_polygons", "boundaries")}, "ts": good.ts * 1e6})  # fmt: skip
+    ev = PDMEvaluator([good])
     with pytest.raises(ShapeError, match=r"\(B, K, 8, 3\)"):
         ev.label([("straight", 20)], np.zeros((1, 5, 8, 2)))
     with pytest.raises(ShapeError, match="scene times"):

@@ -120,3 +120,83 @@ def test_a_cached_scene_of_another_duration_is_made_again(tmp_path):
     short = load_scene(generate_scenes("merge", 1, seed=21, out=tmp_path, duration_s=4.0, progress=False)[0])
     longer = load_scene(generate_scenes("merge", 1, seed=21, out=tmp_path, duration_s=6.0, progress=False)[0])
     assert short.n_steps == 41 and longer.n_steps == 61 and longer.meta["duration_s"] == 6.0
+
+
+def test_the_vector_scene_encoder_trains_end_to_end_with_the_intent_predictor():
+    """Scene tokens from the vector encoder, trained jointly: its weights move, the validation
+    cosine rises, and the predictor records which encoder it was trained with."""
+    import torch
+
+    import trajmem
+    from trajmem_models.intent import IntentBatch, IntentConfig
+    from trajmem_models.labels.job import SceneWindows
+    from trajmem_models.training import IntentSamples, IntentTrainConfig, VectorScenes, train_intent
+    from trajmem_models.vector_scene import VectorSceneConfig, VectorSceneEncoder
+
+    made = [simulate_scene("merge", s, duration_s=10.0) for s in range(1, 6)]
+    vec = VectorSceneEncoder(VectorSceneConfig(width=16, max_agents=6, max_lanes=6))
+    wins, ag, ln = [], [], []
+    for sc in made:
+        times = sc.eligible_times()[::4]
+        wins.append(SceneWindows(sc, times))
+        a, m = vec.featurize(sc, times)
+        ag.append(a.numpy())
+        ln.append(m.numpy())
+    hist, cmd, fut = (np.concatenate([getattr(w, k) for w in wins]) for k in ("history", "command", "future"))
+    samples = IntentSamples(ids=[str(i) for i in range(len(hist))], history=hist, command=cmd, future=fut)
+    enc = trajmem.encoders.FourierEncoder()
+    cfg = IntentConfig.small(width=32, depth=1, heads=2, latent_dim=enc.latent_dim, scene_dim=16, dropout=0.0)
+    before = {k: v.clone() for k, v in vec.state_dict().items()}
+    n = len(hist)
+    tr, va = np.arange(n * 3 // 4), np.arange(n * 3 // 4, n)
+    scenes = VectorScenes(vec, np.concatenate(ag), np.concatenate(ln))
+    tc = IntentTrainConfig(lr=2e-3, epochs=5, batch_size=8, keep="best", amp="off")
+    kw = dict(trajectory_encoder=enc, vector_scenes=scenes, train_config=tc, progress=False)
+    r = train_intent(samples, tr, va, config=cfg, **kw)
+    assert r.best_val_cos > r.initial_val_cos + 0.05, (r.initial_val_cos, r.best_val_cos)
+    assert any(not torch.equal(before[k], v) for k, v in vec.state_dict().items())  # trained, not frozen
+    assert r.predictor.extra["training"]["scene_encoder"]["fingerprint"] == vec.fingerprint
+    with torch.no_grad():
+        tok = scenes.tokens(va[:3], "cpu").numpy()
+    q = r.predictor.produce(IntentBatch(history=hist[va[:3]], command=cmd[va[:3]], scene=tok))
+    assert q.latents.shape[0] == 3
+    with pytest.raises(trajmem.errors.ConfigError, match="scene_dim"):
+        small = IntentConfig.small(width=32, depth=1, heads=2, latent_dim=enc.latent_dim, scene_dim=8)
+        train_intent(samples, tr, va, config=small, **kw)
+
+
+def test_the_full_planner_drives_closed_loop_on_the_live_scene():
+    """Scorer, gate and a scene-token intent predictor see the scene as it is so far (every
+    vehicle up to now, the road's lanes) at every replan."""
+    import torch
+
+    import trajmem
+    from trajmem_models.intent import IntentConfig, IntentPredictor
+    from trajmem_models.planner import RetrievalPlanner
+    from trajmem_models.scorer import FeasibilityGate, SceneScorer, ScorerConfig
+    from trajmem_models.sim.closed_loop import SceneRetrievalDriver, _LiveScene, drive
+    from trajmem_models.vector_scene import VectorSceneConfig, VectorSceneEncoder, featurize
+
+    sc = simulate_scene("highway", 2, duration_s=10.0)
+    fut = np.stack([sc.window(int(t))[1] for t in sc.eligible_times()])
+    enc = trajmem.encoders.FourierEncoder()
+    mem = trajmem.TrajectoryMemory.build(fut, enc, progress=False)
+    vec = VectorSceneEncoder(VectorSceneConfig(width=16, max_agents=6, max_lanes=6))
+    cfg = IntentConfig.small(width=32, depth=1, heads=2, latent_dim=enc.latent_dim, scene_dim=16)
+    pred = IntentPredictor.new(cfg, trajectory_fingerprint=enc.fingerprint, seed=42)
+    torch.manual_seed(42)
+    scorer = SceneScorer(ScorerConfig(scene_dim=16, width=16, depth=1, heads=2))
+    planner = RetrievalPlanner(pred, mem, k=6, scorer=scorer, gate=FeasibilityGate(scorer), tau=0.2,
+                               exclude_column=None)  # fmt: skip
+    seen = []
+
+    class Recording(SceneRetrievalDriver):
+        def plan(self, history, speed, scene, t):
+            seen.append((scene.n_steps, t, featurize(scene, t, vec.cfg)[1][:, -1].sum()))
+            return super().plan(history, speed, scene, t)
+
+    ep = drive("highway", 8, Recording(planner, vec), duration_s=3.0, name="full planner")
+    assert 0 < ep.seconds <= 3.0 and ep.distance_m > 5 and ep.driver == "full planner"
+    assert [t for _, t, _ in seen] == [15 + 5 * i for i in range(len(seen))]  # 1.5 s history, then 0.5 s
+    assert all(n == t + 1 for n, t, _ in seen) and all(lanes > 0 for *_, lanes in seen)
+    assert isinstance(_LiveScene, type)

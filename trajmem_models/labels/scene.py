@@ -80,6 +80,16 @@ class Scene:
             raise ShapeError(
                 f"scene {self.name}: agents must be (A, {len(self.ego)}, 7), got {self.agents.shape}"
             )
+        ts = np.asarray(self.ts, np.float64)
+        if ts.shape != (len(self.ego),):
+            raise ShapeError(f"scene {self.name}: ts must be ({len(self.ego)},), got {ts.shape}")
+        steps = np.diff(ts)
+        if len(steps) and not np.allclose(steps, 1.0 / HZ, atol=1e-3, rtol=0):
+            bad = steps[np.argmax(np.abs(steps - 1.0 / HZ))]
+            raise ConfigError(
+                f"scene {self.name!r}: ts must be seconds at {HZ} Hz (steps of {1.0 / HZ:g} s), found a "
+                f"step of {bad!r}"
+            )
         if not any(len(p) >= 3 for p in self.lane_polygons) and not any(len(b) >= 3 for b in self.boundaries):
             raise ConfigError(
                 f"scene {self.name!r} has no road geometry (no lane polygon, no road boundary): its "

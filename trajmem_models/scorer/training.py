@@ -276,7 +276,10 @@ def train_gate(
 ) -> tuple[FeasibilityGate, dict[str, Any]]:
     """Train the gate on ``device`` (AdamW lr 3e-4, weight decay 1e-3, clipping 1.0) to predict
     ``target`` failures (``"dac"``, the paper's; or ``"nc+dac"``); the state of best validation
-    recall of failures at ``tau`` plus utility (mean PDMS of the candidates kept) is kept."""
+    recall of failures at ``tau`` plus specificity (the share of feasible candidates kept; their
+    sum is twice the balanced accuracy) is kept. (Recall plus the mean PDMS of the kept ones,
+    the first measure, rewarded a gate that rejects nearly everything: on simulated scenes it
+    then fell back to the top-1 retrieval at every scene time.)"""
     torch.manual_seed(tc.seed)
     dev = rt.resolve_device(device)
     rt.init_distributed(dev)
@@ -294,9 +297,8 @@ def train_gate(
             p = torch.sigmoid(gate(val_d.traj, val_d.ctx(slice(None)))).cpu().numpy()
         rejected = p > tau
         recall = (rejected & (fv > 0)).sum() / max(1, (fv > 0).sum())
-        kept = ~rejected
-        utility = (val_d.labels["pdms"].cpu().numpy() * kept).sum() / max(1, kept.sum())
-        return float(recall + utility)
+        specificity = (~rejected & (fv == 0)).sum() / max(1, (fv == 0).sum())
+        return float(recall + specificity)
 
     def batch_loss(idx: torch.Tensor) -> torch.Tensor:
         logits = net(train_d.traj[idx], train_d.ctx(idx))
@@ -311,7 +313,7 @@ def train_gate(
     gate.to("cpu")
     scorer.to("cpu")
     return gate, {
-        "val_recall_plus_utility": fit["best"],
+        "val_recall_plus_specificity": fit["best"],
         "best_step": fit["best_step"],
         "steps": fit["steps"],
         "seconds": fit["seconds"],

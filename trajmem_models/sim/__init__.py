@@ -11,7 +11,7 @@ from tqdm.auto import tqdm
 from trajmem._progress import bar_disable
 
 from ..labels.scene import Scene, load_scene, save_scene
-from .highway import ENVS, SimConfig, config_for, simulate_scene, split_of
+from .highway import ENVS, EXPORT_VERSION, SimConfig, config_for, simulate_scene, split_of
 
 __all__ = ["ENVS", "SimConfig", "config_for", "simulate_scene", "split_of", "generate_scenes"]
 
@@ -27,8 +27,8 @@ def generate_scenes(
 ) -> list[Path]:
     """Simulate scenes ``seed .. seed+n-1`` of ``env`` and write each as
     ``<out>/scene-<env>-<seed>.npz`` (default ``out``: ``$TRAJMEM_CACHE/sim/<env>``). A scene
-    already there of the same duration is kept (the export is deterministic for its seed and
-    duration); one of another duration is made again. Returns the paths."""
+    already there of the same duration and export version is kept (the export is
+    deterministic for its seed and duration); any other is made again. Returns the paths."""
     from trajmem.cache import cache_dir
     from trajmem.errors import ConfigError
 
@@ -39,8 +39,22 @@ def generate_scenes(
     paths = []
     for s in tqdm(range(seed, seed + n), desc=f"sim {env}", unit="scene", disable=bar_disable(progress)):
         path = folder / f"scene-{env}-{s:06d}.npz"
-        if not path.exists() or (load_scene(path).meta or {}).get("duration_s") != float(duration_s):
+        meta = _cached_meta(path)
+        if meta.get("duration_s") != float(duration_s) or meta.get("export_version") != EXPORT_VERSION:
             scene: Scene = simulate_scene(env, s, duration_s=duration_s)
             save_scene(scene, path)
         paths.append(path)
     return paths
+
+
+def _cached_meta(path: Path) -> dict:
+    """The meta of a cached scene; ``{}`` where there is none or it no longer loads (a file of
+    an older export, e.g. with ``ts`` in microseconds): it is made again."""
+    from trajmem.errors import TrajmemError
+
+    if not path.exists():
+        return {}
+    try:
+        return load_scene(path).meta or {}
+    except TrajmemError:
+        return {}

@@ -6,7 +6,10 @@ speed and returns a trajectory ``(8, 3)`` in that frame; NAVSIM's tracker (the L
 bicycle model of :mod:`trajmem_models.labels.tracker`) follows it from the ego's current state
 at 10 Hz until the next plan, and highway-env's IDM/MOBIL drivers react to where the ego really
 is. ``driver="idm"`` lets highway-env's own IDM/MOBIL model drive the ego instead: the
-reference.
+reference. A driver with ``uses_scene = True`` (:class:`SceneRetrievalDriver`: the full planner,
+scene tokens for the intent predictor, the scorer and the gate) also gets the scene as it is so
+far — a :class:`~trajmem_models.labels.Scene` of every vehicle's states up to now and the road's
+lanes, lane polygons and boundaries — and the time index of now.
 
 Reported per episode (:class:`Episode`): distance driven, collisions (highway-env's own
 collision test; an episode ends at the first), collisions per km, time off the road
@@ -30,7 +33,10 @@ from ..labels.comfort import is_comfortable
 from ..labels.scene import HZ
 from ..labels.tracker import N_STATE, reference, simulate
 from ..labels.vehicle import PACIFICA
-from .highway import ENVS, _gym, config_for
+from .highway import ENVS, _boundaries, _gym, _lanes, _state, config_for
+
+#: How far beyond the vehicles' starting positions the live scene's lanes reach (m).
+LIVE_MAP_MARGIN = 600.0
 
 
 class Driver(Protocol):
@@ -148,7 +154,11 @@ def drive(
         elif not isinstance(v, IDMVehicle):
             road.vehicles[i] = IDMVehicle.create_from(v)
     genv.unwrapped.vehicle = ego  # what highway-env renders centred
+    from highway_env.vehicle.graphics import VehicleGraphics
+
+    ego.color = VehicleGraphics.EGO_COLOR  # the driven ego in green, the others as highway-env draws them
     plan_fn = None if idm else (driver.plan if hasattr(driver, "plan") else driver)
+    live = None if idm or not getattr(driver, "uses_scene", False) else _LiveScene(env, seed, road, ego)
     n = int(round(duration_s * HZ))
     dt = 1.0 / HZ
     pose = _rear_axle(ego)
@@ -166,7 +176,13 @@ def drive(
         if plan_fn is not None:
             origin = hist[-1]
             past = _to_local(origin, np.array([hist[-16], hist[-11], hist[-6], hist[-1]]))
-            traj = np.asarray(plan_fn(past.astype(np.float32), float(state[3])), np.float64)
+            if live is not None:
+                scene_now, t_now = live.scene()
+                traj = np.asarray(
+                    plan_fn(past.astype(np.float32), float(state[3]), scene_now, t_now), np.float64
+                )
+            else:
+                traj = np.asarray(plan_fn(past.astype(np.float32), float(state[3])), np.float64)
             if traj.shape != (8, 3) or not np.isfinite(traj).all():
                 raise ConfigError(f"the driver must return a finite (8, 3) trajectory, got {traj.shape}")
             init = state.copy()
@@ -200,6 +216,8 @@ def drive(
                 state[3] = ego.speed
             pose = _rear_axle(ego)
             hist.append(pose)
+            if live is not None:
+                live.record(road, ego)
             distance += float(np.hypot(*(pose[:2] - before[:2])))
             offroad += int(not ego.on_road)
             step += 1
@@ -248,4 +266,100 @@ class RetrievalDriver:
             history_keep=None,
         )
         ctx = None if self.context is None else self.context(history, speed)
+        return self.planner.plan(batch, ctx).trajectory[0]
+
+
+class _LiveScene:
+    """The scene of a closed-loop episode so far: every vehicle's state at each 10 Hz step
+    (trajmem's frame, box centres), the road's lanes and boundaries sampled once at the start
+    (within :data:`LIVE_MAP_MARGIN` of the vehicles). The ego's history before the episode is
+    its starting state extrapolated backwards at constant speed, as :func:`drive` does."""
+
+    def __init__(self, env: str, seed: int, road: Any, ego: Any) -> None:
+        xy = np.array([v.position for v in road.vehicles], np.float64)
+        m = LIVE_MAP_MARGIN
+        lanes, polys = _lanes(
+            road, xy[:, 0].min() - m, xy[:, 0].max() + m, xy[:, 1].min() - m, xy[:, 1].max() + m
+        )
+        self.name = f"{env}-{int(seed):06d}-live"
+        self.lanes, self.polys, self.bounds = lanes, polys, _boundaries(polys)
+        self.ego_id = id(ego)
+        start = np.array(_state(ego))
+        back = [start.copy() for _ in range(15)]
+        for k, st in enumerate(back):  # 1.5 s of history at the starting speed
+            dt = (15 - k) / HZ
+            st[0] -= dt * start[3]
+            st[1] -= dt * start[4]
+        self.ego: list[np.ndarray] = [*back]
+        self.tracks: dict[int, list[np.ndarray]] = {}
+        self.record(road, ego)
+
+    def record(self, road: Any, ego: Any) -> None:
+        """Append the current step (call after every ``road.step``)."""
+        t = len(self.ego)
+        self.ego.append(np.array(_state(ego)))
+        for v in road.vehicles:
+            if v is ego:
+                continue
+            track = self.tracks.setdefault(id(v), [np.full(7, np.nan)] * t)
+            track.append(np.array(_state(v)))
+        for track in self.tracks.values():  # vehicles gone from the road: unobserved from now
+            if len(track) < t + 1:
+                track.append(np.full(7, np.nan))
+
+    def scene(self) -> tuple[Any, int]:
+        """``(Scene so far, index of now)``."""
+        from ..labels.scene import Scene
+
+        n = len(self.ego)
+        agents = (
+            np.stack([np.stack(tr[:n]) for tr in self.tracks.values()])
+            if self.tracks
+            else np.zeros((0, n, 7))
+        )
+        sc = Scene(
+            name=self.name,
+            ts=np.arange(n) / HZ,
+            ego=np.stack(self.ego),
+            agents=agents,
+            agent_type=np.array(["VEHICLE"] * len(agents)),
+            lanes=self.lanes,
+            lane_polygons=self.polys,
+            boundaries=self.bounds,
+        )
+        return sc, n - 1
+
+
+class SceneRetrievalDriver:
+    """The full planner in closed loop: each plan featurizes the live scene with the vector
+    scene encoder (:mod:`trajmem_models.vector_scene`) the models were trained with, gives the
+    tokens to the query producer (an intent predictor that uses scene tokens) and to the scorer
+    and gate (``SelectionContext``), and returns the planner's choice."""
+
+    uses_scene = True
+
+    def __init__(self, planner: Any, scene_encoder: Any, command: int = 1) -> None:
+        self.planner, self.scene_encoder, self.command = planner, scene_encoder, int(command)
+
+    def plan(self, history: np.ndarray, speed: float, scene: Any, t: int) -> np.ndarray:
+        from types import SimpleNamespace
+
+        import torch
+
+        from ..scorer import SelectionContext
+        from ..vector_scene import featurize
+
+        agents, lanes = featurize(scene, int(t), self.scene_encoder.cfg)
+        with torch.no_grad():
+            tok = self.scene_encoder(torch.as_tensor(agents[None]), torch.as_tensor(lanes[None]))
+        batch = SimpleNamespace(
+            history=history[None].astype(np.float32),
+            speed=np.array([speed], np.float32),
+            command=np.array([self.command]),
+            scene=tok.numpy(),
+            history_keep=None,
+        )
+        ctx = SelectionContext(
+            speed=torch.tensor([speed], dtype=torch.float32), command=torch.tensor([self.command]), scene=tok
+        )
         return self.planner.plan(batch, ctx).trajectory[0]

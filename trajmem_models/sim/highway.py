@@ -87,6 +87,11 @@ def config_for(env: str, seed: int, *, duration_s: float = 20.0) -> SimConfig:
     )
 
 
+#: Version of the export: scenes cached by an older one are made again (2: ``ts`` in seconds,
+#: as the nuScenes scenes; version 1 wrote microseconds, which NAVSIM's scorer read as seconds).
+EXPORT_VERSION = 2
+
+
 def _gym() -> Any:
     require("highway_env", "sim", "simulated scenes")
     import gymnasium as gym
@@ -224,7 +229,7 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
     lanes, polys = _lanes(road, x_lo, x_hi, -y_hi, -y_lo)  # lanes sampled in highway-env's frame
     scene = Scene(
         name=f"{env}-{int(seed):06d}",
-        ts=(np.arange(n) * (1e6 / HZ)).astype(np.int64),  # microseconds, as the nuScenes scenes
+        ts=np.arange(n) / HZ,  # seconds from the first step, as the nuScenes scenes
         ego=ego,
         agents=agents,
         agent_type=np.array(["VEHICLE"] * len(agents)),
@@ -243,6 +248,7 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
         "config": cfg.highway_env_config(),
         "driver": cfg.driver,
         "ego_crashed": False,
+        "export_version": EXPORT_VERSION,
     }
     return scene
 
