@@ -448,6 +448,20 @@ def load_state(directory: str | Path, *, device: object = "cpu", restore_rng: bo
     return _join(doc["state"], tensors, resolve_device(device))
 
 
+def resume_point(run_dir: str | Path | None, *, device: object = "cpu") -> tuple[dict[str, Any], int, int]:
+    """The newest training state under ``run_dir`` and where to go on: ``(state, epoch to
+    start, batches of that epoch already done)`` — after a finished epoch the next one from its
+    start, after a Ctrl-C state the same epoch from the batch it reached. Restores the RNG
+    states; :class:`ConfigError` where there is none."""
+    last = None if run_dir is None else latest_state(run_dir)
+    if last is None:
+        raise ConfigError(f"resume=True, but {str(run_dir)!r} holds no training state to resume from")
+    st = load_state(last, device=device)
+    if "batch" in st:  # saved part-way through its epoch: continue inside it
+        return st, int(st["epoch"]), int(st["batch"])
+    return st, int(st["epoch"]) + 1, 0
+
+
 def latest_state(run_dir: str | Path) -> Path | None:
     """The newest epoch checkpoint ``epoch-NNNN`` under ``run_dir`` (``None``: none yet)."""
     d = Path(run_dir)

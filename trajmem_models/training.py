@@ -229,15 +229,10 @@ def train_intent(
     states = None if run_dir is None else Path(run_dir)
     skip = 0
     if resume:
-        last = None if states is None else rt.latest_state(states)
-        if last is None:
-            raise ConfigError(f"resume=True, but {str(states)!r} holds no training state to resume from")
-        st = rt.load_state(last, device=dev)
+        st, first_epoch, skip = rt.resume_point(states, device=dev)
         trained.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
-        step, first_epoch = int(st["step"]), int(st["epoch"]) + 1
-        if "batch" in st:  # saved part-way through its epoch: continue inside it
-            first_epoch, skip = int(st["epoch"]), int(st["batch"])
+        step = int(st["step"])
         best_state, best_cos, best_step = st["best"], float(st["best_cos"]), int(st["best_step"])
         init_cos, losses = float(st["initial_cos"]), list(st["losses"])
     t0 = time.perf_counter()

@@ -151,8 +151,8 @@ def test_bad_inputs_get_clear_errors():
         )
     good = straight_scene()
     with pytest.raises(ConfigError, match=r"ts must be seconds at 10 Hz.*100000"):  # microseconds
-        Scene(**{**{k: getattr(good, k) for k in ("name", "ego", "agents", "agent_type", "lanes",
-                                                    "lane_polygons", "boundaries")}, "ts": good.ts * 1e6})  # fmt: skip
+        fields = ("name", "ego", "agents", "agent_type", "lanes", "lane_polygons", "boundaries")
+        Scene(**{k: getattr(good, k) for k in fields}, ts=good.ts * 1e6)
     ev = PDMEvaluator([good])
     with pytest.raises(ShapeError, match=r"\(B, K, 8, 3\)"):
         ev.label([("straight", 20)], np.zeros((1, 5, 8, 2)))

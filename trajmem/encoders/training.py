@@ -158,16 +158,13 @@ def train_autoencoder(
     if states is None and checkpoint_dir is not None:
         states = Path(checkpoint_dir) / "train-state"
     if resume:
-        last = None if states is None else rt.latest_state(states)
-        if last is None:
-            raise ConfigError(f"resume=True, but {str(states)!r} holds no training state to resume from")
-        st = rt.load_state(last, device=dev)
+        st, first_epoch, skip = rt.resume_point(states, device=dev)
         enc.encoder.load_state_dict(st["encoder"])
         enc.decoder.load_state_dict(st["decoder"])
         opt.load_state_dict(st["optimizer"])
-        step, first_epoch = int(st["step"]), int(st["epoch"]) + 1
-        if "batch" in st:  # saved part-way through its epoch: continue inside it
-            first_epoch, skip, partial = int(st["epoch"]), int(st["batch"]), (st["running"], int(st["seen"]))
+        step = int(st["step"])
+        if skip:  # the loss so far of the epoch it continues
+            partial = (st["running"], int(st["seen"]))
         best_state = st["best"]
         result.history = list(st["history"])
         result.best_epoch, result.best_val_ade = int(st["best_epoch"]), float(st["best_val_ade"])

@@ -190,15 +190,10 @@ def _fit(
     eval_every = tc.eval_every or per_epoch
     step, epoch, skip = 0, 0, 0
     if resume:
-        last = None if run_dir is None else rt.latest_state(run_dir)
-        if last is None:
-            raise ConfigError(f"resume=True, but {str(run_dir)!r} holds no training state to resume from")
-        st = rt.load_state(last, device=device)
+        st, epoch, skip = rt.resume_point(run_dir, device=device)
         module.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
-        step, epoch = int(st["step"]), int(st["epoch"]) + 1
-        if "batch" in st:  # saved part-way through its epoch: continue inside it
-            epoch, skip = int(st["epoch"]), int(st["batch"])
+        step = int(st["step"])
         best, init = float(st["best"]), float(st["initial"])
         best_step, best_state = int(st["best_step"]), st["best_state"]
     else:
