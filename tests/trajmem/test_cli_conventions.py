@@ -183,3 +183,13 @@ def test_label_without_a_memory_names_the_missing_argument(tmp_path, capsys, mon
     rc = models_main(["label", "--scenes", str(tmp_path / "scenes"), "--out", str(tmp_path / "l.h5")])
     err = capsys.readouterr().err
     assert rc == 2 and "--memory" in err and "--data" in err and "shared" not in err
+
+
+def test_a_failed_training_command_leaves_no_empty_checkpoint_folder(memory_with_logs, capsys, monkeypatch):
+    pytest.importorskip("torch")
+    d = memory_with_logs
+    monkeypatch.setenv("TRAJMEM_CACHE", str(d / "cache"))
+    rc = main(["train-encoder", "--data", str(d / "w.npz"), "--lr", "-1", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "lr" in err[0]
+    assert not (d / "cache" / "encoders").exists()  # the default checkpoint folder was never made
