@@ -270,6 +270,9 @@ def main(argv: list[str] | None = None) -> dict:
             scene=torch.as_tensor(np.concatenate([p["tok"] for p in items])),
         )
 
+    # validation: a tenth of the labelled training scenes, drawn across every environment (the
+    # items are ordered by environment: a plain head would validate on highway scenes only)
+    lab_tr = [lab_tr[i] for i in np.random.default_rng(42).permutation(len(lab_tr))]
     cut = max(1, len(lab_tr) // 10)
     scfg = ScorerConfig(scene_dim=vec.token_dim, width=64, depth=2, heads=4)
     t0 = time.perf_counter()
