@@ -331,7 +331,7 @@ def main(argv: list[str] | None = None) -> dict:
                 )
             for name, m in memories.items():
                 p["extra"][name] = m.search(intent_query(w, p["tok"]), min(50, len(m)))
-            p["fp"], p["s"] = fp, s
+            p["fp"], p["s"], p["ctx"] = fp, s, ctx
         keys = list(items[0]["extra"]) if items else []
         got = {
             k: label([(p["scene"].name, p["times"], p["extra"][k].trajectories) for p in items]) for k in keys
@@ -339,8 +339,7 @@ def main(argv: list[str] | None = None) -> dict:
         for i, p in enumerate(items):
             res, lab, s, fp, w = p["res"], p["labels"], p["s"], p["fp"], p["win"]
             zero = np.zeros(len(p["times"]), int)
-            ctx = SelectionContext(speed=torch.as_tensor(w.speed), command=torch.as_tensor(w.command),
-                                   scene=torch.as_tensor(p["tok"]))  # fmt: skip
+            ctx = p.pop("ctx")
             for key, name in (("medoid", "medoid query, K=1"), ("cv", "constant velocity, K=1"),
                               ("intent_h", "intent (history + command), K=1")):  # fmt: skip
                 add(prefix + name, p, *pick(got[key][i]["labels"], p["extra"][key], zero), store=store)

@@ -161,42 +161,40 @@ def write_new(path: Path, header: Header, arrays: dict[str, tuple[np.ndarray, st
     atomic.write_file(path, write)
 
 
-def _find(raw: bytes, value: np.int64) -> list[int]:
-    pat, out, i = (
-        np.int64(value).astype("<i8").tobytes(),
-        [],
-        raw.find(np.int64(value).astype("<i8").tobytes()),
-    )
+def _find(buf: Any, value: np.int64) -> list[int]:
+    """Every byte offset of the little-endian int64 ``value`` in ``buf``."""
+    pat = np.int64(value).astype("<i8").tobytes()
+    out, i = [], buf.find(pat)
     while i >= 0:
         out.append(i)
-        i = raw.find(pat, i + 1)
+        i = buf.find(pat, i + 1)
     return out
 
 
 def _place_n_rows(path: Path, mark: np.int64, mark_at: np.int64, count: int, n: int) -> None:
     """Replace the sentinels of a freshly written (not yet renamed) file: every ``n_rows``
     value becomes ``n`` and ``trajmem_n_rows_at`` their byte offsets. Where the file's layout
-    does not show exactly the expected sentinels, the attributes are removed instead."""
+    does not show exactly the expected sentinels, the attributes are removed instead. The file
+    is scanned through a memory map (a multi-GB memory is never copied into RAM)."""
+    import mmap
+
     import h5py
 
-    raw = path.read_bytes()
-    at, where = _find(raw, mark), _find(raw, mark_at)
-    fine = (
-        len(at) == count and len(where) == count and where == list(range(where[0], where[0] + 8 * count, 8))
-    )
-    if fine:
-        with open(path, "r+b") as fh:
-            for off in at:
-                fh.seek(off)
-                fh.write(np.int64(n).astype("<i8").tobytes())
-            fh.seek(where[0])
-            fh.write(np.asarray(at, "<i8").tobytes())
-    with h5py.File(path, "r+" if not fine else "r", locking=False) as f:
+    with open(path, "r+b") as fh, mmap.mmap(fh.fileno(), 0) as mm:
+        at, where = _find(mm, mark), _find(mm, mark_at)
+        fine = (
+            len(at) == count and where == list(range(where[0], where[0] + 8 * count, 8)) if where else False
+        )
         if fine:
+            for off in at:
+                mm[off : off + 8] = np.int64(n).astype("<i8").tobytes()
+            mm[where[0] : where[0] + 8 * count] = np.asarray(at, "<i8").tobytes()
+            mm.flush()
+    if fine:
+        with h5py.File(path, "r", locking=False) as f:
             fine = int(f.attrs[N_ROWS]) == n and [int(x) for x in f.attrs[N_ROWS_AT]] == at
-        if not fine:  # never leave a sentinel an h5py user could read as a row count
-            f.close()
-            _drop_n_rows(path)
+    if not fine:  # never leave a sentinel an h5py user could read as a row count
+        _drop_n_rows(path)
 
 
 def _drop_n_rows(path: Path) -> None:
