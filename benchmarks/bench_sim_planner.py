@@ -6,26 +6,31 @@ open loop (NAVSIM's protocol) and closed loop, and what transfers to real nuScen
 
 Scenes: ``trajmem_models.sim`` (highway, merge, roundabout, intersection; seeds split by
 ``split_of``), cached in ``$TRAJMEM_CACHE/sim`` (made in two processes). Memory: the ego
-futures of the training scenes (every eligible time, 2 s history, 4 s future), Fourier keys,
-with each row's initial speed as metadata (``speed0``); the real windows and the nuPlan
-vocabulary of ``--data`` as further memories to compare. Intent predictors: one on history +
-command only, and the paper's, on scene tokens as well: the vector scene encoder (agents and
-lanes; :mod:`trajmem_models.vector_scene`) trained end to end with it. Scorer and gate: on
-the tokens of that trained encoder, trained on the built-in evaluator's labels of the
-candidates the scene-token predictor itself retrieves on the training scenes (as the paper
-does), every ``--label-stride``-th time; the gate's checkpoint is chosen by recall plus
-specificity of DAC failures on validation. Evaluation: every ``--stride``-th eligible time of
-the held-out scenes; 95 % bootstrap intervals over scenes (1,000 resamples, seed 42). Rows:
+futures of the training scenes (every eligible time, 2 s history, 4 s future), keyed by a small
+Stage-1 trajectory encoder trained on them (``--keys stage1``, the default; ``--keys fourier``
+for the untrained Fourier keys), with each row's initial speed as metadata (``speed0``); the
+real windows and the nuPlan vocabulary of ``--data`` as further memories to compare. Intent
+predictors: one on history + command only, and the paper's, on scene tokens as well: the vector
+scene encoder (agents and lanes; :mod:`trajmem_models.vector_scene`) trained end to end with
+it. Scorer and gate: on the tokens of that trained encoder, trained on the built-in evaluator's
+labels of the candidates the scene-token predictor itself retrieves on the training scenes (as
+the paper does), every ``--label-stride``-th time; the gate's checkpoint is chosen by recall
+plus specificity of DAC failures on validation. Evaluation: every ``--stride``-th eligible time
+of the held-out scenes; 95 % bootstrap intervals over scenes (1,000 resamples, seed 42). Rows:
 medoid query, constant velocity K = 1, both intent predictors at K = 1, scorer without gate,
 gate without scorer, the full planner (and with a speed window ``where={"speed0": (v − 2, v +
-2)}``), the K sweep, the other memories, the oracle-best candidate, the logged driver;
-minADE@1 of the chosen trajectory. NAVSIM's own scorer labels the candidates of ``--navsim``
-held-out scene times too (agreement with the built-in one). The same models then run on the
-seven real nuScenes scenes of ``--data``. Closed loop: held-out scenes of each environment
-driven by constant-velocity retrieval, the scene-token intent predictor at K = 1, the full
-planner (K = 50) and highway-env's IDM/MOBIL driver, with an image strip of one full-planner
-episode per environment. Labels are computed in two processes. Writes
-``benchmarks/results/bench_sim_planner.json``, a plot of PDMS against K and the strips.
+2)}``), the K sweep, the other memories, the oracle-best candidate, the logged driver; minADE@1
+of the chosen trajectory. NAVSIM's own scorer labels the candidates of ``--navsim`` held-out
+scene times too (agreement with the built-in one). The same models then run on the seven real
+nuScenes scenes of ``--data``. Closed loop: held-out scenes of each environment driven by
+constant-velocity retrieval, the scene-token intent predictor at K = 1, the full planner (K =
+50) and highway-env's IDM/MOBIL driver, the driving command from the ego's route
+(``closed_loop.route_command``), with an image strip of one full-planner episode per
+environment. Labels are computed in two processes. Every trained model is saved under
+``--checkpoints`` (default ``$TRAJMEM_CACHE/sim_planner/<train>x<test>-<keys>``): ``stage1``
+(reused when its recipe and training set match), ``vector-encoder``, ``intent-history``,
+``intent-scene``, ``scorer``, ``gate``. Writes ``benchmarks/results/bench_sim_planner.json``, a
+plot of PDMS against K and the strips.
 """
 
 from __future__ import annotations
@@ -99,6 +104,44 @@ def _gen(job: tuple[str, list[int], float]) -> list[str]:
     return [str(generate_scenes(env, 1, seed=s, duration_s=duration, progress=False)[0]) for s in seeds]
 
 
+def memory_encoder(a, tr_w, directory: Path):
+    """The memory's trajectory encoder: Fourier keys, or a small Stage-1 encoder trained on the
+    training scenes' futures (a twentieth of the scenes validates; dropout 0, lr 2e-3, batch
+    256, float32: the recipe of benchmarks/README's best small encoder), reused from
+    ``directory`` when it was trained with the same recipe on the same scenes."""
+    import hashlib
+    import json
+
+    from trajmem.encoders import TrainConfig, TrajectoryEncoder, TrajectoryEncoderConfig, train_autoencoder
+
+    if a.keys == "fourier":
+        return trajmem.encoders.FourierEncoder(), {"keys": "fourier"}
+    names = [sc.name for sc, _, _ in tr_w]
+    held = {n for i, n in enumerate(sorted(names)) if i % 20 == 0}
+    tr = np.concatenate([w.future for sc, _, w in tr_w if sc.name not in held])
+    va = np.concatenate([w.future for sc, _, w in tr_w if sc.name in held])
+    cfg = TrajectoryEncoderConfig.small(dropout=0.0)
+    tc = TrainConfig(epochs=a.stage1_epochs, lr=2e-3, batch_size=256, amp="off")
+    recipe = {
+        "config": cfg.to_json(),
+        "train": {k: getattr(tc, k) for k in ("epochs", "lr", "batch_size", "seed")},
+        "scenes": hashlib.sha256("\n".join(names).encode()).hexdigest()[:16],
+        "n_train": len(tr),
+    }
+    meta = directory / "config.json"
+    if meta.exists() and json.loads(meta.read_text()).get("training", {}).get("recipe") == recipe:
+        print(f"stage 1: reusing {directory}", flush=True)
+        return TrajectoryEncoder.load(directory), json.loads(meta.read_text())["training"]
+    r = train_autoencoder(tr, va, config=cfg, train_config=tc, progress=True)
+    info = {**r.summary(), "recipe": recipe}
+    r.encoder.save(directory, extra={"training": info})
+    print(
+        f"stage 1: val ADE {r.untrained_val_ade:.2f} -> {r.best_val_ade:.3f} m in {r.seconds:.0f} s",
+        flush=True,
+    )
+    return r.encoder, info
+
+
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
@@ -127,6 +170,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--label-stride", type=int, default=20, help="label every N-th training time")
     ap.add_argument("--k", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--keys", choices=("stage1", "fourier"), default="stage1", help="memory keys")
+    ap.add_argument("--stage1-epochs", type=int, default=10, help="Stage-1 epochs on the training futures")
+    ap.add_argument("--checkpoints", default=None, help="default: $TRAJMEM_CACHE/sim_planner/<run>")
     ap.add_argument("--closed-loop", type=int, default=8, help="episodes per environment and driver")
     ap.add_argument("--navsim", type=int, default=40, help="held-out scene times NAVSIM's scorer labels too")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="labelling processes")
@@ -174,9 +220,14 @@ def main(argv: list[str] | None = None) -> dict:
                 out.append((sc, times, SceneWindows(sc, times)))
         return out
 
-    enc = trajmem.encoders.FourierEncoder()
+    from trajmem.cache import cache_dir
+
+    ckpt = Path(a.checkpoints) if a.checkpoints else cache_dir("sim_planner", f"{a.train}x{a.test}-{a.keys}")
     tr_w = windows(train, 1)
     fut = np.concatenate([w.future for _, _, w in tr_w])
+    t0 = time.perf_counter()
+    enc, stage1_info = memory_encoder(a, tr_w, ckpt / "stage1")
+    timing["stage1"] = time.perf_counter() - t0
     speed0 = np.linalg.norm(fut[:, 0, :2], axis=1) / 0.5  # each row's initial speed (m/s)
     logs = np.concatenate([[sc.name] * len(t) for sc, t, _ in tr_w])
     mem = trajmem.TrajectoryMemory.build(fut, enc, metadata={"log": logs, "speed0": speed0}, progress=False)
@@ -281,6 +332,16 @@ def main(argv: list[str] | None = None) -> dict:
                                                           ego_lr=(1e-3, 2e-4)), progress=False)  # fmt: skip
     gate, g_info = train_gate(scorer, sel_data(lab_tr[cut:]), sel_data(lab_tr[:cut]), progress=False)
     timing["selection"] = time.perf_counter() - t0
+    from dataclasses import asdict
+
+    from trajmem_models.scorer import save_module
+
+    pred_h.save(ckpt / "intent-history")
+    pred.save(ckpt / "intent-scene")
+    vec.save(ckpt / "vector-encoder")
+    save_module(scorer, ckpt / "scorer", {"config": asdict(scfg), "training": s_info})
+    save_module(gate, ckpt / "gate", {"hidden": 256, "training": g_info})
+    print(f"checkpoints: {ckpt}", flush=True)
     del lab_tr
     # -- held-out evaluation -------------------------------------------------------------------
     cv = trajmem.ConstantVelocityProducer(enc)
@@ -500,13 +561,15 @@ def main(argv: list[str] | None = None) -> dict:
             for name, drv in drivers.items():
                 eps = [drive(env, s, drv, duration_s=a.duration, name=name) for s in env_seeds]
                 dist = sum(e.distance_m for e in eps)
+                turns = np.sum([e.commands for e in eps], axis=0)
                 cl_rows.append({"env": env, "driver": name, "episodes": len(eps),
                                 "collisions_per_km": sum(e.collisions for e in eps) / max(dist / 1000, 1e-9),
                                 "collided": float(np.mean([e.collisions for e in eps])),
                                 "offroad_s": float(np.mean([e.offroad_s for e in eps])),
                                 "progress_m": float(np.mean([e.distance_m for e in eps])),
                                 "uncomfortable_plans": float(np.mean([e.uncomfortable_plans for e in eps])),
-                                "completion": float(np.mean([e.completed for e in eps]))})  # fmt: skip
+                                "completion": float(np.mean([e.completed for e in eps])),
+                                "commands_lsr": "/".join(str(int(c)) for c in turns)})  # fmt: skip
             if plt is not None and env_seeds:  # one full-planner episode per environment, as images
                 shown = drivers[f"full planner, K={CLOSED_LOOP_K}"]
                 ep = drive(env, env_seeds[0], shown, duration_s=a.duration, render=True)
@@ -527,7 +590,7 @@ def main(argv: list[str] | None = None) -> dict:
         timing["closed_loop"] = time.perf_counter() - t0
         print("\nclosed loop")
         print_table(cl_rows, ["env", "driver", "episodes", "collisions_per_km", "collided", "offroad_s",
-                              "progress_m", "uncomfortable_plans", "completion"])  # fmt: skip
+                              "progress_m", "uncomfortable_plans", "completion", "commands_lsr"])  # fmt: skip
     payload = {
         "tables": tables,
         "transfer_nuscenes": transfer,
@@ -537,6 +600,9 @@ def main(argv: list[str] | None = None) -> dict:
         "train_scenes": len(train),
         "test_scenes": len(test),
         "memory": len(mem),
+        "keys": a.keys,
+        "stage1": stage1_info,
+        "checkpoints": str(ckpt),
         "intent": ir.summary(),
         "intent_history_only": ir_h.summary(),
         "scorer": s_info,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,8 @@ import torch
 from torch import nn
 
 from trajmem.encoders.base import fingerprint_of
+from trajmem.errors import ConfigError
+from trajmem.storage import atomic
 
 from .labels.scene import Scene
 
@@ -127,3 +130,36 @@ class VectorSceneEncoder(nn.Module):
 
     def tokens(self, inputs: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
         return self(*inputs)
+
+    def save(self, directory: str | Path) -> Path:
+        """``model.safetensors`` + ``config.json`` (no pickle), each written atomically."""
+        from safetensors.torch import save_file
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        weights = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+        atomic.write_file(d / "model.safetensors", lambda p: save_file(weights, str(p)))
+        meta = {
+            "format": "trajmem-vector-scene-encoder",
+            "config": asdict(self.cfg),
+            "fingerprint": self.fingerprint,
+        }
+        atomic.write_text(d / "config.json", json.dumps(meta, indent=1))
+        return d
+
+    @classmethod
+    def load(cls, directory: str | Path) -> VectorSceneEncoder:
+        """An encoder written by :meth:`save`; refuses anything else by name."""
+        from safetensors.torch import load_file
+
+        d = Path(directory)
+        if not (d / "config.json").exists() or not (d / "model.safetensors").exists():
+            raise ConfigError(
+                f"{str(d)!r} is not a vector scene encoder checkpoint (config.json + model.safetensors)"
+            )
+        meta = json.loads((d / "config.json").read_text())
+        if meta.get("format") != "trajmem-vector-scene-encoder":
+            raise ConfigError(f"{str(d)!r}: not a vector scene encoder checkpoint ({meta.get('format')!r})")
+        enc = cls(VectorSceneConfig(**meta["config"]))
+        enc.load_state_dict(load_file(str(d / "model.safetensors")))
+        return enc

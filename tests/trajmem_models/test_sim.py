@@ -191,12 +191,62 @@ def test_the_full_planner_drives_closed_loop_on_the_live_scene():
     seen = []
 
     class Recording(SceneRetrievalDriver):
-        def plan(self, history, speed, scene, t):
+        def plan(self, history, speed, scene, t, command=1):
             seen.append((scene.n_steps, t, featurize(scene, t, vec.cfg)[1][:, -1].sum()))
-            return super().plan(history, speed, scene, t)
+            return super().plan(history, speed, scene, t, command=command)
 
     ep = drive("highway", 8, Recording(planner, vec), duration_s=3.0, name="full planner")
     assert 0 < ep.seconds <= 3.0 and ep.distance_m > 5 and ep.driver == "full planner"
     assert [t for _, t, _ in seen] == [15 + 5 * i for i in range(len(seen))]  # 1.5 s history, then 0.5 s
     assert all(n == t + 1 for n, t, _ in seen) and all(lanes > 0 for *_, lanes in seen)
     assert isinstance(_LiveScene, type)
+
+
+def test_closed_loop_commands_come_from_the_route():
+    """Where highway-env plans a route (intersection), the driver is told to turn before the
+    turn; on a highway (no route) it is always told "straight"; a fixed command is checked."""
+    import pytest
+
+    from trajmem.errors import ConfigError
+    from trajmem_models.sim.closed_loop import RetrievalDriver, drive
+
+    class Told:
+        uses_command = True
+
+        def __init__(self):
+            self.commands = []
+
+        def plan(self, history, speed, command=1):
+            self.commands.append(command)
+            t = np.arange(1, 9) * 0.5
+            return np.stack([max(speed, 3.0) * t, 0 * t, 0 * t], 1)
+
+    turning, straight = Told(), Told()
+    ep = drive("intersection", 8, turning, duration_s=6.0)
+    assert set(turning.commands) - {1} and ep.commands == [turning.commands.count(c) for c in range(3)]
+    drive("highway", 8, straight, duration_s=2.0)
+    assert set(straight.commands) == {1}
+    with pytest.raises(ConfigError, match="command must be 0"):
+        RetrievalDriver(None, command=5)
+
+
+def test_a_vector_scene_encoder_checkpoint_round_trips_and_refuses_others(tmp_path):
+    import pytest
+    import torch
+
+    from trajmem.errors import ConfigError
+    from trajmem_models.vector_scene import VectorSceneConfig, VectorSceneEncoder
+
+    sc = simulate_scene("merge", 3, duration_s=4.0)
+    vec = VectorSceneEncoder(VectorSceneConfig(width=16, max_agents=4, max_lanes=4), seed=7)
+    back = VectorSceneEncoder.load(vec.save(tmp_path / "vec"))
+    inputs = vec.featurize(sc, [20, 30])
+    assert back.fingerprint == vec.fingerprint
+    assert torch.equal(back.tokens(inputs), vec.tokens(inputs))
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "config.json").write_text('{"format": "trajmem-intent-predictor"}')
+    (tmp_path / "other" / "model.safetensors").write_bytes(b"")
+    with pytest.raises(ConfigError, match="not a vector scene encoder"):
+        VectorSceneEncoder.load(tmp_path / "other")
+    with pytest.raises(ConfigError, match="config.json"):
+        VectorSceneEncoder.load(tmp_path / "missing")

@@ -30,6 +30,7 @@ import numpy as np
 from trajmem.errors import ConfigError
 
 from ..labels.comfort import is_comfortable
+from ..labels.job import command_of
 from ..labels.scene import HZ
 from ..labels.tracker import N_STATE, reference, simulate
 from ..labels.vehicle import PACIFICA
@@ -57,6 +58,8 @@ class Episode:
     uncomfortable_plans: float
     completed: float
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
+    #: plans per route command ``[left, straight, right]``
+    commands: list[int] = field(default_factory=lambda: [0, 0, 0])
 
     @property
     def collisions_per_km(self) -> float:
@@ -74,6 +77,7 @@ class Episode:
             "offroad_s": self.offroad_s,
             "uncomfortable_plans": self.uncomfortable_plans,
             "completed": self.completed,
+            "commands": list(self.commands),
         }
 
 
@@ -91,6 +95,25 @@ def _place(v: Any, pose: np.ndarray, speed: float) -> None:
     v.position = np.array([x + d * np.cos(h), -(y + d * np.sin(h))])
     v.heading = -float(h)
     v.speed = float(speed)
+
+
+def route_command(road: Any, ego: Any, route: list | None, horizon_s: float = 4.0) -> int:
+    """The driving command of ``route`` (highway-env lane indices) for ``ego`` now: the route's
+    point ``horizon_s`` ahead at the ego's speed (at least 2 m/s), in the ego's frame, through
+    :func:`command_of`. "Straight" (1) without a route or where the ego is on none of its lanes."""
+    if not route:
+        return 1
+    here = ego.lane_index
+    at = [i for i, lane in enumerate(route) if lane[:2] == here[:2]]
+    if not at:
+        return 1
+    rest = [(here[0], here[1], here[2])] + list(route[at[0] + 1 :])
+    s, _ = road.network.get_lane(here).local_coordinates(ego.position)
+    ahead = max(float(ego.speed), 2.0) * horizon_s
+    point, _ = road.network.position_heading_along_route(rest, float(s) + ahead, 0.0, here)
+    pose = _rear_axle(ego)
+    local = _to_local(pose, np.array([[point[0], -point[1], 0.0]]))
+    return command_of(local[:, :2])
 
 
 def _to_local(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -147,8 +170,10 @@ def drive(
     road.np_random = np.random.default_rng(int(seed))
     controlled = genv.unwrapped.vehicle
     idm = driver == "idm"
+    route: list = []
     for i, v in enumerate(list(road.vehicles)):
         if v is controlled:
+            route = list(getattr(v, "route", None) or [])
             ego = IDMVehicle.create_from(v) if idm else Vehicle(road, v.position, v.heading, v.speed)
             road.vehicles[i] = ego
         elif not isinstance(v, IDMVehicle):
@@ -159,6 +184,7 @@ def drive(
     ego.color = VehicleGraphics.EGO_COLOR  # the driven ego in green, the others as highway-env draws them
     plan_fn = None if idm else (driver.plan if hasattr(driver, "plan") else driver)
     live = None if idm or not getattr(driver, "uses_scene", False) else _LiveScene(env, seed, road, ego)
+    uses_command = not idm and bool(getattr(driver, "uses_command", False))
     n = int(round(duration_s * HZ))
     dt = 1.0 / HZ
     pose = _rear_axle(ego)
@@ -170,19 +196,23 @@ def drive(
     state = np.zeros(N_STATE)
     state[3] = ego.speed
     distance, collisions, offroad, plans, uncomfortable, frames = 0.0, 0, 0, 0, 0, []
+    commands = [0, 0, 0]
     executed = None
     step = 0
     while step < n:
         if plan_fn is not None:
             origin = hist[-1]
             past = _to_local(origin, np.array([hist[-16], hist[-11], hist[-6], hist[-1]]))
+            command = route_command(road, ego, route)
+            commands[command] += 1
+            extra = {"command": command} if uses_command else {}
             if live is not None:
                 scene_now, t_now = live.scene()
                 traj = np.asarray(
-                    plan_fn(past.astype(np.float32), float(state[3]), scene_now, t_now), np.float64
+                    plan_fn(past.astype(np.float32), float(state[3]), scene_now, t_now, **extra), np.float64
                 )
             else:
-                traj = np.asarray(plan_fn(past.astype(np.float32), float(state[3])), np.float64)
+                traj = np.asarray(plan_fn(past.astype(np.float32), float(state[3]), **extra), np.float64)
             if traj.shape != (8, 3) or not np.isfinite(traj).all():
                 raise ConfigError(f"the driver must return a finite (8, 3) trajectory, got {traj.shape}")
             init = state.copy()
@@ -238,30 +268,44 @@ def drive(
         uncomfortable_plans=uncomfortable / plans if plans else 0.0,
         completed=step / n,
         frames=frames,
+        commands=commands,
     )
+
+
+def _check_command(command: int | None) -> int | None:
+    if command is not None and (isinstance(command, bool) or command not in (0, 1, 2)):
+        raise ConfigError(
+            f"command must be 0 (left), 1 (straight), 2 (right) or None (the route's), got {command!r}"
+        )
+    return command
 
 
 class RetrievalDriver:
     """A :class:`Driver` from a query producer and a memory (and optionally a scorer and a
-    gate): every plan is a search of the memory (``trajmem_models.planner.RetrievalPlanner``)."""
+    gate): every plan is a search of the memory (``trajmem_models.planner.RetrievalPlanner``).
+    ``command``: NAVSIM's driving command (0 left, 1 straight, 2 right) for every plan, or
+    ``None`` (default) for the route's (:func:`route_command`)."""
+
+    uses_command = True
 
     def __init__(
         self,
         planner: Any,
         context: Callable[[np.ndarray, float], Any] | None = None,
-        command: int = 1,
+        command: int | None = None,
     ) -> None:
         self.planner = planner
         self.context = context
-        self.command = int(command)  # NAVSIM's driving command (0 left, 1 straight, 2 right)
+        self.command = _check_command(command)
 
-    def plan(self, history: np.ndarray, speed: float) -> np.ndarray:
+    def plan(self, history: np.ndarray, speed: float, command: int = 1) -> np.ndarray:
         from types import SimpleNamespace
 
+        cmd = command if self.command is None else self.command
         batch = SimpleNamespace(  # what the producers read: history, speed, command, (no) scene tokens
             history=history[None].astype(np.float32),
             speed=np.array([speed], np.float32),
-            command=np.array([self.command]),
+            command=np.array([cmd]),
             scene=None,
             history_keep=None,
         )
@@ -334,14 +378,16 @@ class SceneRetrievalDriver:
     """The full planner in closed loop: each plan featurizes the live scene with the vector
     scene encoder (:mod:`trajmem_models.vector_scene`) the models were trained with, gives the
     tokens to the query producer (an intent predictor that uses scene tokens) and to the scorer
-    and gate (``SelectionContext``), and returns the planner's choice."""
+    and gate (``SelectionContext``), and returns the planner's choice. ``command`` as for
+    :class:`RetrievalDriver` (default: the route's)."""
 
     uses_scene = True
+    uses_command = True
 
-    def __init__(self, planner: Any, scene_encoder: Any, command: int = 1) -> None:
-        self.planner, self.scene_encoder, self.command = planner, scene_encoder, int(command)
+    def __init__(self, planner: Any, scene_encoder: Any, command: int | None = None) -> None:
+        self.planner, self.scene_encoder, self.command = planner, scene_encoder, _check_command(command)
 
-    def plan(self, history: np.ndarray, speed: float, scene: Any, t: int) -> np.ndarray:
+    def plan(self, history: np.ndarray, speed: float, scene: Any, t: int, command: int = 1) -> np.ndarray:
         from types import SimpleNamespace
 
         import torch
@@ -352,14 +398,15 @@ class SceneRetrievalDriver:
         agents, lanes = featurize(scene, int(t), self.scene_encoder.cfg)
         with torch.no_grad():
             tok = self.scene_encoder(torch.as_tensor(agents[None]), torch.as_tensor(lanes[None]))
+        cmd = command if self.command is None else self.command
         batch = SimpleNamespace(
             history=history[None].astype(np.float32),
             speed=np.array([speed], np.float32),
-            command=np.array([self.command]),
+            command=np.array([cmd]),
             scene=tok.numpy(),
             history_keep=None,
         )
         ctx = SelectionContext(
-            speed=torch.tensor([speed], dtype=torch.float32), command=torch.tensor([self.command]), scene=tok
+            speed=torch.tensor([speed], dtype=torch.float32), command=torch.tensor([cmd]), scene=tok
         )
         return self.planner.plan(batch, ctx).trajectory[0]
