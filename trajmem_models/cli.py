@@ -268,6 +268,19 @@ def cmd_sim(a) -> int:
     return 0
 
 
+def cmd_render(a) -> int:
+    from .labels import load_scenes
+    from .topdown import TopDownConfig, write_camera_samples
+
+    cfg = TopDownConfig(size=a.size, meters=a.meters, ego_row=a.ego_row)
+    scenes = load_scenes(a.scenes)
+    s = write_camera_samples(scenes, a.out, stride=a.stride, cfg=cfg, progress=not a.quiet)
+    splits = {str(k): int(v) for k, v in zip(*np.unique(s.sequence.astype(str), return_counts=True))}
+    report = {"scenes": len(scenes), "samples": len(s.ids), "splits": splits, "out": str(a.out)}
+    return emit(args=a, report=report, text=f"{len(s.ids)} samples of {len(scenes)} scenes "
+                f"({', '.join(f'{k}: {v}' for k, v in splits.items())}) -> {a.out}")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajmem-models", description="trajmem's learned components")
     p.add_argument("--version", action="version", version=version_text("trajmem-models"))
@@ -363,6 +376,17 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/sim/<env>")
 
     sm.set_defaults(func=cmd_sim)
+    rd = sub.add_parser(
+        "render",
+        help="top-down frames of recorded scenes as camera samples (for `features`, `train-intent`)",
+    )
+    rd.add_argument("--scenes", required=True, help="a directory of scene-*.npz files (`sim` writes them)")
+    rd.add_argument("--out", required=True, help="camera-samples directory to write (PNGs + index.npz)")
+    rd.add_argument("--stride", type=int, default=1, help="every STRIDE-th eligible time becomes a sample")
+    rd.add_argument("--size", type=int, default=128, help="pixels per side")
+    rd.add_argument("--meters", type=float, default=64.0, help="metres across the view")
+    rd.add_argument("--ego-row", type=float, default=0.75, help="the ego's row, a fraction of the height")
+    rd.set_defaults(func=cmd_render)
     ts = sub.add_parser("train-selection", help="train the scene scorer and the feasibility gate from labels")
     ts.add_argument("--scenes", required=True, help="the scene-*.npz directory the labels were made from")
     ts.add_argument("--labels", required=True, help="a label file written by `trajmem-models label`")

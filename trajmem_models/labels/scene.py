@@ -335,7 +335,8 @@ def load_scene(path: str | Path) -> Scene:
 
 def save_scene(scene: Scene, path: str | Path) -> Path:
     """Write ``scene`` as a ``scene-XXXX.npz`` of the schema :func:`load_scene` reads (no
-    pickle; atomically). Road boundaries are stored as road lines ``boundary_N``."""
+    pickle; atomically; missing folders are made). Road boundaries are stored as road lines
+    ``boundary_N``."""
     from trajmem.storage import atomic
 
     def packed(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -368,6 +369,7 @@ def save_scene(scene: Scene, path: str | Path) -> Path:
         "meta_json": np.array(json.dumps(scene.meta or {}, sort_keys=True)),
     }
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
