@@ -217,7 +217,7 @@ def cmd_train_selection(a) -> int:
     val = labels.scene == val_scene
     tr, va = data(~val), data(val)
     tc = SelectionTrainConfig(steps=a.steps, batch_size=a.batch_size)
-    cfg = ScorerConfig(scene_dim=vec.token_dim, width=a.width)
+    cfg = ScorerConfig(scene_dim=vec.token_dim, width=a.width, layout=a.scorer_layout)
     out = Path(a.out) if a.out else cache_dir("selection", Path(a.labels).stem, create=False)
     states = out / "train-state"
     scorer, s_info = train_scorer(tr, va, cfg=cfg, tc=tc, device=a.device, run_dir=states / "scorer",
@@ -406,6 +406,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", action="store_true", help="continue from the newest states in OUT/train-state"
     )
     ts.add_argument("--width", type=int, default=64, help="width of the vector scene encoder and the scorer")
+    ts.add_argument(
+        "--scorer-layout",
+        choices=("decoder", "single-head"),
+        default="decoder",
+        help="decoder: candidate self- + cross-attention blocks; single-head: one single-head "
+        "cross-attention per candidate and an MLP head per metric (CLOVER's layout, as we read it)",
+    )
     ts.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/selection/<labels name>")
     ts.set_defaults(func=cmd_train_selection)
     finish_parser(p, sub)

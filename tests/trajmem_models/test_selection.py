@@ -1,5 +1,7 @@
 """The scene scorer, the feasibility gate, their losses, and the retrieval planner."""
 
+from dataclasses import asdict
+
 import numpy as np
 import pytest
 
@@ -237,3 +239,51 @@ def test_train_selection_command_and_checkpoints(real_setup, tmp_path, capsys):
     assert meta["val_scene"] == "scene-0553" and meta["label_provenance"]["k"] == 10
     with pytest.raises(ConfigError, match="not a gate checkpoint"):
         load_gate(tmp_path / "nope", scorer)
+
+
+def _side_task(n: int, seed: int):
+    """Candidates that go left or right; the scene token says which side is drivable (PDMS 1)
+    and which is not (0): a scorer must read the scene to rank them."""
+    from trajmem_models.scorer import SelectionData
+
+    g = torch.Generator().manual_seed(seed)
+    k = 8
+    side = torch.randint(0, 2, (n,), generator=g) * 2 - 1  # +1: the left is drivable
+    y_end = (torch.rand(n, k, generator=g) * 2 - 1) * 6
+    t = torch.arange(1, 9) / 8
+    traj = torch.zeros(n, k, 8, 3)
+    traj[..., 0] = 20 * t
+    traj[..., 1] = y_end[..., None] * t**2
+    good = ((y_end * side[:, None]) > 0).float()
+    scene = torch.zeros(n, 3, 8)
+    scene[:, 0, 0] = side.float()
+    scene[:, 1:, 1:] = torch.randn(n, 2, 7, generator=g)
+    labels = {f: good.clone() for f in ("nc", "dac", "ttc", "c", "ep", "pdms")}
+    return SelectionData(traj, labels, torch.full((n,), 10.0), torch.ones(n, dtype=torch.long), scene)
+
+
+def test_the_single_head_scorer_layout_learns_from_the_scene_and_scores_each_candidate_alone(tmp_path):
+    from trajmem_models.scorer import load_scorer, save_module
+
+    cfg = ScorerConfig(scene_dim=8, width=32, layout="single-head", dropout=0.0)
+    tc = SelectionTrainConfig(steps=150, batch_size=16, lr=3e-3, ego_lr=3e-3, eval_every=50)
+    scorer, info = train_scorer(_side_task(256, 1), _side_task(64, 2), cfg=cfg, tc=tc, progress=False)
+    assert info["initial"] < 0.7 and info["val_selected_pdms"] > 0.9  # chance picks a good side ~half
+    assert sum(isinstance(m, torch.nn.MultiheadAttention) and m.num_heads == 1 for m in scorer.modules()) == 1
+    test = _side_task(4, 3)
+    ctx = SelectionContext(speed=test.speed, command=test.command, scene=test.scene)
+    scorer.eval()
+    with torch.no_grad():
+        full = scorer(test.traj, ctx)[0]
+        other = test.traj.clone()
+        other[:, 1:] = torch.flip(other[:, 1:], dims=[1]) * 0.3  # change every other candidate
+        alone = scorer(other, ctx)[0]
+    torch.testing.assert_close(full[:, 0], alone[:, 0])  # candidate 0's score ignores the rest
+    back = load_scorer(save_module(scorer, tmp_path / "s", {"config": asdict(cfg)}))
+    cands = trajmem.SearchResult(ids=np.zeros((4, 8), np.int64), scores=np.zeros((4, 8), np.float32),
+                                 trajectories=test.traj.numpy(), rows=np.zeros((4, 8), np.int64),
+                                 fingerprint="x")  # fmt: skip
+    np.testing.assert_array_equal(back.score(cands, ctx), scorer.score(cands, ctx))
+    assert back.cfg.layout == "single-head"
+    with pytest.raises(ConfigError, match="scorer layout must be one of"):
+        ScorerConfig(layout="multi")

@@ -5,7 +5,12 @@ feasibility gate (a ``trajmem.Gate``), their losses (:mod:`.losses`) and their t
 Scorer: candidate features (an MLP over the 8 poses, x/y divided by 64) and an ego adapter
 (speed, command one-hot), then blocks of self-attention across the candidate set and
 cross-attention to scene tokens (any scene-token backbone), with heads for NC, DAC, TTC, C, EP
-and an aggregate. Loss ``L_comp + 0.5·L_rank``: ``L_comp`` is the binary cross-entropy of every
+and an aggregate (``ScorerConfig(layout="decoder")``, the default); or
+``layout="single-head"``: one single-head cross-attention from each candidate to the scene
+tokens, a feed-forward block and a two-layer MLP head per metric, each candidate scored on its
+own (our reading of CLOVER's layout, :data:`.models.SCORER_LAYOUTS`).
+
+Loss ``L_comp + 0.5·L_rank``: ``L_comp`` is the binary cross-entropy of every
 head against its label (labels in {0, 0.5, 1}; the aggregate against PDMS; candidates that fail
 comfort weigh 5× in the C term), ``L_rank`` the listwise cross-entropy between the softmax of
 the aggregate at temperature 0.05 and the uniform distribution over the near-optimal candidates
@@ -22,6 +27,7 @@ passing candidates of a set. A candidate fails when it fails a multiplicative me
 from .losses import failures, gate_loss, ranking_loss, scorer_loss
 from .models import (
     HEADS,
+    SCORER_LAYOUTS,
     FeasibilityGate,
     SceneScorer,
     ScorerConfig,
@@ -35,6 +41,7 @@ from .training import SelectionData, SelectionTrainConfig, selected_pdms, train_
 
 __all__ = [
     "HEADS",
+    "SCORER_LAYOUTS",
     "FeasibilityGate",
     "SceneScorer",
     "ScorerConfig",

@@ -29,6 +29,15 @@ class SelectionContext:
     scene: Any
 
 
+#: ``"decoder"``: ``depth`` blocks of candidate self-attention + cross-attention to the scene
+#: (``heads`` heads each), one linear head per metric. ``"single-head"``: one cross-attention of
+#: a single head from each candidate to the scene tokens (no attention across candidates: each
+#: is scored on its own, as a trajectory-level scorer), a feed-forward block, and a separate
+#: two-layer MLP head per metric — our reading of the single-head layout the Auto-JEPA paper
+#: takes from CLOVER (arXiv 2605.15120), whose layout details were not available to us.
+SCORER_LAYOUTS = ("decoder", "single-head")
+
+
 @dataclass(frozen=True)
 class ScorerConfig:
     scene_dim: int = 128
@@ -37,6 +46,17 @@ class ScorerConfig:
     heads: int = 4
     dropout: float = 0.1
     horizon: int = 8
+    layout: str = "decoder"
+
+    def __post_init__(self) -> None:
+        if self.layout not in SCORER_LAYOUTS:
+            raise ConfigError(f"scorer layout must be one of {SCORER_LAYOUTS}, got {self.layout!r}")
+        for name in ("scene_dim", "width", "depth", "heads", "horizon"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"scorer {name} must be a positive integer, got {v!r}")
+        if self.layout == "decoder" and self.width % self.heads:
+            raise ConfigError(f"scorer width {self.width} must be divisible by heads {self.heads}")
 
 
 def _candidate_inputs(traj: torch.Tensor) -> torch.Tensor:
@@ -44,6 +64,19 @@ def _candidate_inputs(traj: torch.Tensor) -> torch.Tensor:
     xy = traj[..., :2] / 64.0
     h = traj[..., 2:3]
     return torch.cat([xy, torch.cos(h), torch.sin(h)], -1).flatten(2)
+
+
+class _PerMetricHeads(nn.Module):
+    """One two-layer MLP per output: ``(..., width)`` → ``(..., n)``."""
+
+    def __init__(self, width: int, n: int) -> None:
+        super().__init__()
+        self.mlps = nn.ModuleList(
+            nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, 1)) for _ in range(n)
+        )
+
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        return torch.cat([m(f) for m in self.mlps], dim=-1)
 
 
 def kinematic_features(traj: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
@@ -67,12 +100,21 @@ class SceneScorer(nn.Module):
         self.cand = nn.Sequential(nn.Linear(4 * cfg.horizon, w), nn.GELU(), nn.Linear(w, w))
         self.ego_adapter = nn.Sequential(nn.Linear(1 + 4, w), nn.GELU(), nn.Linear(w, w))
         self.scene_in = nn.Sequential(nn.LayerNorm(cfg.scene_dim), nn.Linear(cfg.scene_dim, w))
-        layer = nn.TransformerDecoderLayer(
-            w, cfg.heads, 4 * w, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
-        )
-        self.blocks = nn.TransformerDecoder(layer, cfg.depth)
         self.norm = nn.LayerNorm(w)
-        self.heads = nn.Linear(w, len(HEADS) + 1)
+        self.heads: nn.Module
+        if cfg.layout == "decoder":
+            layer = nn.TransformerDecoderLayer(
+                w, cfg.heads, 4 * w, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
+            )
+            self.blocks = nn.TransformerDecoder(layer, cfg.depth)
+            self.heads = nn.Linear(w, len(HEADS) + 1)
+        else:
+            self.q_norm = nn.LayerNorm(w)
+            self.cross = nn.MultiheadAttention(w, 1, dropout=cfg.dropout, batch_first=True)
+            self.ff = nn.Sequential(
+                nn.LayerNorm(w), nn.Linear(w, 4 * w), nn.GELU(), nn.Dropout(cfg.dropout), nn.Linear(4 * w, w)
+            )
+            self.heads = _PerMetricHeads(w, len(HEADS) + 1)
 
     def features(self, traj: torch.Tensor, ctx: SelectionContext) -> torch.Tensor:
         """Candidate features ``(B, K, width)`` after the attention blocks."""
@@ -91,7 +133,11 @@ class SceneScorer(nn.Module):
         ego = self.ego_adapter(torch.cat([speed[:, None] / 10.0, cmd], -1))
         x = self.cand(_candidate_inputs(traj)) + ego[:, None]
         mem = self.scene_in(torch.as_tensor(ctx.scene, device=dev).float())
-        return self.norm(self.blocks(x, mem))
+        if self.cfg.layout == "decoder":
+            return self.norm(self.blocks(x, mem))
+        q = self.q_norm(x)
+        x = x + self.cross(q, mem, mem, need_weights=False)[0]
+        return self.norm(x + self.ff(x))
 
     def forward(self, traj: torch.Tensor, ctx: SelectionContext) -> tuple[torch.Tensor, torch.Tensor]:
         """``(logits (B, K, 6), features (B, K, width))``; logits of NC, DAC, TTC, C, EP, aggregate."""
