@@ -1,0 +1,228 @@
+"""The image path on simulated scenes: top-down frames of highway-env scenes through a V-JEPA 2
+backbone into the intent predictor, against the same predictor without images.
+
+    python benchmarks/bench_sim_images.py                         # 200 train / 40 test scenes
+    python benchmarks/bench_sim_images.py --train 40 --test 8     # a quick look
+
+Scenes: ``trajmem_models.sim`` (highway, merge, roundabout, intersection; the split by seed of
+``split_of``), cached in ``$TRAJMEM_CACHE/sim``. Samples: every ``--stride``-th eligible time,
+4 top-down frames each (t−1.5 … t, each in its own ego frame, ``trajmem_models.topdown``,
+``--size`` px, 64 m across). Backbone: a randomly initialised ``VJEPA2Model`` (hidden 256, 4
+blocks, 4 heads, 128² crops, 128 tokens for 4 frames) — no real weights are reachable here, so
+the backbone's features are random projections of the frames; the paper's frozen V-JEPA 2
+would see more. Its tokens are cached (float16, the clean view) in ``$TRAJMEM_CACHE/features``.
+Memory: the training scenes' ego futures (every eligible time), Fourier keys. Intent
+predictor (width 64, 2 blocks): history + command only, and history + command + the frames'
+tokens, same recipe and seed. Held out: validation cosine, minADE@1 of the K = 1 retrieval and
+its PDMS (built-in evaluator), with 95 % bootstrap intervals over scenes; constant velocity
+and the logged driver as references. Writes ``benchmarks/results/bench_sim_images.json`` and a
+strip of one sample's frames (``sim_images_frames.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, print_table, write_json  # noqa: E402
+
+import trajmem  # noqa: E402
+
+SUB = ("nc", "dac", "ttc", "c", "ep", "pdms")
+
+
+def scene_seeds(n_train: int, n_test: int, envs: list[str]) -> dict[tuple[str, str], list[int]]:
+    """The first seeds of each environment's split (as bench_sim_planner chooses them)."""
+    from trajmem_models.sim import split_of
+
+    want = {"train": -(-n_train // len(envs)), "test": -(-n_test // len(envs))}
+    seeds: dict[tuple[str, str], list[int]] = {}
+    for env in envs:
+        s = 1
+        while any(len(seeds.get((env, w), [])) < want[w] for w in want):
+            w = split_of(s)
+            if len(seeds.setdefault((env, w), [])) < want[w]:
+                seeds[(env, w)].append(s)
+            s += 1
+    return seeds
+
+
+def bootstrap(values: np.ndarray, groups: np.ndarray, n: int = 1000) -> tuple[float, float]:
+    """95 % interval of the mean, resampling whole groups (scenes)."""
+    rng = np.random.default_rng(42)
+    names = np.unique(groups)
+    sums = np.array([values[groups == g].sum() for g in names])
+    counts = np.array([(groups == g).sum() for g in names])
+    pick = rng.integers(0, len(names), (n, len(names)))
+    means = sums[pick].sum(1) / counts[pick].sum(1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    import torch
+    from transformers import VJEPA2Config
+
+    from trajmem.cache import cache_dir
+    from trajmem_models.backbones import VJEPA2Backbone, preprocess_frames
+    from trajmem_models.feature_cache import AugmentConfig, FeatureCache, build_feature_cache
+    from trajmem_models.intent import IntentBatch, IntentConfig
+    from trajmem_models.labels import PDMEvaluator, load_scene
+    from trajmem_models.sim import ENVS, generate_scenes
+    from trajmem_models.topdown import TopDownConfig, camera_samples
+    from trajmem_models.training import IntentSamples, IntentTrainConfig, train_intent
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--train", type=int, default=200, help="training scenes in all (split over the envs)")
+    ap.add_argument("--test", type=int, default=40, help="held-out scenes in all")
+    ap.add_argument("--duration", type=float, default=12.0)
+    ap.add_argument("--stride", type=int, default=5, help="a sample every STRIDE-th eligible time")
+    ap.add_argument("--size", type=int, default=128, help="pixels per side of a frame")
+    ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--views", type=int, default=2, help="augmented views per sample (the paper's erasing)")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    torch.manual_seed(42)
+    t_start = time.perf_counter()
+    timing: dict[str, float] = {}
+    envs = sorted(ENVS)
+    seeds = scene_seeds(a.train, a.test, envs)
+    split = {
+        w: [
+            load_scene(generate_scenes(env, 1, seed=s, duration_s=a.duration, progress=False)[0])
+            for env in envs
+            for s in seeds[(env, w)]
+        ]
+        for w in ("train", "test")
+    }
+    train, test = split["train"], split["test"]
+    timing["scenes"] = time.perf_counter() - t_start
+    t0 = time.perf_counter()
+    view = TopDownConfig(size=a.size)
+    s_tr, _, _ = camera_samples(train, stride=a.stride, cfg=view)
+    s_te, _, _ = camera_samples(test, stride=a.stride, cfg=view)
+    timing["render"] = time.perf_counter() - t0
+    print(
+        f"{len(s_tr.ids)} training and {len(s_te.ids)} held-out samples of {len(train)} + {len(test)} scenes"
+    )
+
+    cfg = VJEPA2Config(hidden_size=256, num_hidden_layers=4, num_attention_heads=4, crop_size=128,
+                       frames_per_clip=4, pred_hidden_size=64, pred_num_hidden_layers=1,
+                       pred_num_attention_heads=4)  # fmt: skip
+    bb = VJEPA2Backbone.from_config(cfg, name="vjepa2-small-128-random")
+    ids = s_tr.ids + s_te.ids
+    frames = np.concatenate([s_tr.frames, s_te.frames])
+    tag = f"{a.size}-{a.stride}-{a.views}-{a.train}x{a.test}-{a.duration:g}"
+    path = cache_dir("features") / f"sim-bev-{tag}-{bb.fingerprint[7:19]}.h5"
+    t0 = time.perf_counter()
+    if not path.exists():
+
+        def pixels(i):
+            return preprocess_frames(frames[i : i + 1], crop_size=bb.crop_size, mode="resize")[0]
+
+        build_feature_cache(path, bb, ids, pixels, augment=AugmentConfig(n_augmented=a.views), progress=True)
+    cache = FeatureCache(path, backbone_fingerprint=bb.fingerprint)
+    timing["features"] = time.perf_counter() - t0
+
+    enc = trajmem.encoders.FourierEncoder()
+    mem_fut = np.concatenate([np.stack([sc.window(int(t))[1] for t in sc.eligible_times()]) for sc in train])
+    mem = trajmem.TrajectoryMemory.build(mem_fut, enc, progress=False)
+    samples = IntentSamples(
+        ids=ids,
+        history=np.concatenate([s_tr.history, s_te.history]),
+        command=np.concatenate([s_tr.command, s_te.command]),
+        future=np.concatenate([s_tr.future, s_te.future]),
+    )
+    tr_idx = np.arange(len(s_tr.ids))
+    te_idx = np.arange(len(s_tr.ids), len(ids))
+    itc = IntentTrainConfig(lr=1e-3, epochs=a.epochs, batch_size=32, keep="best", amp="off")
+    preds, infos = {}, {}
+    for use_images in (False, True):
+        name = "intent (history + command + frames)" if use_images else "intent (history + command)"
+        icfg = IntentConfig.small(scene_dim=bb.token_dim, latent_dim=enc.latent_dim, use_images=use_images,
+                                  width=64, depth=2, heads=4)  # fmt: skip
+        t0 = time.perf_counter()
+        r = train_intent(samples, tr_idx, te_idx, trajectory_encoder=enc, cache=cache, config=icfg,
+                         train_config=itc, progress=True)  # fmt: skip
+        timing[name] = time.perf_counter() - t0
+        preds[name], infos[name] = r.predictor, r.summary()
+        print(f"{name}: val cos {r.initial_val_cos:.3f} -> {r.best_val_cos:.3f}", flush=True)
+    tokens = cache.get(cache.rows(s_te.ids), np.zeros(len(s_te.ids), np.int64))[0]
+
+    class Held:
+        history, future, speed, command = s_te.history, s_te.future, s_te.speed, s_te.command
+
+    queries = {
+        "constant velocity, K=1": trajmem.ConstantVelocityProducer(enc).produce(Held),
+        **{
+            f"{n}, K=1": p.produce(
+                IntentBatch(
+                    history=s_te.history, command=s_te.command, scene=tokens if p.config.use_images else None
+                )
+            )  # fmt: skip
+            for n, p in preds.items()
+        },
+    }
+    by_name = {sc.name: sc for sc in test}
+    where = [(i.rsplit("_t", 1)[0], int(i.rsplit("_t", 1)[1])) for i in s_te.ids]
+    ev = PDMEvaluator(test)
+    t0 = time.perf_counter()
+    chosen = {n: mem.search(q, 1).trajectories[:, 0] for n, q in queries.items()}
+    chosen["logged driver"] = s_te.future
+    rows = []
+    scene_of = np.array([n for n, _ in where])
+    for name, traj in chosen.items():
+        labs = [ev.label_one(by_name[n], t, traj[i][None]) for i, (n, t) in enumerate(where)]
+        vals = {f: np.array([float(x[f][0]) for x in labs]) for f in SUB}
+        ade = np.linalg.norm(traj[..., :2] - s_te.future[..., :2], axis=-1).mean(-1)
+        lo, hi = bootstrap(vals["pdms"], scene_of)
+        ci = f"{100 * lo:.1f}-{100 * hi:.1f}"
+        rows.append({"row": name, "PDMS": 100 * vals["pdms"].mean(), "95% CI": ci,
+                     **{f.upper(): 100 * vals[f].mean() for f in SUB[:-1]}, "minADE@1": float(ade.mean()),
+                     "val_cos": infos.get(name.removesuffix(", K=1"), {}).get("best_val_cos")})  # fmt: skip
+    timing["evaluation"] = time.perf_counter() - t0
+    print_table(rows, ["row", "PDMS", "95% CI", "NC", "DAC", "TTC", "C", "EP", "minADE@1", "val_cos"])
+    strip = None
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        i = len(s_te.ids) // 2
+        fig, axes = plt.subplots(1, 4, figsize=(8, 2.3))
+        for j, axi in enumerate(axes):
+            axi.imshow(s_te.frames[i, j])
+            axi.set_axis_off()
+            axi.set_title(f"t {(-15 + 5 * j) / 10:+.1f} s", fontsize=8)
+        fig.suptitle(f"{s_te.ids[i]}: the 4 frames of one held-out sample", fontsize=9)
+        fig.tight_layout()
+        strip = RESULTS / "sim_images_frames.png"
+        strip.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(strip, dpi=110)
+        plt.close(fig)
+    except ImportError:
+        pass
+    payload = {
+        "rows": rows,
+        "samples": {"train": len(s_tr.ids), "test": len(s_te.ids)},
+        "scenes": {"train": len(train), "test": len(test)},
+        "memory": len(mem),
+        "backbone": bb.identity,
+        "feature_cache": str(path),
+        "intent": infos,
+        "timing_s": timing,
+        "strip": None if strip is None else str(strip),
+        "seconds": time.perf_counter() - t_start,
+        "args": vars(a),
+    }
+    write_json("bench_sim_images", payload, a.out)
+    return payload
+
+
+if __name__ == "__main__":
+    main()
