@@ -142,6 +142,31 @@ def memory_encoder(a, tr_w, directory: Path):
     return r.encoder, info
 
 
+def tau_from_validation(
+    items, scorer, gate, context_cls, grid=(0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+):
+    """The gate threshold of best mean selected PDMS (scorer + gate) on labelled validation
+    items — the paper's 0.2 assumes its gate's calibration; this gate is trained with a positive
+    weight of 8, which moves its probabilities up. Returns ``(tau, {tau: PDMS})``."""
+    import torch
+
+    scored = []
+    for p in items:
+        w = p["win"]
+        ctx = context_cls(speed=torch.as_tensor(w.speed), command=torch.as_tensor(w.command),
+                          scene=torch.as_tensor(p["tok"]))  # fmt: skip
+        scored.append((scorer.score(p["res"], ctx), gate.failure_probability(p["res"], ctx), p))
+    curve = {}
+    for tau in grid:
+        got = []
+        for s, fp, p in scored:
+            idx = trajmem.select(p["res"], scores=s, failure_probability=fp, tau=tau).index
+            got.append(p["labels"]["pdms"][np.arange(len(idx)), idx])
+        curve[tau] = round(float(np.concatenate(got).mean()) * 100, 2)
+    best = max(curve, key=lambda t: (curve[t], -abs(t - 0.2)))  # ties: nearest the paper's 0.2
+    return best, curve
+
+
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
@@ -332,6 +357,8 @@ def main(argv: list[str] | None = None) -> dict:
                                                           ego_lr=(1e-3, 2e-4)), progress=False)  # fmt: skip
     gate, g_info = train_gate(scorer, sel_data(lab_tr[cut:]), sel_data(lab_tr[:cut]), progress=False)
     timing["selection"] = time.perf_counter() - t0
+    tau_val, tau_curve = tau_from_validation(lab_tr[:cut], scorer, gate, SelectionContext)
+    print(f"gate threshold from validation: tau = {tau_val} ({tau_curve})", flush=True)
     from dataclasses import asdict
 
     from trajmem_models.scorer import save_module
@@ -365,6 +392,8 @@ def main(argv: list[str] | None = None) -> dict:
         return trajmem.SearchResult(ids=res.ids[:, :kk], scores=res.scores[:, :kk],
                                     trajectories=res.trajectories[:, :kk], rows=res.rows[:, :kk],
                                     fingerprint=res.fingerprint)  # fmt: skip
+
+    gate_stats: dict[str, list] = {}  # fallbacks, share of candidates kept, scene times
 
     def choose(res, ctx):
         """The full planner's choice among ``res``: scorer and gate (tau = 0.2)."""
@@ -410,9 +439,27 @@ def main(argv: list[str] | None = None) -> dict:
             add(prefix + "gate, no scorer", p, *pick(lab, res, gi), store=store)
             for kk in ks:
                 if kk <= res.k:
-                    idx = trajmem.select(head(res, kk), scores=s[:, :kk], failure_probability=fp[:, :kk],
-                                         tau=0.2).index  # fmt: skip
-                    add(prefix + f"full planner, K={kk}", p, *pick(lab, res, idx), store=store)
+                    sel = trajmem.select(
+                        head(res, kk), scores=s[:, :kk], failure_probability=fp[:, :kk], tau=0.2
+                    )
+                    add(prefix + f"full planner, K={kk}", p, *pick(lab, res, sel.index), store=store)
+                    g = gate_stats.setdefault(prefix + f"K={kk}, tau=0.2", [0, 0.0, 0])
+                    g[0] += int(sel.fell_back.sum())
+                    g[1] += float((fp[:, :kk] <= 0.2).mean(1).sum())
+                    g[2] += len(sel.index)
+            if tau_val != 0.2:
+                gi = trajmem.select(res, failure_probability=fp, tau=tau_val).index
+                add(
+                    prefix + f"gate, no scorer, tau={tau_val} (validation)",
+                    p,
+                    *pick(lab, res, gi),
+                    store=store,
+                )
+                for kk in (50, res.k):
+                    sel = trajmem.select(head(res, kk), scores=s[:, :kk], failure_probability=fp[:, :kk],
+                                         tau=tau_val)  # fmt: skip
+                    name = f"full planner, K={kk}, tau={tau_val} (validation)"
+                    add(prefix + name, p, *pick(lab, res, sel.index), store=store)
             if "window" in got:
                 wr = p["extra"]["window"]
                 idx = choose(wr, ctx)
@@ -437,6 +484,11 @@ def main(argv: list[str] | None = None) -> dict:
     lab_te = with_labels(retrieve(windows(test, a.stride), K, exclude_own=False))
     planner_rows(lab_te, rows)
     timing["evaluation"] = time.perf_counter() - t0
+    for key, (fell, kept, n) in gate_stats.items():
+        print(f"gate at {key}: every candidate rejected at {fell / max(n, 1):.1%} of scene times, "
+              f"{kept / max(n, 1):.1%} of candidates kept")  # fmt: skip
+    gate_stats_sim = dict(gate_stats)
+    gate_stats.clear()  # what follows (nuScenes) counts on its own
     # -- tables ----------------------------------------------------------------------------------
     rng = np.random.default_rng(42)
 
@@ -607,6 +659,11 @@ def main(argv: list[str] | None = None) -> dict:
         "intent_history_only": ir_h.summary(),
         "scorer": s_info,
         "gate": g_info,
+        "gate_tau_validation": {"tau": tau_val, "curve": {str(k): v for k, v in tau_curve.items()}},
+        "gate_stats": {
+            k: {"fell_back": g[0] / max(g[2], 1), "kept": g[1] / max(g[2], 1)}
+            for k, g in gate_stats_sim.items()
+        },  # fmt: skip
         "label_throughput": label.n / max(label.seconds, 1e-9),
         "timing_s": timing,
         "plot": None if plot is None else str(plot),
