@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--k", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--keys", choices=("stage1", "fourier"), default="stage1", help="memory keys")
-    ap.add_argument("--stage1-epochs", type=int, default=10, help="Stage-1 epochs on the training futures")
+    ap.add_argument("--stage1-epochs", type=int, default=30, help="Stage-1 epochs on the training futures")
     ap.add_argument("--checkpoints", default=None, help="default: $TRAJMEM_CACHE/sim_planner/<run>")
     ap.add_argument("--closed-loop", type=int, default=8, help="episodes per environment and driver")
     ap.add_argument("--navsim", type=int, default=40, help="held-out scene times NAVSIM's scorer labels too")
