@@ -142,6 +142,12 @@ def memory_encoder(a, tr_w, directory: Path):
     return r.encoder, info
 
 
+def route_completion(episodes) -> float | None:
+    """Mean route completion of the episodes that have a route (None where none has)."""
+    got = [e.route_completion for e in episodes if e.route_completion is not None]
+    return float(np.mean(got)) if got else None
+
+
 def tau_from_validation(
     items, scorer, gate, context_cls, grid=(0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 ):
@@ -621,7 +627,8 @@ def main(argv: list[str] | None = None) -> dict:
                                 "progress_m": float(np.mean([e.distance_m for e in eps])),
                                 "uncomfortable_plans": float(np.mean([e.uncomfortable_plans for e in eps])),
                                 "completion": float(np.mean([e.completed for e in eps])),
-                                "commands_lsr": "/".join(str(int(c)) for c in turns)})  # fmt: skip
+                                "commands_lsr": "/".join(str(int(c)) for c in turns),
+                                "route_completion": route_completion(eps)})  # fmt: skip
             if plt is not None and env_seeds:  # one full-planner episode per environment, as images
                 shown = drivers[f"full planner, K={CLOSED_LOOP_K}"]
                 ep = drive(env, env_seeds[0], shown, duration_s=a.duration, render=True)
@@ -642,7 +649,8 @@ def main(argv: list[str] | None = None) -> dict:
         timing["closed_loop"] = time.perf_counter() - t0
         print("\nclosed loop")
         print_table(cl_rows, ["env", "driver", "episodes", "collisions_per_km", "collided", "offroad_s",
-                              "progress_m", "uncomfortable_plans", "completion", "commands_lsr"])  # fmt: skip
+                              "progress_m", "uncomfortable_plans", "completion", "route_completion",
+                              "commands_lsr"])  # fmt: skip
     payload = {
         "tables": tables,
         "transfer_nuscenes": transfer,

@@ -224,8 +224,13 @@ def test_closed_loop_commands_come_from_the_route():
     turning, straight = Told(), Told()
     ep = drive("intersection", 8, turning, duration_s=6.0)
     assert set(turning.commands) - {1} and ep.commands == [turning.commands.count(c) for c in range(3)]
-    drive("highway", 8, straight, duration_s=2.0)
+    hw = drive("highway", 8, straight, duration_s=2.0)
     assert set(straight.commands) == {1}
+    # route completion: only where there is a route; the straight-driving planner leaves the
+    # left-turning route, highway-env's own driver follows it further
+    idm = drive("intersection", 16, "idm", duration_s=12.0)
+    cv = drive("intersection", 16, Told(), duration_s=12.0)
+    assert hw.route_completion is None and 0.0 < cv.route_completion < idm.route_completion <= 1.0
     with pytest.raises(ConfigError, match="command must be 0"):
         RetrievalDriver(None, command=5)
 

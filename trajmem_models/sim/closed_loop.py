@@ -14,8 +14,10 @@ lanes, lane polygons and boundaries — and the time index of now.
 Reported per episode (:class:`Episode`): distance driven, collisions (highway-env's own
 collision test; an episode ends at the first), collisions per km, time off the road
 (highway-env's ``on_road``), the share of plans its tracked execution found uncomfortable
-(NAVSIM's comfort bounds), and completion: the share of the planned duration driven before a
-collision.
+(NAVSIM's comfort bounds), completion: the share of the planned duration driven before a
+collision, and, where highway-env plans a route (intersection, roundabout), route completion:
+how far along the route the ego got (the longest progress along its lanes while on them) over
+the route's length from the start.
 """
 
 from __future__ import annotations
@@ -60,6 +62,8 @@ class Episode:
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
     #: plans per route command ``[left, straight, right]``
     commands: list[int] = field(default_factory=lambda: [0, 0, 0])
+    #: progress along the planned route over its length (``None`` without a route)
+    route_completion: float | None = None
 
     @property
     def collisions_per_km(self) -> float:
@@ -78,6 +82,7 @@ class Episode:
             "uncomfortable_plans": self.uncomfortable_plans,
             "completed": self.completed,
             "commands": list(self.commands),
+            "route_completion": self.route_completion,
         }
 
 
@@ -114,6 +119,45 @@ def route_command(road: Any, ego: Any, route: list | None, horizon_s: float = 4.
     pose = _rear_axle(ego)
     local = _to_local(pose, np.array([[point[0], -point[1], 0.0]]))
     return command_of(local[:, :2])
+
+
+class _RouteProgress:
+    """Progress of a vehicle along a highway-env route: the length of the route's lanes before
+    the one it is on plus its position on that one, counted from where it started."""
+
+    def __init__(self, road: Any, vehicle: Any, route: list) -> None:
+        self.road, self.route = road, [tuple(r) for r in route]
+        lengths = [self._lane(r, vehicle).length for r in self.route]
+        self.before = np.concatenate([[0.0], np.cumsum(lengths)])
+        self.start = self._at(vehicle)
+        self.total = float(self.before[-1]) - (self.start or 0.0)
+        self.best = 0.0
+
+    def _lane(self, index: tuple, vehicle: Any) -> Any:
+        a, b, lane = index
+        lanes = self.road.network.graph[a][b]
+        if lane is None or lane >= len(lanes):  # a segment, not a lane: the vehicle's lane number
+            lane = min(vehicle.lane_index[2], len(lanes) - 1)
+        return lanes[lane]
+
+    def _at(self, vehicle: Any) -> float | None:
+        here = vehicle.lane_index
+        hits = [i for i, r in enumerate(self.route) if r[:2] == here[:2]]
+        if not hits:
+            return None
+        s, _ = self.road.network.get_lane(here).local_coordinates(vehicle.position)
+        return float(self.before[hits[0]]) + float(s)
+
+    def update(self, vehicle: Any) -> None:
+        at = self._at(vehicle)
+        if at is not None and self.start is not None:
+            self.best = max(self.best, at - self.start)
+
+    @property
+    def completion(self) -> float | None:
+        if self.start is None or self.total <= 0:
+            return None
+        return float(min(1.0, self.best / self.total))
 
 
 def _to_local(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -197,6 +241,7 @@ def drive(
     state[3] = ego.speed
     distance, collisions, offroad, plans, uncomfortable, frames = 0.0, 0, 0, 0, 0, []
     commands = [0, 0, 0]
+    progress = _RouteProgress(road, ego, route) if route else None
     executed = None
     step = 0
     while step < n:
@@ -250,6 +295,8 @@ def drive(
                 live.record(road, ego)
             distance += float(np.hypot(*(pose[:2] - before[:2])))
             offroad += int(not ego.on_road)
+            if progress is not None:
+                progress.update(ego)
             step += 1
             if ego.crashed:
                 collisions = 1
@@ -269,6 +316,7 @@ def drive(
         completed=step / n,
         frames=frames,
         commands=commands,
+        route_completion=None if progress is None else progress.completion,
     )
 
 
