@@ -36,22 +36,6 @@ import trajmem  # noqa: E402
 SUB = ("nc", "dac", "ttc", "c", "ep", "pdms")
 
 
-def scene_seeds(n_train: int, n_test: int, envs: list[str]) -> dict[tuple[str, str], list[int]]:
-    """The first seeds of each environment's split (as bench_sim_planner chooses them)."""
-    from trajmem_models.sim import split_of
-
-    want = {"train": -(-n_train // len(envs)), "test": -(-n_test // len(envs))}
-    seeds: dict[tuple[str, str], list[int]] = {}
-    for env in envs:
-        s = 1
-        while any(len(seeds.get((env, w), [])) < want[w] for w in want):
-            w = split_of(s)
-            if len(seeds.setdefault((env, w), [])) < want[w]:
-                seeds[(env, w)].append(s)
-            s += 1
-    return seeds
-
-
 def bootstrap(values: np.ndarray, groups: np.ndarray, n: int = 1000) -> tuple[float, float]:
     """95 % interval of the mean, resampling whole groups (scenes)."""
     rng = np.random.default_rng(42)
@@ -72,7 +56,7 @@ def main(argv: list[str] | None = None) -> dict:
     from trajmem_models.feature_cache import AugmentConfig, FeatureCache, build_feature_cache
     from trajmem_models.intent import IntentBatch, IntentConfig
     from trajmem_models.labels import PDMEvaluator, load_scene
-    from trajmem_models.sim import ENVS, generate_scenes
+    from trajmem_models.sim import ENVS, generate_scenes, split_seeds
     from trajmem_models.topdown import TopDownConfig, camera_samples
     from trajmem_models.training import IntentSamples, IntentTrainConfig, train_intent
 
@@ -90,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
     t_start = time.perf_counter()
     timing: dict[str, float] = {}
     envs = sorted(ENVS)
-    seeds = scene_seeds(a.train, a.test, envs)
+    seeds = split_seeds(a.train, a.test, envs)
     split = {
         w: [
             load_scene(generate_scenes(env, 1, seed=s, duration_s=a.duration, progress=False)[0])

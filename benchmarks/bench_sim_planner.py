@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
         train_gate,
         train_scorer,
     )
-    from trajmem_models.sim import ENVS, split_of
+    from trajmem_models.sim import ENVS, split_seeds
     from trajmem_models.sim.closed_loop import RetrievalDriver, SceneRetrievalDriver, drive
     from trajmem_models.training import IntentSamples, IntentTrainConfig, VectorScenes, train_intent
     from trajmem_models.vector_scene import VectorSceneConfig, VectorSceneEncoder
@@ -216,15 +216,7 @@ def main(argv: list[str] | None = None) -> dict:
     timing: dict[str, float] = {}
     envs = sorted(ENVS)
     # -- scenes, split by seed (made in parallel, cached) ---------------------------------------
-    per_env = {"train": -(-a.train // len(envs)), "test": -(-a.test // len(envs))}
-    seeds: dict[tuple[str, str], list[int]] = {}
-    for env in envs:
-        s = 1
-        while any(len(seeds.get((env, w), [])) < per_env[w] for w in ("train", "test")):
-            w = split_of(s)
-            if len(seeds.setdefault((env, w), [])) < per_env[w]:
-                seeds[(env, w)].append(s)
-            s += 1
+    seeds = split_seeds(a.train, a.test, envs)
     jobs = [(env, seeds[(env, w)][i :: a.workers], a.duration) for env in envs for w in ("train", "test")
             for i in range(a.workers)]  # fmt: skip
     with ProcessPoolExecutor(a.workers) as pool:

@@ -255,3 +255,22 @@ def test_a_vector_scene_encoder_checkpoint_round_trips_and_refuses_others(tmp_pa
         VectorSceneEncoder.load(tmp_path / "other")
     with pytest.raises(ConfigError, match="config.json"):
         VectorSceneEncoder.load(tmp_path / "missing")
+
+
+def test_split_seeds_are_the_first_seeds_of_each_split_and_never_shared():
+    import pytest
+
+    from trajmem.errors import ConfigError
+    from trajmem_models.sim import split_seeds
+
+    seeds = split_seeds(10, 3, ["merge", "highway"])
+    assert set(seeds) == {(e, w) for e in ("merge", "highway") for w in ("train", "test")}
+    for env in ("merge", "highway"):
+        tr, te = seeds[(env, "train")], seeds[(env, "test")]
+        assert len(tr) == 5 and len(te) == 2 and not set(tr) & set(te)
+        assert all(split_of(s) == "train" for s in tr) and all(split_of(s) == "test" for s in te)
+        assert tr == [s for s in range(1, max(tr) + 1) if split_of(s) == "train"]  # the first ones
+    with pytest.raises(ConfigError, match="unknown environments"):
+        split_seeds(1, 1, ["parking"])
+    with pytest.raises(ConfigError, match="n_train"):
+        split_seeds(-1, 1)

@@ -13,7 +13,32 @@ from trajmem._progress import bar_disable
 from ..labels.scene import Scene, load_scene, save_scene
 from .highway import ENVS, EXPORT_VERSION, SimConfig, config_for, simulate_scene, split_of
 
-__all__ = ["ENVS", "SimConfig", "config_for", "simulate_scene", "split_of", "generate_scenes"]
+__all__ = ["ENVS", "SimConfig", "config_for", "simulate_scene", "split_of", "split_seeds", "generate_scenes"]
+
+
+def split_seeds(n_train: int, n_test: int, envs: list[str] | None = None) -> dict[tuple[str, str], list[int]]:
+    """The first seeds (from 1) of each environment's training and held-out split
+    (:func:`split_of`): ``n_train`` and ``n_test`` scenes in all, shared evenly over ``envs``
+    (default: every environment), rounded up. Returns ``{(env, "train" | "test"): seeds}``."""
+    from trajmem.errors import ConfigError
+
+    for name, v in (("n_train", n_train), ("n_test", n_test)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ConfigError(f"{name} must be a non-negative integer, got {v!r}")
+    envs = sorted(ENVS) if envs is None else list(envs)
+    unknown = [e for e in envs if e not in ENVS]
+    if unknown or not envs:
+        raise ConfigError(f"unknown environments {unknown or envs!r}: use some of {sorted(ENVS)}")
+    want = {"train": -(-n_train // len(envs)), "test": -(-n_test // len(envs))}
+    seeds: dict[tuple[str, str], list[int]] = {(env, w): [] for env in envs for w in want}
+    for env in envs:
+        s = 1
+        while any(len(seeds[(env, w)]) < want[w] for w in want):
+            w = split_of(s)
+            if len(seeds[(env, w)]) < want[w]:
+                seeds[(env, w)].append(s)
+            s += 1
+    return seeds
 
 
 def generate_scenes(
