@@ -36,6 +36,7 @@ plot of PDMS against K and the strips.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -110,7 +111,6 @@ def memory_encoder(a, tr_w, directory: Path):
     256, float32: the recipe of benchmarks/README's best small encoder), reused from
     ``directory`` when it was trained with the same recipe on the same scenes."""
     import hashlib
-    import json
 
     from trajmem.encoders import TrainConfig, TrajectoryEncoder, TrajectoryEncoderConfig, train_autoencoder
 
@@ -176,7 +176,7 @@ def tau_from_validation(
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
-    from trajmem_models.intent import IntentBatch, IntentConfig
+    from trajmem_models.intent import IntentBatch, IntentConfig, IntentPredictor
     from trajmem_models.labels import load_scene, load_scenes
     from trajmem_models.labels.job import SceneWindows
     from trajmem_models.planner import RetrievalPlanner
@@ -185,6 +185,8 @@ def main(argv: list[str] | None = None) -> dict:
         SelectionContext,
         SelectionData,
         SelectionTrainConfig,
+        load_gate,
+        load_scorer,
         train_gate,
         train_scorer,
     )
@@ -204,6 +206,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--keys", choices=("stage1", "fourier"), default="stage1", help="memory keys")
     ap.add_argument("--stage1-epochs", type=int, default=30, help="Stage-1 epochs on the training futures")
     ap.add_argument("--checkpoints", default=None, help="default: $TRAJMEM_CACHE/sim_planner/<run>")
+    ap.add_argument(
+        "--reuse", action="store_true", help="evaluate the models saved in --checkpoints (no training)"
+    )
     ap.add_argument("--closed-loop", type=int, default=8, help="episodes per environment and driver")
     ap.add_argument("--navsim", type=int, default=40, help="held-out scene times NAVSIM's scorer labels too")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="labelling processes")
@@ -267,40 +272,55 @@ def main(argv: list[str] | None = None) -> dict:
         f"memory: {len(mem):,} training windows; others: {[(k, len(m)) for k, m in others.items()]}",
         flush=True,
     )
-    # -- vector scene inputs of every training window -------------------------------------------
-    vcfg = VectorSceneConfig(width=64, max_agents=16, max_lanes=24)
-    vec = VectorSceneEncoder(vcfg)
-    t0 = time.perf_counter()
-    feats = [vec.featurize(sc, times) for sc, times, _ in tr_w]
-    agents = np.concatenate([f[0].numpy() for f in feats])
-    lanes = np.concatenate([f[1].numpy() for f in feats])
-    timing["featurize"] = time.perf_counter() - t0
-    # -- intent predictors: history + command, and + scene tokens trained end to end -------------
-    hist = np.concatenate([w.history for _, _, w in tr_w])
-    cmd = np.concatenate([w.command for _, _, w in tr_w])
-    samples = IntentSamples(ids=[str(i) for i in range(len(hist))], history=hist, command=cmd, future=fut)
-    n = len(hist)
-    val_n = max(64, n // 20)
-    order = np.random.default_rng(42).permutation(n)
-    itc = IntentTrainConfig(lr=1e-3, epochs=a.epochs, batch_size=64, keep="best", amp="off")
-    base = dict(trajectory_encoder=enc, train_config=itc, progress=True)
-    t0 = time.perf_counter()
-    cfg_h = IntentConfig.small(latent_dim=enc.latent_dim, use_images=False, width=64, depth=2, heads=4)
-    ir_h = train_intent(samples, order[val_n:], order[:val_n], config=cfg_h, **base)
-    timing["intent_history"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    cfg_s = IntentConfig.small(latent_dim=enc.latent_dim, scene_dim=vec.token_dim, width=64, depth=2, heads=4)
-    ir = train_intent(samples, order[val_n:], order[:val_n], config=cfg_s,
-                      vector_scenes=VectorScenes(vec, agents, lanes), **base)  # fmt: skip
-    timing["intent_scene"] = time.perf_counter() - t0
-    vec.eval()
-    print(
-        f"intent (history): val cos {ir_h.initial_val_cos:.3f} -> {ir_h.best_val_cos:.3f}; "
-        f"(+ scene, end to end): {ir.initial_val_cos:.3f} -> {ir.best_val_cos:.3f}",
-        flush=True,
-    )
-    pred, pred_h = ir.predictor, ir_h.predictor
-    del agents, lanes
+    names = ("intent-history", "intent-scene", "vector-encoder", "scorer", "gate")
+    reuse = a.reuse and all((ckpt / x / "config.json").exists() for x in names)
+    if a.reuse and not reuse:
+        print(f"--reuse: no complete set of models in {ckpt}; training them", flush=True)
+    run_file = ckpt / "run.json"
+    run_info = json.loads(run_file.read_text()) if reuse and run_file.exists() else {}
+    if reuse:
+        print(f"reusing the models of {ckpt}", flush=True)
+        vec = VectorSceneEncoder.load(ckpt / "vector-encoder")
+        vec.eval()
+        pred_h = IntentPredictor.load(ckpt / "intent-history", trajectory_fingerprint=enc.fingerprint)
+        pred = IntentPredictor.load(ckpt / "intent-scene", trajectory_fingerprint=enc.fingerprint)
+    else:
+        # -- vector scene inputs of every training window -------------------------------------------
+        vcfg = VectorSceneConfig(width=64, max_agents=16, max_lanes=24)
+        vec = VectorSceneEncoder(vcfg)
+        t0 = time.perf_counter()
+        feats = [vec.featurize(sc, times) for sc, times, _ in tr_w]
+        agents = np.concatenate([f[0].numpy() for f in feats])
+        lanes = np.concatenate([f[1].numpy() for f in feats])
+        timing["featurize"] = time.perf_counter() - t0
+        # -- intent predictors: history + command, and + scene tokens trained end to end -------------
+        hist = np.concatenate([w.history for _, _, w in tr_w])
+        cmd = np.concatenate([w.command for _, _, w in tr_w])
+        samples = IntentSamples(ids=[str(i) for i in range(len(hist))], history=hist, command=cmd, future=fut)
+        n = len(hist)
+        val_n = max(64, n // 20)
+        order = np.random.default_rng(42).permutation(n)
+        itc = IntentTrainConfig(lr=1e-3, epochs=a.epochs, batch_size=64, keep="best", amp="off")
+        base = dict(trajectory_encoder=enc, train_config=itc, progress=True)
+        t0 = time.perf_counter()
+        cfg_h = IntentConfig.small(latent_dim=enc.latent_dim, use_images=False, width=64, depth=2, heads=4)
+        ir_h = train_intent(samples, order[val_n:], order[:val_n], config=cfg_h, **base)
+        timing["intent_history"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cfg_s = IntentConfig.small(
+            latent_dim=enc.latent_dim, scene_dim=vec.token_dim, width=64, depth=2, heads=4
+        )
+        ir = train_intent(samples, order[val_n:], order[:val_n], config=cfg_s,
+                          vector_scenes=VectorScenes(vec, agents, lanes), **base)  # fmt: skip
+        timing["intent_scene"] = time.perf_counter() - t0
+        vec.eval()
+        print(
+            f"intent (history): val cos {ir_h.initial_val_cos:.3f} -> {ir_h.best_val_cos:.3f}; "
+            f"(+ scene, end to end): {ir.initial_val_cos:.3f} -> {ir.best_val_cos:.3f}",
+            flush=True,
+        )
+        pred, pred_h = ir.predictor, ir_h.predictor
+        del agents, lanes
 
     def tokens(sc, times):
         with torch.no_grad():
@@ -327,47 +347,67 @@ def main(argv: list[str] | None = None) -> dict:
         return items
 
     k_train = min(64, K)
-    t0 = time.perf_counter()
-    lab_tr = with_labels(retrieve(windows(train, a.label_stride), k_train))
-    timing["training_labels"] = time.perf_counter() - t0
-    print(f"training labels: {label.n:,} candidates ({label.n / label.seconds:.0f}/s)", flush=True)
+    if reuse:
+        scorer = load_scorer(ckpt / "scorer")
+        gate = load_gate(ckpt / "gate", scorer)
+        s_info = json.loads((ckpt / "scorer" / "config.json").read_text()).get("training", {})
+        g_info = json.loads((ckpt / "gate" / "config.json").read_text()).get("training", {})
+        if "tau" in run_info:
+            tau_val, tau_curve = run_info["tau"], {float(k): v for k, v in run_info["tau_curve"].items()}
+        else:  # the same validation items as training chose them, labelled again
+            items = retrieve(windows(train, a.label_stride), k_train)
+            perm = np.random.default_rng(42).permutation(len(items))
+            val = with_labels([items[i] for i in perm[: max(1, len(items) // 10)]])
+            tau_val, tau_curve = tau_from_validation(val, scorer, gate, SelectionContext)
+            del items, val
+        print(f"gate threshold from validation: tau = {tau_val} ({tau_curve})", flush=True)
+    else:
+        t0 = time.perf_counter()
+        lab_tr = with_labels(retrieve(windows(train, a.label_stride), k_train))
+        timing["training_labels"] = time.perf_counter() - t0
+        print(f"training labels: {label.n:,} candidates ({label.n / label.seconds:.0f}/s)", flush=True)
 
-    def sel_data(items):
-        return SelectionData(
-            traj=torch.as_tensor(np.concatenate([p["res"].trajectories for p in items]), dtype=torch.float32),
-            labels={
-                f: torch.as_tensor(np.concatenate([p["labels"][f] for p in items]), dtype=torch.float32)
-                for f in SUB
-            },  # fmt: skip
-            speed=torch.as_tensor(np.concatenate([p["win"].speed for p in items])),
-            command=torch.as_tensor(np.concatenate([p["win"].command for p in items])),
-            scene=torch.as_tensor(np.concatenate([p["tok"] for p in items])),
-        )
+        def sel_data(items):
+            return SelectionData(
+                traj=torch.as_tensor(
+                    np.concatenate([p["res"].trajectories for p in items]), dtype=torch.float32
+                ),
+                labels={
+                    f: torch.as_tensor(np.concatenate([p["labels"][f] for p in items]), dtype=torch.float32)
+                    for f in SUB
+                },  # fmt: skip
+                speed=torch.as_tensor(np.concatenate([p["win"].speed for p in items])),
+                command=torch.as_tensor(np.concatenate([p["win"].command for p in items])),
+                scene=torch.as_tensor(np.concatenate([p["tok"] for p in items])),
+            )
 
-    # validation: a tenth of the labelled training scenes, drawn across every environment (the
-    # items are ordered by environment: a plain head would validate on highway scenes only)
-    lab_tr = [lab_tr[i] for i in np.random.default_rng(42).permutation(len(lab_tr))]
-    cut = max(1, len(lab_tr) // 10)
-    scfg = ScorerConfig(scene_dim=vec.token_dim, width=64, depth=2, heads=4)
-    t0 = time.perf_counter()
-    scorer, s_info = train_scorer(sel_data(lab_tr[cut:]), sel_data(lab_tr[:cut]), cfg=scfg,
-                                  tc=SelectionTrainConfig(epochs=(5, 3), batch_size=32, lr=(3e-4, 6e-5),
-                                                          ego_lr=(1e-3, 2e-4)), progress=False)  # fmt: skip
-    gate, g_info = train_gate(scorer, sel_data(lab_tr[cut:]), sel_data(lab_tr[:cut]), progress=False)
-    timing["selection"] = time.perf_counter() - t0
-    tau_val, tau_curve = tau_from_validation(lab_tr[:cut], scorer, gate, SelectionContext)
-    print(f"gate threshold from validation: tau = {tau_val} ({tau_curve})", flush=True)
-    from dataclasses import asdict
+        # validation: a tenth of the labelled training scenes, drawn across every environment (the
+        # items are ordered by environment: a plain head would validate on highway scenes only)
+        lab_tr = [lab_tr[i] for i in np.random.default_rng(42).permutation(len(lab_tr))]
+        cut = max(1, len(lab_tr) // 10)
+        scfg = ScorerConfig(scene_dim=vec.token_dim, width=64, depth=2, heads=4)
+        t0 = time.perf_counter()
+        stc = SelectionTrainConfig(epochs=(5, 3), batch_size=32, lr=(3e-4, 6e-5), ego_lr=(1e-3, 2e-4))
+        scorer, s_info = train_scorer(sel_data(lab_tr[cut:]), sel_data(lab_tr[:cut]), cfg=scfg, tc=stc,
+                                      progress=False)  # fmt: skip
+        gate, g_info = train_gate(scorer, sel_data(lab_tr[cut:]), sel_data(lab_tr[:cut]), progress=False)
+        timing["selection"] = time.perf_counter() - t0
+        tau_val, tau_curve = tau_from_validation(lab_tr[:cut], scorer, gate, SelectionContext)
+        print(f"gate threshold from validation: tau = {tau_val} ({tau_curve})", flush=True)
+        from dataclasses import asdict
 
-    from trajmem_models.scorer import save_module
+        from trajmem_models.scorer import save_module
 
-    pred_h.save(ckpt / "intent-history")
-    pred.save(ckpt / "intent-scene")
-    vec.save(ckpt / "vector-encoder")
-    save_module(scorer, ckpt / "scorer", {"config": asdict(scfg), "training": s_info})
-    save_module(gate, ckpt / "gate", {"hidden": 256, "training": g_info})
-    print(f"checkpoints: {ckpt}", flush=True)
-    del lab_tr
+        pred_h.save(ckpt / "intent-history")
+        pred.save(ckpt / "intent-scene")
+        vec.save(ckpt / "vector-encoder")
+        save_module(scorer, ckpt / "scorer", {"config": asdict(scfg), "training": s_info})
+        save_module(gate, ckpt / "gate", {"hidden": 256, "training": g_info})
+        print(f"checkpoints: {ckpt}", flush=True)
+        del lab_tr
+        run = {"intent": ir.summary(), "intent_history_only": ir_h.summary(), "tau": tau_val,
+               "tau_curve": {str(k): v for k, v in tau_curve.items()}, "timing_s": dict(timing)}  # fmt: skip
+        run_file.write_text(json.dumps(run, default=str, indent=1))
     # -- held-out evaluation -------------------------------------------------------------------
     cv = trajmem.ConstantVelocityProducer(enc)
     medoid = trajmem.MedoidProducer(mem)
@@ -655,8 +695,11 @@ def main(argv: list[str] | None = None) -> dict:
         "keys": a.keys,
         "stage1": stage1_info,
         "checkpoints": str(ckpt),
-        "intent": ir.summary(),
-        "intent_history_only": ir_h.summary(),
+        "intent": run_info.get("intent", f"reused from {ckpt}") if reuse else ir.summary(),
+        "intent_history_only": run_info.get("intent_history_only", f"reused from {ckpt}")
+        if reuse
+        else ir_h.summary(),
+        "reused_models": reuse,
         "scorer": s_info,
         "gate": g_info,
         "gate_tau_validation": {"tau": tau_val, "curve": {str(k): v for k, v in tau_curve.items()}},

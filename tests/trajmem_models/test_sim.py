@@ -274,3 +274,27 @@ def test_split_seeds_are_the_first_seeds_of_each_split_and_never_shared():
         split_seeds(1, 1, ["parking"])
     with pytest.raises(ConfigError, match="n_train"):
         split_seeds(-1, 1)
+
+
+def test_the_route_command_on_the_inner_ring_of_a_roundabout_before_a_one_lane_exit():
+    """highway-env's own walk along a route keeps the current lane number, which a one-lane exit
+    lacks (IndexError); the command walks the route's lanes itself."""
+    import warnings
+    from types import SimpleNamespace
+
+    from trajmem_models.sim.closed_loop import route_command
+    from trajmem_models.sim.highway import _gym
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        genv = _gym().make(ENVS["roundabout"], config=config_for("roundabout", 1).highway_env_config())
+        genv.reset(seed=1)
+    road = genv.unwrapped.road
+    inner = road.network.graph["ee"]["nx"][1]
+    assert len(road.network.graph["nx"]["nxs"]) == 1  # the exit has one lane
+    ego = SimpleNamespace(lane_index=("ee", "nx", 1), position=inner.position(inner.length - 3, 0.0),
+                          speed=10.0, heading=inner.heading_at(inner.length - 3))  # fmt: skip
+    route = [("ee", "nx", None), ("nx", "nxs", None)]
+    assert route_command(road, ego, route) == 2  # leaving the ring: to the right
+    assert route_command(road, ego, [("a", "b", 0)]) == 1  # not on the route: straight
+    genv.close()

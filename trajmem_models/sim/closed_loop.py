@@ -102,6 +102,16 @@ def _place(v: Any, pose: np.ndarray, speed: float) -> None:
     v.speed = float(speed)
 
 
+def _route_lane(road: Any, index: tuple, lane_id: int) -> Any:
+    """The lane of route entry ``index``: its own lane number, or (a segment given as ``None``,
+    or a number the segment lacks) ``lane_id`` clipped to the segment's lanes."""
+    a, b, lane = index
+    lanes = road.network.graph[a][b]
+    if lane is None or not 0 <= lane < len(lanes):
+        lane = min(max(int(lane_id), 0), len(lanes) - 1)
+    return lanes[lane]
+
+
 def route_command(road: Any, ego: Any, route: list | None, horizon_s: float = 4.0) -> int:
     """The driving command of ``route`` (highway-env lane indices) for ``ego`` now: the route's
     point ``horizon_s`` ahead at the ego's speed (at least 2 m/s), in the ego's frame, through
@@ -112,12 +122,17 @@ def route_command(road: Any, ego: Any, route: list | None, horizon_s: float = 4.
     at = [i for i, lane in enumerate(route) if lane[:2] == here[:2]]
     if not at:
         return 1
-    rest = [(here[0], here[1], here[2])] + list(route[at[0] + 1 :])
     s, _ = road.network.get_lane(here).local_coordinates(ego.position)
-    ahead = max(float(ego.speed), 2.0) * horizon_s
-    point, _ = road.network.position_heading_along_route(rest, float(s) + ahead, 0.0, here)
-    pose = _rear_axle(ego)
-    local = _to_local(pose, np.array([[point[0], -point[1], 0.0]]))
+    left = float(s) + max(float(ego.speed), 2.0) * horizon_s
+    lanes = [road.network.get_lane(here)] + [_route_lane(road, r, here[2]) for r in route[at[0] + 1 :]]
+    for lane in lanes[:-1]:  # walk the route's lanes (highway-env's own walk can pick a missing lane)
+        if left <= lane.length:
+            break
+        left -= lane.length
+    else:
+        lane = lanes[-1]
+    point = lane.position(left, 0.0)
+    local = _to_local(_rear_axle(ego), np.array([[point[0], -point[1], 0.0]]))
     return command_of(local[:, :2])
 
 
@@ -127,18 +142,11 @@ class _RouteProgress:
 
     def __init__(self, road: Any, vehicle: Any, route: list) -> None:
         self.road, self.route = road, [tuple(r) for r in route]
-        lengths = [self._lane(r, vehicle).length for r in self.route]
+        lengths = [_route_lane(road, r, vehicle.lane_index[2]).length for r in self.route]
         self.before = np.concatenate([[0.0], np.cumsum(lengths)])
         self.start = self._at(vehicle)
         self.total = float(self.before[-1]) - (self.start or 0.0)
         self.best = 0.0
-
-    def _lane(self, index: tuple, vehicle: Any) -> Any:
-        a, b, lane = index
-        lanes = self.road.network.graph[a][b]
-        if lane is None or lane >= len(lanes):  # a segment, not a lane: the vehicle's lane number
-            lane = min(vehicle.lane_index[2], len(lanes) - 1)
-        return lanes[lane]
 
     def _at(self, vehicle: Any) -> float | None:
         here = vehicle.lane_index
