@@ -148,6 +148,12 @@ def camera_samples(
     ``sequence (N,)`` (the scene's split from ``meta["split"]`` or highway-env's seed split,
     else ``"all"``), ``ids`` ``<scene>_t<index>``; ``images (M, size, size, 3)`` the distinct
     frames, and ``keys`` their ``(scene name, time index)``."""
+    samples, images, keys, _ = _render(_plan(scenes, stride), cfg, progress)
+    return samples, images, keys
+
+
+def _plan(scenes: Sequence[Scene], stride: int) -> list[tuple[Scene, int]]:
+    """``(scene, time index)`` of every ``stride``-th eligible time."""
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
         raise ConfigError(f"stride must be a positive integer, got {stride!r}")
     if not scenes:
@@ -155,6 +161,13 @@ def camera_samples(
     plan = [(sc, int(t)) for sc in scenes for t in sc.eligible_times()[::stride]]
     if not plan:
         raise ConfigError("the scenes have no eligible time (2 s of history and 4 s of future)")
+    return plan
+
+
+def _render(
+    plan: list[tuple[Scene, int]], cfg: TopDownConfig, progress: bool
+) -> tuple[CameraSamples, np.ndarray, list[tuple[str, int]], np.ndarray]:
+    """:func:`camera_samples` of ``plan``, and ``(N, 4)`` each sample's rows of the images."""
     frame_of: dict[tuple[str, int], int] = {}
     images: list[np.ndarray] = []
     bar = tqdm(total=len(plan), desc="render", unit="sample", disable=bar_disable(progress))
@@ -177,9 +190,9 @@ def camera_samples(
         index.append(row)
         bar.update()
     bar.close()
-    stack = np.stack(images)
+    stack, rows = np.stack(images), np.array(index)
     samples = CameraSamples(
-        frames=stack[np.array(index)],
+        frames=stack[rows],
         history=np.stack(hist).astype(np.float32),
         future=np.stack(fut).astype(np.float32),
         speed=np.array(speed, np.float32),
@@ -187,7 +200,7 @@ def camera_samples(
         sequence=np.array(seq),
         ids=ids,
     )
-    return samples, stack, list(frame_of)
+    return samples, stack, list(frame_of), rows
 
 
 def _split(scene: Scene) -> str:
@@ -217,30 +230,28 @@ def write_camera_samples(
     ``index.npz`` last, so a directory without it is not a finished one."""
     from PIL import Image
 
-    samples, images, keys = camera_samples(scenes, stride=stride, cfg=cfg, progress=progress)
+    plan = _plan(scenes, stride)
+    samples, images, keys, rows = _render(plan, cfg, progress)
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    names = [f"{name}_t{t:04d}.png" for name, t in keys]  # a sample's id is its current frame's name
+    names = np.array([f"{name}_t{t:04d}.png" for name, t in keys])  # a sample's id: its current frame's name
     for img, name in zip(images, names):
-        atomic.write_file(d / name, lambda p, img=img: Image.fromarray(img).save(p, format="PNG"))
-    by_key = dict(zip(keys, names))
-    by_name = {sc.name: sc for sc in scenes}
-    rows = [(i.rsplit("_t", 1)[0], int(i.rsplit("_t", 1)[1])) for i in samples.ids]
-    frames = np.array([[by_key[(n, t - off)] for off in FRAME_OFFSETS] for n, t in rows])
-    past = np.stack([_past(by_name[n], t) for n, t in rows]).astype(np.float32)
+        atomic.write_file(d / str(name), lambda p, img=img: Image.fromarray(img).save(p, format="PNG"))
+    frames = names[rows]
+    times = np.array([t for _, t in plan], np.int64)
     index = {
         "image": frames[:, -1],
         "frames": frames,
-        "frame_index": np.array([[t - off for off in FRAME_OFFSETS] for _, t in rows], np.int64),
-        "frame_dt": np.tile(-np.array(FRAME_OFFSETS, np.float64) / HZ, (len(rows), 1)),
-        "past": past,
+        "frame_index": times[:, None] - np.array(FRAME_OFFSETS, np.int64),
+        "frame_dt": np.tile(-np.array(FRAME_OFFSETS, np.float64) / HZ, (len(plan), 1)),
+        "past": np.stack([_past(sc, t) for sc, t in plan]).astype(np.float32),
         "future": samples.future,
         "speed": samples.speed,
         "command": samples.command,
         "kitti_seq": samples.sequence.astype(str),
         "seq": np.unique(samples.sequence.astype(str), return_inverse=True)[1].astype(np.int64),
-        "frame": np.array([t for _, t in rows], np.int64),
-        "t": np.array([float(by_name[n].ts[t]) for n, t in rows]),
+        "frame": times,
+        "t": np.array([float(sc.ts[t]) for sc, t in plan]),
         "rgb": np.array(True),
         "renderer": np.array(json.dumps({"size": cfg.size, "meters": cfg.meters, "ego_row": cfg.ego_row})),
     }

@@ -23,7 +23,6 @@ from torch import nn
 
 from trajmem.encoders.base import fingerprint_of
 from trajmem.errors import ConfigError
-from trajmem.storage import atomic
 
 from .labels.scene import Scene
 
@@ -132,20 +131,16 @@ class VectorSceneEncoder(nn.Module):
         return self(*inputs)
 
     def save(self, directory: str | Path) -> Path:
-        """``model.safetensors`` + ``config.json`` (no pickle), each written atomically."""
-        from safetensors.torch import save_file
+        """``model.safetensors`` + ``config.json`` (no pickle), each written atomically
+        (:func:`trajmem_models.scorer.save_module`)."""
+        from .scorer.models import save_module
 
-        d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
-        weights = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
-        atomic.write_file(d / "model.safetensors", lambda p: save_file(weights, str(p)))
         meta = {
             "format": "trajmem-vector-scene-encoder",
             "config": asdict(self.cfg),
             "fingerprint": self.fingerprint,
         }
-        atomic.write_text(d / "config.json", json.dumps(meta, indent=1))
-        return d
+        return save_module(self, directory, meta)
 
     @classmethod
     def load(cls, directory: str | Path) -> VectorSceneEncoder:
