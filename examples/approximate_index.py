@@ -1,9 +1,14 @@
 """An approximate index next to exact search: build it, search through it, measure recall@k.
 
+Needs: trajmem[reduced] (scikit-learn, the PCA index); trajmem[faiss] optional (FAISS IVF rows).
+
 python examples/approximate_index.py
 """
 
 import trajmem
+import trajmem.util
+
+trajmem.util.exit_without("examples/approximate_index.py", "reduced")
 
 enc = trajmem.encoders.FourierEncoder()
 s = trajmem.synth.generate(20_000, seed=42)

@@ -2,6 +2,8 @@
 ``score(candidates, context) -> (B, K)`` is a Reranker, anything with
 ``failure_probability(candidates, context) -> (B, K)`` a Gate.
 
+Needs: the core install only (the planner of trajmem_models composes numpy components).
+
     python examples/custom_reranker_gate.py
 """
 

@@ -1,6 +1,8 @@
 """Save a memory, load it back (keys memory-mapped, checksums verified), append rows in place,
 and see a second writer refused instead of losing the first one's rows.
 
+Needs: the core install only.
+
     python examples/persistence_and_append.py [DIRECTORY]
 """
 

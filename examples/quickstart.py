@@ -1,4 +1,9 @@
-"""Build a memory from generated trajectories, search it, and print what the top-K reach."""
+"""Build a memory from generated trajectories, search it, and print what the top-K reach.
+
+Needs: the core install only.
+
+    python examples/quickstart.py
+"""
 
 import trajmem
 

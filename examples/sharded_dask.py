@@ -1,6 +1,8 @@
 """A sharded memory on a local Dask cluster: build it from a zarr array of trajectories, search
 it, and get exactly the single memory's answer.
 
+Needs: trajmem[dask] (dask.distributed, zarr, fsspec).
+
     python examples/sharded_dask.py [WORKERS]
 """
 
@@ -9,10 +11,14 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import zarr
-from distributed import Client, LocalCluster
 
 import trajmem
+import trajmem.util
+
+trajmem.util.exit_without("examples/sharded_dask.py", "dask")
+
+import zarr  # noqa: E402 - after the check: a missing extra is one line, not a traceback
+from distributed import Client, LocalCluster  # noqa: E402
 
 if __name__ == "__main__":  # Dask's worker processes import this file
     workers = int(sys.argv[1]) if len(sys.argv) > 1 else 2

@@ -89,6 +89,10 @@ def test_code_block_runs_as_written(doc, index, tmp_path, monkeypatch):
         pytest.skip(f"the block reads ../shared/data, not found at {DATA_DIR}")
     if "navsim" in code.lower():
         pytest.importorskip("navsim", reason="NAVSIM's sources (../shared/vendor) are not on the path")
+        for module in ("torch", "geopandas", "pyquaternion", "pytorch_lightning"):  # the navsim extra
+            pytest.importorskip(
+                module, reason=f"NAVSIM's imports need {module}: pip install 'trajmem[navsim]'"
+            )
     if "av2" in code:
         pytest.importorskip("av2", reason="the av2 package is not installed (pip install 'trajmem[av2]')")
     monkeypatch.chdir(REPO)  # documents name ../shared/data relative to the repository root

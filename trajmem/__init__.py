@@ -7,7 +7,7 @@ Conventions (frames, shapes, keys, fingerprints, ordering, files): ``docs/conven
 """
 
 from . import data, encoders, index, kinematics, producers, stats, synth
-from .errors import TrajmemError
+from .errors import ExclusionWarning, TrajmemError
 from .gating import Gate, Reranker, Selection, select
 from .index import HNSWParams, IVFParams, KnnResult, SearchParams, knn
 from .memory import TrajectoryMemory
@@ -48,6 +48,7 @@ __all__ = [
     "HNSWParams",
     "KnnResult",
     "TrajmemError",
+    "ExclusionWarning",
     "select",
     "Selection",
     "Reranker",

@@ -69,7 +69,13 @@ class ConfigError(TrajmemError, ValueError):
     """A configuration value is out of range or of the wrong kind."""
 
 
+class ExclusionWarning(UserWarning):
+    """An ``exclude=`` of a search that removes no row: none of its values occurs in the
+    column (queries from logs the memory does not hold, or a mistake)."""
+
+
 __all__ = [
+    "ExclusionWarning",
     "TrajmemError",
     "ShapeError",
     "DtypeError",

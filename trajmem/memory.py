@@ -26,7 +26,7 @@ from .errors import (
 from .index.attached import AttachedIndexes
 from .index.base import Index, SearchParams, as_params
 from .index.canonical import canonical_topk
-from .index.filters import RowFilter
+from .index.filters import RowFilter, check_exclusion_values
 from .keys import check_normalization, normalize
 from .persistence import PersistentMemory
 from .query import Query, query_keys
@@ -394,6 +394,7 @@ class TrajectoryMemory(PersistentMemory):
         q32 = self.query_keys(query, fingerprint=fingerprint, unchecked=unchecked)
         b, n = len(q32), len(store.ids)
         row_filter = store.row_filter(exclude, b, where)
+        check_exclusion_values(exclude, lambda c: store.codes(c)[0])
         k = check_k(k, n) if row_filter is None else row_filter.check_k(k, n, b)
         if chunk_rows is not None and (
             isinstance(chunk_rows, bool) or not isinstance(chunk_rows, (int, np.integer)) or chunk_rows < 1

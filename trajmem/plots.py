@@ -61,12 +61,15 @@ def plot_candidates_bev(
     title: str = "",
     k_searched: int | None = None,
     ax: Any = None,
+    legend: bool = True,
 ) -> Any:
     """Bird's-eye view of one scene in the ego frame (x forward along the horizontal axis, y left
     upward; values as they are): ``candidates (K, T, 3)`` (grey, best rank darkest), the ground
     truth ``(T, 3)``, an optional chosen trajectory and the ego history. The title names the K
-    searched (``k_searched``, default the candidates drawn). Returns the Figure."""
-    fig, ax = _axes(ax, (6.5, 4.5))
+    searched (``k_searched``, default the candidates drawn); the legend sits below the axes
+    (``legend=False``: none, e.g. for one shared legend of several panels, :func:`plot_bev_panels`).
+    Returns the Figure."""
+    fig, ax = _axes(ax, (6.0, 5.0))
     k = len(candidates)
     for i in range(k - 1, -1, -1):
         c = candidates[i]
@@ -84,10 +87,39 @@ def plot_candidates_bev(
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x forward (m)")
     ax.set_ylabel("y left (m)")
-    ax.set_title(title or f"top-{k_searched or k} candidates")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)  # beside, never on the ego
+    ax.set_title(title or f"top-{k_searched or k} candidates", fontsize=10, loc="left")
+    if legend:  # below the axes: never on the ego, never taking the width
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize=8, frameon=False)
     ax.grid(True, alpha=0.3)
     return _finish(fig, path)
+
+
+def plot_bev_panels(
+    panels: Sequence[Mapping[str, Any]],
+    path: str | Path | None = None,
+    *,
+    title: str = "",
+) -> Any:
+    """Several :func:`plot_candidates_bev` views side by side with one legend below them, e.g.
+    the oracle and a constant-velocity query of the same scene. Each panel is the keyword
+    arguments of :func:`plot_candidates_bev` (``candidates``, ``ground_truth``, ``title`` …).
+    Returns the Figure."""
+    from ._optional import require
+
+    require("matplotlib", "plots", "drawing a plot")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.0 * len(panels), 5.0), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    for ax, panel in zip(axes, panels):
+        plot_candidates_bev(**panel, ax=ax, legend=False)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=8, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    if path is not None:
+        fig.savefig(Path(path), dpi=120)
+    return fig
 
 
 def plot_coverage_vs_size(

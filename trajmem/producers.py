@@ -43,16 +43,54 @@ def _encode_query(encoder: Any, trajectories: np.ndarray) -> Query:
     return Query(encoder.encode(trajectories), encoder.fingerprint)
 
 
+# One convention for every baseline producer: it is built from what it draws on — an encoder
+# for those that encode a trajectory (oracle, constant velocity, constant turn rate), the memory
+# for those that draw a key from it (medoid, random) — and refuses anything else by name.
+def _check_encoder(producer: str, encoder: Any) -> Any:
+    if not (hasattr(encoder, "encode") and hasattr(encoder, "fingerprint")):
+        hint = (
+            " (that is a memory: pass its encoder, e.g. trajmem.encoders.from_config(memory.encoder_config))"
+            if hasattr(encoder, "keys") and hasattr(encoder, "search")
+            else ""
+        )
+        raise ConfigError(
+            f"{producer} encodes a trajectory: it needs an encoder (encode() and fingerprint), "
+            f"got {type(encoder).__name__}{hint}"
+        )
+    return encoder
+
+
+def _check_memory(producer: str, memory: Any) -> Any:
+    if not (hasattr(memory, "keys") and hasattr(memory, "latent_shape") and hasattr(memory, "fingerprint")):
+        raise ConfigError(
+            f"{producer} draws keys from a memory: it needs a TrajectoryMemory, got {type(memory).__name__}"
+        )
+    return memory
+
+
+def _scene_array(producer: str, batch: Any, name: str) -> np.ndarray:
+    """``batch.<name>`` of a scene batch, or a clear error naming what the producer needs."""
+    if not hasattr(batch, name):
+        raise ConfigError(
+            f"{producer} needs scenes with {name!r} (trajmem.data.Windows, a trajmem.synth set), "
+            f"got {type(batch).__name__}"
+        )
+    return np.asarray(getattr(batch, name))
+
+
 class OracleProducer:
-    """Encodes the ground-truth future: the ceiling of any query producer."""
+    """Encodes the ground-truth future: the ceiling of any query producer. ``produce`` takes
+    scenes with ``future`` or the futures themselves ``(B, T, 3|2)``."""
 
     name = "oracle"
 
     def __init__(self, encoder: Any) -> None:
-        self.encoder = encoder
+        self.encoder = _check_encoder("OracleProducer", encoder)
 
-    def produce(self, batch: _Scenes) -> Query:
-        return _encode_query(self.encoder, np.asarray(batch.future))
+    def produce(self, batch: _Scenes | np.ndarray) -> Query:
+        if isinstance(batch, np.ndarray):
+            return _encode_query(self.encoder, batch)
+        return _encode_query(self.encoder, _scene_array("OracleProducer", batch, "future"))
 
 
 def constant_velocity(
@@ -84,15 +122,25 @@ class _ExtrapolatingProducer:
     name = ""
 
     def __init__(self, encoder: Any, horizon: int = 8) -> None:
-        self.encoder = encoder
-        self.horizon = horizon
+        self.encoder = _check_encoder(type(self).__name__, encoder)
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ConfigError(f"horizon must be a positive integer, got {horizon!r}")
+        self.horizon = int(horizon)
 
     @staticmethod
     def extrapolate(history: np.ndarray, speed: np.ndarray | None, horizon: int) -> np.ndarray:
         raise NotImplementedError
 
     def produce(self, batch: _Scenes) -> Query:
-        future = self.extrapolate(batch.history, getattr(batch, "speed", None), self.horizon)
+        who = type(self).__name__
+        if getattr(batch, "has_history", True) is False:
+            raise ConfigError(
+                f"{who} ({self.name}) extrapolates the ego history, and these scenes have none "
+                "(bare trajectories: a trajectory .npy or trajectory set): use the oracle producer "
+                "(--producer oracle), or scenes with history (a windows .npz, trajmem.data.Windows)"
+            )
+        history = _scene_array(who, batch, "history")
+        future = self.extrapolate(history, getattr(batch, "speed", None), self.horizon)
         return _encode_query(self.encoder, future)
 
 
@@ -142,9 +190,13 @@ def _batch_size(batch: Any) -> int:
     for name in ("future", "history", "speed"):
         if hasattr(batch, name):
             return len(getattr(batch, name))
-    if isinstance(batch, (int, np.integer)):
+    if isinstance(batch, (int, np.integer)) and not isinstance(batch, bool):
         return int(batch)
-    raise ConfigError("a batch needs 'future', 'history' or 'speed' (or pass the batch size)")
+    if isinstance(batch, np.ndarray) and batch.ndim >= 1:
+        return len(batch)
+    raise ConfigError(
+        f"a batch needs 'future', 'history' or 'speed' (or pass the batch size), got {type(batch).__name__}"
+    )
 
 
 class MedoidProducer:
@@ -157,6 +209,7 @@ class MedoidProducer:
     name = "medoid"
 
     def __init__(self, memory: Any) -> None:
+        _check_memory("MedoidProducer", memory)
         keys = memory.keys
         total = np.zeros(keys.shape[1], dtype=np.float64)
         for s in range(0, len(keys), 65536):
@@ -180,7 +233,7 @@ class RandomProducer:
     name = "random"
 
     def __init__(self, memory: Any, seed: int = 42) -> None:
-        self.memory = memory
+        self.memory = _check_memory("RandomProducer", memory)
         self.rng = np.random.default_rng(seed)
 
     def produce(self, batch: Any) -> Query:

@@ -36,6 +36,13 @@ class Query:
     def __len__(self) -> int:
         return 1 if self.latents.ndim == 1 else len(self.latents)
 
+    def __repr__(self) -> str:
+        shape = "x".join(str(d) for d in self.latents.shape)
+        return (
+            f"Query({len(self)} queries, latents {shape} {self.latents.dtype}, "
+            f"fingerprint {self.fingerprint[:12]}…)"
+        )
+
 
 def query_keys(
     query: Query | object,

@@ -41,9 +41,11 @@ from .errors import (
     ConfigError,
     FingerprintMismatchError,
     InvalidKError,
+    MetadataError,
     StorageError,
 )
 from .index.base import SearchParams
+from .index.filters import check_exclusion_values
 from .memory import PaddedResult, TrajectoryMemory
 from .query import Query
 from .result import SearchResult
@@ -138,15 +140,32 @@ def _open_source(source: str, component: str | None, storage_options: dict | Non
 
 
 # -- build -------------------------------------------------------------------------------------
+def _metadata_digest(metadata: dict[str, np.ndarray] | None) -> str | None:
+    """SHA-256 over a shard's metadata columns (names, dtypes and bytes), ``None`` for none."""
+    import hashlib
+
+    if not metadata:
+        return None
+    h = hashlib.sha256()
+    for name in sorted(metadata):
+        col = np.ascontiguousarray(metadata[name])
+        h.update(f"{name}:{col.dtype.str}:{col.shape}".encode())
+        h.update(col.tobytes())
+    return h.hexdigest()
+
+
 def shard_provenance(source: str, component: str | None, start: int, stop: int, traj: np.ndarray,
-                     fingerprint: str) -> dict:  # fmt: skip
+                     fingerprint: str, metadata: dict[str, np.ndarray] | None = None) -> dict:  # fmt: skip
     """What a shard was built from: the source's identity, the row range, the encoder and a
     SHA-256 of the source rows' float32 bytes (a shard of another source, or of rows that
-    changed, differs here even where its row count and encoder match)."""
+    changed, differs here even where its row count and encoder match), and of its metadata
+    columns where it has any."""
     import hashlib
 
     digest = hashlib.sha256(np.ascontiguousarray(traj, np.float32).tobytes()).hexdigest()
-    return {
+    meta = _metadata_digest(metadata)
+    extra = {} if meta is None else {"metadata_sha256": meta}
+    return extra | {
         "source": source,
         "component": component,
         "start": int(start),
@@ -168,16 +187,18 @@ def build_shard(
     spec: dict,
     out: str,
     storage_options: dict | None = None,
+    metadata: dict[str, np.ndarray] | None = None,
 ) -> dict:
-    """Encode rows ``start:stop`` of the zarr array ``source`` and save them as shard ``out``,
-    its provenance beside it (``<shard>.source.json``, written after the shard). Idempotent: a
-    complete shard whose provenance matches (same source, rows, encoder and row digest) is
-    kept; any other (stale, damaged, half-written by a killed worker) is rebuilt."""
+    """Encode rows ``start:stop`` of the zarr array ``source`` and save them as shard ``out``
+    (with ``metadata``, the columns of those rows), its provenance beside it
+    (``<shard>.source.json``, written after the shard). Idempotent: a complete shard whose
+    provenance matches (same source, rows, encoder, row and metadata digests) is kept; any
+    other (stale, damaged, half-written by a killed worker) is rebuilt."""
 
     name = out.rstrip("/").rsplit("/", 1)[-1]
     arr = _open_source(source, component, storage_options)
     traj = np.asarray(arr[start:stop], dtype=np.float32)
-    prov = shard_provenance(source, component, start, stop, traj, spec["fingerprint"])
+    prov = shard_provenance(source, component, start, stop, traj, spec["fingerprint"], metadata)
     record = {"path": name, "start": start, "stop": stop, "rows_sha256": prov["rows_sha256"]}
     if exists(out, storage_options) and exists(_provenance_path(out), storage_options):
         try:
@@ -188,7 +209,9 @@ def build_shard(
         except Exception:  # noqa: BLE001 - a damaged or foreign shard is rebuilt below
             pass
     enc = encoder_from_spec(spec)
-    mem = TrajectoryMemory.build(traj, enc, ids=np.arange(start, stop, dtype=np.int64), progress=False)
+    mem = TrajectoryMemory.build(
+        traj, enc, ids=np.arange(start, stop, dtype=np.int64), metadata=metadata, progress=False
+    )
     # atomic: no shard or a complete one; a stale shard of this root is replaced on purpose
     mem.save(out, storage_options=storage_options, overwrite=True)
     _write_atomic(_provenance_path(out), json.dumps(prov, indent=1), storage_options)
@@ -212,11 +235,17 @@ def build_sharded(
     client: Any = None,
     component: str | None = None,
     storage_options: dict | None = None,
+    metadata: dict[str, Any] | None = None,
 ) -> BuildReport:
     """Build a sharded memory in ``root`` from the zarr array ``source`` (``(N, T, 2|3)``,
     optionally ``component`` inside a group), ``shard_rows`` rows per shard, on ``client``
     (a ``dask.distributed.Client``) or in this process. Ids are the global row numbers.
-    ``source`` and ``root`` are local paths or fsspec URLs (``storage_options`` for both)."""
+    ``metadata`` maps column names to ``(N,)`` arrays (``log``, ``source``, ``t`` …, as for
+    :meth:`TrajectoryMemory.build`); each shard keeps the columns of its rows, so a sharded
+    search excludes by them like a single memory. ``source`` and ``root`` are local paths or
+    fsspec URLs (``storage_options`` for both)."""
+    from ._validate import as_metadata
+
     if isinstance(shard_rows, bool) or not isinstance(shard_rows, int) or shard_rows < 1:
         raise ConfigError(f"shard_rows must be a positive integer, got {shard_rows!r}")
     source, root = str(source), str(root)
@@ -224,13 +253,18 @@ def build_sharded(
     if arr.ndim != 3 or arr.shape[2] not in (2, 3):
         raise ConfigError(f"{source!r} must hold trajectories (N, T, 2|3), got shape {arr.shape}")
     n = int(arr.shape[0])
+    meta = as_metadata(metadata, n) if metadata else {}
     if not is_url(root):
         Path(root).mkdir(parents=True, exist_ok=True)
     spec = encoder_spec(encoder)
     ranges = [(s, min(n, s + shard_rows)) for s in range(0, n, shard_rows)]
     args = [(source, component, s, e, spec, join(root, _shard_name(i))) for i, (s, e) in enumerate(ranges)]
+
+    def cols(a: tuple) -> dict[str, np.ndarray] | None:
+        return {c: v[a[2] : a[3]] for c, v in meta.items()} or None
+
     if client is None:
-        results = [build_shard(*a, storage_options) for a in args]
+        results = [build_shard(*a, storage_options, cols(a)) for a in args]
     else:
         futures = [
             client.submit(
@@ -242,6 +276,7 @@ def build_sharded(
                 spec,  # inside each task, not scattered: scattered data dies with its workers
                 a[5],
                 storage_options,
+                cols(a),
                 # a fresh key per build: a rerun on the same client runs afresh instead of
                 # replaying the result (or the error) of a build before it
                 key=f"trajmem-shard-{a[5]}-{a[2]}-{uuid.uuid4().hex}",
@@ -329,6 +364,15 @@ def search_shard(
     return replace(res, rows=rows)
 
 
+def shard_column_values(
+    path: str, fingerprint: str, columns: Sequence[str], storage_options: dict | None = None
+) -> dict[str, np.ndarray]:
+    """The sorted unique values of metadata ``columns`` of one shard (a column the shard lacks
+    is left out)."""
+    mem = _load_shard(path, fingerprint, storage_options)
+    return {c: np.unique(mem.metadata[c]) for c in columns if c in mem.metadata}
+
+
 class ShardedMemory:
     """The search side of a sharded memory; the same ``search`` API as a single memory."""
 
@@ -346,6 +390,39 @@ class ShardedMemory:
         self.fingerprint = manifest["fingerprint"]
         self.shards = manifest["shards"]
         self._latent: tuple[tuple[int, int], str] | None = None
+        self._column_values: dict[str, np.ndarray] = {}
+
+    def __repr__(self) -> str:
+        latent = self.manifest.get("latent_shape")
+        shape = f", latent {latent[0]}x{latent[1]}" if latent else ""
+        where = "local" if self.client is None else "on Dask"
+        return (
+            f"ShardedMemory({len(self):,} trajectories in {len(self.shards)} shards at {self.root!r}"
+            f"{shape}, encoder {self.manifest.get('encoder', {}).get('class', '?')}, "
+            f"fingerprint {str(self.fingerprint)[:12]}…, {where})"
+        )
+
+    def column_values(self, column: str) -> np.ndarray:
+        """The sorted unique values of metadata ``column`` over every shard (cached; read on the
+        workers that hold the shards)."""
+        if column not in self._column_values:
+            args = [(join(self.root, s["path"]), self.fingerprint, [column]) for s in self.shards]
+            if self.client is None:
+                parts = [shard_column_values(*a, self.storage_options) for a in args]
+            else:
+                futs = [
+                    self.client.submit(shard_column_values, *a, self.storage_options, pure=False)
+                    for a in args
+                ]
+                parts = self.client.gather(futs)
+            found = [p[column] for p in parts if column in p]
+            if not found:
+                raise MetadataError(
+                    f"cannot exclude by {column!r}: the shards have no such metadata column "
+                    f"(columns: {self.metadata_columns}; use 'ids' for memory ids)"
+                )
+            self._column_values[column] = np.unique(np.concatenate(found))
+        return self._column_values[column]
 
     @classmethod
     def open(
@@ -418,6 +495,7 @@ class ShardedMemory:
         k = check_k(k, len(self))
         if exclude is not None and not isinstance(exclude, dict):
             raise ConfigError(f"exclude must be a mapping, got {type(exclude).__name__}")
+        check_exclusion_values(exclude, self.column_values)
         args = [
             (join(self.root, s["path"]), self.fingerprint, int(s["start"]), q32, int(k), exclude)
             for s in self.shards

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +34,7 @@ FUTURE_STEPS = 40  # t .. t+4 s
 _MARGIN = 0.9  # fraction of each comfort bound the generator aims to stay within
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class SynthSet:
     """Generated scenes. Shapes: ``future (N, 8, 3)``, ``history (N, 4, 3)`` (t−1.5 … t, the
     last is the origin), ``speed (N,)`` m/s, ``acceleration (N,)`` m/s², ``command (N, 4)``
@@ -49,6 +50,26 @@ class SynthSet:
 
     def __len__(self) -> int:
         return len(self.future)
+
+    def windows(self) -> Any:
+        """These scenes as :class:`trajmem.data.Windows` (source ``"synth"``, ``t`` = 0), e.g.
+        for :func:`trajmem.data.save_windows` and the command line's ``--data``."""
+        from .data.windows import Windows
+
+        n = len(self)
+        return Windows(
+            future=self.future,
+            history=self.history,
+            speed=self.speed,
+            source=np.full(n, "synth"),
+            log=self.log,
+            t=np.zeros(n),
+        )
+
+    def __repr__(self) -> str:
+        kinds, counts = np.unique(self.scenario, return_counts=True)
+        mix = ", ".join(f"{k} {c}" for k, c in zip(kinds.tolist(), counts.tolist()))
+        return f"SynthSet({len(self):,} scenes, {len(set(self.log.tolist())):,} logs; {mix})"
 
 
 def _profiles(kind: str, n: int, rng: np.random.Generator, t: np.ndarray):
@@ -204,7 +225,9 @@ def generate(
     future = np.stack([ex[:, fut_idx], ey[:, fut_idx], eh[:, fut_idx]], axis=-1).astype(np.float32)
     history = np.stack([ex[:, hist_idx], ey[:, hist_idx], eh[:, hist_idx]], axis=-1).astype(np.float32)
     acc_now = np.asarray(np.gradient(v, SIM_DT, axis=1))[:, i0]
-    logs = np.array([f"synth-{i // max(int(windows_per_log), 1):05d}" for i in range(n)])
+    # the seed is part of the log's name: sets of two seeds never share a log identity, so
+    # exclude={"log": ...} between them excludes nothing that is not the query's own
+    logs = np.array([f"synth-{seed}-{i // max(int(windows_per_log), 1):05d}" for i in range(n)])
     return SynthSet(
         future=future,
         history=history,

@@ -373,7 +373,12 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--scenes", type=int, required=True, help="scenes per environment (seeds SEED..SEED+N-1)")
     sm.add_argument("--seed", type=int, default=0, help="first seed (the split by seed follows it)")
     sm.add_argument("--duration", type=float, default=20.0, help="seconds per scene (10 Hz)")
-    sm.add_argument("--out", default=None, help="default: $TRAJMEM_CACHE/sim/<env>")
+    sm.add_argument(
+        "--out",
+        default=None,
+        help="directory to write into, one folder per environment: OUT/<env>/scene-*.npz "
+        "(default: $TRAJMEM_CACHE/sim/<env>)",
+    )
 
     sm.set_defaults(func=cmd_sim)
     rd = sub.add_parser(
@@ -420,8 +425,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run("trajmem-models", args)
+    parser = build_parser()
+    if not (sys.argv[1:] if argv is None else argv):
+        parser.print_help()  # a bare ``trajmem-models``: what it can do
+        return 0
+    return run("trajmem-models", parser.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -7,13 +7,14 @@ the retrieval ranking decides; without a gate nothing is masked (docs/convention
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 import trajmem
-from trajmem.errors import ConfigError
+from trajmem.errors import ConfigError, ExclusionWarning
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,7 +73,11 @@ class RetrievalPlanner:
         col = self.exclude_column
         if col is not None and col in self.memory.metadata and getattr(batch, col, None) is not None:
             exclude = {col: np.asarray(getattr(batch, col))}
-        res = self.memory.search(query, self.k, exclude=exclude)
+        with warnings.catch_warnings():
+            # the own log is excluded where the memory holds it; a held-out scene's log that the
+            # memory does not hold is the planner's normal case, not a mistake to warn about
+            warnings.simplefilter("ignore", ExclusionWarning)
+            res = self.memory.search(query, self.k, exclude=exclude)
         if (self.scorer is not None or self.gate is not None) and context is None:
             raise ConfigError("a planner with a scorer or a gate needs the scene context")
         scores = res.scores.astype(np.float64) if self.scorer is None else self.scorer.score(res, context)

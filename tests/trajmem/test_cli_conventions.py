@@ -109,7 +109,8 @@ def test_queries_that_are_memory_rows_without_a_log_column_are_named(memory_with
     d = memory_with_logs
     assert main(["build", str(d / "t.h5"), "--data", str(d / "traj.npz"), "--quiet"]) == 0
     capsys.readouterr()
-    assert main(["search", str(d / "t.h5"), "--data", str(d / "traj.npz"), "--k", "3", "--limit", "4"]) == 0
+    args = ["search", str(d / "t.h5"), "--data", str(d / "traj.npz"), "--k", "3", "--limit", "4"]
+    assert main([*args, "--producer", "oracle"]) == 0
     assert "4 of 4 queries are rows of the memory" in capsys.readouterr().err
 
 

@@ -24,7 +24,8 @@ def q(n=2):
 
 def test_all_errors_are_trajmem_errors():
     for name in E.__all__:
-        assert issubclass(getattr(E, name), E.TrajmemError)
+        cls = getattr(E, name)
+        assert issubclass(cls, E.TrajmemError) or issubclass(cls, UserWarning)
 
 
 @pytest.mark.parametrize(

@@ -201,8 +201,8 @@ def test_build_takes_the_field_formats_directly(tmp_path, capsys, parquet):
     report = json.loads(capsys.readouterr().out)
     mem = trajmem.TrajectoryMemory.load(out)
     assert report["n"] == len(mem) == len(from_scenarionet(SCENARIONET, progress=False))
-    assert set(mem.metadata["log"]) == {f"scenarionet/nuscenes/{r}" for r in sorted(p.stem[-10:] for p in
-                                         SCENARIONET.glob("*.pkl"))}  # fmt: skip
+    assert set(mem.metadata["log"]) == {p.stem[-10:] for p in SCENARIONET.glob("*.pkl")}  # Windows.log
+    assert set(mem.metadata["source"]) == {"scenarionet/nuscenes"}
     av = tmp_path / "av2.h5"
     assert (
         main(["build", str(av), "--av2", str(AV2), "--split", "all", "--tracks", "vehicles", "--quiet"]) == 0

@@ -289,8 +289,8 @@ def test_memory_from_navsim_scenes(scenes, monkeypatch):
     np.testing.assert_array_equal(w2.future, w.future)
     mem = trajmem.TrajectoryMemory.build(w2.future, trajmem.encoders.FourierEncoder(), metadata=w2.metadata())
     res = mem.search(trajmem.Query(trajmem.encoders.FourierEncoder().encode(w2.future), mem.fingerprint), 1,
-                     exclude={"log": w2.log_keys})  # fmt: skip
-    assert not (mem.metadata["log"][res.ids[:, 0]] == w2.log_keys).any()
+                     exclude={"log": w2.log})  # fmt: skip
+    assert not (mem.metadata["log"][res.ids[:, 0]] == w2.log).any()
 
 
 def test_label_command_with_navsims_scorer(tmp_path, capsys):

@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 _WRITES: dict[str, tuple[str, ...]] = {
     "build": ("output",),
+    "synth": ("output",),
     "search": ("out",),
     "dedup": ("output",),
     "vocab": ("output",),
@@ -56,6 +57,9 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    if not (sys.argv[1:] if argv is None else argv):
+        parser.print_help()  # a bare ``trajmem``: what it can do
+        return 0
     args = parser.parse_args(argv)
     if getattr(args, "command", None) == "bench" and args.batch is None:
         args.batch = [1, 64]

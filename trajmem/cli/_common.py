@@ -57,83 +57,174 @@ def data_name(args: Any) -> str:
 
 
 def read_data(args: Any) -> Windows:
-    """The windows of the command's input (:func:`add_data_args`), ``args.split`` applied."""
+    """The windows of the command's input (:func:`add_data_args`), ``args.split`` applied (a
+    note on stderr says what the split held out)."""
     if args.data:
-        return read_scenes(args.data, args.split, hz=args.hz)
-    progress = not getattr(args, "quiet", False)
-    if args.scenarionet:
-        from ..data import from_scenarionet
-
-        w = from_scenarionet(args.scenarionet, tracks=args.tracks, progress=progress)
+        w = read_scenes(args.data, "all", hz=args.hz)
+        if not w.has_history or args.split == "all":
+            return w  # bare trajectories: every row its own log, nothing to split
     else:
-        from ..data.av2 import from_av2
+        progress = not getattr(args, "quiet", False)
+        if args.scenarionet:
+            from ..data import from_scenarionet
 
-        w = from_av2(args.av2, tracks=args.tracks, progress=progress)
-    if args.split == "all":
-        return w
-    tr, te = split_by_log(w.log_keys, groups=w.source, seed=42)
+            w = from_scenarionet(args.scenarionet, tracks=args.tracks, progress=progress)
+        else:
+            from ..data.av2 import from_av2
+
+            w = from_av2(args.av2, tracks=args.tracks, progress=progress)
+        if args.split == "all":
+            return w
+    tr, te = split_by_log(w, seed=42)
     part = tr if args.split == "train" else te
     if not len(part):
-        raise EmptyInputError(
-            f"{data_name(args)} holds {len(set(w.log.tolist()))} scenario(s): the split by log leaves "
-            f"no {args.split} part; pass --split all"
+        own = (
+            " (and, to query a memory of these same scenarios, --no-exclude-own-log)"
+            if getattr(args, "command", "") in ("search", "stats", "coverage")
+            else ""
         )
+        raise EmptyInputError(
+            f"{data_name(args)} holds {len(set(w.log_keys.tolist()))} log(s): the split by log leaves "
+            f"no {args.split} part; pass --split all{own}"
+        )
+    split_note(args, w, part)
     return w.subset(part)
 
 
-#: where a missing module comes from: the extra that installs it
-EXTRA_OF = {
-    "torch": "torch",
-    "safetensors": "torch",
-    "sklearn": "reduced",
-    "matplotlib": "plots",
-    "faiss": "faiss",
-    "shapely": "models",
-    "scipy": "models",
-    "transformers": "models",
-    "highway_env": "sim",
-    "gymnasium": "sim",
-    "av2": "av2",
+def own_logs(scenes: Windows, column: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """The scenes' log identities in the spelling of a memory's ``log`` ``column`` and which
+    scenes' logs the memory holds: ``(values or None, shared (B,) bool)``. ``Windows.log`` is
+    what memories hold; memories written before that hold ``source/log``, and are matched in
+    that spelling. ``values`` is ``None`` when no scene's log is in the memory."""
+    known = np.unique(np.asarray(column).astype(str))
+    for values in (scenes.log.astype(str), scenes.log_keys):
+        shared = np.isin(values, known)
+        if shared.any():
+            return values, shared
+    return None, np.zeros(len(scenes), bool)
+
+
+def split_note(args: Any, w: Windows, part: np.ndarray) -> None:
+    """Say on stderr what a train/test split by log held out (not with --quiet / --json)."""
+    import sys
+
+    if getattr(args, "quiet", False) or getattr(args, "json", False):
+        return
+    logs = set(w.log_keys.tolist())
+    kept = set(w.log_keys[part].tolist())
+    print(
+        f"trajmem {args.command}: {args.split} split: {len(kept):,} of {len(logs):,} logs, "
+        f"{len(w) - len(part):,} windows held out (--split all for every window)",
+        file=sys.stderr,
+    )
+
+
+#: the distribution that installs an importable module (where the two names differ or a
+#: missing module cannot be looked up: it is not installed)
+DISTRIBUTION_OF = {
+    "sklearn": "scikit-learn",
+    "faiss": "faiss-cpu",
+    "highway_env": "highway-env",
     "distributed": "dask",
-    "dask": "dask",
-    "fsspec": "dask",
+    "pytorch_lightning": "pytorch-lightning",
+    "cv2": "opencv-python-headless",
+    "PIL": "pillow",
+    "yaml": "pyyaml",
 }
+
+#: extras tried first for a missing module, by command (the extra the command is made for)
+COMMAND_EXTRA = {"sim": "sim", "demo": "plots"}
+
+
+def _requirement_name(req: str) -> tuple[str, str | None]:
+    """``("name", extra or None)`` of a ``Requires-Dist`` line (``name[x]>=1; extra == "e"``)."""
+    import re
+
+    spec, _, marker = req.partition(";")
+    m = re.match(r"\s*([A-Za-z0-9_.\-]+)(\[([^\]]*)\])?", spec)
+    name = m.group(1).lower().replace("_", "-") if m else spec.strip().lower()
+    em = re.search(r"extra\s*==\s*[\'\"]([^\'\"]+)[\'\"]", marker)
+    inner = m.group(3) if m and m.group(3) else None
+    return (f"{name}[{inner}]" if inner else name), (em.group(1) if em else None)
+
+
+def extras_with(distribution: str) -> list[str]:
+    """The extras of the installed ``trajmem`` whose requirements (followed through
+    ``trajmem[...]`` references) contain ``distribution``, smallest first; ``[]`` when the
+    metadata cannot be read."""
+    from importlib import metadata
+
+    try:
+        reqs = metadata.requires("trajmem") or []
+    except metadata.PackageNotFoundError:
+        return []
+    direct: dict[str, set[str]] = {}
+    for r in reqs:
+        name, extra = _requirement_name(r)
+        if extra is not None:
+            direct.setdefault(extra, set()).add(name)
+
+    def closure(extra: str, seen: frozenset[str] = frozenset()) -> set[str]:
+        out: set[str] = set()
+        for name in direct.get(extra, ()):
+            if name.startswith("trajmem[") and name[8:-1] not in seen:
+                for sub in name[8:-1].split(","):
+                    out |= closure(sub.strip(), seen | {extra})
+            else:
+                out.add(name.split("[")[0])
+        return out
+
+    want = distribution.lower().replace("_", "-")
+    sizes = {e: closure(e) for e in direct}
+    return sorted((e for e, names in sizes.items() if want in names), key=lambda e: (len(sizes[e]), e))
+
+
+def extra_hint(module: str, command: str = "", prog: str = "trajmem") -> str | None:
+    """The extra to install for a missing top-level ``module``: the command's own extra where it
+    holds the module (``trajmem-models`` commands: ``models``, ``sim`` for ``sim``), else the
+    smallest extra that does (read from the installed metadata)."""
+    dist = DISTRIBUTION_OF.get(module, module)
+    extras = extras_with(dist)
+    if not extras:
+        return None
+    own = COMMAND_EXTRA.get(command) or ("models" if prog == "trajmem-models" else None)
+    return own if own in extras else extras[0]
 
 
 def run(prog: str, args: argparse.Namespace, before: Callable[[], None] | None = None) -> int:
     """Run ``args.func(args)``: errors are one line on stderr with exit code 2 (a missing
-    optional package names the extra to install; ``TRAJMEM_DEBUG=1`` shows the traceback),
-    Ctrl-C exits 130."""
+    optional package names the extra to install; ``TRAJMEM_DEBUG=1`` prints the traceback of
+    every error before that line), Ctrl-C exits 130."""
     import os
     import sys
+    import traceback
 
     from ..errors import TrajmemError
+
+    def fail(text: str) -> int:
+        if os.environ.get("TRAJMEM_DEBUG"):
+            traceback.print_exc()
+        print(f"{prog} {args.command}: error: {text}", file=sys.stderr)
+        return 2
 
     try:
         if before is not None:
             before()
         return int(args.func(args) or 0)
     except TrajmemError as exc:
-        print(f"{prog} {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return fail(str(exc))
     except KeyboardInterrupt:
         print(f"{prog} {args.command}: interrupted", file=sys.stderr)
         return 130
     except ImportError as exc:
-        if os.environ.get("TRAJMEM_DEBUG"):
-            raise
         top = (getattr(exc, "name", None) or str(exc)).split(".")[0]
-        extra = EXTRA_OF.get(top)
+        extra = extra_hint(top, str(getattr(args, "command", "")), prog)
         hint = f": pip install 'trajmem[{extra}]'" if extra else ""
-        print(f"{prog} {args.command}: error: {top} is not installed{hint}", file=sys.stderr)
-        return 2
+        return fail(f"{top} is not installed{hint}")
     except Exception as exc:  # one line, never a traceback (TRAJMEM_DEBUG=1 shows it)
-        if os.environ.get("TRAJMEM_DEBUG"):
-            raise
         detail = f"{os.strerror(exc.errno)}: " if isinstance(exc, OSError) and exc.errno else ""
         msg = " ".join(str(exc).split()) or type(exc).__name__
-        print(f"{prog} {args.command}: error: {detail}{msg} ({type(exc).__name__})", file=sys.stderr)
-        return 2
+        return fail(f"{detail}{msg} ({type(exc).__name__})")
 
 
 def table(report: dict[str, Any]) -> str:
@@ -157,13 +248,31 @@ def table(report: dict[str, Any]) -> str:
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults shown once: not where the help already says its default, not for a required
+    option or a positional, not for a flag (``False``) or an unset option (``None``)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (
+            "default" in text
+            or action.required
+            or not action.option_strings
+            or action.default in (None, False, argparse.SUPPRESS)
+            or isinstance(action, argparse._StoreTrueAction)
+        ):
+            return text
+        return super()._get_help_string(action) or text
+
+
 def finish_parser(parser: argparse.ArgumentParser, sub: Any) -> None:
-    """What every command gets: its help line as its description, defaults shown in ``--help``,
-    and ``--json`` / ``--quiet`` wherever it prints (added where a command lacks them)."""
+    """What every command gets: its help line as its description, defaults shown once in
+    ``--help`` (:class:`HelpFormatter`), and ``--json`` / ``--quiet`` wherever it prints (added
+    where a command lacks them)."""
     helps = {a.dest: a.help for a in sub._choices_actions}
-    parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    parser.formatter_class = HelpFormatter
     for name, sp in sub.choices.items():
-        sp.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+        sp.formatter_class = HelpFormatter
         if not sp.description:
             sp.description = helps.get(name)
         have = {o for a in sp._actions for o in a.option_strings}

@@ -52,7 +52,7 @@ def _demo_scenes(args):
 def cmd_demo(args: Any) -> int:
     from .._optional import require
     from ..memory import TrajectoryMemory
-    from ..plots import plot_candidates_bev, plot_min_ade_vs_k
+    from ..plots import plot_bev_panels, plot_min_ade_vs_k
 
     require("matplotlib", "plots", "trajmem demo (it draws its results)")  # said before any work
     from ..producers import ConstantVelocityProducer, OracleProducer
@@ -88,15 +88,21 @@ def cmd_demo(args: Any) -> int:
         results[producer.name] = res
     plots = {"min_ade_vs_k": str(out_dir / "min_ade_vs_k.png"), "bev": str(out_dir / "candidates_bev.png")}
     plot_min_ade_vs_k(curves, plots["min_ade_vs_k"], title=f"minADE@K, {args.encoder} keys")
-    res = results["oracle"]
-    plot_candidates_bev(
-        res.trajectories[0][: min(k, 50)],
-        scenes.future[0],
+    drawn = min(k, 50)
+    plot_bev_panels(
+        [
+            {
+                "candidates": results[name].trajectories[0][:drawn],
+                "ground_truth": scenes.future[0],
+                "chosen": results[name].trajectories[0][0],
+                "history": scenes.history[0],
+                "k_searched": k,
+                "title": f"{name.replace('_', ' ')} query: best {drawn} of top-{k}",
+            }
+            for name in ("oracle", "constant_velocity")
+        ],
         plots["bev"],
-        chosen=res.trajectories[0][0],
-        history=scenes.history[0],
-        k_searched=k,
-        title=f"scene 0: oracle query, {min(k, 50)} best of the top-{k} drawn",
+        title="scene 0: what each query retrieves (chosen = rank 1)",
     )
     report["plots"] = plots
     (out_dir / "demo.json").write_text(json.dumps(report, indent=2))
@@ -117,7 +123,26 @@ def cmd_demo(args: Any) -> int:
     return 0
 
 
+def cmd_synth(args: Any) -> int:
+    from .. import synth
+    from ..data import save_windows
+
+    s = synth.generate(args.n, seed=args.seed)
+    save_windows(args.output, s.windows())
+    report = {"output": args.output, "n": len(s), "logs": len(set(s.log.tolist())), "seed": args.seed}
+    text = f"wrote {args.output}: {len(s):,} generated windows in {report['logs']:,} logs (seed {args.seed})"
+    print(json.dumps(report, indent=2) if args.json else text)
+    return 0
+
+
 def register(sub: Any) -> None:
+    g = sub.add_parser(
+        "synth", help="write generated scenes (trajmem.synth) as a windows .npz for --data (no data needed)"
+    )
+    g.add_argument("output", help="windows file to write (.npz)")
+    g.add_argument("--n", type=int, default=5000, help="number of windows")
+    g.add_argument("--seed", type=int, default=42, help="generator seed (part of every log name)")
+    g.set_defaults(func=cmd_synth)
     d = sub.add_parser("demo", help="build a memory, query it with held-out scenes, print statistics")
     d.add_argument(
         "--data",

@@ -15,7 +15,7 @@ from ..encoders import by_name
 from ..errors import ConfigError, TrajmemError
 from ..producers import PRODUCERS
 from ..producers import by_name as producer_by_name
-from ._common import add_data_args, dask_client, data_name, memory_encoder, read_data
+from ._common import add_data_args, dask_client, data_name, memory_encoder, own_logs, read_data
 
 
 def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
@@ -39,7 +39,14 @@ def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
         )
         arr[:] = scenes.future
     with dask_client(args.dask) as client:
-        rep = build_sharded(src, enc, root, shard_rows=args.shard_rows, client=client)
+        rep = build_sharded(
+            src,
+            enc,
+            root,
+            shard_rows=args.shard_rows,
+            client=client,
+            metadata=_build_metadata(args, scenes)[0],
+        )
     info = {
         "output": root,
         "n": rep.rows,
@@ -57,10 +64,25 @@ def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
     return 0
 
 
+def _build_metadata(args: Any, scenes: Any) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """The metadata columns (and duplicate counts) a memory built from ``scenes`` keeps: the
+    windows' ``source``/``log``/``t`` (``track``), or a trajectory set's provenance columns."""
+    if args.data and Path(args.data).suffix == ".npz" and is_trajectory_set(Path(args.data)):
+        # provenance of dedup / vocab / augment sets travels as metadata (counts as counts)
+        with np.load(args.data, allow_pickle=False) as z:
+            n = len(scenes.future)
+            extra = {k: z[k] for k in z.files if k != "trajectories" and z[k].shape == (n,)}
+        counts = extra.pop("counts", None)
+        return {"source": scenes.source, **extra}, counts
+    return scenes.metadata(), None
+
+
 def cmd_build(args: Any) -> int:
     from ..errors import ConcurrentWriteError
     from ..memory import TrajectoryMemory
 
+    scenes = read_data(args)  # the input first: a bad input is named before the output
+    enc = by_name(args.encoder)
     if not args.dask and not args.overwrite and Path(args.output).exists():
         try:
             TrajectoryMemory.inspect(args.output)
@@ -70,19 +92,9 @@ def cmd_build(args: Any) -> int:
             raise ConcurrentWriteError(
                 f"{args.output!r} already holds a memory; pass --overwrite to replace it"
             )
-    scenes = read_data(args)
-    enc = by_name(args.encoder)
     if args.dask:
         return cmd_build_sharded(args, scenes, enc)
-    meta = scenes.metadata()
-    counts = None
-    if args.data and Path(args.data).suffix == ".npz" and is_trajectory_set(Path(args.data)):
-        # provenance of dedup / vocab / augment sets travels as metadata (counts as counts)
-        with np.load(args.data, allow_pickle=False) as z:
-            n = len(scenes.future)
-            extra = {k: z[k] for k in z.files if k != "trajectories" and z[k].shape == (n,)}
-        counts = extra.pop("counts", None)
-        meta = {"source": scenes.source, **extra}
+    meta, counts = _build_metadata(args, scenes)
     if counts is not None and args.dedup is None:
         mem = TrajectoryMemory.from_keys(
             enc.encode(scenes.future),
@@ -118,19 +130,21 @@ def _warn(args: Any, text: str) -> None:
     print(f"trajmem {args.command}: warning: {text}", file=sys.stderr)
 
 
-def _check_own_rows(args: Any, mem: Any, scenes: Any, exclude: Any) -> None:
+def _check_own_rows(args: Any, mem: Any, scenes: Any, exclude: Any, logs: np.ndarray | None) -> None:
     """Warn when the queries' own trajectories can be retrieved: their logs are in the memory
     and not excluded, or (without a log column) their futures are rows of the memory."""
-    if exclude is not None:
+    if exclude is not None or args.quiet:
         return
-    if "log" in mem.metadata:
-        shared = np.isin(scenes.log_keys, np.asarray(mem.metadata["log"]).astype(str))
+    if logs is not None:
+        _, shared = own_logs(scenes, logs)
         if shared.any():
             _warn(
                 args,
                 f"{int(shared.sum())} of {len(scenes)} queries come from logs in the memory "
                 "and --no-exclude-own-log lets them retrieve themselves (minADE then measures recall)",
             )
+        return
+    if mem is None:
         return
     rows = np.ascontiguousarray(np.asarray(mem.trajectories, np.float32)).reshape(len(mem), -1)
     q = np.ascontiguousarray(scenes.future.astype(np.float32)).reshape(len(scenes), -1)
@@ -144,6 +158,15 @@ def _check_own_rows(args: Any, mem: Any, scenes: Any, exclude: Any) -> None:
             f"{int(same.sum())} of {len(scenes)} queries are rows of the memory (it has no log "
             "column to exclude them by): they retrieve themselves",
         )
+
+
+def _own_log_exclusion(args: Any, scenes: Any, logs: np.ndarray | None) -> dict | None:
+    """``{"log": ...}`` excluding each query's own log (in the memory's spelling) where the
+    memory holds it and ``--exclude-own-log`` is on; else ``None``."""
+    if not args.exclude_own_log or logs is None:
+        return None
+    values, _ = own_logs(scenes, logs)
+    return None if values is None else {"log": values}
 
 
 def _run_queries(args):
@@ -165,8 +188,9 @@ def _run_queries(args):
             sm = ShardedMemory.open(args.memory, client=client)
             enc = by_name(args.encoder) if args.encoder else from_config(sm.manifest["encoder"])
             query = producer_by_name(args.producer, enc, None).produce(scenes)
-            own = args.exclude_own_log and "log" in sm.metadata_columns
-            exclude = {"log": scenes.log_keys} if own else None
+            logs = sm.column_values("log") if "log" in sm.metadata_columns else None
+            exclude = _own_log_exclusion(args, scenes, logs)
+            _check_own_rows(args, None, scenes, exclude, logs)
             return sm, scenes, sm.search(query, args.k, exclude=exclude)
         finally:
             if client is not None:
@@ -174,9 +198,9 @@ def _run_queries(args):
     mem = TrajectoryMemory.load(args.memory)
     enc = memory_encoder(mem, args.encoder)
     query = producer_by_name(args.producer, enc, mem).produce(scenes)
-    exclude = {"log": scenes.log_keys} if args.exclude_own_log and "log" in mem.metadata else None
-    if not args.quiet:
-        _check_own_rows(args, mem, scenes, exclude)
+    logs = mem.metadata["log"] if "log" in mem.metadata else None
+    exclude = _own_log_exclusion(args, scenes, logs)
+    _check_own_rows(args, mem, scenes, exclude, logs)
     return mem, scenes, mem.search(query, args.k, exclude=exclude)
 
 
@@ -214,10 +238,62 @@ def cmd_stats(args: Any) -> int:
     return 0
 
 
-def cmd_info(args: Any) -> int:
+def _info_sharded(args: Any) -> int:
+    """``info`` of a sharded memory: its manifest and shard 0's header (no keys are read)."""
     from ..index.kernels import status as kernel_status
+    from ..sharded import ShardedMemory, join
     from ..storage import inspect
 
+    sm = ShardedMemory.open(args.path)
+    first = inspect(join(sm.root, sm.shards[0]["path"])) if sm.shards else None
+    rows_per = [int(s["stop"]) - int(s["start"]) for s in sm.shards]
+    lat = sm.manifest.get("latent_shape") or (first.latent_shape if first else (0, 0))
+    report = {
+        "path": sm.root,
+        "container": "sharded",
+        "format_version": sm.manifest.get("version"),
+        "n": len(sm),
+        "shards": len(sm.shards),
+        "rows_per_shard": [min(rows_per, default=0), max(rows_per, default=0)],
+        "latent_shape": list(lat),
+        "dim": int(lat[0]) * int(lat[1]),
+        "normalization": sm.manifest.get("normalization") or (first.normalization if first else None),
+        "encoder": sm.manifest.get("encoder"),
+        "fingerprint": sm.fingerprint,
+        "metadata_columns": sm.metadata_columns,
+        "key_dtype": first.key_dtype if first else None,
+        "rescore_kernel": kernel_status(),
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    rows = [
+        ("path", sm.root),
+        ("container", f"sharded: {len(sm.shards)} zarr shards (manifest version {report['format_version']})"),
+        (
+            "trajectories",
+            f"{len(sm):,} ({report['rows_per_shard'][0]:,}–{report['rows_per_shard'][1]:,} a shard)",
+        ),
+        ("keys", f"{len(sm):,} x {report['dim']:,} {report['key_dtype']} (latent {lat[0]} x {lat[1]})"),
+        ("normalization", str(report["normalization"])),
+        ("encoder", (report["encoder"] or {}).get("class", "unknown")),
+        ("fingerprint", sm.fingerprint),
+        ("metadata", ", ".join(sm.metadata_columns) or "-"),
+        ("re-score kernel", kernel_status()),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    return 0
+
+
+def cmd_info(args: Any) -> int:
+    from ..index.kernels import status as kernel_status
+    from ..sharded import is_sharded
+    from ..storage import inspect
+
+    if is_sharded(args.path):
+        return _info_sharded(args)
     info = inspect(args.path)
     if args.json:
         print(json.dumps({**info.as_dict(), "rescore_kernel": kernel_status()}, indent=2))
@@ -252,7 +328,7 @@ def cmd_info(args: Any) -> int:
 
 def register(sub: Any) -> None:
     i = sub.add_parser("info", help="describe a saved memory from its header (no keys are read)")
-    i.add_argument("path", help="a memory file (.h5, .hdf5) or store (.zarr)")
+    i.add_argument("path", help="a memory file (.h5, .hdf5), store (.zarr) or sharded memory directory")
     i.set_defaults(func=cmd_info)
     b = sub.add_parser("build", help="encode trajectories and save a memory (.h5 or .zarr)")
     b.add_argument("output", help="memory file to write (.h5, .hdf5 or .zarr)")

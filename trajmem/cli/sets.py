@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..data import read_trajectories
 from ..encoders import by_name
 from ._common import add_data_args, data_name, read_data, transform_set
 
@@ -69,21 +69,62 @@ def cmd_augment(args: Any) -> int:
     return transform_set(args, work)
 
 
+def _candidates(path: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """The trajectories of a memory-like input and its ``log`` column where it has one: a saved
+    memory (.h5/.zarr), a windows file (train split) or a trajectory set (no logs)."""
+    from ..data import read_scenes
+
+    if Path(path).suffix in (".h5", ".hdf5", ".zarr"):
+        from ..memory import TrajectoryMemory
+
+        mem = TrajectoryMemory.load(path)
+        logs = mem.metadata.get("log")
+        return np.asarray(mem.trajectories), None if logs is None else np.asarray(logs).astype(str)
+    w = read_scenes(path, "train")
+    return w.future, (w.log.astype(str) if w.has_history else None)
+
+
 def cmd_coverage(args: Any) -> int:
+    import sys
+
     from tqdm.auto import tqdm
 
     from .._optional import require
     from .._progress import bar_disable
     from ..coverage import coverage_report
+    from ._common import own_logs
 
     if args.plot:
         require("matplotlib", "plots", "coverage --plot")  # said before any work
-    queries = read_data(args).future
+    scenes = read_data(args)
+    queries = scenes.future
     rows = []
     disable = bar_disable(not (args.quiet or args.json))
     for m in tqdm(args.memories, desc="coverage", disable=disable, leave=False):
-        traj = read_trajectories(m, "train")
-        rows.append({"memory": m, **coverage_report(traj, queries)})
+        traj, logs = _candidates(m)
+        kw: dict[str, Any] = {}
+        if logs is not None:
+            values, shared = own_logs(scenes, logs)
+            if values is not None and args.exclude_own_log:
+                kw = {"memory_logs": logs, "query_logs": values}
+            elif shared.any() and not args.quiet:
+                print(
+                    f"trajmem coverage: warning: {int(shared.sum())} of {len(scenes)} queries come from "
+                    f"logs in {m} and --no-exclude-own-log lets them match themselves",
+                    file=sys.stderr,
+                )
+        elif not args.quiet and len(traj) and traj.shape[1:] == queries.shape[1:]:
+            view = np.dtype((np.void, 4 * int(np.prod(traj.shape[1:]))))
+            flat = np.ascontiguousarray(traj, np.float32).reshape(len(traj), -1).view(view).ravel()
+            q = np.ascontiguousarray(queries, np.float32).reshape(len(queries), -1).view(view).ravel()
+            same = np.isin(q, flat)
+            if same.any():
+                print(
+                    f"trajmem coverage: warning: {int(same.sum())} of {len(scenes)} queries are rows of "
+                    f"{m} (it has no log column to exclude them by): they match themselves",
+                    file=sys.stderr,
+                )
+        rows.append({"memory": m, "own_log_excluded": bool(kw), **coverage_report(traj, queries, **kw)})
     if args.plot:
         from ..plots import plot_coverage_vs_size
 
@@ -131,5 +172,11 @@ def register(sub: Any) -> None:
     cv = sub.add_parser("coverage", help="nearest-memory ADE/FDE and coverage of held-out queries")
     cv.add_argument("memories", nargs="+", help="memories: .h5/.zarr, trajectory sets, windows (train split)")
     add_data_args(cv, split="test", what="the scenes whose logged futures are the queries")
+    cv.add_argument(
+        "--exclude-own-log",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="never count a memory row of the query's own log (needs a log column)",
+    )
     cv.add_argument("--plot", default=None, help="write coverage@1m against memory size to this PNG")
     cv.set_defaults(func=cmd_coverage)

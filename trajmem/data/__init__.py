@@ -15,7 +15,15 @@ from .navsim import (
 )
 from .recording import Recording, concat_windows, windows_of
 from .scenarionet import RestrictedUnpickler, from_scenarionet, read_scenarionet
-from .windows import FUTURE_OFFSETS, PAST_OFFSETS, Windows, load_windows, split_by_log, windows_from_log
+from .windows import (
+    FUTURE_OFFSETS,
+    PAST_OFFSETS,
+    Windows,
+    load_windows,
+    save_windows,
+    split_by_log,
+    windows_from_log,
+)
 
 __all__ = [
     "EVALUATION_SPLITS",
@@ -36,6 +44,7 @@ __all__ = [
     "read_scenarionet",
     "read_scenes",
     "read_trajectories",
+    "save_windows",
     "split_by_log",
     "subsample_vocabulary",
     "trajectory_scenes",

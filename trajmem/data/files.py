@@ -21,6 +21,7 @@ def trajectory_scenes(traj: np.ndarray, name: str) -> Windows:
         source=np.full(n, name),
         log=np.array([f"{name}/{i}" for i in range(n)]),
         t=np.zeros(n),
+        has_history=False,
     )
 
 
@@ -51,9 +52,15 @@ def read_scenes(path: str | Path, split: str = "all", *, seed: int = 42, hz: flo
             arr = np.load(p, allow_pickle=False)
         except Exception as exc:
             raise DataFileError(f"cannot read {path!r}: {exc}") from None
-        traj = (
-            from_navsim_poses(arr) if arr.ndim == 3 and arr.shape[1] == 8 else subsample_vocabulary(arr, hz)
-        )
+        if arr.ndim == 3 and arr.shape[1] == 8:
+            traj = from_navsim_poses(arr, f"{path!r}")
+        elif arr.ndim == 3 and arr.shape[1] > 8 and abs(arr.shape[1] / 8 - 0.5 * hz) < 1e-9:
+            traj = subsample_vocabulary(arr, hz, f"{path!r}")
+        else:
+            raise DataFileError(
+                f"{path!r} holds an array of shape {arr.shape}: a trajectories .npy is (N, 8, 3) poses "
+                f"at 0.5 s, or a vocabulary (N, {int(round(4 * hz))}, 3) at --hz {hz:g}"
+            )
         return trajectory_scenes(traj, p.stem)
     raise DataFileError(f"{path!r}: expected a windows .npz or a trajectories .npy")
 

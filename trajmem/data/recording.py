@@ -127,11 +127,14 @@ def windows_of(recordings: Iterable[Recording], *, tracks: str = "ego") -> Windo
 
 
 def concat_windows(parts: list[Windows]) -> Windows:
-    """The rows of several :class:`Windows` one after another (``track`` kept where every part
-    has one)."""
+    """The rows of several :class:`Windows` one after another (``track`` and ``past`` kept where
+    every part has one)."""
+    if not isinstance(parts, (list, tuple)) or not all(isinstance(p, Windows) for p in parts):
+        raise ConfigError("concat_windows needs a list of trajmem.data.Windows")
     if not parts:
         raise EmptyInputError("no windows to concatenate")
     tracks = [p.track for p in parts]
+    pasts = [p.past for p in parts]
     return Windows(
         future=np.concatenate([p.future for p in parts]),
         history=np.concatenate([p.history for p in parts]),
@@ -142,6 +145,8 @@ def concat_windows(parts: list[Windows]) -> Windows:
         track=None
         if any(t is None for t in tracks)
         else np.concatenate([np.asarray(t, str) for t in tracks]),
+        past=None if any(p is None for p in pasts) else np.concatenate(pasts),  # type: ignore[arg-type]
+        has_history=all(p.has_history for p in parts),
     )
 
 

@@ -8,18 +8,25 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, DataFileError, ShapeError
+from ..errors import ConfigError, DataFileError, MetadataError, ShapeError
 from ..trajectory import HORIZON
 
 _WINDOW_ARRAYS = ("past", "future", "speed", "source", "log", "t")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class Windows:
     """Ego windows. ``future (N, 8, 3)``, ``history (N, 4, 3)`` at t−1.5, t−1.0, t−0.5, t (the
     last is the origin of the ego frame), ``speed (N,)`` m/s, ``source``/``log`` ``(N,)``
     strings, ``t (N,)`` seconds from the start of the log; ``track (N,)`` strings (``"ego"`` or
-    an agent id) where the windows come from several tracks of a scene, else ``None``.
+    an agent id) where the windows come from several tracks of a scene, else ``None``;
+    ``past (N, 4, 3)`` at t−2.0 … t−0.5 where the source has the pose at t−2.0 (the
+    ``real_windows.npz`` schema), else ``None``. ``has_history`` is ``False`` for scenes made
+    from bare trajectories (no history, no speed: ``history`` and ``speed`` are zeros there and
+    producers that extrapolate the history refuse them).
+
+    ``log`` is the one identity of a log: the value :meth:`metadata` writes into a memory's
+    ``log`` column and the value ``exclude={"log": windows.log}`` takes.
 
     What the baseline producers (:mod:`trajmem.producers`) take as the scene of a query."""
 
@@ -30,21 +37,32 @@ class Windows:
     log: np.ndarray
     t: np.ndarray
     track: np.ndarray | None = None
+    past: np.ndarray | None = None
+    has_history: bool = True
 
     def __len__(self) -> int:
         return len(self.future)
 
+    def __repr__(self) -> str:
+        logs = len(set(np.asarray(self.log).tolist()))
+        sources = sorted(set(np.asarray(self.source).tolist()))
+        shown = ", ".join(sources[:3]) + (f", … ({len(sources)} sources)" if len(sources) > 3 else "")
+        extra = "" if self.has_history else ", no history"
+        tracks = "" if self.track is None else f", {len(set(self.track.tolist()))} tracks"
+        return f"Windows({len(self):,} windows, {logs:,} logs, sources: {shown or '-'}{tracks}{extra})"
+
     def subset(self, index: np.ndarray) -> Windows:
         """Rows ``index`` (integer indices or a boolean mask) of every array."""
-        track = None if self.track is None else self.track[index]
-        return Windows(
+        return replace(
+            self,
             future=self.future[index],
             history=self.history[index],
             speed=self.speed[index],
             source=self.source[index],
             log=self.log[index],
             t=self.t[index],
-            track=track,
+            track=None if self.track is None else self.track[index],
+            past=None if self.past is None else self.past[index],
         )
 
     def with_track(self, track: str) -> Windows:
@@ -53,55 +71,94 @@ class Windows:
 
     @property
     def log_keys(self) -> np.ndarray:
-        """``(N,)`` ``source/log`` strings: a log id that is unique across sources."""
+        """``(N,)`` ``source/log`` strings. Kept for code that split by it; ``log`` is the
+        identity a memory's ``log`` column holds and ``exclude`` takes."""
         return np.char.add(np.char.add(self.source.astype(str), "/"), self.log.astype(str))
 
     def metadata(self) -> dict[str, np.ndarray]:
-        """Metadata columns for a memory built from these windows (``track`` where known)."""
-        cols = {"source": self.source, "log": self.log_keys, "t": self.t}
+        """Metadata columns for a memory built from these windows: ``source``, ``log`` (exactly
+        :attr:`log`, so ``exclude={"log": windows.log}`` matches it), ``t`` and ``track`` where
+        known. A log name used by two sources is refused (:class:`MetadataError`): an exclusion
+        by it would remove the other source's log too."""
+        log, source = self.log.astype(str), self.source.astype(str)
+        if len(log):
+            pairs = np.unique(np.stack([log, source], 1), axis=0)
+            names, counts = np.unique(pairs[:, 0], return_counts=True)
+            if (counts > 1).any():
+                name = str(names[counts > 1][0])
+                both = sorted(pairs[pairs[:, 0] == name, 1].tolist())
+                raise MetadataError(
+                    f"log {name!r} occurs in sources {both}: one log identity must name one log; "
+                    "rename the logs (for example windows.qualified(), log = 'source/log')"
+                )
+        cols = {"source": source, "log": log, "t": self.t}
         if self.track is not None:
             cols["track"] = self.track
         return cols
 
+    def qualified(self) -> Windows:
+        """These windows with ``log`` = ``source/log`` (unique across sources)."""
+        return replace(self, log=self.log_keys)
+
 
 def load_windows(path: str | Path) -> Windows:
-    """Load a windows file (``real_windows.npz`` schema; docs/data.md and docs/conventions.md).
+    """Load a windows file (``real_windows.npz`` schema; docs/data.md and docs/conventions.md),
+    as :func:`save_windows` writes it too.
 
-    ``history`` is ``past[1:]`` plus the origin (docs/conventions.md); headings are unwrapped from 0 at
-    t (the file wraps them to [-π, π)). Raises :class:`DataFileError`
-    naming the file for a missing file, an unreadable one or missing arrays.
+    The file holds ``future``, ``speed``, ``source``, ``log``, ``t`` and ``past`` (t−2.0 …
+    t−0.5) and/or ``history`` (t−1.5 … t); optionally ``track``. Without ``history`` it is
+    ``past[1:]`` plus the origin (docs/conventions.md); headings are unwrapped from 0 at t (the
+    file may wrap them to [-π, π)). Raises :class:`DataFileError` naming the file for a missing
+    file, an unreadable one or missing arrays, :class:`ShapeError` for arrays that do not line up.
     """
     path = Path(path)
     if not path.exists():
         raise DataFileError(f"windows file {str(path)!r} does not exist")
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in _WINDOW_ARRAYS if k not in z.files]
+            missing = [k for k in _WINDOW_ARRAYS if k not in z.files and k != "past"]
+            if "past" not in z.files and "history" not in z.files:
+                missing.insert(0, "past")
             if missing:
                 raise DataFileError(
                     f"{str(path)!r} is not a windows file: arrays {missing} are missing "
                     f"(it has {sorted(z.files)})"
                 )
-            arrays = {k: z[k] for k in _WINDOW_ARRAYS}
+            arrays = {k: z[k] for k in (*_WINDOW_ARRAYS, "history", "track") if k in z.files}
     except DataFileError:
         raise
     except Exception as exc:
         raise DataFileError(f"cannot read windows file {str(path)!r}: {exc}") from None
-    past, future = arrays["past"], arrays["future"]
+    future = arrays["future"]
     n = len(future)
     if future.ndim != 3 or future.shape[1:] != (HORIZON, 3):
         raise ShapeError(f"{str(path)!r}: future must be (N, {HORIZON}, 3), got {future.shape}")
-    if past.shape != (n, 4, 3):
-        raise ShapeError(f"{str(path)!r}: past must be ({n}, 4, 3), got {past.shape}")
-    for k in ("speed", "source", "log", "t"):
-        if arrays[k].shape != (n,):
+    for k in ("past", "history"):
+        if k in arrays and arrays[k].shape != (n, 4, 3):
+            raise ShapeError(f"{str(path)!r}: {k} must be ({n}, 4, 3), got {arrays[k].shape}")
+    for k in ("speed", "source", "log", "t", "track"):
+        if k in arrays and arrays[k].shape != (n,):
             raise ShapeError(f"{str(path)!r}: {k} must be ({n},), got {arrays[k].shape}")
-    history = np.concatenate([past[:, 1:], np.zeros((n, 1, 3), past.dtype)], axis=1)
-    # the file wraps yaw to [-pi, pi); the conventions' headings are unwrapped, continuous from 0 at t
+    past = arrays.get("past")
+    if "history" in arrays:
+        history = arrays["history"]
+    else:
+        assert past is not None  # checked above: past or history is there
+        history = np.concatenate([past[:, 1:], np.zeros((n, 1, 3), past.dtype)], axis=1)
+    # the file may wrap yaw to [-pi, pi); the conventions' headings are continuous from 0 at t
     future = future.astype(np.float64)
     future[..., 2] = np.unwrap(np.concatenate([np.zeros((n, 1)), future[..., 2]], 1), axis=1)[:, 1:]
     history = history.astype(np.float64)
     history[..., 2] = np.unwrap(history[..., ::-1, 2], axis=1)[:, ::-1]
+    if past is not None:
+        past = past.astype(np.float64)
+        ph = np.concatenate([past[..., 2], np.zeros((n, 1))], 1)
+        past[..., 2] = np.unwrap(ph[:, ::-1], axis=1)[:, ::-1][:, :4]
+        past = np.ascontiguousarray(past, dtype=np.float32)
+    from .._validate import check_finite
+
+    for k in ("future", "speed", "t"):
+        check_finite(np.asarray(arrays[k], np.float64), f"{str(path)!r}: {k}")
     return Windows(
         future=np.ascontiguousarray(future, dtype=np.float32),
         history=np.ascontiguousarray(history, dtype=np.float32),
@@ -109,11 +166,56 @@ def load_windows(path: str | Path) -> Windows:
         source=arrays["source"].astype(str),
         log=arrays["log"].astype(str),
         t=arrays["t"].astype(np.float64),
+        track=arrays["track"].astype(str) if "track" in arrays else None,
+        past=past,
     )
 
 
+def save_windows(path: str | Path, windows: Windows) -> None:
+    """Write ``windows`` as a windows file that :func:`load_windows` and ``--data`` read back
+    to the same arrays: ``future``, ``history``, ``speed``, ``source``, ``log``, ``t`` (and
+    ``past`` and ``track`` where the windows have them), written atomically (a temporary
+    sibling renamed into place). Windows without history (bare trajectories) are refused: a
+    windows file promises a history; write them with
+    :func:`~trajmem.data.write_trajectory_set` instead."""
+    from ..storage import atomic
+
+    if not isinstance(windows, Windows):
+        raise ConfigError(f"save_windows needs trajmem.data.Windows, got {type(windows).__name__}")
+    if not windows.has_history:
+        raise ConfigError(
+            "these windows have no history (bare trajectories): save them with "
+            "trajmem.data.write_trajectory_set instead of as a windows file"
+        )
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ConfigError(f"a windows file is an .npz, got {str(path)!r}")
+    arrays: dict[str, np.ndarray] = {
+        "future": np.asarray(windows.future, np.float32),
+        "history": np.asarray(windows.history, np.float32),
+        "speed": np.asarray(windows.speed, np.float32),
+        "source": np.asarray(windows.source).astype(str),
+        "log": np.asarray(windows.log).astype(str),
+        "t": np.asarray(windows.t, np.float64),
+    }
+    if windows.past is not None:
+        arrays["past"] = np.asarray(windows.past, np.float32)
+    if windows.track is not None:
+        arrays["track"] = np.asarray(windows.track).astype(str)
+    n = len(arrays["future"])
+    for k, v in arrays.items():
+        if len(v) != n:
+            raise ShapeError(f"windows.{k} has {len(v)} rows, future has {n}")
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)  # type: ignore[arg-type]
+
+    atomic.write_file(path, write)
+
+
 def split_by_log(
-    logs: np.ndarray,
+    logs: np.ndarray | Windows,
     *,
     test_fraction: float = 0.2,
     seed: int = 42,
@@ -125,7 +227,17 @@ def split_by_log(
     held out per group: each group with at least two logs gives ``round(test_fraction ·
     logs)`` of them (at least one) to the test part; a group with a single log stays in train.
     Without ``groups`` all logs are one group. Seeded; returns sorted ``int64`` indices.
+
+    ``logs`` may be :class:`Windows` themselves: their ``log`` grouped by their ``source``
+    (unless ``groups`` is given).
     """
+    if isinstance(logs, Windows):
+        groups = logs.source if groups is None else groups
+        logs = logs.log_keys
+    elif not isinstance(logs, (np.ndarray, list, tuple)):
+        raise ConfigError(
+            f"split_by_log needs Windows or an (N,) array of log ids, got {type(logs).__name__}"
+        )
     if not 0.0 < test_fraction < 1.0:
         raise ConfigError(f"test_fraction must be in (0, 1), got {test_fraction!r}")
     logs = np.asarray(logs).astype(str)
@@ -169,7 +281,13 @@ def windows_from_log(
     first pose while the future lies inside the log, exactly as ``real_windows.npz`` was made.
     A window whose samples would bridge a hole of more than ``max_gap`` seconds between logged
     poses is skipped and counted. Returns ``(windows, skipped)``; the speed is
-    ``|p(t+0.1) − p(t−0.1)| / 0.2``.
+    ``|p(t+0.1) − p(t−0.1)| / 0.2``. The windows keep ``past`` (t−2.0 … t−0.5), so
+    :func:`save_windows` writes them in the ``real_windows.npz`` schema.
+
+    Example::
+
+        windows, skipped = windows_from_log(t, x, y, yaw, log="drive-01", source="mycar")
+        save_windows("mine.npz", windows)  # then: trajmem build m.h5 --data mine.npz
     """
     from .._validate import as_float_array
 
@@ -229,6 +347,7 @@ def windows_from_log(
             source=np.full(n, source),
             log=np.full(n, log),
             t=np.array(times, np.float64),
+            past=past,
         ),
         skipped,
     )

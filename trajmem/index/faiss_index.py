@@ -27,7 +27,7 @@ def _faiss():
     return faiss
 
 
-@dataclass
+@dataclass(repr=False)
 class FaissIndex:
     factory: str
     index: Any
@@ -36,6 +36,12 @@ class FaissIndex:
     @property
     def name(self) -> str:
         return f"faiss:{self.factory}"
+
+    def __repr__(self) -> str:
+        return (
+            f"FaissIndex({self.name!r}: {int(self.index.ntotal):,} keys of {int(self.index.d):,} dims, "
+            f"inner product, alpha {self.alpha:g})"
+        )
 
     @classmethod
     def build(
@@ -64,6 +70,36 @@ class FaissIndex:
             return HNSWParams
         return SearchParams
 
+    def _native_params(self, m: int, params: SearchParams | None, sel: Any = None) -> Any:
+        """FAISS ``SearchParameters`` for this index's structure (pre-transforms and refinement
+        wrap the parameters of the index inside them), with ``nprobe``/``efSearch`` from
+        ``params`` and the id selector ``sel``; ``None`` when there is nothing to set."""
+        faiss = _faiss()
+        nprobe = params.nprobe if isinstance(params, IVFParams) else None
+        ef_search = params.ef_search if isinstance(params, HNSWParams) else None
+        if nprobe is None and ef_search is None and sel is None:
+            if "HNSW" not in self.factory:
+                return None
+
+        def build(index: Any) -> Any:
+            index = faiss.downcast_index(index)
+            if isinstance(index, faiss.IndexPreTransform):
+                return faiss.SearchParametersPreTransform(index_params=build(index.index))
+            if isinstance(index, faiss.IndexRefine):
+                return faiss.IndexRefineSearchParameters(base_index_params=build(index.base_index))
+            if isinstance(index, faiss.IndexIVF):
+                out = faiss.SearchParametersIVF(sel=sel) if sel is not None else faiss.SearchParametersIVF()
+                out.nprobe = int(nprobe) if nprobe is not None else int(index.nprobe)
+                return out
+            if isinstance(index, faiss.IndexHNSW):
+                out = faiss.SearchParametersHNSW(sel=sel) if sel is not None else faiss.SearchParametersHNSW()
+                # HNSW returns at most efSearch rows
+                out.efSearch = int(ef_search) if ef_search is not None else max(m, 64)
+                return out
+            return faiss.SearchParameters(sel=sel) if sel is not None else faiss.SearchParameters()
+
+        return build(self.index)
+
     def shortlists(
         self,
         queries32: np.ndarray,
@@ -72,22 +108,30 @@ class FaissIndex:
         row_filter: RowFilter | None = None,
         params: SearchParams | None = None,
     ) -> Shortlists:
-        if row_filter is not None:
-            raise ConfigError(
-                "exclusions are not supported by FAISS indexes here; use the flat or reduced index"
-            )
+        """Each query's shortlist of ``ceil(alpha·k)`` rows. Exclusions (``row_filter``) run
+        inside FAISS through an ``IDSelectorBitmap`` of the rows a query may return, one FAISS
+        search per group of queries with the same excluded rows (typically: per log)."""
         faiss = _faiss()
         alpha = None if params is None else params.alpha
         m = int(min(self.index.ntotal, np.ceil((self.alpha if alpha is None else alpha) * k)))
-        native = None
-        if isinstance(params, IVFParams) and params.nprobe is not None:
-            native = faiss.SearchParametersIVF(nprobe=int(params.nprobe))
-        ef_search = params.ef_search if isinstance(params, HNSWParams) else None
-        if ef_search is None and "HNSW" in self.factory and not isinstance(params, IVFParams):
-            ef_search = max(m, 64)  # HNSW returns at most efSearch rows
-        if ef_search is not None:
-            native = faiss.SearchParametersHNSW(efSearch=int(ef_search))
-        _, rows = self.index.search(np.ascontiguousarray(queries32), m, params=native)
+        q = np.ascontiguousarray(queries32)
+        rows = np.full((len(q), m), -1, np.int64)
+        if row_filter is None:
+            _, rows = self.index.search(q, m, params=self._native_params(m, params))
+        else:
+            n = int(self.index.ntotal)
+            groups: dict[bytes, list[int]] = {}
+            allowed: dict[bytes, np.ndarray] = {}
+            for b in range(len(q)):
+                bitmap = np.packbits(~row_filter.excluded_mask(b, n), bitorder="little")
+                key = bitmap.tobytes()
+                groups.setdefault(key, []).append(b)
+                allowed[key] = bitmap
+            for key, members in groups.items():
+                sel = faiss.IDSelectorBitmap(allowed[key])  # keeps a reference to the bitmap
+                native = self._native_params(m, params, sel)
+                _, part = self.index.search(q[members], m, params=native)
+                rows[members] = part
         out = Shortlists()
         out.likely = []
         for i, r in enumerate(rows):

@@ -7,13 +7,14 @@ to its score blocks, so an exclusion means the same thing whichever index answer
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ..errors import InvalidKError, MetadataError, ShapeError
+from ..errors import ExclusionWarning, InvalidKError, MetadataError, ShapeError
 
 #: The keys of ``exclude`` that name memory ids rather than a metadata column.
 ID_EXCLUDE_KEYS = ("id", "ids")
@@ -238,3 +239,59 @@ def _excluded_rows(ids: np.ndarray, value: object, batch: int) -> tuple[np.ndarr
         hit = sorted_ids[pos] == arr if len(arr) else np.zeros(0, bool)
         out.append(np.unique(order[pos[hit]]))
     return tuple(out)
+
+
+def _suffixes(value: str) -> list[str]:
+    """``a/b/c`` -> ``["b/c", "c"]``: the value with each leading ``/``-separated part dropped."""
+    parts = value.split("/")
+    return ["/".join(parts[i:]) for i in range(1, len(parts))]
+
+
+def check_exclusion_values(exclude: Mapping[str, Any] | None, unique: Callable[[str], np.ndarray]) -> None:
+    """Refuse or flag an exclusion that silently excludes nothing.
+
+    For each metadata column of ``exclude`` (``unique(column)`` gives the column's sorted unique
+    values): when none of the given values occurs in the column, a value that equals a column
+    value up to a ``source/`` prefix (``scene-0061`` against ``nuscenes/scene-0061``, or the
+    other way round) is a :class:`MetadataError` — two spellings of one log identity —, and
+    otherwise an :class:`ExclusionWarning` names the column and samples of both sides (queries
+    from logs the memory does not hold: nothing to exclude, which may be meant)."""
+    if not exclude or not isinstance(exclude, Mapping):
+        return
+    for name, value in exclude.items():
+        if name in ID_EXCLUDE_KEYS:
+            continue
+        uniq = unique(name)
+        vals = np.unique(np.asarray(value).reshape(-1))
+        if len(uniq) == 0 or len(vals) == 0:
+            continue
+        if uniq.dtype.kind in "US" and vals.dtype.kind in "US":
+            vals = vals.astype(str)
+            known = np.asarray(uniq).astype(str)
+        else:
+            known = np.asarray(uniq)
+        if np.isin(vals, known).any():
+            continue
+        if known.dtype.kind == "U":
+            present = set(known.tolist())
+            by_suffix: dict[str, str] = {}
+            for u in known.tolist():
+                for suf in _suffixes(u):
+                    by_suffix.setdefault(suf, u)
+            for v in vals.tolist()[:10_000]:
+                near = by_suffix.get(v) or next((s for s in _suffixes(v) if s in present), None)
+                if near is not None:
+                    raise MetadataError(
+                        f"exclude[{name!r}] matches no row: its value {v!r} is spelled {near!r} in the "
+                        f"memory's {name!r} column. Use one identity for both (Windows.log is what "
+                        f"Windows.metadata() writes); nothing was searched"
+                    )
+        sample_q = ", ".join(repr(x) for x in vals.tolist()[:3])
+        sample_c = ", ".join(repr(x) for x in known.tolist()[:3])
+        warnings.warn(
+            f"exclude[{name!r}] excludes nothing: none of its {len(vals)} value(s) ({sample_q}"
+            f"{', …' if len(vals) > 3 else ''}) occurs in the memory's {name!r} column ({len(known)} "
+            f"values such as {sample_c})",
+            ExclusionWarning,
+            stacklevel=3,
+        )

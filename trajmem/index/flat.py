@@ -122,6 +122,9 @@ class FlatIndex:
         self.keys = keys
         self.chunk_rows = chunk_rows
 
+    def __repr__(self) -> str:
+        return f"FlatIndex('flat': {len(self.keys):,} keys of {self.keys.shape[1]:,} dims, exact)"
+
     def shortlists(
         self,
         queries32: np.ndarray,

@@ -30,7 +30,7 @@ TIE_SLACK = 1e-6
 RESCORE_WEIGHT = 12.0
 
 
-@dataclass
+@dataclass(repr=False)
 class ReducedIndex:
     """PCA projection ``components (dim, d)`` of the centred keys, projected keys ``z (N, dim)``
     float32, and the shortlist factor ``alpha`` (shortlist = ``ceil(alpha·K)`` rows)."""
@@ -44,6 +44,12 @@ class ReducedIndex:
     tuning: tuple[dict, ...] = ()
     #: per-call parameters: ``alpha`` (the shortlist is ``ceil(alpha·K)`` rows)
     params_type: ClassVar[type[SearchParams]] = SearchParams
+
+    def __repr__(self) -> str:
+        return (
+            f"ReducedIndex({self.name!r}: {len(self.z):,} keys of {self.components.shape[1]:,} dims "
+            f"projected to {self.components.shape[0]}, alpha {self.alpha:g}, {self.z.nbytes / 1e6:,.1f} MB)"
+        )
 
     @classmethod
     def build(

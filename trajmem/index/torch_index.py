@@ -83,6 +83,12 @@ class _TorchIndex:
         self.device = resolve_device(device)
         self.n, self.d = n, d
 
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}({self.name!r}: {self.n:,} keys of {self.d:,} dims on "
+            f"{self.device}, alpha {self.alpha:g})"
+        )
+
     def shortlists(
         self,
         queries32: np.ndarray,
