@@ -114,7 +114,9 @@ def plot_bev_panels(
     for ax, panel in zip(axes, panels):
         plot_candidates_bev(**panel, ax=ax, legend=False)
     handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=8, frameon=False)
+    fig.legend(
+        handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=8, frameon=False
+    )
     if title:
         fig.suptitle(title, fontsize=11)
     if path is not None:

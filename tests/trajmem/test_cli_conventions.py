@@ -17,6 +17,7 @@ import pytest
 import trajmem
 from trajmem.cli import build_parser as trajmem_parser
 from trajmem.cli import main
+from trajmem.cli._common import HelpFormatter
 from trajmem.producers import PRODUCERS
 
 REPO = Path(__file__).resolve().parents[2]
@@ -32,16 +33,19 @@ def _parsers():
 
 def test_every_command_has_a_description_defaults_in_help_and_json_and_quiet():
     for top, sub in _parsers():
-        assert top.formatter_class is argparse.ArgumentDefaultsHelpFormatter
+        assert top.formatter_class is HelpFormatter
         for name, p in sub.choices.items():
             assert p.description, f"{top.prog} {name} has no description"
-            assert p.formatter_class is argparse.ArgumentDefaultsHelpFormatter
+            assert p.formatter_class is HelpFormatter
             opts = {o for a in p._actions for o in a.option_strings}
             assert {"--json", "--quiet"} <= opts, f"{top.prog} {name}"
             for a in p._actions:
                 if a.option_strings and a.dest != "help":
                     assert a.help, f"{top.prog} {name} {a.option_strings} has no help text"
-            assert "(default:" in p.format_help(), f"{top.prog} {name}"
+            fmt = p.formatter_class(p.prog)
+            for a in p._actions:  # every option with a default says it, once
+                if a.option_strings and a.default not in (None, False, argparse.SUPPRESS):
+                    assert "default" in fmt._get_help_string(a), f"{top.prog} {name} {a.option_strings}"
 
 
 def test_one_vocabulary_across_both_commands():

@@ -69,7 +69,7 @@ def _run_two(target, path: Path, seeds=(11, 12)) -> dict[int, str]:
 @pytest.mark.parametrize("ext", CONTAINERS)
 def test_two_appenders_lose_nothing(tmp_path, ext):
     path = tmp_path / f"m.{ext}"
-    base = memory(3000, 1)
+    base = memory(3000, 10)  # log names as wide as the appenders' (seeds 11, 12): appended in place
     base.save(path)
     results = _run_two(_append_worker, path)
     saved = [s for s, r in results.items() if r == "saved"]

@@ -92,6 +92,7 @@ def test_one_closed_loop_episode_runs_end_to_end_with_a_retrieval_planner():
 
 
 def test_a_tiny_training_run_on_generated_scenes_lowers_its_validation_loss():
+    pytest.importorskip("torch", reason="training needs the torch extra (pip install 'trajmem[models]')")
     import trajmem
     from trajmem_models.intent import IntentConfig
     from trajmem_models.labels.job import SceneWindows
@@ -123,6 +124,7 @@ def test_a_cached_scene_of_another_duration_is_made_again(tmp_path):
 
 
 def test_the_vector_scene_encoder_trains_end_to_end_with_the_intent_predictor():
+    pytest.importorskip("torch", reason="training needs the torch extra (pip install 'trajmem[models]')")
     """Scene tokens from the vector encoder, trained jointly: its weights move, the validation
     cosine rises, and the predictor records which encoder it was trained with."""
     import torch
@@ -166,6 +168,7 @@ def test_the_vector_scene_encoder_trains_end_to_end_with_the_intent_predictor():
 
 
 def test_the_full_planner_drives_closed_loop_on_the_live_scene():
+    pytest.importorskip("torch", reason="training needs the torch extra (pip install 'trajmem[models]')")
     """Scorer, gate and a scene-token intent predictor see the scene as it is so far (every
     vehicle up to now, the road's lanes) at every replan."""
     import torch
@@ -236,7 +239,7 @@ def test_closed_loop_commands_come_from_the_route():
 
 
 def test_a_vector_scene_encoder_checkpoint_round_trips_and_refuses_others(tmp_path):
-    import pytest
+    pytest.importorskip("torch", reason="training needs the torch extra (pip install 'trajmem[models]')")
     import torch
 
     from trajmem.errors import ConfigError

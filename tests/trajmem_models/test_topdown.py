@@ -105,6 +105,7 @@ def test_camera_samples_hold_each_frame_in_its_own_ego_frame_and_the_scene_windo
 
 
 def test_render_features_and_train_intent_run_end_to_end_from_the_command_line(tmp_path, scene):
+    pytest.importorskip("torch", reason="training needs the torch extra (pip install 'trajmem[models]')")
     """``trajmem-models render`` writes a camera-samples directory that ``features`` (a small
     real ``VJEPA2Model``, saved locally) and ``train-intent`` read as they read KITTI's."""
     from transformers import VJEPA2Config
