@@ -466,7 +466,12 @@ class TrajectoryMemory(PersistentMemory):
                 res.rows,
                 res.trajectories,
             )
-        return PaddedResult(ids=ids, scores=scores, rows=rows, trajectories=traj, counts=kk)
+        real = rows >= 0
+        meta = {}
+        for c, col in store.metadata.items():
+            picked = col[np.where(real, rows, 0)] if len(col) else np.zeros(rows.shape, col.dtype)
+            meta[c] = np.where(real, picked, np.zeros((), picked.dtype))
+        return PaddedResult(ids=ids, scores=scores, rows=rows, trajectories=traj, counts=kk, metadata=meta)
 
 
 def _tensor_device(query: object) -> Any:

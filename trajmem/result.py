@@ -98,10 +98,12 @@ class PaddedResult:
 
     ``ids``/``scores``/``rows`` ``(B, W)`` and ``trajectories (B, W, T, 3)`` with
     ``W = max(counts)``; query ``b``'s real candidates are its first ``counts[b]`` columns, in
-    (−score, id) order (the rest: id −1, score −inf, row −1, zero trajectory)."""
+    (−score, id) order (the rest: id −1, score −inf, row −1, zero trajectory). ``metadata``:
+    the memory's columns ``(B, W)`` for those candidates (padding: ``""`` or 0)."""
 
     ids: np.ndarray
     scores: np.ndarray
     rows: np.ndarray
     trajectories: np.ndarray
     counts: np.ndarray
+    metadata: dict[str, np.ndarray] = field(default_factory=dict)

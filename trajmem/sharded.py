@@ -546,10 +546,13 @@ def merge_topk(parts: Sequence[PaddedResult], k: int, fingerprint: str) -> Searc
         :, :k
     ]
     b = np.arange(len(ids))[:, None]
+    shared = set.intersection(*(set(p.metadata) for p in parts)) if parts else set()
+    metadata = {c: np.concatenate([p.metadata[c] for p in parts], axis=1)[b, order] for c in sorted(shared)}
     return SearchResult(
         ids=ids[b, order],
         scores=scores[b, order],
         trajectories=traj[b, order],
         rows=rows[b, order],
         fingerprint=fingerprint,
+        metadata=metadata,
     )

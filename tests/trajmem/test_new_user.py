@@ -147,6 +147,11 @@ def test_a_sharded_search_refuses_the_other_spelling_of_a_log(tmp_path):
     q = trajmem.OracleProducer(enc).produce(s.future[:3])
     res = sm.search(q, 4, exclude={"log": s.log[:3]})
     assert not np.isin(res.ids, np.flatnonzero(np.isin(s.log, s.log[:3]))).any()
+    single = trajmem.TrajectoryMemory.build(s.future, enc, metadata={"log": s.log}, progress=False)
+    one = single.search(q, 4, exclude={"log": s.log[:3]})
+    np.testing.assert_array_equal(res.ids, one.ids)
+    np.testing.assert_array_equal(res.scores, one.scores)
+    np.testing.assert_array_equal(res.metadata["log"], one.metadata["log"])  # metadata comes along
     with pytest.raises(MetadataError, match="spelled"):
         sm.search(q, 4, exclude={"log": np.char.add("synth/", s.log[:3])})
     with pytest.warns(trajmem.ExclusionWarning):
