@@ -291,3 +291,13 @@ def test_a_bare_command_prints_help_and_defaults_appear_once(capsys):
         text = parser.format_help()
         assert "(default: None)" not in text, name
         assert not re.search(r"\(default[^)]*\)\s*\(default", text), name
+
+
+def test_trajmem_debug_prints_the_traceback_of_every_error(tmp_path, capsys, monkeypatch):
+    args = ["info", str(tmp_path / "missing.h5")]
+    assert main(args) == 2
+    assert "Traceback" not in capsys.readouterr().err
+    monkeypatch.setenv("TRAJMEM_DEBUG", "1")
+    assert main(args) == 2  # a TrajmemError: the traceback, then the one line
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1].startswith("trajmem info: error:")
