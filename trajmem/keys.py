@@ -58,10 +58,15 @@ def normalize(
     for start in range(0, n, step):  # float64 work in bounded chunks
         check_finite(given[start : start + step], name, offset=start)  # index as given
         part = arr[start : start + step].astype(np.float64)
-        peak = np.abs(part).max(axis=(1, 2))
+        # squares would overflow or underflow: bring to unit scale first — the whole row for
+        # "flat", each token for "per_token" (its tokens are normalised one by one)
+        peak = np.abs(part).max(axis=(1, 2) if normalization == "flat" else 2)
         extreme = (peak > 1e150) | ((peak < 1e-150) & (peak > 0))
-        if extreme.any():  # squares would overflow or underflow: bring to unit scale first
-            part[extreme] /= peak[extreme, None, None]
+        if extreme.any():
+            part[extreme] /= (
+                peak[extreme][:, None, None] if normalization == "flat" else peak[extreme][:, None]
+            )
+        rescaled = extreme if normalization == "flat" else extreme.any(axis=1)
         if normalization == "flat":
             norms = np.sqrt(np.einsum("ntd,ntd->n", part, part))
             _reject_zero(norms, name, start)
@@ -74,6 +79,7 @@ def normalize(
             part /= norms[:, :, None] * np.sqrt(t)
         block = out[start : start + step]
         block[:] = part.reshape(len(part), t * d)
+        unit &= ~rescaled  # a rescaled row was not unit as given
         if arr.dtype == np.float32 and unit.any():
             block[unit] = arr[start : start + step][unit].reshape(-1, t * d)
     return out
