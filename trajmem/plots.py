@@ -87,7 +87,7 @@ def plot_candidates_bev(
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x forward (m)")
     ax.set_ylabel("y left (m)")
-    ax.set_title(title or f"top-{k_searched or k} candidates", fontsize=10, loc="left")
+    ax.set_title(title or f"top-{k_searched or k} candidates", fontsize=10)
     if legend:  # below the axes: never on the ego, never taking the width
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize=8, frameon=False)
     ax.grid(True, alpha=0.3)
