@@ -10,14 +10,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from .._optional import require
 from .._progress import bar_disable
-from ..errors import DataFileError, EmptyInputError
-from .recording import Recording, is_closed_ring, windows_of
+from ..errors import DataFileError, EmptyInputError, TrajmemError
+from .recording import Recording, is_closed_ring, polyline, windows_of
 from .windows import Windows
 
 #: AV2 object types as the evaluators name them (the others, e.g. ``static``, ``background``,
@@ -76,7 +77,31 @@ def read_av2_scenario(parquet: str | Path, map_json: str | Path | None = None) -
         raise DataFileError(
             f"cannot read AV2 scenario {str(parquet)!r}: {type(exc).__name__}: {exc}"
         ) from None
+    try:
+        return _recording(scenario, static_map, parquet)
+    except DataFileError:
+        raise
+    except (TrajmemError, TypeError, AttributeError, ValueError, KeyError, IndexError) as exc:
+        raise DataFileError(
+            f"{str(parquet)!r}: not a readable AV2 scenario ({type(exc).__name__}: {exc})"
+        ) from None
+
+
+def _points(points: object, what: str) -> np.ndarray:
+    """``(P, 2)`` finite x, y of a map polyline with at least two points, or a DataFileError."""
+    try:
+        arr = polyline(points, what)
+    except TrajmemError as exc:
+        raise DataFileError(str(exc)) from None
+    if len(arr) < 2:
+        raise DataFileError(f"{what}: needs at least two points, got {len(arr)}")
+    return arr
+
+
+def _recording(scenario: Any, static_map: Any, parquet: Path) -> Recording:
     stamps = np.asarray(scenario.timestamps_ns, np.int64)
+    if len(stamps) > 1 and (np.diff(stamps) <= 0).any():
+        raise DataFileError(f"{str(parquet)!r}: the scenario's time stamps do not increase strictly")
     t = len(stamps)
     if t < 2:
         raise DataFileError(f"{str(parquet)!r}: the scenario has {t} time steps")
@@ -86,9 +111,17 @@ def read_av2_scenario(parquet: str | Path, map_json: str | Path | None = None) -
         kind = str(track.object_type.value)
         size = AV_BOX_SIZE if track.track_id == "AV" else AV2_BOX_SIZES.get(kind, DEFAULT_BOX_SIZE)
         state = np.full((t, 7), np.nan)
+        seen = np.zeros(t, bool)
         for s in track.object_states:
             if 0 <= s.timestep < t:
-                state[s.timestep] = (*s.position, s.heading, *s.velocity, *size)
+                row = np.array((*s.position, s.heading, *s.velocity, *size), np.float64)
+                if seen[s.timestep] and not np.array_equal(row, state[s.timestep], equal_nan=True):
+                    raise DataFileError(
+                        f"{str(parquet)!r}: track {track.track_id!r} has two different states at "
+                        f"timestep {s.timestep} ({state[s.timestep, :3].tolist()} and {row[:3].tolist()})"
+                    )
+                seen[s.timestep] = True
+                state[s.timestep] = row
         if track.track_id == "AV":
             ego = state
         else:
@@ -98,14 +131,21 @@ def read_av2_scenario(parquet: str | Path, map_json: str | Path | None = None) -
     if ego is None:
         raise DataFileError(f"{str(parquet)!r} has no AV track")
     lanes, lane_ids, polygons, lane_types = [], [], [], []
+    where = f"{str(parquet)!r}: map"
     for lid, seg in static_map.vector_lane_segments.items():
-        lanes.append(np.asarray(static_map.get_lane_segment_centerline(lid), np.float64)[:, :2])
+        try:
+            centre = static_map.get_lane_segment_centerline(lid)
+        except Exception as exc:  # noqa: BLE001 - av2's interpolation of a broken boundary
+            raise DataFileError(
+                f"{where}: lane {lid!r} has no centre line ({type(exc).__name__}: {exc})"
+            ) from None
+        lanes.append(_points(centre, f"{where}: lane {lid!r} centre line"))
         lane_ids.append(str(lid))
-        polygons.append(np.asarray(seg.polygon_boundary, np.float64)[:, :2])
+        polygons.append(_points(seg.polygon_boundary, f"{where}: lane {lid!r} polygon"))
         lane_types.append(str(seg.lane_type.value))
     areas = []
-    for area in static_map.vector_drivable_areas.values():
-        ring = np.asarray(area.xyz, np.float64)[:, :2]
+    for aid, area in static_map.vector_drivable_areas.items():
+        ring = _points(area.xyz, f"{where}: drivable area {aid!r}")
         if not is_closed_ring(ring):
             ring = np.concatenate([ring, ring[:1]])
         areas.append(ring)

@@ -153,7 +153,10 @@ def concat_windows(parts: list[Windows]) -> Windows:
 def polyline(points: object, what: str) -> np.ndarray:
     """``(P, 2)`` float64 x, y of a source polyline (extra columns such as z or a direction
     dropped), with an error naming ``what`` for anything else."""
-    arr = np.asarray(points, dtype=np.float64)
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"{what}: expected (P, 2+) numbers, got {type(points).__name__} ({exc})") from None
     if arr.ndim != 2 or arr.shape[1] < 2:
         if arr.size == 0:
             return np.zeros((0, 2))

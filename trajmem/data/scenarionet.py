@@ -24,7 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .._progress import bar_disable
-from ..errors import DataFileError, EmptyInputError
+from ..errors import DataFileError, EmptyInputError, TrajmemError
 from .recording import Recording, is_closed_ring, polyline, windows_of
 from .windows import Windows
 
@@ -62,13 +62,40 @@ ALLOWED_GLOBALS = frozenset(
 )
 
 
+#: the deepest nesting of containers a scenario may have (real ones: about 6)
+MAX_DEPTH = 64
+#: the most steps a scenario may have (ScenarioNet scenarios: 20 s at 10 Hz … minutes)
+MAX_STEPS = 100_000
+
+
+def _count(value: Any) -> int | None:
+    """The element count of a shape-like argument (an int or a sequence of ints), else None."""
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if (
+        isinstance(value, (tuple, list))
+        and value
+        and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in value)
+    ):
+        total = 1
+        for v in value:
+            total *= max(int(v), 0)
+        return total
+    return None
+
+
 class RestrictedUnpickler(pickle.Unpickler):
     """An unpickler that resolves only :data:`ALLOWED_GLOBALS` (``find_class`` refuses the rest,
-    so no other callable is ever reached)."""
+    so no other callable is ever reached). Every callable it hands out is guarded: an argument
+    that would allocate more than ``max_bytes`` (a shape, a length) is refused before the
+    allocation, so a small file cannot make the reader allocate gigabytes."""
 
-    def __init__(self, file: io.BufferedIOBase, *, name: str = "pickle") -> None:
+    def __init__(self, file: io.BufferedIOBase, *, name: str = "pickle", max_bytes: int = 1 << 30) -> None:
         super().__init__(file)
         self._name = name
+        self._max_bytes = int(max_bytes)
 
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) not in ALLOWED_GLOBALS:
@@ -78,17 +105,87 @@ class RestrictedUnpickler(pickle.Unpickler):
             )
         if module.startswith("numpy.core.") and np.lib.NumpyVersion(np.__version__) >= "2.0.0":
             module = "numpy._core." + module.removeprefix("numpy.core.")
-        return super().find_class(module, name)
+        target = super().find_class(module, name)
+        if module == "builtins" and name == "bytes":
+            return _bytes
+        if not module.startswith("numpy") or name == "dtype":
+            return target  # builtin containers and values: no call allocates beyond the file
+        limit, where = self._max_bytes, self._name
+        if target is np.ndarray:
+            return _guarded_ndarray(limit, where)
+
+        def guarded(*args: Any, **kwargs: Any) -> Any:
+            for a in (*args, *kwargs.values()):
+                n = _count(a)
+                if n is not None and n * 8 > limit:
+                    raise DataFileError(
+                        f"{where}: the pickle asks {module}.{name} for {n:,} elements, more than "
+                        f"a scenario of this file's size can hold; refused before allocating"
+                    )
+            if args and isinstance(args[0], type) and issubclass(args[0], _GuardedArray):
+                args = (np.ndarray, *args[1:])  # _reconstruct(ndarray, ...): the real class
+            return target(*args, **kwargs)
+
+        return guarded
+
+
+def _bytes(*args: Any) -> bytes:
+    """``bytes`` as a pickle may call it, refusing ``bytes(n)`` of more than 256 MiB zeros."""
+    if args and isinstance(args[0], (int, np.integer)) and int(args[0]) > (1 << 28):
+        raise DataFileError(f"the pickle asks for bytes({int(args[0]):,}); refused before allocating")
+    return bytes(*args)
+
+
+class _GuardedArray(np.ndarray):
+    """What :class:`RestrictedUnpickler` hands out for ``numpy.ndarray``: a type (``_reconstruct``
+    needs one) whose construction checks the size first and makes a plain ``ndarray``."""
+
+    limit = 1 << 30
+    where = "pickle"
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        for a in (*args[:1], kwargs.get("shape")):
+            n = _count(a)
+            if n is not None and n * 8 > cls.limit:
+                raise DataFileError(
+                    f"{cls.where}: the pickle asks numpy.ndarray for {n:,} elements, more than a "
+                    "scenario of this file's size can hold; refused before allocating"
+                )
+        return np.ndarray(*args, **kwargs)
+
+
+def _guarded_ndarray(limit: int, where: str) -> type:
+    return type("_GuardedArray", (_GuardedArray,), {"limit": limit, "where": where})
+
+
+def _check_tree(obj: Any, where: str, max_depth: int = MAX_DEPTH) -> None:
+    """Refuse containers nested deeper than ``max_depth`` (an iterative walk: comparing or
+    hashing such an object would exhaust the C stack)."""
+    stack: list[tuple[Any, int]] = [(obj, 0)]
+    seen: set[int] = set()
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list, tuple, set, frozenset)):
+            if id(item) in seen:
+                continue
+            seen.add(id(item))
+            if depth >= max_depth:
+                raise DataFileError(f"{where}: containers nested more than {max_depth} deep; refused")
+            children = (v for kv in item.items() for v in kv) if isinstance(item, dict) else iter(item)
+            stack.extend((c, depth + 1) for c in children)
 
 
 def load_scenario_dict(path: str | Path) -> dict:
-    """The raw scenario dict of one ScenarioNet ``.pkl`` through :class:`RestrictedUnpickler`."""
+    """The raw scenario dict of one ScenarioNet ``.pkl`` through :class:`RestrictedUnpickler`
+    (allocations bounded by the file's size, nesting by :data:`MAX_DEPTH`)."""
     p = Path(path)
     if not p.is_file():
         raise DataFileError(f"ScenarioNet scenario {str(p)!r} does not exist")
     try:
+        size = p.stat().st_size
         with open(p, "rb") as fh:
-            obj = RestrictedUnpickler(fh, name=str(p)).load()
+            obj = RestrictedUnpickler(fh, name=str(p), max_bytes=8 * size + (1 << 20)).load()
+        _check_tree(obj, str(p))
     except DataFileError:
         raise
     except Exception as exc:
@@ -99,6 +196,63 @@ def load_scenario_dict(path: str | Path) -> dict:
     if missing:
         raise DataFileError(f"{str(p)!r} is not a ScenarioNet scenario: {missing} missing")
     return obj
+
+
+def _check_schema(scenario: dict, name: str) -> None:
+    """The container types and the time base of a scenario, checked before anything is built."""
+    for key in ("metadata", "tracks", "map_features"):
+        if not isinstance(scenario.get(key), dict):
+            raise DataFileError(f"{name}: {key} must be a dict, got {type(scenario.get(key)).__name__}")
+    for key in ("tracks", "map_features"):
+        for k, v in scenario[key].items():
+            if not isinstance(k, (str, int, np.integer)):
+                raise DataFileError(f"{name}: {key} keys must be strings, got {type(k).__name__}")
+            if not isinstance(v, dict):
+                raise DataFileError(f"{name}: {key}[{k!r}] must be a dict, got {type(v).__name__}")
+    md = scenario["metadata"]
+    sdc = md.get("sdc_id")
+    if not isinstance(sdc, (str, int, np.integer)):
+        raise DataFileError(
+            f"{name}: metadata.sdc_id must be a track id (a string), got {type(sdc).__name__}"
+        )
+    for key in ("scenario_id", "id", "dataset", "map"):
+        if key in md and not isinstance(md[key], (str, int, np.integer)):
+            raise DataFileError(f"{name}: metadata.{key} must be a string, got {type(md[key]).__name__}")
+    length = scenario.get("length", 0)
+    if not isinstance(length, (int, np.integer)) or isinstance(length, bool) or not 0 <= length <= MAX_STEPS:
+        raise DataFileError(f"{name}: length must be a step count in 0..{MAX_STEPS}, got {length!r:.40}")
+    ts = md.get("ts", [])
+    if not isinstance(ts, (np.ndarray, list, tuple)):
+        raise DataFileError(f"{name}: metadata.ts must be an array of seconds, got {type(ts).__name__}")
+    arr = np.asarray(ts)
+    if arr.dtype.kind not in "iuf" and arr.size:
+        raise DataFileError(f"{name}: metadata.ts must be numbers, got dtype {arr.dtype}")
+    arr = arr.astype(np.float64).reshape(-1)
+    if len(arr) > MAX_STEPS:
+        raise DataFileError(f"{name}: metadata.ts has {len(arr):,} steps, more than {MAX_STEPS:,}")
+    if len(arr) and not np.isfinite(arr).all():
+        raise DataFileError(f"{name}: metadata.ts holds NaN or infinite times")
+    if len(arr) > 1 and (np.diff(arr) <= 0).any():
+        i = int(np.flatnonzero(np.diff(arr) <= 0)[0])
+        raise DataFileError(
+            f"{name}: metadata.ts must increase strictly: ts[{i + 1}] = {arr[i + 1]!r} "
+            f"follows ts[{i}] = {arr[i]!r}"
+        )
+    rate = md.get("sample_rate", 0.1)
+    if not isinstance(rate, (int, float, np.number)) or not np.isfinite(rate) or rate <= 0:
+        raise DataFileError(
+            f"{name}: metadata.sample_rate must be a positive number of seconds, got {rate!r:.40}"
+        )
+    for k, tr in scenario["tracks"].items():
+        if not isinstance(tr.get("state"), dict):
+            raise DataFileError(f"{name}: track {k!r} has no state dict")
+        if "metadata" in tr and not isinstance(tr["metadata"], dict):
+            raise DataFileError(f"{name}: track {k!r} metadata must be a dict")
+        if not isinstance(tr.get("type", ""), str):
+            raise DataFileError(f"{name}: track {k!r} type must be a string")
+    for k, feat in scenario["map_features"].items():
+        if not isinstance(feat.get("type", ""), str):
+            raise DataFileError(f"{name}: map feature {k!r} type must be a string")
 
 
 def _state(track: dict, t: int, where: str) -> np.ndarray:
@@ -132,6 +286,19 @@ def recording_from_scenario(scenario: dict, *, name: str = "scenario") -> Record
     edges that are closed rings with an id ``boundary_*`` or a ``ROAD_EDGE`` type are the road
     boundaries; the rest are road lines.
     """
+    if not isinstance(scenario, dict):
+        raise DataFileError(f"{name}: a scenario is a dict, got {type(scenario).__name__}")
+    _check_tree(scenario, name)
+    _check_schema(scenario, name)
+    try:
+        return _recording(scenario, name)
+    except DataFileError:
+        raise
+    except (TrajmemError, TypeError, AttributeError, ValueError, KeyError, IndexError) as exc:
+        raise DataFileError(f"{name}: not a readable scenario ({type(exc).__name__}: {exc})") from None
+
+
+def _recording(scenario: dict, name: str) -> Recording:
     md = scenario["metadata"]
     tracks = scenario["tracks"]
     sdc = md.get("sdc_id")

@@ -28,7 +28,7 @@ import numpy as np
 import shapely
 
 from trajmem.data import Recording
-from trajmem.errors import ConfigError, ShapeError
+from trajmem.errors import ConfigError, DataFileError, ShapeError
 
 from .vehicle import PACIFICA
 
@@ -50,7 +50,21 @@ def points_in(polygons: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndar
     return pi[ok], gi[ok]
 
 
-def _split(points: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+def _split(points: np.ndarray, offsets: np.ndarray, what: str = "polylines") -> list[np.ndarray]:
+    """The polylines of packed ``points (P, 2)`` at ``offsets (L+1,)``: 0 first, non-decreasing,
+    ``P`` last (anything else is a :class:`DataFileError` naming ``what``)."""
+    points, offsets = np.asarray(points), np.asarray(offsets)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise DataFileError(f"{what}: points must be (P, 2), got {points.shape}")
+    if offsets.ndim != 1 or offsets.dtype.kind not in "iu" or len(offsets) < 1:
+        raise DataFileError(
+            f"{what}: offsets must be a 1-D integer array, got {offsets.shape} {offsets.dtype}"
+        )
+    if offsets[0] != 0 or offsets[-1] != len(points) or (np.diff(offsets) < 0).any():
+        raise DataFileError(
+            f"{what}: offsets must rise from 0 to the {len(points)} points without decreasing, "
+            f"got {offsets[:3].tolist()}…{offsets[-2:].tolist()}"
+        )
     return [points[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
 
 
@@ -90,6 +104,35 @@ class Scene:
                 f"scene {self.name!r}: ts must be seconds at {HZ} Hz (steps of {1.0 / HZ:g} s), found a "
                 f"step of {bad!r}"
             )
+        a = len(self.agents)
+        if np.shape(self.agent_type) != (a,):
+            raise ShapeError(
+                f"scene {self.name!r}: agent_type must be ({a},) like agents, got {np.shape(self.agent_type)}"
+            )
+        if len(self.lane_polygons) != len(self.lanes):
+            raise ShapeError(
+                f"scene {self.name!r}: {len(self.lanes)} lanes and {len(self.lane_polygons)} lane polygons "
+                "must align (a (0, 2) polygon where a lane has none)"
+            )
+        if self.lane_ids is not None and len(self.lane_ids) != len(self.lanes):
+            raise ShapeError(
+                f"scene {self.name!r}: {len(self.lane_ids)} lane ids for {len(self.lanes)} lanes"
+            )
+        for kind, group in (
+            ("lane", self.lanes),
+            ("lane polygon", self.lane_polygons),
+            ("boundary", self.boundaries),
+        ):
+            for i, pts in enumerate(group):
+                arr = np.asarray(pts)
+                if arr.ndim != 2 or arr.shape[1] != 2 or (arr.size and not np.isfinite(arr).all()):
+                    raise ShapeError(
+                        f"scene {self.name!r}: {kind} {i} must be finite (P, 2) points, got shape {arr.shape}"
+                        + (" with NaN or infinite vertices" if arr.ndim == 2 and arr.size else "")
+                    )
+        for name, arr in (("ego", self.ego), ("agents", self.agents)):
+            if np.isinf(np.asarray(arr, np.float64)).any():
+                raise ShapeError(f"scene {self.name!r}: {name} holds infinite values (NaN marks unobserved)")
         if not any(len(p) >= 3 for p in self.lane_polygons) and not any(len(b) >= 3 for b in self.boundaries):
             raise ConfigError(
                 f"scene {self.name!r} has no road geometry (no lane polygon, no road boundary): its "
@@ -276,6 +319,8 @@ class Scene:
         (points closer than 5 cm dropped), extended 50 m straight ahead."""
         path = self.ego[t:, :3]
         path = path[np.isfinite(path).all(1)]
+        if not len(path):
+            raise ConfigError(f"scene {self.name!r}: the ego is not observed at or after step {t}: no route")
         keep = np.ones(len(path), bool)
         last = 0
         for i in range(1, len(path)):  # drop points within 5 cm of the last kept one
@@ -306,30 +351,42 @@ class Scene:
 
 
 def load_scene(path: str | Path) -> Scene:
-    """Read one ``scene-XXXX.npz`` (no pickle)."""
+    """Read one ``scene-XXXX.npz`` (no pickle). A missing, damaged or foreign file, or one whose
+    arrays do not fit together, is a :class:`DataFileError` naming the file."""
     path = Path(path)
     if not path.exists():
-        raise ConfigError(f"no scene file at {str(path)!r}")
-    z = np.load(path, allow_pickle=False)
+        raise DataFileError(f"no scene file at {str(path)!r}")
     try:
-        rl_ids = [str(s) for s in z["road_line_id"]]
-        rings = _split(z["road_lines"], z["road_line_offsets"])
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        rl_ids = [str(s) for s in arrays["road_line_id"]]
+        rings = _split(arrays["road_lines"], arrays["road_line_offsets"], f"{str(path)!r}: road lines")
+        if len(rl_ids) != len(rings):
+            raise DataFileError(f"{str(path)!r}: {len(rl_ids)} road line ids for {len(rings)} road lines")
         return Scene(
-            name=str(z["scene"]),
-            ts=z["ts"],
-            ego=z["ego"],
-            agents=z["agents"],
-            agent_type=z["agent_type"],
-            lanes=_split(z["lanes"], z["lane_offsets"]),
-            lane_polygons=_split(z["lane_polygons"], z["lane_polygon_offsets"]),
+            name=str(arrays["scene"]),
+            ts=np.asarray(arrays["ts"], np.float64),
+            ego=np.asarray(arrays["ego"], np.float64),
+            agents=np.asarray(arrays["agents"], np.float64),
+            agent_type=np.asarray(arrays["agent_type"]).astype(str),
+            lanes=_split(arrays["lanes"], arrays["lane_offsets"], f"{str(path)!r}: lanes"),
+            lane_polygons=_split(
+                arrays["lane_polygons"], arrays["lane_polygon_offsets"], f"{str(path)!r}: lane polygons"
+            ),
             boundaries=[r for r, i in zip(rings, rl_ids) if i.startswith("boundary_")],
-            map_name=str(z["map_name"]),
-            lane_ids=[str(i) for i in z["lane_id"]] if "lane_id" in z else None,
-            meta=json.loads(str(z["meta_json"])) if "meta_json" in z else None,
+            map_name=str(arrays["map_name"]),
+            lane_ids=[str(i) for i in arrays["lane_id"]] if "lane_id" in arrays else None,
+            meta=json.loads(str(arrays["meta_json"])) if "meta_json" in arrays else None,
         )
+    except DataFileError:
+        raise
     except KeyError as exc:
-        raise ConfigError(
+        raise DataFileError(
             f"{str(path)!r} is not a scene file of the expected schema (missing {exc})"
+        ) from None
+    except Exception as exc:  # damaged zip, bad JSON, arrays that do not fit: named, never raw
+        raise DataFileError(
+            f"{str(path)!r} is not a readable scene file ({type(exc).__name__}: {exc})"
         ) from None
 
 
