@@ -69,6 +69,11 @@ class ConfigError(TrajmemError, ValueError):
     """A configuration value is out of range or of the wrong kind."""
 
 
+class CheckpointError(TrajmemError, ValueError):
+    """A training state or checkpoint does not fit what it is loaded into (another model width,
+    other training settings)."""
+
+
 class ExclusionWarning(UserWarning):
     """An ``exclude=`` of a search that removes no row: none of its values occurs in the
     column (queries from logs the memory does not hold, or a mistake)."""
@@ -91,4 +96,5 @@ __all__ = [
     "StorageError",
     "ConcurrentWriteError",
     "ConfigError",
+    "CheckpointError",
 ]

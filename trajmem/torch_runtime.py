@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from ._optional import require
-from .errors import ConfigError
+from .errors import CheckpointError, ConfigError
 from .storage import atomic
 
 PRECISIONS = ("bf16", "float32")
@@ -448,18 +448,59 @@ def load_state(directory: str | Path, *, device: object = "cpu", restore_rng: bo
     return _join(doc["state"], tensors, resolve_device(device))
 
 
-def resume_point(run_dir: str | Path | None, *, device: object = "cpu") -> tuple[dict[str, Any], int, int]:
+#: training settings a resumed run may change freely (a wall-clock budget changes no step)
+RESUME_FREE_SETTINGS = ("max_seconds",)
+
+
+def resume_point(
+    run_dir: str | Path | None,
+    *,
+    device: object = "cpu",
+    train_config: dict[str, Any] | None = None,
+    allow_changes: bool = False,
+) -> tuple[dict[str, Any], int, int]:
     """The newest training state under ``run_dir`` and where to go on: ``(state, epoch to
     start, batches of that epoch already done)`` — after a finished epoch the next one from its
     start, after a Ctrl-C state the same epoch from the batch it reached. Restores the RNG
-    states; :class:`ConfigError` where there is none."""
+    states; :class:`ConfigError` where there is none. With ``train_config`` (this run's
+    settings) a state saved with other settings is refused naming the fields that differ (an
+    exact resume needs the same ones), unless ``allow_changes``."""
     last = None if run_dir is None else latest_state(run_dir)
     if last is None:
         raise ConfigError(f"resume=True, but {str(run_dir)!r} holds no training state to resume from")
     st = load_state(last, device=device)
+    saved = st.get("train_config")
+    if train_config is not None and saved is not None and not allow_changes:
+        now = json.loads(json.dumps(train_config, default=str))
+        was = json.loads(json.dumps(saved, default=str))
+        diff = sorted(
+            k for k in set(now) | set(was) if k not in RESUME_FREE_SETTINGS and now.get(k) != was.get(k)
+        )
+        if diff:
+            shown = ", ".join(f"{k}: {was.get(k)!r} then, {now.get(k)!r} now" for k in diff)
+            raise CheckpointError(
+                f"the training state in {str(last)!r} was saved with other settings ({shown}): resume "
+                "with the same ones, or pass resume_with_changes (--resume-with-changes) to go on anyway"
+            )
     if "batch" in st:  # saved part-way through its epoch: continue inside it
         return st, int(st["epoch"]), int(st["batch"])
     return st, int(st["epoch"]) + 1, 0
+
+
+def load_module_state(module: Any, state: dict[str, Any], what: str) -> None:
+    """``module.load_state_dict(state)``, or a :class:`CheckpointError` naming the first tensor
+    whose shape differs (a state of another model width) or the keys that do not match."""
+    own = module.state_dict()
+    for k, v in state.items():
+        if k in own and tuple(own[k].shape) != tuple(v.shape):
+            raise CheckpointError(
+                f"{what}: {k} has shape {tuple(v.shape)} in the saved state but {tuple(own[k].shape)} "
+                "in this model (another model size or width)"
+            )
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{what} does not fit this model: {' '.join(str(exc).split())[:400]}") from None
 
 
 def latest_state(run_dir: str | Path) -> Path | None:

@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import warnings
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from trajmem.cli import version_text
-from trajmem.cli._common import emit, finish_parser, run, table
+from trajmem.cli._common import emit, finish_parser, run, table, to_json
 from trajmem.errors import ConfigError, TrajmemError
 from trajmem.producers import PRODUCERS
 
@@ -97,14 +96,15 @@ def cmd_train_intent(a) -> int:
         ),
         device=a.device,
         run_dir=Path(a.out) / "train-state",
-        resume=a.resume,
+        resume=a.resume or a.resume_with_changes,
+        resume_with_changes=a.resume_with_changes,
         progress=not a.quiet,
     )
     rank = dist.get_rank() if dist.is_initialized() else 0
     if rank == 0:
         r.predictor.save(a.out)
         report = {**r.summary(), "checkpoint": str(a.out), "backbone_pretrained": cache.pretrained}
-        print(json.dumps(report, default=str) if a.json else table(report))
+        print(to_json(report) if a.json else table(report))
     if dist.is_initialized():
         dist.destroy_process_group()
     return 0
@@ -161,7 +161,7 @@ def cmd_label(a) -> int:
     )
     labels.save(a.out)
     report = {"out": a.out, "scene_times": len(labels.t), "k": a.k, "producer": a.producer, **timing}
-    print(json.dumps(report, default=str) if a.json else table(report))
+    print(to_json(report) if a.json else table(report))
     return 0
 
 
@@ -247,7 +247,7 @@ def cmd_train_selection(a) -> int:
     save_module(scorer, out / "scorer", {"config": asdict(cfg), "training": s_info, **prov})
     save_module(gate, out / "gate", {"hidden": 256, "training": g_info, **prov})
     report = {"out": str(out), "scorer": s_info, "gate": g_info}
-    print(json.dumps(report, default=str) if a.json else table(report))
+    print(to_json(report) if a.json else table(report))
     return 0
 
 
@@ -263,7 +263,7 @@ def cmd_sim(a) -> int:
         )
     folders = sorted({str(p.parent) for p in written})
     report = {"scenes": len(written), "envs": envs, "seed": a.seed, "folders": folders}
-    print(json.dumps(report) if a.json else f"{len(written)} scenes ({', '.join(envs)}, seed {a.seed}) -> "
+    print(to_json(report) if a.json else f"{len(written)} scenes ({', '.join(envs)}, seed {a.seed}) -> "
           + ", ".join(folders))  # fmt: skip
     return 0
 
@@ -334,6 +334,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto (under torchrun: each rank's GPU)")
     t.add_argument("--resume", action="store_true", help="continue from the newest state in OUT/train-state")
+    t.add_argument(
+        "--resume-with-changes",
+        action="store_true",
+        help="resume although training settings differ from the saved state's (not an exact resume)",
+    )
     t.add_argument(
         "--amp", choices=("auto", "bf16", "off"), default="auto", help="bf16 autocast where supported"
     )

@@ -164,13 +164,16 @@ def train_intent(
     run_dir: str | Path | None = None,
     resume: bool = False,
     progress: bool = True,
+    resume_with_changes: bool = False,
 ) -> IntentTrainResult:
     """Train (or continue ``init``) on ``device`` and return the predictor (the last epoch's, or
     with ``keep="best"`` the best validation cosine's); see the module docstring.
 
     Scene tokens come from ``cache`` (a frozen backbone's cached tokens) or, with
     ``vector_scenes``, from a vector scene encoder trained jointly with the predictor (its
-    weights are updated in place and kept with the predictor's: last or best)."""
+    weights are updated in place and kept with the predictor's: last or best). ``resume``
+    refuses a state saved with other training settings (naming them) unless
+    ``resume_with_changes``, and one of another width with a ``CheckpointError``."""
     tc = train_config
     fp = trajectory_encoder.fingerprint
     if init is not None:
@@ -229,8 +232,10 @@ def train_intent(
     states = None if run_dir is None else Path(run_dir)
     skip = 0
     if resume:
-        st, first_epoch, skip = rt.resume_point(states, device=dev)
-        trained.load_state_dict(st["model"])
+        st, first_epoch, skip = rt.resume_point(
+            states, device=dev, train_config=asdict(tc), allow_changes=resume_with_changes
+        )
+        rt.load_module_state(trained, st["model"], "the saved intent predictor")
         opt.load_state_dict(st["optimizer"])
         step = int(st["step"])
         best_state, best_cos, best_step = st["best"], float(st["best_cos"]), int(st["best_step"])

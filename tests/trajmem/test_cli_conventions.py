@@ -198,3 +198,33 @@ def test_a_failed_training_command_leaves_no_empty_checkpoint_folder(memory_with
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "lr" in err[0]
     assert not (d / "cache" / "encoders").exists()  # the default checkpoint folder was never made
+
+
+def _strict(text: str):
+    def refuse(c):
+        raise AssertionError(f"not strict JSON: {c}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_every_json_output_is_strict_json(tmp_path, capsys):
+    w = tmp_path / "w.npz"
+    m = tmp_path / "m.h5"
+    runs = [
+        ["synth", str(w), "--n", "400"],
+        ["build", str(m), "--data", str(w), "--split", "all"],
+        ["info", str(m)],
+        ["search", str(m), "--data", str(w), "--k", "5", "--limit", "3"],
+        ["stats", str(m), "--data", str(w), "--k", "5", "--limit", "3"],
+        ["dedup", str(tmp_path / "d.npz"), "--data", str(w), "--tolerance", "0.1"],
+        ["augment", str(tmp_path / "a.npz"), "--data", str(w)],
+        ["coverage", str(m), "--data", str(w)],
+        ["bench", str(m), "--k", "5", "--n-queries", "4", "--repeat", "1", "--index", "flat"],
+        ["demo", "--n", "300", "--n-queries", "10", "--k", "10", "--out", str(tmp_path / "demo")],
+    ]
+    for words in runs:
+        capsys.readouterr()
+        if words[0] == "demo":
+            pytest.importorskip("matplotlib")
+        assert main([*words, "--json", "--quiet"]) == 0, words
+        _strict(capsys.readouterr().out)

@@ -208,6 +208,7 @@ def run(prog: str, args: argparse.Namespace, before: Callable[[], None] | None =
         return 2
 
     try:
+        check_numbers(args)
         if before is not None:
             before()
         return int(args.func(args) or 0)
@@ -265,6 +266,52 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action) or text
 
 
+#: numeric options that may be 0 (every other integer option must be at least 1)
+ZERO_ALLOWED = {"--limit", "--seed", "--show", "--tolerance", "--dropout", "--ego-row"}
+#: numeric options that are fractions in [0, 1]
+FRACTIONS = {"--dropout", "--ego-row"}
+
+
+def check_numbers(args: argparse.Namespace) -> None:
+    """Every numeric option of the command (recorded by :func:`finish_parser`) is a finite
+    number, at least 1 for an integer or above 0 for a float, 0 allowed for
+    :data:`ZERO_ALLOWED`, within [0, 1] for :data:`FRACTIONS`; else a :class:`ConfigError`
+    naming the option and the value (one line, exit code 2)."""
+    for dest, option, kind in getattr(args, "_numeric", ()):
+        given = getattr(args, dest, None)
+        zero = option in ZERO_ALLOWED
+        what = ("a non-negative" if zero else "a positive") + (" integer" if kind == "int" else " number")
+        for value in given if isinstance(given, (list, tuple)) else [given]:  # nargs / append options
+            if value is None:
+                continue
+            if kind == "float" and not np.isfinite(value):
+                raise ConfigError(f"{option} must be {what}, got {value!r}")
+            if value < 0 or (value == 0 and not zero):
+                raise ConfigError(f"{option} must be {what}, got {value!r}")
+            if option in FRACTIONS and value > 1:
+                raise ConfigError(f"{option} must be a fraction in [0, 1], got {value!r}")
+
+
+def to_json(obj: Any, **kwargs: Any) -> str:
+    """``json.dumps`` that always writes strict JSON: NaN and infinities become ``null``, numpy
+    scalars and arrays plain numbers and lists."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, np.ndarray):
+            return clean(v.tolist())
+        if isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, float) and not np.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(obj), allow_nan=False, default=str, **kwargs)
+
+
 def finish_parser(parser: argparse.ArgumentParser, sub: Any) -> None:
     """What every command gets: its help line as its description, defaults shown once in
     ``--help`` (:class:`HelpFormatter`), and ``--json`` / ``--quiet`` wherever it prints (added
@@ -273,6 +320,12 @@ def finish_parser(parser: argparse.ArgumentParser, sub: Any) -> None:
     parser.formatter_class = HelpFormatter
     for name, sp in sub.choices.items():
         sp.formatter_class = HelpFormatter
+        numeric = [  # every numeric option, checked before the command runs (check_numbers)
+            (a.dest, a.option_strings[0], a.type.__name__)
+            for a in sp._actions
+            if a.type in (int, float) and a.option_strings and not a.choices
+        ]
+        sp.set_defaults(_numeric=numeric)
         if not sp.description:
             sp.description = helps.get(name)
         have = {o for a in sp._actions for o in a.option_strings}
@@ -284,7 +337,7 @@ def finish_parser(parser: argparse.ArgumentParser, sub: Any) -> None:
 
 def emit(args: Any, report: dict[str, Any], text: str) -> int:
     """Print ``report`` as JSON with ``--json``, else ``text``; exit code 0."""
-    print(json.dumps(report, indent=2, default=float) if args.json else text)
+    print(to_json(report, indent=2) if args.json else text)
     return 0
 
 

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 import numpy as np
 
 from ..index.base import IVFParams
+from ._common import to_json
 
 
 def _default_bench_indexes() -> list[str]:
@@ -57,7 +57,7 @@ def cmd_bench(args: Any) -> int:
         mem, names, q, k, exclude_ids=excl, batches=tuple(args.batch), repeat=args.repeat, params=params
     )
     if args.json:
-        print(json.dumps({"indexes": [r.as_dict() for r in reports], "index_files": saved}, indent=2))
+        print(to_json({"indexes": [r.as_dict() for r in reports], "index_files": saved}, indent=2))
         return 0
     what = "held-out memory rows" if excl is not None else "queries"
     print(f"{len(q)} {what}, k = {k}, memory of {len(mem):,}")

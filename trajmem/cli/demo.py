@@ -3,7 +3,6 @@ candidate sets reach (generated trajectories by default)."""
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -12,6 +11,7 @@ import numpy as np
 
 from ..encoders import NAMES as ENCODERS
 from ..encoders import by_name
+from ._common import to_json
 
 
 def _demo_scenes(args):
@@ -105,9 +105,9 @@ def cmd_demo(args: Any) -> int:
         title="scene 0: what each query retrieves (chosen = rank 1)",
     )
     report["plots"] = plots
-    (out_dir / "demo.json").write_text(json.dumps(report, indent=2))
+    (out_dir / "demo.json").write_text(to_json(report, indent=2))
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(to_json(report, indent=2))
         return 0
     print(what)
     print(
@@ -131,7 +131,7 @@ def cmd_synth(args: Any) -> int:
     save_windows(args.output, s.windows())
     report = {"output": args.output, "n": len(s), "logs": len(set(s.log.tolist())), "seed": args.seed}
     text = f"wrote {args.output}: {len(s):,} generated windows in {report['logs']:,} logs (seed {args.seed})"
-    print(json.dumps(report, indent=2) if args.json else text)
+    print(to_json(report, indent=2) if args.json else text)
     return 0
 
 

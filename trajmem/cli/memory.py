@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,7 +14,7 @@ from ..encoders import by_name
 from ..errors import ConfigError, TrajmemError
 from ..producers import PRODUCERS
 from ..producers import by_name as producer_by_name
-from ._common import add_data_args, dask_client, data_name, memory_encoder, own_logs, read_data
+from ._common import add_data_args, dask_client, data_name, memory_encoder, own_logs, read_data, to_json
 
 
 def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
@@ -56,7 +55,7 @@ def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
         "fingerprint": enc.fingerprint,
     }
     print(
-        json.dumps(info, indent=2)
+        to_json(info, indent=2)
         if args.json
         else f"built {root}: {rep.rows:,} trajectories in {rep.shards} "
         f"shards ({rep.built} built, {rep.skipped} already there)"
@@ -119,7 +118,7 @@ def cmd_build(args: Any) -> int:
         "encoder": enc.config(),
     }
     print(
-        json.dumps(info, indent=2)
+        to_json(info, indent=2)
         if args.json
         else f"built {args.output}: {len(mem):,} trajectories, keys {mem.dim}-d, {enc.config()['class']}"
     )
@@ -215,7 +214,7 @@ def cmd_search(args: Any) -> int:
 
         atomic.write_file(Path(args.out), write)
     if args.json:
-        print(json.dumps({"ids": res.ids.tolist(), "scores": res.scores.tolist()}))
+        print(to_json({"ids": res.ids.tolist(), "scores": res.scores.tolist()}))
         return 0
     for b in range(min(len(res), args.show)):
         top = ", ".join(f"{i}:{s:.4f}" for i, s in zip(res.ids[b, :5], res.scores[b, :5]))
@@ -230,7 +229,7 @@ def cmd_stats(args: Any) -> int:
     mem, scenes, res = _run_queries(args)
     st = candidate_stats(res, scenes.future, ego_speed=scenes.speed)
     if args.json:
-        print(json.dumps(st, indent=2))
+        print(to_json(st, indent=2))
         return 0
     print(f"{args.memory}: {len(mem):,} trajectories; {len(res)} queries ({args.producer}), k = {res.k}")
     for key, v in st.items():
@@ -265,7 +264,7 @@ def _info_sharded(args: Any) -> int:
         "rescore_kernel": kernel_status(),
     }
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(to_json(report, indent=2))
         return 0
     rows = [
         ("path", sm.root),
@@ -296,7 +295,7 @@ def cmd_info(args: Any) -> int:
         return _info_sharded(args)
     info = inspect(args.path)
     if args.json:
-        print(json.dumps({**info.as_dict(), "rescore_kernel": kernel_status()}, indent=2))
+        print(to_json({**info.as_dict(), "rescore_kernel": kernel_status()}, indent=2))
         return 0
     enc = info.encoder or {}
     rows = [

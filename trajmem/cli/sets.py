@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..encoders import by_name
-from ._common import add_data_args, data_name, read_data, transform_set
+from ._common import add_data_args, data_name, read_data, to_json, transform_set
 
 
 def cmd_dedup(args: Any) -> int:
@@ -132,7 +131,7 @@ def cmd_coverage(args: Any) -> int:
             {Path(r["memory"]).name: ([r["size"]], [r["coverage@1m"]]) for r in rows}, args.plot
         )
     if args.json:
-        print(json.dumps({"memories": rows, "plot": args.plot}, indent=2))
+        print(to_json({"memories": rows, "plot": args.plot}, indent=2))
         return 0
     cols = ["size", "ade_mean", "ade_median", "fde_mean", "coverage@0.5m", "coverage@1m", "coverage@2m"]
     print(f"{len(queries):,} queries from {data_name(args)} ({args.split})")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +13,7 @@ def cmd_train_encoder(args: Any) -> int:
     from ..data import split_by_log
     from ..encoders.training import TrainConfig, evaluate, train_autoencoder
     from ..encoders.transformer import TrajectoryEncoderConfig
-    from ._common import read_data
+    from ._common import read_data, to_json
 
     w = read_data(args)
     train_idx, val_idx = split_by_log(w.log_keys, groups=w.source, seed=args.seed)
@@ -45,7 +44,8 @@ def cmd_train_encoder(args: Any) -> int:
         train_config=tc,
         device=args.device,
         checkpoint_dir=out,
-        resume=args.resume,
+        resume=args.resume or args.resume_with_changes,
+        resume_with_changes=args.resume_with_changes,
         progress=not args.quiet,
     )
     val = w.subset(val_idx)
@@ -62,7 +62,7 @@ def cmd_train_encoder(args: Any) -> int:
         "n_val": len(val),
     }
     if args.json:
-        print(json.dumps(report, indent=2, default=float))
+        print(to_json(report, indent=2))
         return 0
     print(
         f"trained {args.size} encoder: {r.steps} steps in {r.seconds:.0f} s (amp {r.amp}); "
@@ -99,6 +99,11 @@ def register(sub: Any) -> None:
     t.add_argument("--device", default="cpu", help="cpu, cuda[:n] or auto (under torchrun: each rank's GPU)")
     t.add_argument(
         "--resume", action="store_true", help="continue from the newest epoch state in OUT/train-state"
+    )
+    t.add_argument(
+        "--resume-with-changes",
+        action="store_true",
+        help="resume although training settings differ from the saved state's (not an exact resume)",
     )
     t.add_argument(
         "--out", default=None, help="checkpoint directory (default: $TRAJMEM_CACHE/encoders/stage1-SIZE)"

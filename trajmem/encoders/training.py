@@ -106,6 +106,7 @@ def train_autoencoder(
     resume: bool = False,
     on_epoch_end: Callable[[dict[str, float]], None] | None = None,
     progress: bool = True,
+    resume_with_changes: bool = False,
 ) -> TrainResult:
     """Train encoder + decoder to reconstruct ``train`` ``(N, 8, 3|2)``; keep the weights of
     the lowest ADE on ``val`` (held-out logs). Saves them to ``checkpoint_dir`` if given.
@@ -116,7 +117,9 @@ def train_autoencoder(
     NCCL on CUDA, gloo on the CPU; rank 0 evaluates, logs and saves. ``run_dir`` (default
     ``checkpoint_dir/train-state``) receives a training state after every epoch (model,
     optimizer, step, best weights, RNG states); ``resume=True`` continues from the newest one
-    there, exactly as the uninterrupted run would have. ``on_epoch_end(record)`` is called on
+    there, exactly as the uninterrupted run would have (a state saved with other training
+    settings is refused naming them, unless ``resume_with_changes``; one of another model width
+    is a :class:`CheckpointError` naming both shapes). ``on_epoch_end(record)`` is called on
     every process after each epoch with its history record.
     """
     torch = _torch()
@@ -158,9 +161,11 @@ def train_autoencoder(
     if states is None and checkpoint_dir is not None:
         states = Path(checkpoint_dir) / "train-state"
     if resume:
-        st, first_epoch, skip = rt.resume_point(states, device=dev)
-        enc.encoder.load_state_dict(st["encoder"])
-        enc.decoder.load_state_dict(st["decoder"])
+        st, first_epoch, skip = rt.resume_point(
+            states, device=dev, train_config=asdict(tc), allow_changes=resume_with_changes
+        )
+        rt.load_module_state(enc.encoder, st["encoder"], "the saved encoder")
+        rt.load_module_state(enc.decoder, st["decoder"], "the saved decoder")
         opt.load_state_dict(st["optimizer"])
         step = int(st["step"])
         if skip:  # the loss so far of the epoch it continues

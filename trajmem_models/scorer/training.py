@@ -190,8 +190,8 @@ def _fit(
     eval_every = tc.eval_every or per_epoch
     step, epoch, skip = 0, 0, 0
     if resume:
-        st, epoch, skip = rt.resume_point(run_dir, device=device)
-        module.load_state_dict(st["model"])
+        st, epoch, skip = rt.resume_point(run_dir, device=device, train_config=asdict(tc))
+        rt.load_module_state(module, st["model"], f"the saved {desc} model")
         opt.load_state_dict(st["optimizer"])
         step = int(st["step"])
         best, init = float(st["best"]), float(st["initial"])
