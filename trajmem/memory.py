@@ -95,6 +95,7 @@ class TrajectoryMemory(PersistentMemory):
         self._encoder_config = None if encoder_config is None else dict(encoder_config)
         self._lock = threading.Lock()
         self._origin = None  # set by save/load: where this memory lives on disk
+        self._origins = {}  # every local path it was loaded from or saved to: its version there
         self._indexes = AttachedIndexes()
         self._store = Snapshot.of(key_arr, traj, ids=ids, metadata=metadata, counts=counts)
         return self

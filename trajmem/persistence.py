@@ -9,6 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+import numpy as np
+
 from .errors import StorageError
 
 if TYPE_CHECKING:
@@ -16,11 +18,51 @@ if TYPE_CHECKING:
 
 M = TypeVar("M", bound="PersistentMemory")
 
+#: encoders a load rebuilds from the header alone to check the keys against (no weights needed)
+REBUILDABLE = ("trajmem.encoders.FourierEncoder", "trajmem.encoders.CoordinateEncoder")
+#: rows re-encoded on load, and how far a re-encoded key may lie from the stored one
+CLAIM_SAMPLE_ROWS = 64
+CLAIM_TOLERANCE = 1e-4
+
+
+def _check_encoder_claim(mem: Any, where: str) -> None:
+    """What the header says made the keys, checked where it can be rebuilt from the header
+    alone: the encoder's fingerprint must be the header's, and re-encoding an even sample of the
+    stored trajectories must give the stored keys (a header rewritten to claim another encoder,
+    consistently, is refused here). Checksums cannot do this: they are not a MAC, and a learned
+    encoder whose weights are not at hand is not checked this way."""
+    from .encoders import from_config
+    from .keys import normalize
+    from .storage import CorruptedFileError
+
+    cfg = mem.encoder_config
+    if not isinstance(cfg, dict) or cfg.get("class") not in REBUILDABLE or len(mem) == 0:
+        return
+    try:
+        enc = from_config(cfg)
+    except Exception as exc:  # noqa: BLE001 - a header whose encoder cannot be built is damaged
+        raise CorruptedFileError(f"{where}: its encoder configuration cannot be rebuilt ({exc})") from None
+    if enc.fingerprint != mem.fingerprint:
+        raise CorruptedFileError(
+            f"{where}: the header's encoder configuration has fingerprint {enc.fingerprint}, but the "
+            f"header claims {mem.fingerprint}: the header was altered"
+        )
+    rows = np.unique(np.linspace(0, len(mem) - 1, min(CLAIM_SAMPLE_ROWS, len(mem))).astype(np.int64))
+    keys = normalize(enc.encode(np.asarray(mem.trajectories[rows])), mem.normalization, mem.latent_shape)
+    diff = np.abs(keys.astype(np.float64) - np.asarray(mem.keys[rows], np.float64)).max(axis=1)
+    if (diff > CLAIM_TOLERANCE).any():
+        bad = int(rows[int(np.argmax(diff))])
+        raise CorruptedFileError(
+            f"{where}: the stored keys were not made by the encoder its header names "
+            f"({cfg.get('class')}): re-encoding row {bad} differs by {float(diff.max()):.3g}"
+        )
+
 
 class PersistentMemory:
     """``save``, ``load`` and ``inspect`` of a memory (mixed into ``TrajectoryMemory``)."""
 
     _origin: Any
+    _origins: dict[Any, Any]
     _lock: Any
     _store: Any
     _fingerprint: str
@@ -58,8 +100,10 @@ class PersistentMemory:
     ) -> None:
         """Save to ``path`` (``.h5``/``.hdf5``: HDF5; ``.zarr``: zarr v3), atomically.
 
-        Saving again to the file this memory was loaded from or saved to, after :meth:`add`,
-        appends the new rows without rewriting the existing keys. ``reserve`` (HDF5) is the
+        Saving again to a file this memory was loaded from or saved to (any of them: the memory
+        remembers every path and the version it last read or wrote there, so a backup copy
+        saved elsewhere changes nothing), after :meth:`add`, appends the new rows without
+        rewriting the existing keys. ``reserve`` (HDF5) is the
         room, in rows, kept for such appends (sparse on disk; default ``n/4 + 1024``).
         A path that holds another memory, or this one changed by another writer since it was
         loaded or saved, raises :class:`~trajmem.errors.ConcurrentWriteError` unless
@@ -67,17 +111,22 @@ class PersistentMemory:
         ``path`` may also be an fsspec URL of a zarr store (``memory://…/m.zarr``,
         ``s3://bucket/m.zarr``; ``storage_options`` go to fsspec), always written whole.
         """
-        from .storage import save
+        from .storage import resolved_path, save
 
         with self._lock:
-            self._origin = save(
+            origins = getattr(self, "_origins", {})
+            new = save(
                 self._record(),
                 path,
-                origin=self._origin,
+                origin=origins.get(resolved_path(path)),
                 reserve=reserve,
                 storage_options=storage_options,
                 overwrite=overwrite,
             )
+            self._origin = new
+            if new is not None:
+                origins[new.path] = new
+                self._origins = origins
 
     @classmethod
     def load(
@@ -111,7 +160,10 @@ class PersistentMemory:
             raise
         except Exception as exc:
             raise CorruptedFileError(f"{str(path)!r}: the arrays are inconsistent ({exc})") from None
+        if verify:
+            _check_encoder_claim(mem, repr(str(path)))
         mem._origin = origin
+        mem._origins = {} if origin is None else {origin.path: origin}
         return mem
 
     @staticmethod

@@ -151,6 +151,14 @@ def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) 
     )
 
 
+def resolved_path(path: str | Path) -> Path | str:
+    """The key a local save is remembered under (absolute, through symbolic links, as
+    :func:`save` writes it); a URL as it is."""
+    if fsspec_store.is_url(path):
+        return str(path)
+    return Path(os.path.realpath(os.path.abspath(path)))
+
+
 def save(
     mem: MemoryRecord,
     path: str | Path,
@@ -189,7 +197,7 @@ def save(
         fsspec_store.write(str(path), make_header(mem, arrays), arrays, storage_options)
         return None
     container = container_of(path)
-    path = Path(os.path.realpath(os.path.abspath(path)))  # through a symbolic link, to its target
+    path = Path(resolved_path(path))  # through a symbolic link, to its target
     from ..errors import TrajmemError
     from .lock import writer_lock
 
@@ -299,6 +307,8 @@ def _append(container: str, path: Path, old: Header, mem, arrays) -> Origin | No
     if set(arrays) != set(old.arrays) or old.fingerprint != mem.fingerprint:
         return None
     if old.n == len(mem):
+        if container == "hdf5" and not hdf5.repair_n_rows(path, old.n):
+            return None  # a stale n_rows that cannot be set in place: the file is rewritten
         return Origin(path, old.lineage, old.seq, old.n)  # nothing new
     specs = {}
     for name, (arr, kind) in arrays.items():

@@ -65,13 +65,33 @@ def _unpack(slot: np.ndarray) -> tuple[int, bytes] | None:
     return seq, body
 
 
-def _open(path: Path):
+def h5file(path: Path, mode: str = "r"):
+    """``h5py.File(path, mode)`` without HDF5's file locks (trajmem's writer lock guards
+    writers; readers never block one). Where the file is already open in this process through
+    h5py with its default locking, HDF5 refuses other locking flags: a read then opens it as
+    that handle did, and a write says which handle to close."""
     import h5py
 
+    try:
+        return h5py.File(path, mode, locking=False)
+    except OSError as exc:
+        if "locking flag" not in str(exc) and "already open" not in str(exc):
+            raise
+        if mode == "r":
+            return h5py.File(path, "r")
+        raise StorageError(
+            f"{str(path)!r} is open in this process through another h5py handle ({exc}): close it "
+            "(f.close()) before saving or appending to this memory"
+        ) from None
+
+
+def _open(path: Path):
     if not path.exists():
         raise StorageError(f"memory file {str(path)!r} does not exist")
     try:
-        return h5py.File(path, "r", locking=False)
+        return h5file(path, "r")
+    except StorageError:
+        raise
     except Exception as exc:
         raise ForeignFileError(f"{str(path)!r} is not a readable HDF5 file ({exc})") from None
 
@@ -178,8 +198,6 @@ def _place_n_rows(path: Path, mark: np.int64, mark_at: np.int64, count: int, n: 
     is scanned through a memory map (a multi-GB memory is never copied into RAM)."""
     import mmap
 
-    import h5py
-
     with open(path, "r+b") as fh, mmap.mmap(fh.fileno(), 0) as mm:
         at, where = _find(mm, mark), _find(mm, mark_at)
         fine = (
@@ -191,16 +209,15 @@ def _place_n_rows(path: Path, mark: np.int64, mark_at: np.int64, count: int, n: 
             mm[where[0] : where[0] + 8 * count] = np.asarray(at, "<i8").tobytes()
             mm.flush()
     if fine:
-        with h5py.File(path, "r", locking=False) as f:
+        with h5file(path, "r") as f:
             fine = int(f.attrs[N_ROWS]) == n and [int(x) for x in f.attrs[N_ROWS_AT]] == at
     if not fine:  # never leave a sentinel an h5py user could read as a row count
         _drop_n_rows(path)
 
 
 def _drop_n_rows(path: Path) -> None:
-    import h5py
 
-    with h5py.File(path, "r+", locking=False) as f:
+    with h5file(path, "r+") as f:
         for obj in [f, *(f[k] for k in _all_datasets(f))]:
             for name in (N_ROWS, N_ROWS_AT):
                 if name in obj.attrs:
@@ -215,14 +232,44 @@ def _all_datasets(f) -> list[str]:
     return names
 
 
+def _n_rows_values(f) -> list[int]:
+    """The ``n_rows`` values an h5py reader sees now: the root's and every dataset's."""
+    return [int(obj.attrs[N_ROWS]) for obj in [f, *(f[k] for k in _all_datasets(f))] if N_ROWS in obj.attrs]
+
+
 def _update_n_rows(fd: int, f, old_n: int, n: int) -> None:
     """Write ``n`` over the ``n_rows`` values at their recorded offsets, each only where it
-    still holds ``old_n`` (anything else there is left alone)."""
+    holds ``old_n`` or a value an h5py reader sees there now (a stale one, left by a crash
+    between commit and this write or by another h5py handle); anything else is left alone."""
     offsets = [int(x) for x in np.atleast_1d(f.attrs.get(N_ROWS_AT, np.zeros(0, np.int64)))]
-    old = np.int64(old_n).astype("<i8").tobytes()
+    seen = {np.int64(v).astype("<i8").tobytes() for v in {old_n, *_n_rows_values(f)}}
     for off in offsets:
-        if os.pread(fd, 8, off) == old:
+        if os.pread(fd, 8, off) in seen:
             os.pwrite(fd, np.int64(n).astype("<i8").tobytes(), off)
+
+
+def n_rows_current(path: Path, n: int) -> bool:
+    """Whether every ``n_rows`` attribute of the file says ``n`` (or there are none)."""
+    with _open(path) as f:
+        return all(v == n for v in _n_rows_values(f))
+
+
+def repair_n_rows(path: Path, n: int) -> bool:
+    """Make every ``n_rows`` attribute say ``n`` through the recorded offsets; ``False`` where
+    that is not possible (the attributes moved: an h5py user re-assigned one), so the caller
+    rewrites the file."""
+    if n_rows_current(path, n):
+        return True
+    if not hasattr(os, "pwrite"):
+        return False
+    fd = os.open(path, os.O_RDWR)
+    try:
+        with _open(path) as fh:
+            _update_n_rows(fd, fh, n, n)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    return n_rows_current(path, n)
 
 
 def _offsets(f, header: Header, where: str) -> dict[str, tuple[int, int, np.dtype, tuple[int, ...]]]:
@@ -337,7 +384,8 @@ def append(path: Path, old: Header, new: Header, arrays: dict[str, tuple[np.ndar
         os.fsync(fd)
     finally:
         os.close(fd)
-    return True
+    # the rows are committed; an n_rows that could not be set in place makes the caller rewrite
+    return n_rows_current(path, new.n)
 
 
 def _slot_seq(path: Path, slot: int) -> int | None:
