@@ -257,3 +257,47 @@ def test_a_centre_line_where_the_ego_is_never_seen_again_is_named():
     sc.ego[100:] = np.nan
     with pytest.raises(ConfigError, match="not observed at or after step 150"):
         sc.centerline(150)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.data())
+def test_mutated_scene_files_load_or_are_refused_by_name(tmp_path_factory, data):
+    pytest.importorskip("shapely")
+    from trajmem_models.labels import load_scene
+
+    arrays = _scene_arrays()
+    name = data.draw(st.sampled_from(sorted(arrays)))
+    how = data.draw(st.sampled_from(["drop", "shrink", "nan", "retype", "scalar"]))
+    a = arrays[name]
+    if how == "drop":
+        del arrays[name]
+    elif how == "shrink" and a.ndim and len(a):
+        arrays[name] = a[: data.draw(st.integers(0, len(a) - 1))]
+    elif how == "nan" and a.dtype.kind == "f" and a.size:
+        flat = a.copy().reshape(-1)
+        flat[data.draw(st.integers(0, flat.size - 1))] = np.nan if data.draw(st.booleans()) else np.inf
+        arrays[name] = flat.reshape(a.shape)
+    elif how == "retype":
+        arrays[name] = np.array(["x"] * max(a.size, 1))
+    else:
+        arrays[name] = np.array(7)
+    path = tmp_path_factory.mktemp("fuzz") / "scene-x.npz"
+    np.savez(path, **arrays)
+    _outcome_of(load_scene, path)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.data())
+def test_mutated_av2_parquet_files_load_or_are_refused_by_name(tmp_path_factory, data):
+    pytest.importorskip("av2", reason="the av2 package is not installed (pip install 'trajmem[av2]')")
+    from trajmem.data import read_av2_scenario
+
+    parquet, _ = _av2_copy(tmp_path_factory.mktemp("av2"))
+    raw = bytearray(parquet.read_bytes())
+    if data.draw(st.booleans()):
+        raw = raw[: data.draw(st.integers(0, len(raw) - 1))]
+    else:
+        for _ in range(data.draw(st.integers(1, 6))):
+            raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    parquet.write_bytes(bytes(raw))
+    _outcome_of(read_av2_scenario, parquet)
