@@ -1,0 +1,52 @@
+"""The safety filter rejects a candidate driven into a stopped vehicle and keeps one that
+brakes behind it; as a Gate it makes select choose the safe one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("shapely", reason="the labels need the models extra (shapely)")
+
+import trajmem  # noqa: E402
+from trajmem_models.safety import SafetyContext, SafetyFilter, colliding, forecast  # noqa: E402
+
+T = 0.5 * np.arange(1, 9)
+
+
+def _straight(x: np.ndarray) -> np.ndarray:
+    return np.stack([x, np.zeros(8), np.zeros(8)], -1)
+
+
+def test_a_candidate_into_a_stopped_vehicle_is_rejected_and_braking_behind_it_is_kept():
+    stopped = np.array([[32.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9]])  # a car standing 32 m ahead
+    cruise = _straight(10.0 * T)  # 10 m/s on: reaches it before 3 s
+    brake = _straight(10.0 * T - 1.25 * T**2)  # 2.5 m/s² to a stop at 20 m, about 6 m before it
+    aside = np.stack([10.0 * T, np.full(8, 4.0), np.zeros(8)], -1)  # the next lane over
+    got = colliding(np.stack([cruise, brake, aside]), stopped, speed=10.0)
+    assert got.tolist() == [True, False, False]
+    oncoming = np.array([[60.0, 0.0, np.pi, -10.0, 0.0, 4.5, 1.9]])  # moving toward the ego
+    assert colliding(np.stack([brake]), oncoming, speed=10.0).tolist() == [True]
+    assert not colliding(np.stack([cruise]), np.zeros((0, 7)), speed=10.0).any()
+
+
+def test_forecasts_move_at_constant_velocity():
+    fc = forecast(np.array([[0.0, 1.0, 0.3, 2.0, -1.0, 4.0, 2.0]]), 11)
+    np.testing.assert_allclose(fc[10, 0, :2], [2.0, 0.0])
+    np.testing.assert_allclose(fc[:, 0, 2:], np.tile([0.3, 2.0, -1.0, 4.0, 2.0], (11, 1)))
+
+
+def test_the_filter_as_a_gate_makes_select_choose_the_safe_candidate():
+    cands = np.stack([_straight(10.0 * T), _straight(10.0 * T - 1.25 * T**2)])
+    res = trajmem.SearchResult(
+        ids=np.array([[0, 1]]),
+        scores=np.array([[0.9, 0.8]], np.float32),
+        trajectories=cands[None].astype(np.float32),
+        rows=np.array([[0, 1]]),
+        fingerprint="sha256:x",
+    )
+    ctx = SafetyContext(speed=np.array([10.0]), agents=[np.array([[32.0, 0, 0, 0, 0, 4.5, 1.9]])])
+    p = SafetyFilter().failure_probability(res, ctx)
+    assert p.tolist() == [[1.0, 0.0]]
+    assert trajmem.select(res, failure_probability=p, tau=0.5).index.tolist() == [1]
+    assert trajmem.select(res).index.tolist() == [0]  # without it: the retrieval's first

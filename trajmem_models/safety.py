@@ -1,0 +1,135 @@
+"""A safety filter for the selection: reject candidates whose tracked rollout collides with a
+constant-velocity forecast of the live agents (as PDM-Closed checks its proposals against its
+forecasts) before the scorer chooses.
+
+Beyond the paper: its planner has no such filter, and stays a row of its own. Everything is in
+the ego's rear-axle frame at the current time (docs/conventions.md): the candidates are tracked
+from the current ego state at 10 Hz (:func:`trajmem_models.labels.tracker.simulate`, NAVSIM's
+tracker), the agents move on at their current velocity and heading, and the footprints are the
+ego vehicle's (nuPlan's Pacifica) and each agent's box, tested with the separating-axis test the
+built-in evaluator uses for NC. A :class:`SafetyFilter` is a :class:`trajmem.Gate` (failure
+probability 1 for a colliding candidate, 0 otherwise), so :func:`trajmem.select` applies it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from trajmem.errors import ConfigError, ShapeError
+
+from .labels.pdm import boxes_overlap
+from .labels.tracker import DT, initial_state, reference, simulate
+from .labels.vehicle import PACIFICA
+
+#: agent columns: position (m), heading (rad), velocity (m/s), box length and width (m)
+AGENT_FIELDS = ("x", "y", "heading", "vx", "vy", "length", "width")
+
+
+def forecast(agents: np.ndarray, steps: int, dt: float = DT) -> np.ndarray:
+    """Constant-velocity forecasts ``(S, A, 7)`` of ``agents (A, 7)`` (:data:`AGENT_FIELDS`) at
+    ``0, dt, …, (steps−1)·dt`` seconds: positions move with the velocity, the rest stays."""
+    a = np.asarray(agents, np.float64).reshape(-1, 7)
+    t = np.arange(steps) * dt
+    out = np.repeat(a[None], steps, axis=0)
+    out[..., 0] += t[:, None] * a[None, :, 3]
+    out[..., 1] += t[:, None] * a[None, :, 4]
+    return out
+
+
+def colliding(
+    candidates: np.ndarray,
+    agents: np.ndarray,
+    *,
+    speed: float,
+    acceleration: float = 0.0,
+    yaw_rate: float = 0.0,
+    horizon_s: float = 4.0,
+) -> np.ndarray:
+    """``(K,)`` bool: which candidates ``(K, 8, 3)`` (ego rear-axle frame, 0.5 s poses), tracked
+    from the ego state (``speed`` m/s, ``acceleration`` m/s², ``yaw_rate`` rad/s), touch a
+    constant-velocity forecast of ``agents (A, 7)`` within ``horizon_s`` seconds."""
+    cand = np.asarray(candidates, np.float64)
+    if cand.ndim != 3 or cand.shape[1:] != (8, 3):
+        raise ShapeError(f"candidates must be (K, 8, 3), got {cand.shape}")
+    ag = np.asarray(agents, np.float64)
+    if ag.size == 0:
+        return np.zeros(len(cand), bool)
+    if ag.ndim != 2 or ag.shape[1] != 7:
+        raise ShapeError(f"agents must be (A, 7) {AGENT_FIELDS}, got {ag.shape}")
+    if not (np.isfinite(cand).all() and np.isfinite(ag).all() and np.isfinite(speed)):
+        raise ConfigError("candidates, agents and speed must be finite")
+    states = simulate(reference(cand), initial_state(float(speed), float(acceleration), float(yaw_rate)))
+    steps = min(states.shape[1], int(round(horizon_s / DT)) + 1)
+    fc = forecast(ag, steps)
+    v = PACIFICA
+    h = states[:, :steps, 2]
+    cx = states[:, :steps, 0] + v.rear_axle_to_center * np.cos(h)
+    cy = states[:, :steps, 1] + v.rear_axle_to_center * np.sin(h)
+    reach = np.hypot(v.length, v.width) / 2 + np.hypot(fc[..., 5], fc[..., 6]) / 2  # (S, A)
+    dx = cx[:, :, None] - fc[None, :, :, 0]
+    dy = cy[:, :, None] - fc[None, :, :, 1]
+    near = dx * dx + dy * dy <= (reach * reach)[None]
+    out = np.zeros(len(cand), bool)
+    if near.any():
+        k, s, a = np.nonzero(near)
+        hit = boxes_overlap(
+            np.stack([cx[k, s], cy[k, s]], -1),
+            h[k, s],
+            v.length,
+            v.width,
+            fc[s, a, :2],
+            fc[s, a, 2],
+            fc[s, a, 5],
+            fc[s, a, 6],
+        )
+        out[np.unique(k[hit])] = True
+    return out
+
+
+@dataclass(frozen=True)
+class SafetyContext:
+    """Per scene of a batch: the ego state (``speed (B,)`` m/s, optional ``acceleration`` and
+    ``yaw_rate (B,)``) and the live agents, ``agents[b] (A_b, 7)`` in that scene's ego frame."""
+
+    speed: np.ndarray
+    agents: Sequence[np.ndarray]
+    acceleration: np.ndarray | None = None
+    yaw_rate: np.ndarray | None = None
+
+
+class SafetyFilter:
+    """A :class:`trajmem.Gate`: failure probability 1 for candidates that collide with the
+    constant-velocity forecast of the live agents (:func:`colliding`), 0 for the others. With
+    ``gate`` (another Gate) the larger of both: a colliding candidate is rejected whatever the
+    learned gate says. ``context`` is a :class:`SafetyContext`, or an object with a
+    ``safety`` attribute holding one (and whatever ``gate`` reads)."""
+
+    def __init__(self, gate: Any = None, *, horizon_s: float = 4.0) -> None:
+        if not 0 < horizon_s <= 4.0:
+            raise ConfigError(f"horizon_s must be in (0, 4] seconds, got {horizon_s!r}")
+        self.gate, self.horizon_s = gate, float(horizon_s)
+
+    def failure_probability(self, candidates: Any, context: Any) -> np.ndarray:
+        ctx = context if isinstance(context, SafetyContext) else getattr(context, "safety", None)
+        if not isinstance(ctx, SafetyContext):
+            raise ConfigError("SafetyFilter needs a SafetyContext (or a context with .safety)")
+        traj = np.asarray(candidates.trajectories)
+        b = traj.shape[0]
+        if len(ctx.speed) != b or len(ctx.agents) != b:
+            raise ShapeError(f"the safety context holds {len(ctx.speed)} scenes, the candidates {b}")
+        acc = np.zeros(b) if ctx.acceleration is None else np.asarray(ctx.acceleration, np.float64)
+        yaw = np.zeros(b) if ctx.yaw_rate is None else np.asarray(ctx.yaw_rate, np.float64)
+        p = np.stack(
+            [
+                colliding(traj[i], ctx.agents[i], speed=float(ctx.speed[i]), acceleration=float(acc[i]),
+                          yaw_rate=float(yaw[i]), horizon_s=self.horizon_s).astype(np.float64)
+                for i in range(b)
+            ]
+        )  # fmt: skip
+        if self.gate is not None:
+            p = np.maximum(p, np.asarray(self.gate.failure_probability(candidates, context), np.float64))
+        return p
