@@ -112,7 +112,7 @@ def _outcome_of(load, path: Path) -> str:
     return "loaded"
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(st.data())
 def test_mutated_scenarionet_pickles_load_or_are_refused_by_name(tmp_path_factory, data):
     raw = bytearray(require(SMALL_PKL).read_bytes())
@@ -137,7 +137,7 @@ def test_mutated_scenarionet_pickles_load_or_are_refused_by_name(tmp_path_factor
     assert peak < 8 * len(raw) + 64e6  # bounded by the file, whatever the mutation
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.data())
 def test_mutated_scenario_dicts_load_or_are_refused_by_name(tmp_path_factory, data):
     d = load_scenario_dict(require(SMALL_PKL))
@@ -259,7 +259,7 @@ def test_a_centre_line_where_the_ego_is_never_seen_again_is_named():
         sc.centerline(150)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.data())
 def test_mutated_scene_files_load_or_are_refused_by_name(tmp_path_factory, data):
     pytest.importorskip("shapely")

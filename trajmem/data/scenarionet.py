@@ -182,9 +182,10 @@ def load_scenario_dict(path: str | Path) -> dict:
     if not p.is_file():
         raise DataFileError(f"ScenarioNet scenario {str(p)!r} does not exist")
     try:
-        size = p.stat().st_size
-        with open(p, "rb") as fh:
-            obj = RestrictedUnpickler(fh, name=str(p), max_bytes=8 * size + (1 << 20)).load()
+        raw = p.read_bytes()
+        # from memory, not the file: a length field of a damaged opcode then reads what is
+        # there instead of allocating what it claims (a file object's read(n) allocates n)
+        obj = RestrictedUnpickler(io.BytesIO(raw), name=str(p), max_bytes=8 * len(raw) + (1 << 20)).load()
         _check_tree(obj, str(p))
     except DataFileError:
         raise
