@@ -21,13 +21,7 @@ from .producers import (
 from .query import Query, QueryProducer
 from .result import Candidates, PaddedResult, SearchResult
 from .sharded import ShardedMemory, build_sharded
-
-try:  # one version number: the installed distribution's (pyproject.toml)
-    from importlib.metadata import PackageNotFoundError, version
-
-    __version__ = version("trajmem")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree never installed
-    __version__ = "0.1.0"
+from .version import __version__
 
 __all__ = [
     "TrajectoryMemory",

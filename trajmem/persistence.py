@@ -26,9 +26,9 @@ CLAIM_TOLERANCE = 1e-4
 
 
 def _check_encoder_claim(mem: Any, where: str) -> None:
-    """What the header says made the keys, checked where it can be rebuilt from the header
-    alone: the encoder's fingerprint must be the header's, and re-encoding an even sample of the
-    stored trajectories must give the stored keys (a header rewritten to claim another encoder,
+    """What the header says made the keys, checked on every load where the encoder can be rebuilt
+    from the header alone: its fingerprint must be the header's, and re-encoding an even sample
+    of the stored trajectories must give the stored keys (a header rewritten to claim another encoder,
     consistently, is refused here). Checksums cannot do this: they are not a MAC, and a learned
     encoder whose weights are not at hand is not checked this way."""
     from .encoders import from_config
@@ -160,8 +160,7 @@ class PersistentMemory:
             raise
         except Exception as exc:
             raise CorruptedFileError(f"{str(path)!r}: the arrays are inconsistent ({exc})") from None
-        if verify:
-            _check_encoder_claim(mem, repr(str(path)))
+        _check_encoder_claim(mem, repr(str(path)))  # the memory layer: storage knows no encoders
         mem._origin = origin
         mem._origins = {} if origin is None else {origin.path: origin}
         return mem

@@ -1,12 +1,18 @@
-"""Helpers for scripts and add-ons built on trajmem (public, stable): what an extra installs,
-and a one-line exit when it is missing."""
+"""Helpers for scripts and add-ons built on trajmem (public, stable; ``trajmem_models`` uses
+these, never trajmem's private modules): what an extra installs and a one-line exit when it is
+missing, importing an optional package with the extra named (:func:`require`), tqdm's
+``disable=`` for a ``progress`` flag (:func:`bar_disable`) and atomic file writes
+(:func:`write_file`, :func:`write_text`)."""
 
 from __future__ import annotations
 
 import importlib.util
 import sys
 
+from ._optional import require
+from ._progress import bar_disable
 from .errors import ConfigError
+from .storage.atomic import write_file, write_text
 
 #: the importable modules each extra provides (what a script that needs the extra imports)
 EXTRA_MODULES: dict[str, tuple[str, ...]] = {
@@ -49,3 +55,15 @@ def exit_without(what: str, *extras: str) -> None:
     except ConfigError as exc:
         print(f"ConfigError: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+__all__ = [
+    "EXTRA_MODULES",
+    "bar_disable",
+    "exit_without",
+    "missing_extra",
+    "require",
+    "require_extras",
+    "write_file",
+    "write_text",
+]

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from trajmem.cli import version_text
-from trajmem.cli._common import emit, finish_parser, run, table, to_json
+from trajmem.cli.common import emit, finish_parser, run, table, to_json
 from trajmem.errors import ConfigError, TrajmemError
 from trajmem.producers import PRODUCERS
 

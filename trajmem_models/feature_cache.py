@@ -34,9 +34,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from trajmem._progress import bar_disable
 from trajmem.errors import ConfigError, FingerprintMismatchError
 from trajmem.storage import atomic
+from trajmem.util import bar_disable
 
 FORMAT = "trajmem-feature-cache"
 VERSION = 2

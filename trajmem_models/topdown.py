@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from trajmem._progress import bar_disable
 from trajmem.errors import ConfigError
 from trajmem.storage import atomic
+from trajmem.util import bar_disable
 
 from .kitti import CameraSamples
 from .labels.job import command_of

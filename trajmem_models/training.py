@@ -24,8 +24,8 @@ import torch
 from tqdm.auto import tqdm
 
 from trajmem import torch_runtime as rt
-from trajmem._progress import bar_disable
 from trajmem.errors import ConfigError, FingerprintMismatchError
+from trajmem.util import bar_disable
 
 from .feature_cache import FeatureCache
 from .intent import IntentConfig, IntentPredictor

@@ -17,7 +17,7 @@ import pytest
 import trajmem
 from trajmem.cli import build_parser as trajmem_parser
 from trajmem.cli import main
-from trajmem.cli._common import HelpFormatter
+from trajmem.cli.common import HelpFormatter
 from trajmem.producers import PRODUCERS
 
 REPO = Path(__file__).resolve().parents[2]

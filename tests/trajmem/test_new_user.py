@@ -249,7 +249,7 @@ def test_reprs_are_one_line_and_short():
 # -- 9. the extra a missing package names contains it ---------------------------------------
 def test_every_named_extra_contains_the_missing_module():
     from trajmem.cli import build_parser as core_parser
-    from trajmem.cli._common import DISTRIBUTION_OF, extra_hint, extras_with
+    from trajmem.cli.common import DISTRIBUTION_OF, extra_hint, extras_with
 
     modules = ["torch", "safetensors", "sklearn", "matplotlib", "faiss", "shapely", "scipy",
                "transformers", "highway_env", "av2", "distributed", "fsspec"]  # fmt: skip

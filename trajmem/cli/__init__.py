@@ -11,7 +11,7 @@ from pathlib import Path
 from .. import __version__
 from ..errors import ConfigError
 from . import bench, demo, memory, sets, train
-from ._common import finish_parser, run
+from .common import finish_parser, run
 
 
 def version_text(prog: str = "trajmem") -> str:

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from ..index.base import IVFParams
-from ._common import to_json
+from .common import to_json
 
 
 def _default_bench_indexes() -> list[str]:

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..encoders import NAMES as ENCODERS
 from ..encoders import by_name
-from ._common import to_json
+from .common import to_json
 
 
 def _demo_scenes(args):

@@ -14,7 +14,7 @@ from ..encoders import by_name
 from ..errors import ConfigError, TrajmemError
 from ..producers import PRODUCERS
 from ..producers import by_name as producer_by_name
-from ._common import add_data_args, dask_client, data_name, memory_encoder, own_logs, read_data, to_json
+from .common import add_data_args, dask_client, data_name, memory_encoder, own_logs, read_data, to_json
 
 
 def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:

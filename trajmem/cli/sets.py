@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from ..encoders import by_name
-from ._common import add_data_args, data_name, read_data, to_json, transform_set
+from .common import add_data_args, data_name, read_data, to_json, transform_set
 
 
 def cmd_dedup(args: Any) -> int:
@@ -91,7 +91,7 @@ def cmd_coverage(args: Any) -> int:
     from .._optional import require
     from .._progress import bar_disable
     from ..coverage import coverage_report
-    from ._common import own_logs
+    from .common import own_logs
 
     if args.plot:
         require("matplotlib", "plots", "coverage --plot")  # said before any work

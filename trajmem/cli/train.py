@@ -13,7 +13,7 @@ def cmd_train_encoder(args: Any) -> int:
     from ..data import split_by_log
     from ..encoders.training import TrainConfig, evaluate, train_autoencoder
     from ..encoders.transformer import TrajectoryEncoderConfig
-    from ._common import read_data, to_json
+    from .common import read_data, to_json
 
     w = read_data(args)
     train_idx, val_idx = split_by_log(w.log_keys, groups=w.source, seed=args.seed)
@@ -79,7 +79,7 @@ def cmd_train_encoder(args: Any) -> int:
 
 
 def register(sub: Any) -> None:
-    from ._common import add_data_args
+    from .common import add_data_args
 
     t = sub.add_parser("train-encoder", help="train the Stage-1 trajectory autoencoder (needs torch)")
     add_data_args(t, split="all", what="the trajectories (their logs split 80/20 for validation)")

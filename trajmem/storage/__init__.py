@@ -351,24 +351,6 @@ def _check_claims(header: Header, keys: np.ndarray, where: str, *, full: bool) -
     why = check_unit_keys(keys, header.normalization, header.latent_shape, rows=rows)
     if why is not None:
         raise CorruptedFileError(f"{where}: {why}; the file does not hold what its header says")
-    cfg = header.encoder_config
-    if isinstance(cfg, dict) and cfg.get("class") in (
-        "trajmem.encoders.FourierEncoder",
-        "trajmem.encoders.CoordinateEncoder",
-    ):
-        from ..encoders import from_config
-
-        try:
-            fp = from_config(cfg).fingerprint
-        except Exception as exc:  # noqa: BLE001 - any failure to rebuild is a bad header
-            raise CorruptedFileError(
-                f"{where}: the stored encoder configuration is invalid ({exc})"
-            ) from None
-        if fp != header.fingerprint:
-            raise CorruptedFileError(
-                f"{where}: the header's fingerprint {header.fingerprint} is not that of the encoder "
-                f"configuration it stores ({fp})"
-            )
 
 
 def load(

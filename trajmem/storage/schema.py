@@ -281,7 +281,7 @@ def memory_arrays(mem: MemoryRecord, strings: str = "codepoints") -> dict[str, t
 
 
 def make_header(mem: MemoryRecord, arrays: Mapping[str, tuple[np.ndarray, str]], **extra: Any) -> Header:
-    from .. import __version__
+    from ..version import __version__
 
     specs = {}
     for name, (arr, kind) in arrays.items():
@@ -316,7 +316,7 @@ def make_sidecar(
     *, spec: str, params: dict[str, Any], digest: str, file: str, crc: int, extra: dict[str, Any]
 ) -> dict[str, Any]:
     """The sidecar document of an index saved as ``file`` (its CRC-32C ``crc``)."""
-    from .. import __version__
+    from ..version import __version__
 
     return {
         "format": SIDECAR_FORMAT,

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from trajmem._progress import bar_disable
+from trajmem.util import bar_disable
 
 from .pdm import FIELDS, PDMEvaluator
 from .scene import Scene

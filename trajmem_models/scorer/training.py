@@ -15,8 +15,8 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from trajmem import torch_runtime as rt
-from trajmem._progress import bar_disable
 from trajmem.errors import ConfigError
+from trajmem.util import bar_disable
 
 from .losses import failures, gate_loss, scorer_loss
 from .models import FeasibilityGate, SceneScorer, ScorerConfig, SelectionContext

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from trajmem._progress import bar_disable
+from trajmem.util import bar_disable
 
 from ..labels.scene import Scene, load_scene, save_scene
 from .highway import ENVS, EXPORT_VERSION, SimConfig, config_for, simulate_scene, split_of

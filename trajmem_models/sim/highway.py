@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from trajmem._optional import require
 from trajmem.errors import ConfigError
+from trajmem.util import require
 
 from ..labels.scene import HZ, Scene
 
