@@ -458,13 +458,15 @@ def resume_point(
     device: object = "cpu",
     train_config: dict[str, Any] | None = None,
     allow_changes: bool = False,
+    free: tuple[str, ...] = RESUME_FREE_SETTINGS,
 ) -> tuple[dict[str, Any], int, int]:
     """The newest training state under ``run_dir`` and where to go on: ``(state, epoch to
     start, batches of that epoch already done)`` — after a finished epoch the next one from its
     start, after a Ctrl-C state the same epoch from the batch it reached. Restores the RNG
     states; :class:`ConfigError` where there is none. With ``train_config`` (this run's
     settings) a state saved with other settings is refused naming the fields that differ (an
-    exact resume needs the same ones), unless ``allow_changes``."""
+    exact resume needs the same ones), unless ``allow_changes``; the settings in ``free`` may
+    change (a loop whose steps do not depend on its length lets it be extended)."""
     last = None if run_dir is None else latest_state(run_dir)
     if last is None:
         raise ConfigError(f"resume=True, but {str(run_dir)!r} holds no training state to resume from")
@@ -473,9 +475,7 @@ def resume_point(
     if train_config is not None and saved is not None and not allow_changes:
         now = json.loads(json.dumps(train_config, default=str))
         was = json.loads(json.dumps(saved, default=str))
-        diff = sorted(
-            k for k in set(now) | set(was) if k not in RESUME_FREE_SETTINGS and now.get(k) != was.get(k)
-        )
+        diff = sorted(k for k in set(now) | set(was) if k not in free and now.get(k) != was.get(k))
         if diff:
             shown = ", ".join(f"{k}: {was.get(k)!r} then, {now.get(k)!r} now" for k in diff)
             raise CheckpointError(

@@ -232,9 +232,10 @@ def train_intent(
     states = None if run_dir is None else Path(run_dir)
     skip = 0
     if resume:
-        st, first_epoch, skip = rt.resume_point(
-            states, device=dev, train_config=asdict(tc), allow_changes=resume_with_changes
-        )
+        st, first_epoch, skip = rt.resume_point(  # a constant rate: the run may be extended
+            states, device=dev, train_config=asdict(tc), allow_changes=resume_with_changes,
+            free=(*rt.RESUME_FREE_SETTINGS, "epochs", "steps"),
+        )  # fmt: skip
         rt.load_module_state(trained, st["model"], "the saved intent predictor")
         opt.load_state_dict(st["optimizer"])
         step = int(st["step"])
