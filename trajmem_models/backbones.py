@@ -198,7 +198,7 @@ class VJEPA2Backbone:
             stacklevel=2,
         )
         torch.manual_seed(42)
-        model = VJEPA2Model(VJEPA2Config(**sizes))
+        model = VJEPA2Model(VJEPA2Config(**sizes))  # type: ignore[arg-type]
         return cls(model, name=str(name_or_path), pretrained=False, source="random init (random_init=True)")
 
     @classmethod

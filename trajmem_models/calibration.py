@@ -82,7 +82,7 @@ def expected_calibration_error(probabilities: object, labels: object, *, bins: i
     """The expected calibration error over ``bins`` equal-width probability bins: the mean over
     candidates of ``|positive rate − mean probability|`` of their bin."""
     p = _probabilities(probabilities).reshape(-1)
-    y = _labels(labels, np.shape(probabilities)).reshape(-1)
+    y = _labels(labels, np.shape(probabilities)).reshape(-1)  # type: ignore[call-overload]
     if len(p) == 0:
         raise ConfigError("no probabilities to calibrate")
     which = np.minimum((p * bins).astype(np.int64), bins - 1)
@@ -100,7 +100,7 @@ def reliability(probabilities: object, labels: object, *, bins: int = 15) -> tup
     from sklearn.calibration import calibration_curve
 
     p = _probabilities(probabilities).reshape(-1)
-    y = _labels(labels, np.shape(probabilities)).reshape(-1)
+    y = _labels(labels, np.shape(probabilities)).reshape(-1)  # type: ignore[call-overload]
     return calibration_curve(y, p, n_bins=bins, strategy="uniform")
 
 

@@ -139,7 +139,7 @@ def cmd_label(a) -> int:
     scenes = load_scenes(a.scenes)
     if a.memory:
         mem = trajmem.TrajectoryMemory.load(a.memory)
-        enc = trajmem.encoders.from_config(mem.encoder_config)
+        enc = trajmem.encoders.from_config(mem.encoder_config)  # type: ignore[arg-type]
     else:
         mem, enc = default_memory(a.data)
     producer = producer_by_name(a.producer, enc, mem)
@@ -202,7 +202,7 @@ def cmd_train_selection(a) -> int:
             rows = np.where(sel & (labels.scene == name))[0]
             with torch.no_grad():
                 toks.append(vec.tokens(vec.featurize(scenes[name], labels.t[rows])))
-            w = SceneWindows(scenes[name], labels.t[rows])
+            w = SceneWindows(scenes[name], labels.t[rows])  # type: ignore[arg-type]
             speed.append(w.speed)
             cmd.append(w.command)
         order = np.concatenate([np.where(sel & (labels.scene == n))[0] for n in np.unique(labels.scene[sel])])

@@ -165,8 +165,8 @@ def build_feature_cache(
                     keep_ds = f.create_dataset("frame_keep", (len(rows), v, px.shape[0]), dtype=bool)
                     erase_ds = f.create_dataset("erase", (len(rows), v, px.shape[0], 4), dtype="f8")
                 tok_ds[j] = _encode_tokens(tok, dtype)
-                keep_ds[j] = keep
-                erase_ds[j] = erase
+                keep_ds[j] = keep  # type: ignore[index]
+                erase_ds[j] = erase  # type: ignore[index]
                 bar.update(1)
             f.create_dataset("ids", data=np.array([ids[i] for i in rows], dtype=h5py.string_dtype()))
             f.attrs["format"] = FORMAT
@@ -185,7 +185,8 @@ def build_feature_cache(
         for k, start in enumerate(range(0, len(ids), shard_size)):
             name = f"shard-{k:05d}.h5"
             atomic.write_file(
-                path / name, lambda tmp, s0=start: write_part(tmp, range(s0, min(len(ids), s0 + shard_size)))
+                path / name,
+                lambda tmp, s0=start: write_part(tmp, range(s0, min(len(ids), s0 + shard_size))),  # type: ignore[misc]
             )
             names.append(name)
         atomic.write_text(

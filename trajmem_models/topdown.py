@@ -236,7 +236,7 @@ def write_camera_samples(
     d.mkdir(parents=True, exist_ok=True)
     names = np.array([f"{name}_t{t:04d}.png" for name, t in keys])  # a sample's id: its current frame's name
     for img, name in zip(images, names):
-        atomic.write_file(d / str(name), lambda p, img=img: Image.fromarray(img).save(p, format="PNG"))
+        atomic.write_file(d / str(name), lambda p, img=img: Image.fromarray(img).save(p, format="PNG"))  # type: ignore[misc]
     frames = names[rows]
     times = np.array([t for _, t in plan], np.int64)
     index = {

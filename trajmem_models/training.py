@@ -142,7 +142,7 @@ def validation_cosine(
         scene = vector.tokens(np.asarray(rows), device)
         vector.encoder.train(was)
     elif pred.config.use_images:
-        scene, _ = cache.get(cache.rows([samples.ids[i] for i in rows]), np.zeros(len(rows), np.int64))
+        scene, _ = cache.get(cache.rows([samples.ids[i] for i in rows]), np.zeros(len(rows), np.int64))  # type: ignore[union-attr]
         scene = scene.to(device)
     hist = torch.as_tensor(samples.history[rows], device=device)
     out = model(hist, torch.as_tensor(samples.command[rows], device=device), scene)
@@ -211,7 +211,7 @@ def train_intent(
         trajectory_fingerprint=fp,
         seed=tc.seed,
         backbone=backbone,
-        backbone_fingerprint=None if backbone is None else cache.backbone_fingerprint,
+        backbone_fingerprint=None if backbone is None else cache.backbone_fingerprint,  # type: ignore[union-attr]
     )
     model = pred.model.to(dev)
     vector = vector_scenes
@@ -277,7 +277,7 @@ def train_intent(
                 trained.train()
                 scene = keep = None
                 if vector is None and config.use_images:
-                    scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)
+                    scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)  # type: ignore[union-attr]
                     scene, keep = scene.to(dev), keep.to(dev)
                 hist = torch.as_tensor(samples.history[batch], device=dev)
                 command = torch.as_tensor(samples.command[batch], device=dev)

@@ -74,4 +74,4 @@ def comfort_terms(states: np.ndarray, dt: float = 0.1) -> np.ndarray:
 
 def is_comfortable(states: np.ndarray, dt: float = 0.1) -> np.ndarray:
     """``(N,)`` float 1.0 where every comfort term holds (NAVSIM v1's C)."""
-    return comfort_terms(states, dt).all(1).astype(np.float64)
+    return comfort_terms(states, dt).all(1).astype(np.float64)  # type: ignore[return-value]

@@ -49,8 +49,8 @@ def label_scenes(
     evaluator = evaluator or PDMEvaluator(scenes)
     plan = [(s, int(t)) for s in scenes for t in s.eligible_times()[::stride]]
     names, ts, ids, cands = [], [], [], []
-    scores = {f: [] for f in FIELDS}
-    human = {f: [] for f in FIELDS}
+    scores = {f: [] for f in FIELDS}  # type: ignore[var-annotated]
+    human = {f: [] for f in FIELDS}  # type: ignore[var-annotated]
     label_s = 0.0
     bar = tqdm(total=len(plan), desc="label", unit="scene-time", disable=bar_disable(progress))
     for scene in scenes:

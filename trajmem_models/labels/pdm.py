@@ -257,7 +257,7 @@ def score_states(scene: Scene, t: int, states: np.ndarray) -> dict[str, np.ndarr
 
     # ego areas: which polygons hold each corner and the centre (strictly inside, as NAVSIM)
     tokens, layers, geoms = scene.map_layers(t)
-    layers = np.array(layers)
+    layers = np.array(layers)  # type: ignore[assignment]
     inside = np.zeros((n * s * 5, len(geoms)), bool)
     inside[points_in(geoms, coords.reshape(-1, 2))] = True
     inside = inside.reshape(n, s, 5, -1)
@@ -328,7 +328,7 @@ def score_states(scene: Scene, t: int, states: np.ndarray) -> dict[str, np.ndarr
     run = np.zeros(n)
     longest = np.zeros(n)
     for j in range(s):  # steps in an intersection are skipped: they neither count nor reset
-        run = np.where(centre_inter[:, j], run, np.where(off[:, j], run + 1, 0))
+        run = np.where(centre_inter[:, j], run, np.where(off[:, j], run + 1, 0))  # type: ignore[index]
         longest = np.maximum(longest, run)
     lk = np.where(longest >= LK_STEPS, 0.0, 1.0)
 
@@ -396,7 +396,7 @@ class PDMEvaluator:
         states = local.copy()
         states[..., :3] = scene.to_world(t, local[..., :3])
         out = aggregate(score_states(scene, t, states))
-        return {f: out[f][1:] for f in FIELDS} | {"_human": {f: out[f][0] for f in FIELDS}}
+        return {f: out[f][1:] for f in FIELDS} | {"_human": {f: out[f][0] for f in FIELDS}}  # type: ignore[return-value]
 
 
 def check_candidates(scene_time: Sequence, candidates: np.ndarray) -> np.ndarray:

@@ -276,9 +276,9 @@ class Scene:
                 tokens.append(f"intersection_{i}")
                 layers.append("INTERSECTION")
                 geoms.append(g)
-        geoms = np.array(geoms, dtype=object)
+        geoms = np.array(geoms, dtype=object)  # type: ignore[assignment]
         shapely.prepare(geoms)
-        return tokens, layers, geoms
+        return tokens, layers, geoms  # type: ignore[return-value]
 
     def map_layers(self, t: int, radius: float = MAP_RADIUS) -> tuple[list[str], list[str], np.ndarray]:
         """``(tokens, layer names, polygons)`` of the map within ``radius`` m of the ego centre at
@@ -430,7 +430,7 @@ def save_scene(scene: Scene, path: str | Path) -> Path:
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
 
     atomic.write_file(path, write)
     return path

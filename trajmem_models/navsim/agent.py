@@ -229,7 +229,7 @@ class AutoJEPAAgent(AbstractAgent):
     def get_sensor_config(self) -> SensorConfig:
         """``cam_f0`` at the four history frames, nothing else."""
         cfg = {f: False for f in SensorConfig.__dataclass_fields__}
-        cfg["cam_f0"] = list(HISTORY_FRAMES)
+        cfg["cam_f0"] = list(HISTORY_FRAMES)  # type: ignore[assignment]
         return SensorConfig(**cfg)
 
     def initialize(self) -> None:
@@ -247,17 +247,17 @@ class AutoJEPAAgent(AbstractAgent):
         for name in ("encoder", "predictor", "memory", "scorer", "gate"):
             p = getattr(c, name)
             paths[name] = None if p is None else Path(p).expanduser()
-            if p is not None and not paths[name].exists():
+            if p is not None and not paths[name].exists():  # type: ignore[union-attr]
                 raise ConfigError(f"the agent's {name} checkpoint {str(p)!r} does not exist")
         if c.gate is not None and c.scorer is None:
             raise ConfigError("the gate reads the scorer's candidate features: give scorer= with gate=")
         local = Path(c.backbone).expanduser()
         backbone = VJEPA2Backbone.from_pretrained(str(local) if local.exists() else c.backbone)
         encoder = TrajectoryEncoder.load(paths["encoder"])
-        predictor = IntentPredictor.load(paths["predictor"], trajectory_fingerprint=encoder.fingerprint)
-        memory = trajmem.TrajectoryMemory.load(paths["memory"])
+        predictor = IntentPredictor.load(paths["predictor"], trajectory_fingerprint=encoder.fingerprint)  # type: ignore[arg-type]
+        memory = trajmem.TrajectoryMemory.load(paths["memory"])  # type: ignore[arg-type]
         scorer = load_scorer(paths["scorer"]) if paths["scorer"] else None
-        gate = load_gate(paths["gate"], scorer) if paths["gate"] else None
+        gate = load_gate(paths["gate"], scorer) if paths["gate"] else None  # type: ignore[arg-type]
         self._bind(backbone, encoder, predictor, memory, scorer, gate)
 
     def get_feature_builders(self) -> list[AbstractFeatureBuilder]:
@@ -276,7 +276,7 @@ class AutoJEPAAgent(AbstractAgent):
         """A planner for one batch's query (made per call: nothing shared between calls)."""
         p = self._ready()
         return RetrievalPlanner(
-            _FixedQuery(query), p["memory"], k=min(self.k, len(p["memory"])), scorer=p["scorer"],
+            _FixedQuery(query), p["memory"], k=min(self.k, len(p["memory"])), scorer=p["scorer"],  # type: ignore[arg-type]
             gate=p["gate"], tau=self.tau, exclude_column=None,
         )  # fmt: skip
 
@@ -304,7 +304,7 @@ class AutoJEPAAgent(AbstractAgent):
             context = SelectionContext(
                 speed=features["speed"].float().cpu().numpy(),
                 command=features["command"].long().cpu().numpy(),
-                scene=scene.cpu(),
+                scene=scene.cpu(),  # type: ignore[union-attr]
             )
         plan = self._planner(query).plan(None, context)
         out["trajectory"] = torch.as_tensor(np.asarray(plan.trajectory, np.float32))

@@ -46,7 +46,7 @@ class SelectionTrainConfig:
     def __post_init__(self) -> None:
         e = self.epochs
         if not (
-            isinstance(e, tuple) and len(e) == 2 and all(isinstance(x, int) and x >= 0 for x in e) and sum(e)
+            isinstance(e, tuple) and len(e) == 2 and all(isinstance(x, int) and x >= 0 for x in e) and sum(e)  # type: ignore[arg-type]
         ):
             raise ConfigError(f"epochs must be (phase 1, phase 2) non-negative integers, got {e!r}")
         for name in ("batch_size", "steps", "eval_every"):

@@ -234,7 +234,7 @@ def drive(
     from highway_env.vehicle.graphics import VehicleGraphics
 
     ego.color = VehicleGraphics.EGO_COLOR  # the driven ego in green, the others as highway-env draws them
-    plan_fn = None if idm else (driver.plan if hasattr(driver, "plan") else driver)
+    plan_fn: Any = None if idm else (driver.plan if hasattr(driver, "plan") else driver)
     live = None if idm or not getattr(driver, "uses_scene", False) else _LiveScene(env, seed, road, ego)
     uses_command = not idm and bool(getattr(driver, "uses_command", False))
     n = int(round(duration_s * HZ))
@@ -262,7 +262,8 @@ def drive(
             if live is not None:
                 scene_now, t_now = live.scene()
                 traj = np.asarray(
-                    plan_fn(past.astype(np.float32), float(state[3]), scene_now, t_now, **extra), np.float64
+                    plan_fn(past.astype(np.float32), float(state[3]), scene_now, t_now, **extra),
+                    np.float64,
                 )
             else:
                 traj = np.asarray(plan_fn(past.astype(np.float32), float(state[3]), **extra), np.float64)
