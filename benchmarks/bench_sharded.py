@@ -101,8 +101,9 @@ def main(argv: list[str] | None = None) -> dict:
                 res = sm.search(q, 300)  # warm: every worker loads its shards
                 same = bool(np.array_equal(res.ids, ref.ids) and np.array_equal(res.scores, ref.scores))
                 ss = median_time(lambda sm=sm: sm.search(q, 300), repeat=5)
-                kw = {"index": "reduced", "index_params": REDUCED}
-                red = sm.search(q, 300, **kw)  # warm: every shard builds its index
+                sm.add_index("reduced", **REDUCED)  # built on the workers that hold the shards
+                kw = {"index": "reduced"}
+                red = sm.search(q, 300, **kw)
                 rs = median_time(lambda sm=sm: sm.search(q, 300, **kw), repeat=5)
             setup = f"Dask, {workers} worker process(es), {rep.shards} shards"
             rows.append(

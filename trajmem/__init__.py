@@ -19,7 +19,7 @@ from .producers import (
     RandomProducer,
 )
 from .query import Query, QueryProducer
-from .result import Candidates, PaddedResult, SearchResult
+from .result import Candidates, MemoryLike, PaddedResult, SearchResult
 from .sharded import ShardedMemory, build_sharded
 from .version import __version__
 
@@ -35,6 +35,7 @@ __all__ = [
     "MedoidProducer",
     "RandomProducer",
     "SearchResult",
+    "MemoryLike",
     "Candidates",
     "PaddedResult",
     "SearchParams",

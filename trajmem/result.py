@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -107,3 +108,34 @@ class PaddedResult:
     trajectories: np.ndarray
     counts: np.ndarray
     metadata: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@runtime_checkable
+class MemoryLike(Protocol):
+    """What a planner, a benchmark or a CLI command needs of a memory, single or sharded (as
+    FAISS's ``IndexShards`` is itself an ``Index``): its size, its encoder's fingerprint, the
+    attached indexes, and ``search`` with one signature returning a :class:`SearchResult`
+    (metadata columns included)."""
+
+    @property
+    def fingerprint(self) -> str: ...
+
+    def __len__(self) -> int: ...
+
+    @property
+    def indexes(self) -> list[str]: ...
+
+    def search(
+        self,
+        query: Any,
+        k: int,
+        *,
+        exclude: Any = None,
+        where: Any = None,
+        fingerprint: str | None = None,
+        unchecked: bool = False,
+        index: str = "flat",
+        params: Any = None,
+    ) -> SearchResult: ...
+
+    def add_index(self, spec: str, **kwargs: Any) -> Any: ...

@@ -340,6 +340,23 @@ def _pointer_of(path: str, storage_options: dict | None) -> str:
     return _read_text(join(path, "zarr.json"), storage_options)
 
 
+def add_shard_index(
+    path: str,
+    fingerprint: str,
+    spec: str,
+    build: dict | None,
+    storage_options: dict | None = None,
+    directory: bool = False,
+) -> str:
+    """Attach index ``spec`` (built with ``build``) to the shard at ``path`` held by this worker;
+    with ``directory`` its files are written beside a shard on a local path (and a saved copy
+    over the same keys is loaded instead of rebuilt). Returns the shard's name."""
+    mem = _load_shard(path, fingerprint, storage_options)
+    if spec not in mem.indexes:
+        mem.add_index(spec, directory=bool(directory) and not is_url(path), **(build or {}))
+    return path.rstrip("/").rsplit("/", 1)[-1]
+
+
 def search_shard(
     path: str,
     fingerprint: str,
@@ -351,15 +368,17 @@ def search_shard(
     index: str = "flat",
     index_params: dict | None = None,
     params: SearchParams | dict | None = None,
+    where: dict[str, Any] | None = None,
+    directory: bool = False,
 ) -> PaddedResult:
     """One shard's top-``min(k, available)`` per query (:class:`~trajmem.memory.PaddedResult`,
-    rows made global). ``index`` other than ``"flat"`` is added
-    to the shard on first use (``index_params`` for :meth:`TrajectoryMemory.add_index`; saved
-    beside a shard on a local path, kept in the worker's memory for a URL)."""
+    rows made global). An ``index`` other than ``"flat"`` was added by
+    :meth:`ShardedMemory.add_index`; a worker that lost it (a restart) builds it again from
+    ``index_params``, writing files only where ``add_index`` was asked to (``directory``)."""
     mem = _load_shard(path, fingerprint, storage_options)
     if index != "flat" and index not in mem.indexes:
-        mem.add_index(index, directory=False if is_url(path) else True, **(index_params or {}))
-    res = mem.search_available(q32, k, exclude=exclude, index=index, params=params)
+        add_shard_index(path, fingerprint, index, index_params, storage_options, directory)
+    res = mem.search_available(q32, k, exclude=exclude, where=where, index=index, params=params)
     rows = np.where(res.rows >= 0, res.rows + start, -1)
     return replace(res, rows=rows)
 
@@ -391,6 +410,37 @@ class ShardedMemory:
         self.shards = manifest["shards"]
         self._latent: tuple[tuple[int, int], str] | None = None
         self._column_values: dict[str, np.ndarray] = {}
+        self._indexes: dict[str, tuple[dict, bool]] = {}  # spec -> (build parameters, write files)
+
+    @property
+    def indexes(self) -> list[str]:
+        """Names of the attached indexes, ``"flat"`` first (as :attr:`TrajectoryMemory.indexes`)."""
+        return ["flat", *self._indexes]
+
+    def add_index(self, spec: str, *, directory: bool = False, **params: Any) -> list[str]:
+        """Attach index ``spec`` (``"reduced"``, ``"faiss:HNSW32"`` …, with its build
+        ``params``) to every shard, built on the workers that hold them (in this process without
+        a client) — an explicit step, as :meth:`TrajectoryMemory.add_index`. Index files are
+        written beside the shards only with ``directory=True`` (local paths). Returns the shards'
+        names."""
+        if not isinstance(spec, str) or not spec or spec == "flat":
+            raise ConfigError(f"spec must name an index other than 'flat', got {spec!r}")
+        args = [(join(self.root, s["path"]), self.fingerprint, spec, dict(params)) for s in self.shards]
+        extra = (self.storage_options, bool(directory))
+        if self.client is None:
+            names = [add_shard_index(*a, *extra) for a in args]
+        else:
+            workers = list(self.client.scheduler_info()["workers"])
+            on = [[workers[i % len(workers)]] for i in range(len(args))]  # where search sends them
+            futs = [
+                self.client.submit(
+                    add_shard_index, *a, *extra, pure=False, workers=w, allow_other_workers=True
+                )
+                for a, w in zip(args, on)
+            ]
+            names = self.client.gather(futs)
+        self._indexes[spec] = (dict(params), bool(directory))
+        return names
 
     def __repr__(self) -> str:
         latent = self.manifest.get("latent_shape")
@@ -469,17 +519,18 @@ class ShardedMemory:
         k: int,
         *,
         exclude: dict[str, Any] | None = None,
+        where: dict[str, Any] | None = None,
         fingerprint: str | None = None,
         unchecked: bool = False,
         index: str = "flat",
+        params: SearchParams | dict | None = None,
         index_params: dict | None = None,
-        params: dict | None = None,
     ) -> SearchResult:
-        """Top-``k`` over every shard, merged by (−score, id). ``exclude`` as for a single
-        memory: ``"ids"`` (one array for all queries, or one per query) and metadata columns the
-        shards hold (one value, or one per query). ``index="flat"`` is exact; another index
-        spec (``"reduced"``, ``"faiss:…"``) is built on each shard where it is first searched
-        (``index_params`` for its build, ``params`` per call); scores stay canonical."""
+        """Top-``k`` over every shard, merged by (−score, id): the signature and result of
+        :meth:`TrajectoryMemory.search` (:class:`~trajmem.MemoryLike`), metadata included.
+        ``exclude`` and ``where`` as for a single memory. ``index="flat"`` is exact; another
+        index must be attached first (:meth:`add_index`), ``params`` per call; scores stay
+        canonical. ``index_params`` (older code) attaches the index on the fly, writing no files."""
         from ._validate import check_k
         from .query import query_keys
 
@@ -496,11 +547,19 @@ class ShardedMemory:
         if exclude is not None and not isinstance(exclude, dict):
             raise ConfigError(f"exclude must be a mapping, got {type(exclude).__name__}")
         check_exclusion_values(exclude, self.column_values)
+        if index != "flat" and index not in self._indexes:
+            if index_params is None:
+                raise ConfigError(
+                    f"index {index!r} is not attached to this sharded memory: call add_index({index!r}, ...) "
+                    f"first (attached: {self.indexes})"
+                )
+            self._indexes[index] = (dict(index_params), False)
+        build, directory = self._indexes.get(index, ({}, False))
         args = [
             (join(self.root, s["path"]), self.fingerprint, int(s["start"]), q32, int(k), exclude)
             for s in self.shards
         ]
-        extra = (self.storage_options, index, index_params, params)
+        extra = (self.storage_options, index, build, params, where, directory)
         if self.client is None:
             parts = [search_shard(*a, *extra) for a in args]
         else:

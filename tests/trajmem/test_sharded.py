@@ -12,7 +12,7 @@ zarr = pytest.importorskip("zarr")
 
 import trajmem  # noqa: E402
 from trajmem.encoders import CoordinateEncoder, FourierEncoder  # noqa: E402
-from trajmem.errors import FingerprintMismatchError, StorageError  # noqa: E402
+from trajmem.errors import ConfigError, FingerprintMismatchError, StorageError  # noqa: E402
 from trajmem.sharded import ShardedMemory, build_sharded  # noqa: E402
 
 
@@ -363,7 +363,11 @@ def test_sharded_search_with_the_reduced_index_on_each_shard(cluster, source, sy
     sharded = ShardedMemory.open(tmp_path / "m", client=cluster)
     q = _queries(synth_set)
     exact = sharded.search(q, 50)
-    red = sharded.search(q, 50, index="reduced", index_params={"dim": 64, "alpha": 4.0})
+    with pytest.raises(ConfigError, match="not attached to this sharded memory: call add_index"):
+        sharded.search(q, 50, index="reduced")
+    sharded.add_index("reduced", dim=64, alpha=4.0, directory=True)  # built on the workers
+    assert sharded.indexes == ["flat", "reduced"]
+    red = sharded.search(q, 50, index="reduced")
     recall = np.mean([len(np.intersect1d(a, b)) / 50 for a, b in zip(red.ids, exact.ids)])
     assert recall >= 0.99
     # canonical scores: wherever the reduced result holds the exact top-K it is the exact result
@@ -404,3 +408,36 @@ def test_the_manifest_names_the_query_shape_so_opening_reads_no_shard(tmp_path, 
     (tmp_path / "m" / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(trajmem.storage.UnsupportedVersionError, match="manifest version 3"):
         ShardedMemory.open(tmp_path / "m")
+
+
+def test_a_sharded_memory_is_a_memory_like_the_single_one(tmp_path):
+    """One contract (trajmem.MemoryLike): the same search signature and the same result, ids,
+    scores, trajectories and metadata, with exclusions and ranges; indexes an explicit step
+    that writes no file unless asked."""
+    import zarr
+
+    s = trajmem.synth.generate(600, seed=42)
+    t = np.arange(600, dtype=np.float64) * 0.5
+    src = tmp_path / "src.zarr"
+    zarr.create_array(str(src), shape=s.future.shape, chunks=(200, 8, 3), dtype="float32")[:] = s.future
+    enc = FourierEncoder()
+    meta = {"log": s.log, "t": t}
+    build_sharded(src, enc, tmp_path / "m", shard_rows=200, metadata=meta)
+    sharded = ShardedMemory.open(tmp_path / "m")
+    single = trajmem.TrajectoryMemory.build(s.future, enc, metadata=meta, progress=False)
+    assert isinstance(sharded, trajmem.MemoryLike) and isinstance(single, trajmem.MemoryLike)
+    q = trajmem.OracleProducer(enc).produce(s.future[::60])
+    kw = {"exclude": {"log": s.log[::60]}, "where": {"t": (10.0, 250.0)}}
+    for mem_kw in ({}, kw):
+        a, b = sharded.search(q, 7, **mem_kw), single.search(q, 7, **mem_kw)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.scores, b.scores)
+        np.testing.assert_array_equal(a.trajectories, b.trajectories)
+        assert set(a.metadata) == set(b.metadata) == {"log", "t"}
+        for c in a.metadata:
+            np.testing.assert_array_equal(a.metadata[c], b.metadata[c])
+    res = sharded.search(q, 7, **kw)
+    assert ((res.metadata["t"] >= 10.0) & (res.metadata["t"] <= 250.0)).all()
+    sharded.add_index("reduced", dim=16, alpha=4.0)  # no directory: no files
+    sharded.search(q, 7, index="reduced")
+    assert not [p for p in (tmp_path / "m").iterdir() if p.name.endswith(".indexes")]
