@@ -46,7 +46,7 @@ def use(tmp: Path) -> None:
     sharded: trajmem.ShardedMemory = trajmem.ShardedMemory.open(tmp / "shards")
     _report = trajmem.build_sharded(tmp / "src.zarr", enc, tmp / "shards", shard_rows=50)
     res2: trajmem.SearchResult = sharded.search(q, 5)
-    memories: list[trajmem.MemoryLike] = [mem, sharded]  # one contract for both
+    _memories: list[trajmem.MemoryLike] = [mem, sharded]  # one contract for both
     err: type[trajmem.TrajmemError] = trajmem.TrajmemError
     gate: trajmem.Gate | None = None
     reranker: trajmem.Reranker | None = None
