@@ -9,7 +9,7 @@ Conventions (frames, shapes, keys, fingerprints, ordering, files): ``docs/conven
 from . import data, encoders, index, kinematics, producers, stats, synth
 from .errors import ExclusionWarning, TrajmemError
 from .gating import Gate, Reranker, Selection, select
-from .index import HNSWParams, IVFParams, KnnResult, SearchParams, knn
+from .index import FlatParams, HNSWParams, IVFParams, KnnResult, SearchParams, knn
 from .memory import TrajectoryMemory
 from .producers import (
     ConstantTurnRateProducer,
@@ -40,6 +40,7 @@ __all__ = [
     "PaddedResult",
     "SearchParams",
     "IVFParams",
+    "FlatParams",
     "HNSWParams",
     "KnnResult",
     "TrajmemError",

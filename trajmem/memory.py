@@ -24,7 +24,7 @@ from .errors import (
     ShapeError,
 )
 from .index.attached import AttachedIndexes
-from .index.base import Index, SearchParams, as_params
+from .index.base import FlatParams, Index, SearchParams, as_params
 from .index.canonical import canonical_topk
 from .index.filters import RowFilter, check_exclusion_values
 from .keys import check_normalization, normalize
@@ -382,11 +382,12 @@ class TrajectoryMemory(PersistentMemory):
         memory ids no query may return (one array for all, or a sequence of B arrays), and a
         metadata column to a value (one for all, or ``(B,)``) whose rows a query may not
         return: ``{"log": query_logs}`` keeps every scene from retrieving its own log. ``k``
-        must be in ``1..available``. ``chunk_rows`` bounds the rows scored at once (results
-        never depend on it). ``index`` names an index added with :meth:`add_index` (default
-        ``"flat"``, exact); ``params`` its per-call :class:`~trajmem.index.SearchParams`
-        (``IVFParams(nprobe=)``, ``HNSWParams(ef_search=)``, ``SearchParams(alpha=)``; a
-        mapping of their fields is converted).
+        must be in ``1..available``. ``index`` names an index added with :meth:`add_index`
+        (default ``"flat"``, exact); ``params`` its per-call :class:`~trajmem.index.SearchParams`
+        (``FlatParams(chunk_rows=)`` for the exact index: the rows scored at once, results never
+        depend on it; ``IVFParams(nprobe=)``, ``HNSWParams(ef_search=)``,
+        ``SearchParams(alpha=)``; a mapping of their fields is converted). ``chunk_rows=`` is
+        a shortcut for ``params=FlatParams(chunk_rows=...)``.
         """
         device = _tensor_device(query)
         if device is not None:
@@ -397,11 +398,22 @@ class TrajectoryMemory(PersistentMemory):
         row_filter = store.row_filter(exclude, b, where)
         check_exclusion_values(exclude, lambda c: store.codes(c)[0])
         k = check_k(k, n) if row_filter is None else row_filter.check_k(k, n, b)
-        if chunk_rows is not None and (
-            isinstance(chunk_rows, bool) or not isinstance(chunk_rows, (int, np.integer)) or chunk_rows < 1
-        ):
-            raise ConfigError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
-        res = self._search_keys(store, q32, k, row_filter, index, chunk_rows, params)
+        if chunk_rows is not None:  # a shortcut for params=FlatParams(chunk_rows=...)
+            if (
+                isinstance(chunk_rows, bool)
+                or not isinstance(chunk_rows, (int, np.integer))
+                or chunk_rows < 1
+            ):
+                raise ConfigError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
+            if index != "flat":
+                raise ConfigError(
+                    f"chunk_rows is a parameter of the exact (flat) index; index {index!r} takes "
+                    "its own params"
+                )
+            if params is not None:
+                raise ConfigError("give chunk_rows= or params=FlatParams(chunk_rows=...), not both")
+            params = FlatParams(chunk_rows=int(chunk_rows))
+        res = self._search_keys(store, q32, k, row_filter, index, None, params)
         return res if device is None else res.to_torch(device)
 
     def _search_keys(

@@ -8,7 +8,7 @@ import pytest
 import trajmem
 from trajmem.encoders import FourierEncoder
 from trajmem.errors import ConfigError, InvalidKError
-from trajmem.index import canonical_topk
+from trajmem.index import FlatParams, canonical_topk
 from trajmem.index.reduced import recall_at_k
 
 
@@ -231,8 +231,15 @@ def test_every_index_takes_its_own_typed_search_parameters():
             mem.search(q, 30, index=spec, params={"bogus": 1})
     with pytest.raises(ConfigError, match="takes HNSWParams, got IVFParams"):
         mem.search(q, 30, index="faiss:HNSW16", params=IVFParams(nprobe=2))
-    with pytest.raises(ConfigError, match="takes no search parameters"):
-        mem.search(q, 30, params=SearchParams(alpha=2.0))  # the exact index
+    with pytest.raises(ConfigError, match="takes FlatParams, got SearchParams"):
+        mem.search(q, 30, params=SearchParams(alpha=2.0))  # the exact index: no shortlist to widen
+    np.testing.assert_array_equal(  # chunk_rows per call, as the flat index's parameter
+        mem.search(q, 30, params=FlatParams(chunk_rows=7)).ids, mem.search(q, 30, chunk_rows=7).ids
+    )
+    with pytest.raises(ConfigError, match="takes no alpha"):
+        FlatParams(alpha=2.0)
+    with pytest.raises(ConfigError, match="chunk_rows is a parameter of the exact"):
+        mem.search(q, 30, index="faiss:HNSW16", chunk_rows=7)
     for bad in (0.5, True, "2"):
         with pytest.raises(ConfigError, match="alpha must be"):
             SearchParams(alpha=bad)

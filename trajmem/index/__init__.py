@@ -2,7 +2,7 @@
 the torch indexes (:mod:`trajmem.index.registry` lists the specs). Every index keeps the
 :class:`Index` protocol: it proposes shortlists and the memory re-scores them canonically."""
 
-from .base import HNSWParams, Index, IVFParams, SearchParams, Shortlists
+from .base import FlatParams, HNSWParams, Index, IVFParams, SearchParams, Shortlists
 from .bench import IndexReport, bench_indexes, recall_at_k
 from .canonical import canonical_topk, rescore
 from .filters import RowFilter
@@ -14,6 +14,7 @@ __all__ = [
     "Index",
     "SearchParams",
     "IVFParams",
+    "FlatParams",
     "HNSWParams",
     "RowFilter",
     "Shortlists",

@@ -19,6 +19,7 @@ from .filters import RowFilter
 __all__ = [
     "Index",
     "SearchParams",
+    "FlatParams",
     "IVFParams",
     "HNSWParams",
     "Shortlists",
@@ -45,6 +46,19 @@ class SearchParams:
 def _positive(name: str, v: object) -> None:
     if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
         raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlatParams(SearchParams):
+    """The exact index's: ``chunk_rows``, the rows scored at once (memory-bounded; results never
+    depend on it). It takes no ``alpha``: there is no shortlist to widen."""
+
+    chunk_rows: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.alpha is not None:
+            raise ConfigError(f"the flat index is exact: it takes no alpha, got {self.alpha!r}")
+        _positive("chunk_rows", self.chunk_rows)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, ShapeError
-from .base import SearchParams, Shortlists
+from .base import FlatParams, SearchParams, Shortlists
 from .canonical import canonical_topk
 from .filters import RowFilter
 from .rounding import shortlist_slack
@@ -113,10 +113,11 @@ def flat_shortlists(
 
 
 class FlatIndex:
-    """Exact search over the memory's own keys (no extra structure)."""
+    """Exact search over the memory's own keys (no extra structure); per call
+    :class:`~trajmem.index.FlatParams` (``chunk_rows``)."""
 
     name = "flat"
-    params_type = None
+    params_type = FlatParams
 
     def __init__(self, keys: np.ndarray, *, chunk_rows: int | None = None) -> None:
         self.keys = keys
@@ -133,11 +134,10 @@ class FlatIndex:
         row_filter: RowFilter | None = None,
         params: SearchParams | None = None,
     ) -> Shortlists:
-        if params is not None:
-            raise ConfigError(f"the flat index takes no search parameters, got {params!r}")
-        return Shortlists(
-            flat_shortlists(self.keys, queries32, k, row_filter=row_filter, chunk_rows=self.chunk_rows)
-        )
+        if params is not None and not isinstance(params, FlatParams):
+            raise ConfigError(f"the flat index takes FlatParams(chunk_rows=), got {params!r}")
+        chunk = self.chunk_rows if params is None or params.chunk_rows is None else params.chunk_rows
+        return Shortlists(flat_shortlists(self.keys, queries32, k, row_filter=row_filter, chunk_rows=chunk))
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,6 +18,7 @@ spec                      index                                             buil
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -42,37 +43,67 @@ def persists(spec: str) -> bool:
     return spec == "reduced" or spec.startswith("faiss:")
 
 
+def _kind(spec: str) -> str:
+    """The key of ``spec`` in :data:`BUILDERS`: ``"faiss"`` for every FAISS factory string."""
+    return "faiss" if spec.startswith("faiss:") else spec
+
+
+def _reduced() -> tuple[Any, Any, tuple[str, ...]]:
+    from .reduced import ReducedIndex
+
+    return (lambda keys, spec, **p: ReducedIndex.build(keys, **p)), ReducedIndex.build, ()
+
+
+def _faiss() -> tuple[Any, Any, tuple[str, ...]]:
+    from .faiss_index import FaissIndex
+
+    return (lambda keys, spec, **p: FaissIndex.build(keys, spec[len("faiss:") :], **p)), FaissIndex.build, ()
+
+
+def _torch(cls_name: str) -> Any:
+    def entry() -> tuple[Any, Any, tuple[str, ...]]:
+        from . import torch_index as ti
+
+        cls = getattr(ti, cls_name)
+        return (lambda keys, spec, **p: cls(keys, **p)), cls, ()
+
+    return entry
+
+
+def _torch_reduced() -> tuple[Any, Any, tuple[str, ...]]:
+    from . import torch_index as ti
+    from .reduced import ReducedIndex
+
+    def build(keys: np.ndarray, spec: str, *, device: str = "cpu", **p: Any) -> Index:
+        return ti.TorchReducedIndex(ReducedIndex.build(keys, **p), device=device)
+
+    return build, ReducedIndex.build, ("device",)
+
+
+#: one table, spec kind -> (builder(keys, spec, **params), the callable whose keyword-only
+#: parameters are the build parameters, parameters beyond those); imports on use
+BUILDERS: dict[str, Callable[[], tuple[Any, Any, tuple[str, ...]]]] = {
+    "reduced": _reduced,
+    "faiss": _faiss,
+    "torch": _torch("TorchFlatIndex"),
+    "torch:bfloat16": _torch("TorchBF16Index"),
+    "torch:bfloat16-pca": _torch("TorchPCABF16Index"),
+    "torch:reduced": _torch_reduced,
+}
+
+
 def build_index(spec: str, keys: np.ndarray, params: dict[str, Any]) -> Index:
     """A new index of kind ``spec`` over unit float32 ``keys (N, d)`` with build ``params``
     (a parameter the kind does not take is refused by name)."""
     spec = check_spec(spec)
+    if spec == "flat":
+        raise ConfigError("'flat' is the built-in exact index; give the new index another name")
     taken = build_parameters(spec)
     bogus = sorted(set(params) - set(taken))
     if bogus:
         raise ConfigError(f"index {spec!r} takes no build parameter {bogus}; it takes {sorted(taken)}")
-    if spec == "flat":
-        raise ConfigError("'flat' is the built-in exact index; give the new index another name")
-    if spec == "reduced":
-        from .reduced import ReducedIndex
-
-        return ReducedIndex.build(keys, **params)
-    if spec.startswith("faiss:"):
-        from .faiss_index import FaissIndex
-
-        return FaissIndex.build(keys, spec[len("faiss:") :], **params)
-    from . import torch_index as ti
-
-    params = dict(params)
-    if spec == "torch":
-        return ti.TorchFlatIndex(keys, **params)
-    if spec == "torch:bfloat16":
-        return ti.TorchBF16Index(keys, **params)
-    if spec == "torch:bfloat16-pca":
-        return ti.TorchPCABF16Index(keys, **params)
-    device = params.pop("device", "cpu")
-    from .reduced import ReducedIndex
-
-    return ti.TorchReducedIndex(ReducedIndex.build(keys, **params), device=device)
+    build, _, _ = BUILDERS[_kind(spec)]()
+    return build(keys, spec, **params)
 
 
 def build_parameters(spec: str) -> list[str]:
@@ -82,19 +113,8 @@ def build_parameters(spec: str) -> list[str]:
     spec = check_spec(spec)
     if spec == "flat":
         return []
-    if spec in ("reduced", "torch:reduced"):
-        from .reduced import ReducedIndex
-
-        fn: Any = ReducedIndex.build
-    elif spec.startswith("faiss:"):
-        from .faiss_index import FaissIndex
-
-        fn = FaissIndex.build
-    else:
-        from . import torch_index as ti
-
-        fn = {"torch": ti.TorchFlatIndex, "torch:bfloat16": ti.TorchBF16Index}.get(spec, ti.TorchPCABF16Index)
+    _, fn, extra = BUILDERS[_kind(spec)]()
     names = [
         p.name for p in inspect.signature(fn).parameters.values() if p.kind is inspect.Parameter.KEYWORD_ONLY
     ]
-    return names + (["device"] if spec == "torch:reduced" else [])
+    return names + list(extra)
