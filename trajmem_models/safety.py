@@ -4,7 +4,7 @@ forecasts) before the scorer chooses.
 
 Beyond the paper: its planner has no such filter, and stays a row of its own. Everything is in
 the ego's rear-axle frame at the current time (docs/conventions.md): the candidates are tracked
-from the current ego state at 10 Hz (:func:`trajmem_models.labels.tracker.simulate`, NAVSIM's
+from the current ego state at 10 Hz (:func:`trajmem_models.dynamics.tracker.simulate`, NAVSIM's
 tracker), the agents move on at their current velocity and heading, and the footprints are the
 ego vehicle's (nuPlan's Pacifica) and each agent's box, tested with the separating-axis test the
 built-in evaluator uses for NC. A :class:`SafetyFilter` is a :class:`trajmem.Gate` (failure
@@ -21,9 +21,9 @@ import numpy as np
 
 from trajmem.errors import ConfigError, ShapeError
 
+from .dynamics.tracker import DT, initial_state, reference, simulate
 from .labels.pdm import boxes_overlap
-from .labels.tracker import DT, initial_state, reference, simulate
-from .labels.vehicle import PACIFICA
+from .scene.vehicle import PACIFICA
 
 #: agent columns: position (m), heading (rad), velocity (m/s), box length and width (m)
 AGENT_FIELDS = ("x", "y", "heading", "vx", "vy", "length", "width")

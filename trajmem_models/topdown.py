@@ -33,7 +33,7 @@ from trajmem.util import bar_disable
 
 from .kitti import CameraSamples
 from .labels.job import command_of
-from .labels.scene import HZ, Scene
+from .scene.scene import HZ, Scene
 
 #: Frame offsets of a sample (10 Hz steps before now): t−1.5, −1.0, −0.5, 0 s.
 FRAME_OFFSETS = (15, 10, 5, 0)

@@ -24,7 +24,7 @@ from torch import nn
 from trajmem.encoders.base import fingerprint_of
 from trajmem.errors import ConfigError
 
-from .labels.scene import Scene
+from .scene.scene import Scene
 
 TYPES = ("VEHICLE", "PEDESTRIAN", "CYCLIST", "TRAFFIC_CONE", "TRAFFIC_BARRIER")
 AGENT_FEATURES = 8 + len(TYPES) + 2 + 1

@@ -13,9 +13,9 @@ pytest.importorskip("scipy")
 import trajmem  # noqa: E402
 from tests.conftest import DATA_DIR  # noqa: E402
 from trajmem.errors import ConfigError, ShapeError  # noqa: E402
+from trajmem_models.dynamics.tracker import reference, track  # noqa: E402
 from trajmem_models.labels import PDMEvaluator, Scene, load_scenes, pdm_score  # noqa: E402
 from trajmem_models.labels.store import LabelSet  # noqa: E402
-from trajmem_models.labels.tracker import reference, track  # noqa: E402
 
 SCENES = DATA_DIR / "scenes_nuscenes_mini"
 V = 10.0  # the ego's logged speed in the constructed scenes (m/s)

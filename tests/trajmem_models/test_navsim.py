@@ -28,9 +28,9 @@ except ImportError as exc:  # the sources are here, the packages their imports n
 
 import trajmem  # noqa: E402
 from trajmem.errors import ConfigError, FingerprintMismatchError  # noqa: E402
+from trajmem_models.dynamics.tracker import initial_state, reference, simulate  # noqa: E402
 from trajmem_models.labels import PDMEvaluator, load_scenes  # noqa: E402
 from trajmem_models.labels.navsim_scorer import NavsimScorer  # noqa: E402
-from trajmem_models.labels.tracker import initial_state, reference, simulate  # noqa: E402
 
 SCENES = DATA_DIR / "scenes_nuscenes_mini"
 KITTI = DATA_DIR / "kitti_frames"
@@ -83,7 +83,7 @@ def test_tracker_port_equals_navsims_pdm_simulator():
 def test_comfort_port_equals_navsims():
     from navsim.planning.simulation.planner.pdm_planner.scoring.pdm_comfort_metrics import ego_is_comfortable
 
-    from trajmem_models.labels.comfort import comfort_terms
+    from trajmem_models.dynamics.comfort import comfort_terms
 
     s = trajmem.synth.generate(200, seed=42)
     fut = s.future.copy()

@@ -40,7 +40,7 @@ def test_the_ego_is_drawn_where_the_view_puts_it_heading_up(scene):
     rows, cols = np.nonzero(_mask(img, EGO))
     per_m = cfg.size / cfg.meters
     # the box centre lies rear_axle_to_center ahead of the rear axle (the view's origin)
-    from trajmem_models.labels.vehicle import PACIFICA
+    from trajmem_models.scene.vehicle import PACIFICA
 
     centre_row = cfg.size * cfg.ego_row - PACIFICA.rear_axle_to_center * per_m
     assert abs(rows.mean() - centre_row) < 1.0 and abs(cols.mean() - cfg.size / 2) < 1.0

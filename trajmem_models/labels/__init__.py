@@ -15,8 +15,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
+from ..scene.scene import Scene, load_scene, load_scenes, save_scene, scene_from_av2, scenes_from_scenarionet
 from .pdm import FIELDS, VERSION, Labels, PDMEvaluator, epdm_score, pdm_score
-from .scene import Scene, load_scene, load_scenes, save_scene, scene_from_av2, scenes_from_scenarionet
 
 
 def __getattr__(name: str) -> Any:

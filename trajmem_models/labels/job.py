@@ -11,8 +11,8 @@ from tqdm.auto import tqdm
 
 from trajmem.util import bar_disable
 
+from ..scene.scene import Scene
 from .pdm import FIELDS, PDMEvaluator
-from .scene import Scene
 from .store import LabelSet
 
 

@@ -40,8 +40,8 @@ import numpy as np
 
 from trajmem.errors import ConfigError
 
+from ..scene.scene import AGENT_TYPES, Scene
 from .pdm import FIELDS, Labels, aggregate, check_candidates, resolve_scene_time
-from .scene import AGENT_TYPES, Scene
 
 VERSION = "navsim-2.2-pdm"
 _MISSING = (

@@ -50,10 +50,10 @@ import shapely
 
 from trajmem.errors import ConfigError, ShapeError
 
-from .comfort import is_comfortable
-from .scene import AGENT_TYPES, HZ, Scene, points_in
-from .tracker import DT, reference, simulate
-from .vehicle import PACIFICA
+from ..dynamics.comfort import is_comfortable
+from ..dynamics.tracker import DT, reference, simulate
+from ..scene.scene import AGENT_TYPES, HZ, Scene, points_in
+from ..scene.vehicle import PACIFICA
 
 VERSION = "trajmem-pdm-2"
 STOPPED_TTC = 5e-3  # ego speed below which TTC is not judged (m/s)

@@ -20,7 +20,7 @@ import numpy as np
 from trajmem.errors import ConfigError, ShapeError
 
 from ..labels.job import command_of
-from ..labels.scene import Scene
+from ..scene.scene import Scene
 
 CAMERAS = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
 _NAMES = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "bicycle"}

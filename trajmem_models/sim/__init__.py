@@ -10,7 +10,7 @@ from tqdm.auto import tqdm
 
 from trajmem.util import bar_disable
 
-from ..labels.scene import Scene, load_scene, save_scene
+from ..scene.scene import Scene, load_scene, save_scene
 from .highway import ENVS, EXPORT_VERSION, SimConfig, config_for, simulate_scene, split_of
 
 __all__ = ["ENVS", "SimConfig", "config_for", "simulate_scene", "split_of", "split_seeds", "generate_scenes"]

@@ -3,7 +3,7 @@
 NAVSIM scores one plan per scene time against replayed agents. Here the planner drives: every
 ``replan_s`` (0.5 s) it gets the ego's history (4 poses at t−1.5 … t, rear-axle ego frame) and
 speed and returns a trajectory ``(8, 3)`` in that frame; NAVSIM's tracker (the LQR + kinematic
-bicycle model of :mod:`trajmem_models.labels.tracker`) follows it from the ego's current state
+bicycle model of :mod:`trajmem_models.dynamics.tracker`) follows it from the ego's current state
 at 10 Hz until the next plan, and highway-env's IDM/MOBIL drivers react to where the ego really
 is. ``driver="idm"`` lets highway-env's own IDM/MOBIL model drive the ego instead: the
 reference. A driver with ``uses_scene = True`` (:class:`SceneRetrievalDriver`: the full planner,
@@ -31,11 +31,11 @@ import numpy as np
 
 from trajmem.errors import ConfigError
 
-from ..labels.comfort import is_comfortable
+from ..dynamics.comfort import is_comfortable
+from ..dynamics.tracker import N_STATE, reference, simulate
 from ..labels.job import command_of
-from ..labels.scene import HZ
-from ..labels.tracker import N_STATE, reference, simulate
-from ..labels.vehicle import PACIFICA
+from ..scene.scene import HZ
+from ..scene.vehicle import PACIFICA
 from .highway import ENVS, _boundaries, _gym, _lanes, _state, config_for
 
 #: How far beyond the vehicles' starting positions the live scene's lanes reach (m).
@@ -410,7 +410,7 @@ class _LiveScene:
 
     def scene(self) -> tuple[Any, int]:
         """``(Scene so far, index of now)``."""
-        from ..labels.scene import Scene
+        from ..scene.scene import Scene
 
         n = len(self.ego)
         agents = (

@@ -28,7 +28,7 @@ import numpy as np
 from trajmem.errors import ConfigError
 from trajmem.util import require
 
-from ..labels.scene import HZ, Scene
+from ..scene.scene import HZ, Scene
 
 #: trajmem's names of the environments and highway-env's ids.
 ENVS = {
