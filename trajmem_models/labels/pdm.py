@@ -247,17 +247,28 @@ def _hits(ego_xy: np.ndarray, ego_h: np.ndarray, agents: _Agents, steps: np.ndar
     return hit
 
 
-def score_states(scene: Scene, t: int, states: np.ndarray) -> dict[str, np.ndarray]:
-    """NAVSIM's sub-scores ``(N,)`` of world-frame rear-axle ``states (N, 41, 11)`` at scene
-    time ``t``: nc, dac, ddc, tlc, ttc, lk, c, hc and the raw ``progress`` (m, ≥ 0)."""
-    n, s = states.shape[:2]
-    coords = ego_coords(states)
-    centre = coords[..., 4, :]
-    speed = np.hypot(states[..., 3], states[..., 4])
+@dataclass(frozen=True)
+class _Areas:
+    """Where the ego is at each step ``(N, S)``, as NAVSIM's scorer classifies it: spanning lanes
+    (corners in more than one lane and in none all four), off the drivable area, not on the route
+    (oncoming), the centre in an intersection, the rear axle in an intersection."""
 
-    # ego areas: which polygons hold each corner and the centre (strictly inside, as NAVSIM)
-    tokens, layers, geoms = scene.map_layers(t)
-    layers = np.array(layers)  # type: ignore[assignment]
+    multiple: np.ndarray
+    nondrivable: np.ndarray
+    oncoming: np.ndarray
+    centre_inter: np.ndarray
+    rear_inter: np.ndarray
+
+    @property
+    def spans(self) -> np.ndarray:
+        return self.multiple | self.nondrivable
+
+
+def _ego_areas(scene: Scene, t: int, states: np.ndarray, coords: np.ndarray) -> _Areas:
+    """Which map polygons hold each footprint corner and the centre (strictly inside, as NAVSIM)."""
+    n, s = states.shape[:2]
+    tokens, layer_list, geoms = scene.map_layers(t)
+    layers = np.array(layer_list)
     inside = np.zeros((n * s * 5, len(geoms)), bool)
     inside[points_in(geoms, coords.reshape(-1, 2))] = True
     inside = inside.reshape(n, s, 5, -1)
@@ -271,80 +282,122 @@ def score_states(scene: Scene, t: int, states: np.ndarray) -> dict[str, np.ndarr
         corners[..., np.isin(layers, ["ROADBLOCK", "INTERSECTION", "DRIVABLE_AREA"])].any(-1).sum(-1) < 4
     )
     oncoming = ~centre_in[..., on_route].any(-1)
-    spans = multiple | nondrivable
     inter = layers == "INTERSECTION"
     centre_inter = centre_in[..., inter].any(-1)
     rear_inter = np.zeros((n, s), bool)
     rear_inter.reshape(-1)[points_in(geoms[inter], states[..., :2])[0]] = True
+    return _Areas(multiple, nondrivable, np.asarray(oncoming), np.asarray(centre_inter), rear_inter)
 
-    agents = _Agents.of(scene, t, s).within(centre, margin=PACIFICA.length + 10.0 + 0.9 * speed.max())
+
+def _no_collision(states, coords, centre, speed, agents: _Agents, areas: _Areas) -> np.ndarray:
+    """NC ``(N,)``: 0 for an at-fault collision with an agent, 0.5 with a static object."""
+    n, s = states.shape[:2]
     nc = np.ones(n)
-    if agents.xy.shape[1]:
-        hit = _hits(centre, states[..., 2], agents, np.arange(s))
-        pn, a = np.nonzero(hit.any(1))
-        i = np.argmax(hit, axis=1)[pn, a]  # the first contact with each track decides
-        moving = speed[pn, i] > STOPPED_COLLISION  # a stopped ego is never at fault
-        behind = _angle_to(states[pn, i], agents.xy[i, a]) > np.deg2rad(150)
-        front = shapely.intersects(shapely.linestrings(coords[pn, i][:, [0, 3]]), agents.polygons(i, a))
-        active = ~behind & (front | spans[pn, i])  # front contact, or lateral while spanning lanes
-        fault = moving & (agents.stopped[a] | active)
-        for p_, v in zip(pn[fault], np.where(agents.dynamic[a[fault]], 0.0, 0.5)):
-            nc[p_] = min(nc[p_], v)
+    if not agents.xy.shape[1]:
+        return nc
+    spans = areas.spans
+    hit = _hits(centre, states[..., 2], agents, np.arange(s))
+    pn, a = np.nonzero(hit.any(1))
+    i = np.argmax(hit, axis=1)[pn, a]  # the first contact with each track decides
+    moving = speed[pn, i] > STOPPED_COLLISION  # a stopped ego is never at fault
+    behind = _angle_to(states[pn, i], agents.xy[i, a]) > np.deg2rad(150)
+    front = shapely.intersects(shapely.linestrings(coords[pn, i][:, [0, 3]]), agents.polygons(i, a))
+    active = ~behind & (front | spans[pn, i])  # front contact, or lateral while spanning lanes
+    fault = moving & (agents.stopped[a] | active)
+    for p_, v in zip(pn[fault], np.where(agents.dynamic[a[fault]], 0.0, 0.5)):
+        nc[p_] = min(nc[p_], v)
+    return nc
 
-    dac = np.where(nondrivable.any(1), 0.0, 1.0)
 
+def _drivable_area_compliance(areas: _Areas) -> np.ndarray:
+    """DAC ``(N,)``: 0 if the ego is off the drivable area at any step."""
+    return np.where(areas.nondrivable.any(1), 0.0, 1.0)
+
+
+def _driving_direction_compliance(centre: np.ndarray, areas: _Areas) -> np.ndarray:
+    """DDC ``(N,)``: the worst rolling 1 s of distance driven off the route (outside
+    intersections): 1 under 2 m, 0.5 under 6 m, else 0."""
+    n, s = centre.shape[:2]
     moved = np.zeros((n, s))
     moved[:, 1:] = np.linalg.norm(np.diff(centre, axis=1), axis=-1)
-    moved = np.where(oncoming & ~centre_inter, moved, 0.0)
+    moved = np.where(areas.oncoming & ~areas.centre_inter, moved, 0.0)
     csum = np.concatenate([np.zeros((n, 1)), np.cumsum(moved, axis=1)], axis=1)
     lo = np.maximum(np.arange(s) - DDC_HORIZON, 0)
     worst = (csum[:, 1:] - csum[:, lo]).max(1)
-    ddc = np.where(worst < 2.0, 1.0, np.where(worst < 6.0, 0.5, 0.0))
+    return np.where(worst < 2.0, 1.0, np.where(worst < 6.0, 0.5, 0.0))
 
+
+def _time_to_collision(states, centre, speed, agents: _Agents, areas: _Areas) -> np.ndarray:
+    """TTC ``(N,)``: 0 where the ego, projected ahead at its speed, would hit a track it is at
+    fault for within 1 s."""
+    n, s = states.shape[:2]
     ttc = np.ones(n)
-    if agents.xy.shape[1]:
-        # every (step, projection) pair in NAVSIM's order (time outer, projection inner); the
-        # first contact with each track decides, later ones are ignored
-        base = np.repeat(np.arange(s - TTC_STEPS.max()), len(TTC_STEPS))
-        ahead = np.tile(TTC_STEPS, s - TTC_STEPS.max())
-        h = states[:, base, 2]
-        shift = (speed[:, base] * ahead * DT)[..., None] * np.stack([np.cos(h), np.sin(h)], -1)
-        hit = _hits(centre[:, base] + shift, h, agents, base + ahead)
-        hit &= (speed[:, base] >= STOPPED_TTC)[..., None]
-        pn, a = np.nonzero(hit.any(1))
-        col = np.argmax(hit, axis=1)[pn, a]
-        ti = base[col]
-        ang = _angle_to(states[pn, ti], agents.xy[ti + ahead[col], a])
-        near_side = spans[pn, ti] | rear_inter[pn, ti]
-        fault = (ang < np.deg2rad(30)) | (near_side & ~(ang > np.deg2rad(150)))
-        ttc[pn[fault]] = 0.0
+    if not agents.xy.shape[1]:
+        return ttc
+    # every (step, projection) pair in NAVSIM's order (time outer, projection inner); the
+    # first contact with each track decides, later ones are ignored
+    base = np.repeat(np.arange(s - TTC_STEPS.max()), len(TTC_STEPS))
+    ahead = np.tile(TTC_STEPS, s - TTC_STEPS.max())
+    h = states[:, base, 2]
+    shift = (speed[:, base] * ahead * DT)[..., None] * np.stack([np.cos(h), np.sin(h)], -1)
+    hit = _hits(centre[:, base] + shift, h, agents, base + ahead)
+    hit &= (speed[:, base] >= STOPPED_TTC)[..., None]
+    pn, a = np.nonzero(hit.any(1))
+    col = np.argmax(hit, axis=1)[pn, a]
+    ti = base[col]
+    ang = _angle_to(states[pn, ti], agents.xy[ti + ahead[col], a])
+    near_side = areas.spans[pn, ti] | areas.rear_inter[pn, ti]
+    fault = (ang < np.deg2rad(30)) | (near_side & ~(ang > np.deg2rad(150)))
+    ttc[pn[fault]] = 0.0
+    return ttc
 
+
+def _progress_and_lane_keeping(scene: Scene, t: int, centre: np.ndarray, areas: _Areas):
+    """The raw progress ``(N,)`` along the route centre line (m, ≥ 0) and LK ``(N,)``: 0 where
+    the centre stays over 0.5 m off that line for :data:`LK_STEPS` steps (steps in an
+    intersection neither count nor reset)."""
+    n, s = centre.shape[:2]
     line = shapely.LineString(scene.centerline(t)[:, :2])
     ends = shapely.points(centre[:, [0, -1]].reshape(-1, 2))
     proj = shapely.line_locate_point(line, ends).reshape(n, 2)
     progress = np.clip(proj[:, 1] - proj[:, 0], 0, None)
-
     off = shapely.distance(line, shapely.points(centre.reshape(-1, 2))).reshape(n, s) > 0.5
     run = np.zeros(n)
     longest = np.zeros(n)
-    for j in range(s):  # steps in an intersection are skipped: they neither count nor reset
-        run = np.where(centre_inter[:, j], run, np.where(off[:, j], run + 1, 0))  # type: ignore[index]
+    for j in range(s):
+        run = np.where(areas.centre_inter[:, j], run, np.where(off[:, j], run + 1, 0))
         longest = np.maximum(longest, run)
-    lk = np.where(longest >= LK_STEPS, 0.0, 1.0)
+    return progress, np.where(longest >= LK_STEPS, 0.0, 1.0)
 
-    c = is_comfortable(states)
+
+def _history_comfort(scene: Scene, t: int, states: np.ndarray) -> np.ndarray:
+    """HC ``(N,)``: the comfort of the logged past states followed by each proposal's."""
+    n = len(states)
     past = scene.ego_states[t - 15 : t - 15 + HISTORY_STEPS].copy()
     past[:, 9:] = 0.0  # nuPlan's interpolated past states carry no angular velocity / acceleration
-    hc = is_comfortable(np.concatenate([np.broadcast_to(past, (n,) + past.shape), states], axis=1))
+    return is_comfortable(np.concatenate([np.broadcast_to(past, (n,) + past.shape), states], axis=1))
+
+
+def score_states(scene: Scene, t: int, states: np.ndarray) -> dict[str, np.ndarray]:
+    """NAVSIM's sub-scores ``(N,)`` of world-frame rear-axle ``states (N, 41, 11)`` at scene
+    time ``t``: nc, dac, ddc, tlc, ttc, lk, c, hc and the raw ``progress`` (m, ≥ 0) — one
+    function per metric, as NAVSIM's ``PDMScorer`` has one ``_calculate_*`` each."""
+    n, s = states.shape[:2]
+    coords = ego_coords(states)
+    centre = coords[..., 4, :]
+    speed = np.hypot(states[..., 3], states[..., 4])
+    areas = _ego_areas(scene, t, states, coords)
+    agents = _Agents.of(scene, t, s).within(centre, margin=PACIFICA.length + 10.0 + 0.9 * speed.max())
+    progress, lk = _progress_and_lane_keeping(scene, t, centre, areas)
     return {
-        "nc": nc,
-        "dac": dac,
-        "ddc": ddc,
+        "nc": _no_collision(states, coords, centre, speed, agents, areas),
+        "dac": _drivable_area_compliance(areas),
+        "ddc": _driving_direction_compliance(centre, areas),
         "tlc": np.ones(n),
-        "ttc": ttc,
+        "ttc": _time_to_collision(states, centre, speed, agents, areas),
         "lk": lk,
-        "c": c,
-        "hc": hc,
+        "c": is_comfortable(states),
+        "hc": _history_comfort(scene, t, states),
         "progress": progress,
     }
 
