@@ -39,6 +39,54 @@ def peak_bytes(fn: Callable[[], object]) -> int:
     return int(peak)
 
 
+def _cpu() -> dict:
+    """The CPU model and the vector/matrix instruction sets the timings depend on."""
+    info = {"model": platform.processor() or platform.machine(), "flags": []}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return info
+    for line in text.splitlines():
+        if line.startswith("model name") and info["model"] in ("", platform.machine()):
+            info["model"] = line.split(":", 1)[1].strip()
+        if line.startswith("flags"):
+            have = set(line.split(":", 1)[1].split())
+            wanted = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx512_vnni")
+            info["flags"] = [f for f in wanted if f in have]
+            break
+    return info
+
+
+def provenance() -> dict:
+    """What produced a result: the command, ``git describe --always --dirty`` of the checkout and
+    the versions of the packages the timings and models depend on."""
+    import subprocess
+    import sys
+    from importlib import metadata
+
+    try:
+        describe = (
+            subprocess.run(
+                ["git", "describe", "--always", "--dirty"],
+                cwd=Path(__file__).resolve().parent,
+                capture_output=True,
+                text=True,
+                timeout=10,
+            ).stdout.strip()
+            or None
+        )
+    except (OSError, subprocess.SubprocessError):
+        describe = None
+    versions = {}
+    for dist in ("trajmem", "numpy", "torch", "faiss-cpu", "scikit-learn", "h5py", "zarr", "highway-env",
+                 "transformers", "shapely", "dask"):  # fmt: skip
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    return {"command": [Path(sys.argv[0]).name, *sys.argv[1:]], "git": describe, "versions": versions}
+
+
 def machine() -> dict:
     try:
         from threadpoolctl import threadpool_info
@@ -52,6 +100,7 @@ def machine() -> dict:
     return {
         "cpus": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": _cpu(),
         "python": platform.python_version(),
         "numpy": np.__version__,
         "blas": blas,
@@ -77,7 +126,7 @@ def print_table(rows: list[dict], columns: list[str]) -> str:
 def write_json(name: str, payload: dict, out: str | None = None) -> Path:
     path = Path(out) if out else RESULTS / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"benchmark": name, "machine": machine(), **payload}
+    payload = {"benchmark": name, "machine": machine(), "provenance": provenance(), **payload}
     path.write_text(json.dumps(payload, indent=2, default=float))
     print(f"wrote {path}")
     return path

@@ -13,14 +13,10 @@ Writes benchmarks/results/bench_bf16.json.
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time, print_table, write_json  # noqa: E402
+from _common import median_time, print_table, write_json  # the script folder is on sys.path
 from paper_memory import load  # noqa: E402
 
 import trajmem  # noqa: E402

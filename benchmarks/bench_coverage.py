@@ -14,13 +14,10 @@ logs. Prints the table, writes benchmarks/results/bench_coverage.json and covera
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, print_table, write_json  # noqa: E402
+from _common import RESULTS, print_table, write_json  # the script folder is on sys.path
 
 import trajmem  # noqa: E402
 from trajmem.construct import augment, kmeans_vocabulary, merge_near_duplicates  # noqa: E402

@@ -14,12 +14,9 @@ writes ``benchmarks/results/bench_gpu.json``.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, write_json  # noqa: E402
+from _common import print_table, write_json  # the script folder is on sys.path
 
 import trajmem  # noqa: E402
 from trajmem import torch_runtime as rt  # noqa: E402

@@ -19,14 +19,10 @@ from __future__ import annotations
 
 import argparse
 import gc
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time, print_table, write_json  # noqa: E402
+from _common import median_time, print_table, write_json  # the script folder is on sys.path
 from paper_memory import load as load_paper_memory  # noqa: E402
 
 import trajmem  # noqa: E402

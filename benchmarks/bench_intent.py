@@ -21,14 +21,11 @@ Writes benchmarks/results/bench_intent.json.
 from __future__ import annotations
 
 import argparse
-import sys
 import warnings
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, write_json  # noqa: E402
+from _common import print_table, write_json  # the script folder is on sys.path
 
 import trajmem  # noqa: E402
 from trajmem.cache import cache_dir  # noqa: E402

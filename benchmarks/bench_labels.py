@@ -16,13 +16,10 @@ $TRAJMEM_CACHE/labels/nuscenes-cv-top300.h5 with their provenance.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, print_table, write_json  # noqa: E402
+from _common import RESULTS, print_table, write_json  # the script folder is on sys.path
 
 from trajmem.cache import cache_dir  # noqa: E402
 

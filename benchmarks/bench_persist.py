@@ -13,15 +13,12 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time, print_table, write_json  # noqa: E402
+from _common import median_time, print_table, write_json  # the script folder is on sys.path
 from bench_search import random_unit_keys  # noqa: E402
 
 import trajmem  # noqa: E402

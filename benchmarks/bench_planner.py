@@ -18,14 +18,11 @@ intervals over scene times (1,000 resamples, seed 42). Writes benchmarks/results
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, write_json  # noqa: E402
+from _common import print_table, write_json  # the script folder is on sys.path
 
 import trajmem  # noqa: E402
 

@@ -13,13 +13,10 @@ are skipped with a note. Writes benchmarks/results/bench_recall.json and two plo
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, print_table, write_json  # noqa: E402
+from _common import RESULTS, print_table, write_json  # the script folder is on sys.path
 
 import trajmem  # noqa: E402
 from trajmem.cache import cache_dir  # noqa: E402

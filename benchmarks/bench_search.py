@@ -12,15 +12,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
+from _common import median_time, peak_bytes, print_table, write_json  # the script folder is on sys.path
 from threadpoolctl import threadpool_limits
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time, peak_bytes, print_table, write_json  # noqa: E402
 
 import trajmem  # noqa: E402
 

@@ -16,15 +16,12 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time, print_table, write_json  # noqa: E402
+from _common import median_time, print_table, write_json  # the script folder is on sys.path
 
 import trajmem  # noqa: E402
 from trajmem.sharded import ShardedMemory, build_sharded  # noqa: E402

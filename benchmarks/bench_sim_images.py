@@ -22,14 +22,10 @@ strip of one sample's frames (``sim_images_frames.png``).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, print_table, write_json  # noqa: E402
+from _common import RESULTS, print_table, write_json  # the script folder is on sys.path
 
 import trajmem  # noqa: E402
 
