@@ -104,19 +104,32 @@ def as_query_batch(
     return np.ascontiguousarray(arr)
 
 
+#: elements checked at once by :func:`check_finite` (its boolean mask stays this small)
+FINITE_CHUNK_ELEMENTS = 1 << 22
+
+
 def check_finite(arr: np.ndarray, name: str, offset: int = 0) -> None:
     """Raise :class:`NonFiniteError` naming the first bad element of ``arr``.
 
-    ``offset`` is added to the first index (for arrays checked in row chunks).
+    Checked in row chunks of at most :data:`FINITE_CHUNK_ELEMENTS` elements, so a memory-mapped
+    key matrix is never shadowed by a mask of its size. ``offset`` is added to the first index
+    (for arrays the caller itself checks in row chunks).
     """
-    finite = np.isfinite(arr)
-    if not finite.all():
-        bad = np.argwhere(~finite)
-        first = tuple(int(i) for i in bad[0])
-        where = (first[0] + offset, *first[1:])
-        raise NonFiniteError(
-            f"{name} holds NaN or infinite value(s); the first is {arr[first].item()!r} at index {where}"
-        )
+    if np.ndim(arr) == 0 or len(arr) == 0:
+        parts: list[tuple[int, np.ndarray]] = [(0, np.asarray(arr))]
+    else:
+        row = max(1, int(np.prod(np.shape(arr)[1:], dtype=np.int64)))
+        step = max(1, FINITE_CHUNK_ELEMENTS // row)
+        parts = [(s, arr[s : s + step]) for s in range(0, len(arr), step)]
+    for start, part in parts:
+        finite = np.isfinite(part)
+        if not finite.all():
+            bad = np.argwhere(~finite)
+            first = tuple(int(i) for i in bad[0])
+            where = (first[0] + start + offset, *first[1:]) if first else ()
+            raise NonFiniteError(
+                f"{name} holds NaN or infinite value(s); the first is {part[first].item()!r} at index {where}"
+            )
 
 
 def check_nonempty(arr: np.ndarray, name: str) -> None:
