@@ -114,19 +114,17 @@ class PersistentMemory:
         from .storage import resolved_path, save
 
         with self._lock:
-            origins = getattr(self, "_origins", {})
             new = save(
                 self._record(),
                 path,
-                origin=origins.get(resolved_path(path)),
+                origin=self._origins.get(resolved_path(path)),
                 reserve=reserve,
                 storage_options=storage_options,
                 overwrite=overwrite,
             )
             self._origin = new
             if new is not None:
-                origins[new.path] = new
-                self._origins = origins
+                self._origins[new.path] = new
 
     @classmethod
     def load(

@@ -426,19 +426,7 @@ class ShardedMemory:
         if not isinstance(spec, str) or not spec or spec == "flat":
             raise ConfigError(f"spec must name an index other than 'flat', got {spec!r}")
         args = [(join(self.root, s["path"]), self.fingerprint, spec, dict(params)) for s in self.shards]
-        extra = (self.storage_options, bool(directory))
-        if self.client is None:
-            names = [add_shard_index(*a, *extra) for a in args]
-        else:
-            workers = list(self.client.scheduler_info()["workers"])
-            on = [[workers[i % len(workers)]] for i in range(len(args))]  # where search sends them
-            futs = [
-                self.client.submit(
-                    add_shard_index, *a, *extra, pure=False, workers=w, allow_other_workers=True
-                )
-                for a, w in zip(args, on)
-            ]
-            names = self.client.gather(futs)
+        names = self._on_shards(add_shard_index, args, self.storage_options, bool(directory))
         self._indexes[spec] = (dict(params), bool(directory))
         return names
 
@@ -452,19 +440,27 @@ class ShardedMemory:
             f"fingerprint {str(self.fingerprint)[:12]}…, {where})"
         )
 
+    def _on_shards(self, fn: Any, args: list[tuple], *extra: Any) -> list[Any]:
+        """``fn(*a, *extra)`` for each shard's ``a``: in this process without a client, else on
+        the worker each shard is pinned to (shard ``i`` on worker ``i mod W``, so every call
+        finds the shard that worker already holds)."""
+        if self.client is None:
+            return [fn(*a, *extra) for a in args]
+        workers = list(self.client.scheduler_info()["workers"])
+        futs = [
+            self.client.submit(
+                fn, *a, *extra, pure=False, workers=[workers[i % len(workers)]], allow_other_workers=True
+            )
+            for i, a in enumerate(args)
+        ]
+        return self.client.gather(futs)
+
     def column_values(self, column: str) -> np.ndarray:
         """The sorted unique values of metadata ``column`` over every shard (cached; read on the
         workers that hold the shards)."""
         if column not in self._column_values:
             args = [(join(self.root, s["path"]), self.fingerprint, [column]) for s in self.shards]
-            if self.client is None:
-                parts = [shard_column_values(*a, self.storage_options) for a in args]
-            else:
-                futs = [
-                    self.client.submit(shard_column_values, *a, self.storage_options, pure=False)
-                    for a in args
-                ]
-                parts = self.client.gather(futs)
+            parts = self._on_shards(shard_column_values, args, self.storage_options)
             found = [p[column] for p in parts if column in p]
             if not found:
                 raise MetadataError(
@@ -560,28 +556,10 @@ class ShardedMemory:
             for s in self.shards
         ]
         extra = (self.storage_options, index, build, params, where, directory)
-        if self.client is None:
-            parts = [search_shard(*a, *extra) for a in args]
-        else:
-            workers = list(self.client.scheduler_info()["workers"])
+        if self.client is not None:  # the queries travel once to every worker, not once a task
             qf = self.client.scatter(q32, broadcast=True, hash=False)
-            futs = [
-                self.client.submit(
-                    search_shard,
-                    a[0],
-                    a[1],
-                    a[2],
-                    qf,
-                    a[4],
-                    a[5],
-                    *extra,
-                    pure=False,
-                    workers=[workers[i % len(workers)]],
-                    allow_other_workers=True,
-                )
-                for i, a in enumerate(args)
-            ]
-            parts = self.client.gather(futs)
+            args = [(a[0], a[1], a[2], qf, a[4], a[5]) for a in args]
+        parts = self._on_shards(search_shard, args, *extra)
         return merge_topk(parts, int(k), self.fingerprint)
 
 

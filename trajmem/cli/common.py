@@ -104,6 +104,17 @@ def own_logs(scenes: Windows, column: np.ndarray) -> tuple[np.ndarray | None, np
     return None, np.zeros(len(scenes), bool)
 
 
+def rows_of(trajectories: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """``(B,)`` bool: which ``queries (B, T, 3)`` equal, as float32 bytes, a row of
+    ``trajectories (N, T, 3)`` (all ``False`` where the shapes differ)."""
+    rows = np.ascontiguousarray(np.asarray(trajectories), np.float32).reshape(len(trajectories), -1)
+    q = np.ascontiguousarray(np.asarray(queries), np.float32).reshape(len(queries), -1)
+    if rows.shape[1] != q.shape[1] or not len(rows):
+        return np.zeros(len(q), bool)
+    view = np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))
+    return np.isin(q.view(view).ravel(), rows.view(view).ravel())
+
+
 def split_note(args: Any, w: Windows, part: np.ndarray) -> None:
     """Say on stderr what a train/test split by log held out (not with --quiet / --json)."""
     import sys

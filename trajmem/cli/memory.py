@@ -14,7 +14,16 @@ from ..encoders import by_name
 from ..errors import ConfigError, TrajmemError
 from ..producers import PRODUCERS
 from ..producers import by_name as producer_by_name
-from .common import add_data_args, dask_client, data_name, memory_encoder, own_logs, read_data, to_json
+from .common import (
+    add_data_args,
+    dask_client,
+    data_name,
+    memory_encoder,
+    own_logs,
+    read_data,
+    rows_of,
+    to_json,
+)
 
 
 def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
@@ -145,12 +154,7 @@ def _check_own_rows(args: Any, mem: Any, scenes: Any, exclude: Any, logs: np.nda
         return
     if mem is None:
         return
-    rows = np.ascontiguousarray(np.asarray(mem.trajectories, np.float32)).reshape(len(mem), -1)
-    q = np.ascontiguousarray(scenes.future.astype(np.float32)).reshape(len(scenes), -1)
-    if rows.shape[1] != q.shape[1]:
-        return
-    view = np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))
-    same = np.isin(q.view(view).ravel(), rows.view(view).ravel())
+    same = rows_of(mem.trajectories, scenes.future)
     if same.any():
         _warn(
             args,

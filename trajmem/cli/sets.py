@@ -91,7 +91,7 @@ def cmd_coverage(args: Any) -> int:
     from .._optional import require
     from .._progress import bar_disable
     from ..coverage import coverage_report
-    from .common import own_logs
+    from .common import own_logs, rows_of
 
     if args.plot:
         require("matplotlib", "plots", "coverage --plot")  # said before any work
@@ -112,11 +112,8 @@ def cmd_coverage(args: Any) -> int:
                     f"logs in {m} and --no-exclude-own-log lets them match themselves",
                     file=sys.stderr,
                 )
-        elif not args.quiet and len(traj) and traj.shape[1:] == queries.shape[1:]:
-            view = np.dtype((np.void, 4 * int(np.prod(traj.shape[1:]))))
-            flat = np.ascontiguousarray(traj, np.float32).reshape(len(traj), -1).view(view).ravel()
-            q = np.ascontiguousarray(queries, np.float32).reshape(len(queries), -1).view(view).ravel()
-            same = np.isin(q, flat)
+        elif not args.quiet:
+            same = rows_of(traj, queries)
             if same.any():
                 print(
                     f"trajmem coverage: warning: {int(same.sum())} of {len(scenes)} queries are rows of "

@@ -77,9 +77,8 @@ class FaissIndex:
         faiss = _faiss()
         nprobe = params.nprobe if isinstance(params, IVFParams) else None
         ef_search = params.ef_search if isinstance(params, HNSWParams) else None
-        if nprobe is None and ef_search is None and sel is None:
-            if "HNSW" not in self.factory:
-                return None
+        if nprobe is None and ef_search is None and sel is None and "HNSW" not in self.factory:
+            return None
 
         def build(index: Any) -> Any:
             index = faiss.downcast_index(index)
@@ -115,23 +114,20 @@ class FaissIndex:
         alpha = None if params is None else params.alpha
         m = int(min(self.index.ntotal, np.ceil((self.alpha if alpha is None else alpha) * k)))
         q = np.ascontiguousarray(queries32)
-        rows = np.full((len(q), m), -1, np.int64)
         if row_filter is None:
             _, rows = self.index.search(q, m, params=self._native_params(m, params))
         else:
             n = int(self.index.ntotal)
-            groups: dict[bytes, list[int]] = {}
-            allowed: dict[bytes, np.ndarray] = {}
+            groups: dict[bytes, tuple[np.ndarray, list[int]]] = {}  # allowed rows -> queries
             for b in range(len(q)):
                 bitmap = np.packbits(~row_filter.excluded_mask(b, n), bitorder="little")
-                key = bitmap.tobytes()
-                groups.setdefault(key, []).append(b)
-                allowed[key] = bitmap
-            for key, members in groups.items():
-                sel = faiss.IDSelectorBitmap(allowed[key])  # keeps a reference to the bitmap
-                native = self._native_params(m, params, sel)
-                _, part = self.index.search(q[members], m, params=native)
-                rows[members] = part
+                groups.setdefault(bitmap.tobytes(), (bitmap, []))[1].append(b)
+            rows = np.full((len(q), m), -1, np.int64)
+            for bitmap, members in groups.values():
+                sel = faiss.IDSelectorBitmap(bitmap)  # keeps a reference to the bitmap
+                _, rows[members] = self.index.search(
+                    q[members], m, params=self._native_params(m, params, sel)
+                )
         out = Shortlists()
         out.likely = []
         for i, r in enumerate(rows):

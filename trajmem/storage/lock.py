@@ -36,8 +36,10 @@ def _file_system_of(path: Path) -> str:
         target = os.path.realpath(path)
         for line in Path("/proc/mounts").read_text().splitlines():
             parts = line.split()
-            if len(parts) >= 3 and target.startswith(parts[1]) and len(parts[1]) > len(best):
-                best, kind = parts[1], parts[2]
+            mount = parts[1] if len(parts) >= 3 else ""
+            inside = target == mount or target.startswith(mount.rstrip("/") + "/")
+            if mount and inside and len(mount) > len(best):
+                best, kind = mount, parts[2]
         return kind
     except OSError:
         return "unknown"
