@@ -288,6 +288,34 @@ def test_missing_chunk_is_an_error_not_a_fill_value(tmp_path):
         trajmem.TrajectoryMemory.load(path, verify=False)
 
 
+def test_a_version_removed_mid_read_is_read_again_not_as_zeros(tmp_path, monkeypatch):
+    """The race of a reader with a writer's clean-up, made deterministic: the version being read
+    loses its chunks after the reader checked them (zarr would read them as fill values) and two
+    newer versions are saved meanwhile. The reader starts over on the current one."""
+    from trajmem.storage import zarr_store
+
+    path = tmp_path / "m.zarr"
+    a, b = make_memory(400, seed=1), make_memory(450, seed=2)
+    a.save(path)
+    real = zarr_store._missing_chunks
+    last = list(zarr_store.read_header(path)[0].arrays)[-1]  # no later array would notice
+    raced = []
+
+    def missing_then_removed(adir, z):
+        found = real(adir, z)
+        if not raced and adir.relative_to(adir.parents[len(Path(last).parts) - 1]).as_posix() == last:
+            raced.append(adir.parent.name)
+            b.save(path, overwrite=True)
+            a.save(path, overwrite=True)
+            b.save(path, overwrite=True)  # the version being read is now deleted
+        return found
+
+    monkeypatch.setattr(zarr_store, "_missing_chunks", missing_then_removed)
+    got = trajmem.TrajectoryMemory.load(path, verify=False)  # without checksums: no silent zeros
+    assert raced and not (path / raced[0]).exists()
+    same_results(got, b)
+
+
 def test_partially_written_files_are_ignored(tmp_path):
     mem = make_memory()
     path = tmp_path / "m.h5"

@@ -203,6 +203,7 @@ def read_arrays(
 
             def missing(name: str, z, vroot: str = f"{root}/{before}") -> list[int]:
                 prefix = fs._strip_protocol(f"{vroot}/{name}/c").rstrip("/") + "/"
+                fs.invalidate_cache(prefix)  # a cached listing would hide a chunk removed since
                 try:
                     found = {p[len(prefix) :] for p in fs.find(prefix) if p.startswith(prefix)}
                 except FileNotFoundError:

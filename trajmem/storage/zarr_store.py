@@ -301,6 +301,14 @@ def read_group(group, header: Header, where: str, missing_chunks) -> dict[str, n
             arrays[name] = z[:]
         except Exception as exc:
             raise CorruptedFileError(f"{where}: array {name!r} cannot be read ({exc!r})") from None
+        # zarr reads a chunk that vanished mid-read (a writer's clean-up of an old version) as
+        # fill values: the files are never rewritten in place, so all present after means all read
+        gone = missing_chunks(name, z)
+        if gone:
+            raise CorruptedFileError(
+                f"{where}: array {name!r} lost chunk(s) {gone[:5]} while it was read "
+                "(the version was removed under the reader)"
+            )
     return arrays
 
 
