@@ -287,3 +287,60 @@ def test_the_single_head_scorer_layout_learns_from_the_scene_and_scores_each_can
     assert back.cfg.layout == "single-head"
     with pytest.raises(ConfigError, match="scorer layout must be one of"):
         ScorerConfig(layout="multi")
+
+
+def _result(traj, scores):
+    b, k = traj.shape[:2]
+    return trajmem.SearchResult(ids=np.zeros((b, k), np.int64), scores=np.asarray(scores, np.float32),
+                                trajectories=np.asarray(traj), rows=np.zeros((b, k), np.int64),
+                                fingerprint="x")  # fmt: skip
+
+
+def test_per_candidate_scorer_and_gate_score_a_candidate_the_same_in_a_50_set_and_a_300_set(tmp_path):
+    from trajmem_models.scorer import load_gate, save_module
+
+    torch.manual_seed(42)
+    scorer = SceneScorer(ScorerConfig(scene_dim=8, width=32, layout="single-head", prior=True))
+    gate = FeasibilityGate(scorer, hidden=32, across_candidates=False)
+    g = torch.Generator().manual_seed(42)
+    traj = torch.randn(2, 300, 8, 3, generator=g) * 5
+    cos = torch.rand(2, 300, generator=g)
+    ctx = SelectionContext(speed=torch.tensor([5.0, 9.0]), command=torch.tensor([1, 2]),
+                           scene=torch.randn(2, 3, 8, generator=g))  # fmt: skip
+    big, small = _result(traj, cos), _result(traj[:, :50], cos[:, :50])
+    np.testing.assert_allclose(scorer.score(big, ctx)[:, :50], scorer.score(small, ctx), rtol=1e-5, atol=1e-6)
+    fp_big, fp_small = gate.failure_probability(big, ctx), gate.failure_probability(small, ctx)
+    np.testing.assert_allclose(fp_big[:, :50], fp_small, rtol=1e-5, atol=1e-6)
+    probs = scorer.metric_probabilities(small, ctx)
+    assert set(probs) == {"nc", "dac", "ttc", "c", "ep", "pdms"} and probs["pdms"].shape == (2, 50)
+    np.testing.assert_allclose(probs["pdms"], scorer.score(small, ctx))
+    moved = _result(traj[:, :50], cos[:, :50] * 0.5)  # the prior is an input: other cosines, other scores
+    assert not np.allclose(scorer.score(moved, ctx), scorer.score(small, ctx))
+    attends = FeasibilityGate(scorer, hidden=32)  # the paper's gate attends across the set
+    assert not np.allclose(
+        attends.failure_probability(big, ctx)[:, :50], attends.failure_probability(small, ctx)
+    )
+    back = load_gate(save_module(gate, tmp_path / "g", {"hidden": 32, "across_candidates": False}), scorer)
+    np.testing.assert_array_equal(back.failure_probability(small, ctx), gate.failure_probability(small, ctx))
+    with pytest.raises(ShapeError, match="reads the retrieval prior"):
+        scorer(traj, ctx)
+
+
+def test_training_on_random_set_sizes_with_the_prior(tmp_path):
+    data = _side_task(128, 1)
+    data.prior = torch.rand(data.traj.shape[:2], generator=torch.Generator().manual_seed(1))
+    val = _side_task(32, 2)
+    val.prior = torch.rand(val.traj.shape[:2], generator=torch.Generator().manual_seed(2))
+    cfg = ScorerConfig(scene_dim=8, width=32, dropout=0.0, prior=True)  # the decoder layout
+    tc = SelectionTrainConfig(steps=60, batch_size=16, lr=3e-3, ego_lr=3e-3, eval_every=30, set_size=(2, 8))
+    a, info = train_scorer(data, val, cfg=cfg, tc=tc, progress=False)
+    b, _ = train_scorer(data, val, cfg=cfg, tc=tc, progress=False)
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb)  # the subsets are seeded
+    assert info["set_size"] == (2, 8) and info["val_selected_pdms"] > info["initial"]
+    gtc = SelectionTrainConfig(steps=20, batch_size=16, lr=1e-3, ego_lr=1e-3, set_size=(1, 8))
+    gate, ginfo = train_gate(a, data, val, across_candidates=False, progress=False, tc=gtc)
+    assert ginfo["across_candidates"] is False and not gate.across_candidates
+    for bad in ((0, 4), (5, 2), (1.0, 3), 4):
+        with pytest.raises(ConfigError, match="set_size"):
+            SelectionTrainConfig(set_size=bad)

@@ -47,6 +47,8 @@ class ScorerConfig:
     dropout: float = 0.1
     horizon: int = 8
     layout: str = "decoder"
+    #: the candidate's retrieval cosine as an input (the retrieval prior; GTRS, Hydra-MDP)
+    prior: bool = False
 
     def __post_init__(self) -> None:
         if self.layout not in SCORER_LAYOUTS:
@@ -97,7 +99,7 @@ class SceneScorer(nn.Module):
         super().__init__()
         self.cfg = cfg
         w = cfg.width
-        self.cand = nn.Sequential(nn.Linear(4 * cfg.horizon, w), nn.GELU(), nn.Linear(w, w))
+        self.cand = nn.Sequential(nn.Linear(4 * cfg.horizon + int(cfg.prior), w), nn.GELU(), nn.Linear(w, w))
         self.ego_adapter = nn.Sequential(nn.Linear(1 + 4, w), nn.GELU(), nn.Linear(w, w))
         self.scene_in = nn.Sequential(nn.LayerNorm(cfg.scene_dim), nn.Linear(cfg.scene_dim, w))
         self.norm = nn.LayerNorm(w)
@@ -116,8 +118,11 @@ class SceneScorer(nn.Module):
             )
             self.heads = _PerMetricHeads(w, len(HEADS) + 1)
 
-    def features(self, traj: torch.Tensor, ctx: SelectionContext) -> torch.Tensor:
-        """Candidate features ``(B, K, width)`` after the attention blocks."""
+    def features(
+        self, traj: torch.Tensor, ctx: SelectionContext, prior: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Candidate features ``(B, K, width)`` after the attention blocks; ``prior (B, K)``:
+        the candidates' retrieval cosines (required when ``cfg.prior``, else ignored)."""
         dev = traj.device
         speed = torch.as_tensor(ctx.speed, dtype=torch.float32, device=dev)
         command = torch.as_tensor(ctx.command, device=dev).long()
@@ -131,7 +136,16 @@ class SceneScorer(nn.Module):
             raise ConfigError(f"context command must be (B,) ints in 0..3, got {command.tolist()}")
         cmd = F.one_hot(command, 4).float()
         ego = self.ego_adapter(torch.cat([speed[:, None] / 10.0, cmd], -1))
-        x = self.cand(_candidate_inputs(traj)) + ego[:, None]
+        inp = _candidate_inputs(traj)
+        if self.cfg.prior:
+            if prior is None or tuple(prior.shape) != tuple(traj.shape[:2]):
+                got = None if prior is None else tuple(prior.shape)
+                raise ShapeError(
+                    "this scorer reads the retrieval prior: need (B, K) = "
+                    f"{tuple(traj.shape[:2])} cosines, got {got}"
+                )
+            inp = torch.cat([inp, torch.as_tensor(prior, dtype=inp.dtype, device=dev)[..., None]], -1)
+        x = self.cand(inp) + ego[:, None]
         mem = self.scene_in(torch.as_tensor(ctx.scene, device=dev).float())
         if self.cfg.layout == "decoder":
             return self.norm(self.blocks(x, mem))
@@ -139,40 +153,74 @@ class SceneScorer(nn.Module):
         x = x + self.cross(q, mem, mem, need_weights=False)[0]
         return self.norm(x + self.ff(x))
 
-    def forward(self, traj: torch.Tensor, ctx: SelectionContext) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, traj: torch.Tensor, ctx: SelectionContext, prior: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(logits (B, K, 6), features (B, K, width))``; logits of NC, DAC, TTC, C, EP, aggregate."""
-        f = self.features(traj, ctx)
+        f = self.features(traj, ctx, prior)
         return self.heads(f), f
+
+    def prior_of(self, candidates: Any, device: Any) -> torch.Tensor | None:
+        """The retrieval cosines ``(B, K)`` of a search result when this scorer reads them."""
+        if not self.cfg.prior:
+            return None
+        return torch.as_tensor(np.asarray(candidates.scores), dtype=torch.float32, device=device)
+
+    @torch.no_grad()
+    def metric_probabilities(self, candidates: Any, context: SelectionContext) -> dict[str, np.ndarray]:
+        """Per-metric probabilities ``{name: (B, K)}`` of NC, DAC, TTC, C, EP and ``"pdms"``
+        (the aggregate) — the inputs of :func:`trajmem.gating.fuse_scores`."""
+        self.eval()
+        dev = next(self.parameters()).device
+        traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32, device=dev)
+        p = torch.sigmoid(self(traj, context, self.prior_of(candidates, dev))[0]).cpu().numpy()
+        return {name: p[..., i].astype(np.float64) for i, name in enumerate((*HEADS, "pdms"))}
 
     @torch.no_grad()
     def score(self, candidates: Any, context: SelectionContext) -> np.ndarray:
         self.eval()
         dev = next(self.parameters()).device
         traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32, device=dev)
-        logits, _ = self(traj, context)
+        logits, _ = self(traj, context, self.prior_of(candidates, dev))
         return torch.sigmoid(logits[..., -1]).cpu().numpy().astype(np.float64)
 
 
 class FeasibilityGate(nn.Module):
     """``failure_probability(candidates, context)`` → ``(B, K)`` (a ``trajmem.Gate``), on the
-    frozen features of a trained scorer."""
+    frozen features of a trained scorer. ``across_candidates`` (the paper's): self-attention
+    across the candidate set; ``False``: a per-candidate MLP, so a candidate's probability does
+    not depend on the other candidates (nor on K)."""
 
-    def __init__(self, scorer: SceneScorer, hidden: int = 256, heads: int = 4, dropout: float = 0.1) -> None:
+    def __init__(
+        self,
+        scorer: SceneScorer,
+        hidden: int = 256,
+        heads: int = 4,
+        dropout: float = 0.1,
+        across_candidates: bool = True,
+    ) -> None:
         super().__init__()
         self.scorer = scorer
+        self.across_candidates = bool(across_candidates)
         for p in self.scorer.parameters():
             p.requires_grad_(False)
         self.inp = nn.Linear(scorer.cfg.width + 7, hidden)
         layer = nn.TransformerEncoderLayer(
             hidden, heads, 2 * hidden, dropout, activation="gelu", batch_first=True, norm_first=True
         )
-        self.attn = nn.TransformerEncoder(layer, 1, enable_nested_tensor=False)
+        self.attn: nn.Module
+        if self.across_candidates:
+            self.attn = nn.TransformerEncoder(layer, 1, enable_nested_tensor=False)
+        else:
+            self.attn = nn.Sequential(nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, hidden), nn.GELU())
         self.out = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, 1))
 
-    def forward(self, traj: torch.Tensor, ctx: SelectionContext) -> torch.Tensor:
+    def forward(
+        self, traj: torch.Tensor, ctx: SelectionContext, prior: torch.Tensor | None = None
+    ) -> torch.Tensor:
         self.scorer.eval()
         with torch.no_grad():
-            f = self.scorer.features(traj, ctx)
+            f = self.scorer.features(traj, ctx, prior)
         kin = kinematic_features(traj, torch.as_tensor(ctx.speed, dtype=torch.float32, device=traj.device))
         return self.out(self.attn(self.inp(torch.cat([f, kin], -1))))[..., 0]  # logits (B, K)
 
@@ -181,7 +229,8 @@ class FeasibilityGate(nn.Module):
         self.eval()
         dev = next(self.parameters()).device
         traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32, device=dev)
-        return torch.sigmoid(self(traj, context)).cpu().numpy().astype(np.float64)
+        prior = self.scorer.prior_of(candidates, dev)
+        return torch.sigmoid(self(traj, context, prior)).cpu().numpy().astype(np.float64)
 
 
 def save_module(module: nn.Module, directory: str | Path, meta: dict[str, Any]) -> Path:
@@ -216,6 +265,10 @@ def load_gate(directory: str | Path, scorer: SceneScorer) -> FeasibilityGate:
     if not (d / "config.json").exists() or not (d / "model.safetensors").exists():
         raise ConfigError(f"{str(d)!r} is not a gate checkpoint (config.json + model.safetensors)")
     meta = json.loads((d / "config.json").read_text())
-    gate = FeasibilityGate(scorer, hidden=int(meta.get("hidden", 256)))
+    gate = FeasibilityGate(
+        scorer,
+        hidden=int(meta.get("hidden", 256)),
+        across_candidates=bool(meta.get("across_candidates", True)),
+    )
     gate.load_state_dict(load_file(str(d / "model.safetensors")))
     return gate

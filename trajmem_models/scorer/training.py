@@ -31,7 +31,11 @@ class SelectionTrainConfig:
     ``lr`` 1e-5 then 2e-6 (the ego adapter's ``ego_lr`` 1e-4 then 2e-5), AdamW with weight decay
     0.01, clipping 1.0. A rate is one number for both phases or ``(phase 1, phase 2)``.
     ``steps``: optimizer steps in all instead of epochs (small data; the phases keep their
-    share). ``eval_every`` steps (default: every epoch); the state of best validation is kept."""
+    share). ``eval_every`` steps (default: every epoch); the state of best validation is kept.
+    ``set_size`` ``(lo, hi)``: every step trains on a random subset of each set's candidates
+    of a size drawn uniformly from ``lo..hi`` (GTRS's vocabulary dropout), so a model that
+    attends across candidates learns sets of every size it will be used on; ``None`` (the
+    paper's): the whole set."""
 
     epochs: tuple[int, int] = (5, 3)
     batch_size: int = 32
@@ -42,6 +46,7 @@ class SelectionTrainConfig:
     clip: float = 1.0
     eval_every: int | None = None
     seed: int = 42
+    set_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         e = self.epochs
@@ -53,6 +58,14 @@ class SelectionTrainConfig:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+        z = self.set_size
+        if z is not None and not (
+            isinstance(z, tuple)
+            and len(z) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) for x in z)
+            and 1 <= z[0] <= z[1]
+        ):
+            raise ConfigError(f"set_size must be None or (lo, hi) integers with 1 <= lo <= hi, got {z!r}")
 
     def rates(self, phase: int) -> tuple[float, float]:
         """``(lr, ego_lr)`` of phase 0 or 1."""
@@ -72,13 +85,16 @@ def two_phase(step: int, total: int, phase1_fraction: float) -> int:
 
 @dataclass
 class SelectionData:
-    """Candidate sets ``traj (B, K, 8, 3)``, labels ``(B, K)`` per field, context arrays."""
+    """Candidate sets ``traj (B, K, 8, 3)``, labels ``(B, K)`` per field, context arrays, and
+    ``prior (B, K)``: the candidates' retrieval cosines (needed by a scorer with
+    ``ScorerConfig(prior=True)``)."""
 
     traj: torch.Tensor
     labels: dict[str, torch.Tensor]
     speed: torch.Tensor
     command: torch.Tensor
     scene: torch.Tensor
+    prior: torch.Tensor | None = None
 
     def ctx(self, idx: Any) -> SelectionContext:
         return SelectionContext(speed=self.speed[idx], command=self.command[idx], scene=self.scene[idx])
@@ -91,10 +107,29 @@ class SelectionData:
             speed=torch.as_tensor(self.speed).to(device),
             command=torch.as_tensor(self.command).to(device),
             scene=torch.as_tensor(self.scene).to(device),
+            prior=None if self.prior is None else torch.as_tensor(self.prior).to(device),
         )
+
+    def batch(self, idx: torch.Tensor, cand: torch.Tensor | None = None) -> tuple[Any, ...]:
+        """``(traj, ctx, prior, labels)`` of sets ``idx``, restricted to candidates ``cand``."""
+        traj, labels = self.traj[idx], {k: v[idx] for k, v in self.labels.items()}
+        prior = None if self.prior is None else self.prior[idx]
+        if cand is not None:
+            traj, labels = traj[:, cand], {k: v[:, cand] for k, v in labels.items()}
+            prior = None if prior is None else prior[:, cand]
+        return traj, self.ctx(idx), prior, labels
 
     def __len__(self) -> int:
         return len(self.traj)
+
+
+def candidate_subset(tc: SelectionTrainConfig, k: int, gen: torch.Generator) -> torch.Tensor | None:
+    """The candidates one training step sees (``tc.set_size``), or ``None`` for all ``k``."""
+    if tc.set_size is None:
+        return None
+    lo, hi = min(tc.set_size[0], k), min(tc.set_size[1], k)
+    m = int(torch.randint(lo, hi + 1, (1,), generator=gen))
+    return torch.randperm(k, generator=gen)[:m].sort().values
 
 
 @torch.no_grad()
@@ -137,12 +172,16 @@ def train_scorer(
     def evaluate() -> float:
         model.eval()
         with torch.no_grad():
-            logits, _ = model(val_d.traj, val_d.ctx(slice(None)))
+            logits, _ = model(val_d.traj, val_d.ctx(slice(None)), val_d.prior)
         return selected_pdms(torch.sigmoid(logits[..., -1]).cpu().numpy(), val_d.labels["pdms"].cpu().numpy())
 
+    gen = torch.Generator().manual_seed(tc.seed)
+
     def batch_loss(idx: torch.Tensor) -> torch.Tensor:
-        logits, _ = net(train_d.traj[idx], train_d.ctx(idx))
-        return scorer_loss(logits, {k: v[idx] for k, v in train_d.labels.items()})[0]
+        cand = candidate_subset(tc, train_d.traj.shape[1], gen)
+        traj, ctx, prior, labels = train_d.batch(idx, None if cand is None else cand.to(idx.device))
+        logits, _ = net(traj, ctx, prior)
+        return scorer_loss(logits, labels)[0]
 
     def schedule(phase: int) -> None:
         for g, rate in zip(opt.param_groups, tc.rates(phase)):
@@ -263,6 +302,7 @@ def train_gate(
     *,
     tau: float = 0.2,
     target: str = "dac",
+    across_candidates: bool = True,
     tc: SelectionTrainConfig = GATE_TRAIN,
     device: str = "cpu",
     run_dir: str | Path | None = None,
@@ -274,12 +314,13 @@ def train_gate(
     recall of failures at ``tau`` plus specificity (the share of feasible candidates kept; their
     sum is twice the balanced accuracy) is kept. (Recall plus the mean PDMS of the kept ones,
     the first measure, rewarded a gate that rejects nearly everything: on simulated scenes it
-    then fell back to the top-1 retrieval at every scene time.)"""
+    then fell back to the top-1 retrieval at every scene time.) ``across_candidates``: see
+    :class:`FeasibilityGate`."""
     torch.manual_seed(tc.seed)
     dev = rt.resolve_device(device)
     rt.init_distributed(dev)
     scorer.to(dev)
-    gate = FeasibilityGate(scorer).to(dev)
+    gate = FeasibilityGate(scorer, across_candidates=across_candidates).to(dev)
     net = rt.wrap_ddp(gate, dev)
     params = [p for p in gate.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tc.rates(0)[0], weight_decay=tc.weight_decay)
@@ -289,15 +330,18 @@ def train_gate(
     def evaluate() -> float:
         gate.eval()
         with torch.no_grad():
-            p = torch.sigmoid(gate(val_d.traj, val_d.ctx(slice(None)))).cpu().numpy()
+            p = torch.sigmoid(gate(val_d.traj, val_d.ctx(slice(None)), val_d.prior)).cpu().numpy()
         rejected = p > tau
         recall = (rejected & (fv > 0)).sum() / max(1, (fv > 0).sum())
         specificity = (~rejected & (fv == 0)).sum() / max(1, (fv == 0).sum())
         return float(recall + specificity)
 
+    gen = torch.Generator().manual_seed(tc.seed)
+
     def batch_loss(idx: torch.Tensor) -> torch.Tensor:
-        logits = net(train_d.traj[idx], train_d.ctx(idx))
-        return gate_loss(logits, failures({k: v[idx] for k, v in train_d.labels.items()}, target))[0]
+        cand = candidate_subset(tc, train_d.traj.shape[1], gen)
+        traj, ctx, prior, labels = train_d.batch(idx, None if cand is None else cand.to(idx.device))
+        return gate_loss(net(traj, ctx, prior), failures(labels, target))[0]
 
     def schedule(phase: int) -> None:
         for g in opt.param_groups:
@@ -313,5 +357,6 @@ def train_gate(
         "steps": fit["steps"],
         "seconds": fit["seconds"],
         "target": target,
+        "across_candidates": bool(across_candidates),
         "device": str(dev),
     }

@@ -16,26 +16,39 @@ from .highway import ENVS, EXPORT_VERSION, SimConfig, config_for, simulate_scene
 __all__ = ["ENVS", "SimConfig", "config_for", "simulate_scene", "split_of", "split_seeds", "generate_scenes"]
 
 
-def split_seeds(n_train: int, n_test: int, envs: list[str] | None = None) -> dict[tuple[str, str], list[int]]:
-    """The first seeds (from 1) of each environment's training and held-out split
-    (:func:`split_of`): ``n_train`` and ``n_test`` scenes in all, shared evenly over ``envs``
-    (default: every environment), rounded up. Returns ``{(env, "train" | "test"): seeds}``."""
+def split_seeds(
+    n_train: int,
+    n_test: int,
+    envs: list[str] | None = None,
+    *,
+    n_validation: int = 0,
+    test_start: int = 1,
+) -> dict[tuple[str, str], list[int]]:
+    """The first seeds (from 1) of each environment's splits (:func:`split_of`): ``n_train``,
+    ``n_test`` and ``n_validation`` scenes in all, shared evenly over ``envs`` (default: every
+    environment), rounded up. Returns ``{(env, split): seeds}`` for ``"train"``, ``"test"`` and,
+    with ``n_validation > 0``, ``"validation"`` (the three-way split of :func:`split_of`;
+    without it the two-way split of earlier runs, whose cached scenes stay valid).
+    ``test_start``: the test seeds are the first test seeds ``>= test_start`` — scenes nobody
+    looked at while developing, still disjoint from training and validation by construction."""
     from trajmem.errors import ConfigError
 
-    for name, v in (("n_train", n_train), ("n_test", n_test)):
+    for name, v in (("n_train", n_train), ("n_test", n_test), ("n_validation", n_validation),
+                    ("test_start", test_start - 1)):  # fmt: skip
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise ConfigError(f"{name} must be a non-negative integer, got {v!r}")
+            raise ConfigError(f"{name} must be a non-negative integer (test_start >= 1), got {v!r}")
     envs = sorted(ENVS) if envs is None else list(envs)
     unknown = [e for e in envs if e not in ENVS]
     if unknown or not envs:
         raise ConfigError(f"unknown environments {unknown or envs!r}: use some of {sorted(ENVS)}")
-    want = {"train": -(-n_train // len(envs)), "test": -(-n_test // len(envs))}
+    per_env = {"train": n_train, "test": n_test} | ({"validation": n_validation} if n_validation else {})
+    want = {w: -(-n // len(envs)) for w, n in per_env.items()}
     seeds: dict[tuple[str, str], list[int]] = {(env, w): [] for env in envs for w in want}
     for env in envs:
         s = 1
         while any(len(seeds[(env, w)]) < want[w] for w in want):
-            w = split_of(s)
-            if len(seeds[(env, w)]) < want[w]:
+            w = split_of(s, validation=bool(n_validation))
+            if len(seeds[(env, w)]) < want[w] and (w != "test" or s >= test_start):
                 seeds[(env, w)].append(s)
             s += 1
     return seeds

@@ -253,7 +253,13 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
     return scene
 
 
-def split_of(seed: int, *, test_every: int = 8) -> str:
+def split_of(seed: int, *, test_every: int = 8, validation: bool = False) -> str:
     """``"test"`` for every ``test_every``-th seed, else ``"train"``: a split by seed, so no
-    scene (nor any time of it) is in both."""
-    return "test" if int(seed) % int(test_every) == 0 else "train"
+    scene (nor any time of it) is in two splits. ``validation=True`` makes the seeds halfway
+    between test seeds (``seed % test_every == test_every // 2``) ``"validation"``: scenes no
+    model trains on, for every choice (checkpoints, K, thresholds, weights); the test seeds stay
+    the same either way."""
+    s, every = int(seed), int(test_every)
+    if s % every == 0:
+        return "test"
+    return "validation" if validation and s % every == every // 2 else "train"

@@ -1,0 +1,142 @@
+"""The evaluation protocol: three splits by seed, statistics over scenes, cross-fitting,
+choices on validation; and selection models whose scores do not depend on the candidate set."""
+
+import numpy as np
+import pytest
+
+from trajmem.errors import ConfigError, ShapeError
+from trajmem_models.protocol import (
+    bootstrap_interval,
+    choose_on_validation,
+    cross_fit,
+    cross_fit_folds,
+    out_of_fold,
+    paired_difference,
+    scene_means,
+)
+from trajmem_models.sim import split_seeds
+from trajmem_models.sim.highway import split_of
+
+
+def test_three_splits_are_disjoint_deterministic_and_keep_the_test_seeds():
+    three = split_seeds(40, 16, n_validation=16)
+    assert three == split_seeds(40, 16, n_validation=16)
+    for env in {e for e, _ in three}:
+        tr, va, te = (set(three[(env, w)]) for w in ("train", "validation", "test"))
+        assert not (tr & va or tr & te or va & te)
+        assert all(
+            split_of(s, validation=True) == w
+            for w, ss in (("train", tr), ("validation", va), ("test", te))
+            for s in ss
+        )
+        two = split_seeds(40, 16)
+        assert set(two[(env, "test")]) == te  # the test seeds are the same with or without validation
+        assert all(split_of(s) == "train" for s in va) and (env, "validation") not in two
+    later = split_seeds(40, 16, n_validation=16, test_start=1000)
+    for env in {e for e, _ in later}:
+        assert min(later[(env, "test")]) >= 1000 and all(s % 8 == 0 for s in later[(env, "test")])
+        assert later[(env, "train")] == three[(env, "train")]
+    with pytest.raises(ConfigError, match="test_start"):
+        split_seeds(4, 4, test_start=0)
+
+
+def test_scene_means_and_intervals():
+    vals = np.array([1.0, 3.0, 10.0, 0.0, 0.0])
+    scenes = np.array(["b", "b", "a", "c", "c"])
+    names, m = scene_means(vals, scenes)
+    assert names.tolist() == ["a", "b", "c"] and m.tolist() == [10.0, 2.0, 0.0]
+    iv = bootstrap_interval(vals, scenes)
+    assert iv.mean == pytest.approx(4.0) and iv.lo <= iv.mean <= iv.hi and iv.scenes == 3
+    assert bootstrap_interval(vals, scenes) == iv  # seeded
+    with pytest.raises(ShapeError, match="name every value"):
+        scene_means(vals, scenes[:2])
+    with pytest.raises(ConfigError, match="non-finite"):
+        bootstrap_interval([1.0, np.nan], ["a", "b"])
+
+
+def test_a_paired_interval_is_narrower_than_the_unpaired_ones_and_signs_right():
+    rng = np.random.default_rng(42)
+    scenes = np.repeat(np.arange(200), 3)
+    hard = rng.normal(0, 1, 200)[scenes]  # scene difficulty, shared by both methods
+    a = hard + rng.normal(0, 0.1, len(scenes)) + 0.05
+    b = hard + rng.normal(0, 0.1, len(scenes))
+    d = paired_difference(a, b, scenes)
+    ia, ib = bootstrap_interval(a, scenes), bootstrap_interval(b, scenes)
+    assert ia.lo < ib.hi and ib.lo < ia.hi  # the unpaired intervals overlap
+    assert 0 < d.lo < 0.05 < d.hi and d.p_le_0 == 0.0  # the paired one resolves the +0.05
+    assert d.mean == pytest.approx(np.mean(a - b))
+    flip = paired_difference(b, a, scenes)
+    assert flip.mean == pytest.approx(-d.mean) and flip.p_le_0 == 1.0
+    with pytest.raises(ShapeError, match="same scene times"):
+        paired_difference(a, b[:-1], scenes)
+
+
+def test_cross_fitted_outputs_never_come_from_a_model_that_trained_on_their_scene():
+    scenes = [f"s{i}" for i in range(23)]
+    folds = cross_fit_folds(scenes, 4)
+    assert folds == cross_fit_folds(scenes, 4) and set(folds) == set(scenes)
+    sizes = np.bincount(list(folds.values()))
+    assert sizes.max() - sizes.min() <= 1
+    assert set(out_of_fold(folds, 0)) == {s for s in scenes if folds[s] != 0}
+
+    def fit(names):
+        return frozenset(names)  # a "model" that remembers what it trained on
+
+    def apply(model, name):
+        assert name not in model
+        return len(model)
+
+    out = cross_fit(scenes, folds, fit, apply)
+    assert set(out) == set(scenes) and all(v == len(scenes) - sizes[folds[s]] for s, v in out.items())
+    with pytest.raises(ConfigError, match="n_folds"):
+        cross_fit_folds(scenes, 1)
+    with pytest.raises(ConfigError, match="cannot fill"):
+        cross_fit_folds(scenes[:2], 3)
+    with pytest.raises(ConfigError, match="has no fold"):
+        cross_fit(["s0", "new"], folds, fit, apply)
+
+
+def test_choose_on_validation_takes_the_best_and_the_first_of_ties():
+    c = choose_on_validation([0.2, 0.4, 0.6, 0.8], lambda t: -abs(t - 0.55))
+    assert c.setting == 0.6 and len(c.grid) == 4
+    assert choose_on_validation(["default", "other"], lambda s: 1.0).setting == "default"
+    with pytest.raises(ConfigError, match="no settings"):
+        choose_on_validation([], lambda s: 0.0)
+    with pytest.raises(ConfigError, match="validation score"):
+        choose_on_validation([1], lambda s: float("nan"))
+
+
+def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
+    """benchmarks/bench_selection.py end to end at toy size (one scene per environment and
+    split): the JSON carries the command, commit, seeds and every validation grid, the test
+    seeds are disjoint from the training and validation ones, and each K is a row."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("torch")
+    pytest.importorskip("highway_env")
+    from tests.conftest import REPO
+
+    out = tmp_path / "sel.json"
+    script = str(REPO / "benchmarks" / "bench_selection.py")
+    args = "--train 4 --validation 4 --test 4 --test-seeds 50 --keys fourier --epochs 1 --duration 8 --k 30"
+    args += " --train-candidates 8 --label-stride 10 --stride 10 --selection-steps 4"
+    cmd = [sys.executable, script, *args.split(), "--out", str(out)]
+    env = {**os.environ, "TRAJMEM_CACHE": str(tmp_path / "cache"), "TQDM_DISABLE": "1"}
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    got = json.loads(out.read_text())
+    assert got["provenance"]["git"] and got["provenance"]["command"][-1] == str(out)
+    seeds = {w: {s for k, v in got["seeds"].items() if k.endswith("/" + w) for s in v}
+             for w in ("train", "validation", "test")}  # fmt: skip
+    assert min(seeds["test"]) >= 50 and not (seeds["test"] & (seeds["train"] | seeds["validation"]))
+    assert not seeds["train"] & seeds["validation"]
+    rows = {r["row"] for r in got["test"]}
+    k = got["k"]
+    assert {f"cross-fit: full planner, K={kk}" for kk in (1, 10, k)} <= rows
+    assert {f"paper: full planner, K={k}", "intent, K=1", f"oracle-best, K={k}", "logged driver"} <= rows
+    assert got["validation"]["tau"]["chosen"] in [t for t, _ in got["validation"]["tau"]["grid"]]
+    assert {"lo", "hi", "p_le_0"} <= set(got["differences"]["cross-fit: full - intent@1"])
+    assert out.with_suffix(".png").exists()
