@@ -41,6 +41,11 @@ def normalize(
 
     Norms are computed in float64. Raises :class:`ZeroNormError` for a zero-norm row (or, with
     ``"per_token"``, a zero-norm token), naming the row.
+
+    No copy where none is needed: read-only float32 input (``np.load(..., mmap_mode="r")``, a
+    read-only ``np.memmap``) whose rows are all unit keys comes back as itself (a 2-D view), so
+    keys on disk stay on disk; only the checks run over it, in bounded chunks. A writeable array
+    is copied (the memory must not change when the caller's array does).
     """
     check_normalization(normalization)
     t, d = latent_shape
@@ -52,15 +57,18 @@ def normalize(
         raise ShapeError(f"{name} must have shape (N, {t}, {d}) or (N, {t * d}), got {arr.shape}")
     n = len(arr)
     given = arr
+    flat2d = arr.reshape(n, t * d)
     arr = arr.reshape(n, t, d)
-    out = np.empty((n, t * d), dtype=np.float32)
+    alias = arr.dtype == np.float32 and not arr.flags.writeable and np.shares_memory(flat2d, given)
+    out: np.ndarray | None = None if alias else np.empty((n, t * d), dtype=np.float32)
     step = max(1, _CHUNK_ELEMENTS // max(t * d, 1))
     for start in range(0, n, step):  # float64 work in bounded chunks
         check_finite(given[start : start + step], name, offset=start)  # index as given
         part = arr[start : start + step].astype(np.float64)
         # squares would overflow or underflow: bring to unit scale first — the whole row for
         # "flat", each token for "per_token" (its tokens are normalised one by one)
-        peak = np.abs(part).max(axis=(1, 2) if normalization == "flat" else 2)
+        axes = (1, 2) if normalization == "flat" else 2
+        peak = np.maximum(part.max(axis=axes), -part.min(axis=axes))  # |x| max, no temporary copy
         extreme = (peak > 1e150) | ((peak < 1e-150) & (peak > 0))
         if extreme.any():
             part[extreme] /= (
@@ -77,15 +85,21 @@ def normalize(
             _reject_zero(norms, name, start, per_token=True)
             unit = (np.abs(norms * np.sqrt(t) - 1.0) <= _UNIT_TOL).all(axis=1)
             part /= norms[:, :, None] * np.sqrt(t)
+        unit &= ~rescaled  # a rescaled row was not unit as given
+        if out is None:
+            if unit.all():
+                continue  # still the input itself
+            out = np.empty((n, t * d), dtype=np.float32)  # the first row that must change
+            for s0 in range(0, start, step):
+                out[s0 : s0 + step] = flat2d[s0 : min(s0 + step, start)]
         block = out[start : start + step]
         block[:] = part.reshape(len(part), t * d)
-        unit &= ~rescaled  # a rescaled row was not unit as given
         if arr.dtype == np.float32 and unit.any():
             block[unit] = arr[start : start + step][unit].reshape(-1, t * d)
-    return out
+    return flat2d if out is None else out
 
 
-_CHUNK_ELEMENTS = 1 << 22
+_CHUNK_ELEMENTS = 1 << 20  # 8 MB of float64 work per chunk, whatever N
 _UNIT_TOL = 2.0**-23
 
 

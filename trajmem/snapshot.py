@@ -52,6 +52,46 @@ def canonical_keys(
     return readonly(normalize(raw, normalization, shape, name="keys")), shape
 
 
+class _Room:
+    """An array with room to grow: ``base[:n]`` are the rows of the newest snapshot (each
+    snapshot holds a read-only view of its rows), ``base[n:]`` is unused capacity. Appending
+    writes into that capacity, so rows already in the memory are never copied again (capacity
+    doubles when it runs out: an append is amortised O(new rows)); unused capacity is address
+    space the kernel does not back with memory until it is written."""
+
+    __slots__ = ("base", "n")
+
+    def __init__(self, base: np.ndarray, n: int) -> None:
+        self.base, self.n = base, n
+
+    @staticmethod
+    def extend(room: _Room | None, old: np.ndarray, new: np.ndarray) -> tuple[np.ndarray, _Room]:
+        """``old`` followed by ``new``, as a read-only view into ``room`` when ``old`` is its
+        newest view and the dtype still holds both (else into a new room)."""
+        n, m = len(old), len(new)
+        dtype = np.result_type(old.dtype, new.dtype)
+        if (
+            room is not None
+            and room.n == n
+            and room.base.dtype == dtype
+            and n + m <= len(room.base)
+            and (n == 0 or np.shares_memory(room.base[:1], old[:1]))
+        ):
+            room.base[n : n + m] = new
+        else:
+            room = _Room(np.empty((max(2 * (n + m), 16), *old.shape[1:]), dtype), n)
+            for s in range(0, n, _COPY_ROWS):  # bounded chunks (old may be a memory map)
+                room.base[s : min(s + _COPY_ROWS, n)] = old[s : s + _COPY_ROWS]
+            room.base[n : n + m] = new
+        room.n = n + m
+        view = room.base[: n + m]
+        view.setflags(write=False)
+        return view, room
+
+
+_COPY_ROWS = 1 << 16
+
+
 @dataclass(frozen=True, eq=False)
 class Snapshot:
     """One immutable snapshot of a memory's arrays; searches read one snapshot throughout."""
@@ -63,6 +103,7 @@ class Snapshot:
     counts: np.ndarray | None
     _codes: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _rooms: dict[str, _Room] = field(default_factory=dict)  # shared with the snapshots after it
 
     def codes(self, column: str) -> tuple[np.ndarray, np.ndarray]:
         """(sorted unique values, ``(N,)`` int64 codes) of a metadata column, cached."""
@@ -122,7 +163,7 @@ class Snapshot:
             new_ids = np.arange(n, dtype=np.int64) + first
         else:
             new_ids = as_ids(ids, n)
-        clash = np.intersect1d(old.ids, new_ids)
+        clash = [] if ids is None else np.intersect1d(old.ids, new_ids)  # default ids cannot clash
         if len(clash):
             raise DuplicateIdError(
                 f"{len(clash)} new id(s) are already in the memory, e.g. {clash[:5].tolist()}"
@@ -139,17 +180,22 @@ class Snapshot:
                 f"(memory has counts: {old.counts is not None})"
             )
         new_counts = as_counts(counts, n)
-        merged_meta = {}
         for c, v in old.metadata.items():
             if (v.dtype.kind == "U") != (meta[c].dtype.kind == "U"):
                 raise MetadataError(
                     f"metadata column {c!r} is {v.dtype} in the memory but {meta[c].dtype} in the new rows"
                 )
-            merged_meta[c] = readonly(np.concatenate([v, meta[c]]))
+        rooms = dict(old._rooms)
+
+        def grown(name: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            view, rooms[name] = _Room.extend(rooms.get(name), a, b)
+            return view
+
         return Snapshot(
-            keys=readonly(np.concatenate([old.keys, new_keys])),
-            trajectories=readonly(np.concatenate([old.trajectories, traj])),
-            ids=readonly(np.concatenate([old.ids, new_ids])),
-            metadata=merged_meta,
-            counts=None if old.counts is None else readonly(np.concatenate([old.counts, new_counts])),
+            keys=grown("keys", old.keys, new_keys),
+            trajectories=grown("trajectories", old.trajectories, traj),
+            ids=grown("ids", old.ids, new_ids),
+            metadata={c: grown(f"meta/{c}", v, meta[c]) for c, v in old.metadata.items()},
+            counts=None if old.counts is None else grown("counts", old.counts, new_counts),
+            _rooms=rooms,
         )

@@ -76,10 +76,14 @@ class _Pool:
         self.size = self.pruned_size = int(keep.sum())
 
     def shortlists(self) -> list[np.ndarray]:
+        return [r for r, _ in self.shortlists_with_scores()]
+
+    def shortlists_with_scores(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per query, its rows and their float32 scores."""
         self.prune()
-        q, r, _ = self._merged()
+        q, r, s = self._merged()
         bounds = np.searchsorted(q, np.arange(self.b + 1))
-        return [r[bounds[i] : bounds[i + 1]] for i in range(self.b)]
+        return [(r[bounds[i] : bounds[i + 1]], s[bounds[i] : bounds[i + 1]]) for i in range(self.b)]
 
 
 def flat_shortlists(

@@ -11,6 +11,7 @@ holds the true top-K, the result is bit-identical to exact search.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import ClassVar
 
 import numpy as np
@@ -145,7 +146,30 @@ class ReducedIndex:
     ) -> Shortlists:
         a = self.alpha if params is None or params.alpha is None else float(params.alpha)
         m = int(min(len(self.z), np.ceil(a * k)))
-        pq = queries32 @ self.components.T  # (B, dim): the query projected uncentred
+        pq = np.ascontiguousarray(queries32 @ self.components.T)  # (B, dim): the query projected uncentred
+        return _blocked_shortlists(self.z, pq, k, m, row_filter, self.max_row_norm)
+
+    @cached_property
+    def max_row_norm(self) -> float:
+        """The largest norm of a projected key (bounds every projected score), computed once."""
+        peak, step = 0.0, 1 << 16
+        for s in range(0, len(self.z), step):
+            part = self.z[s : s + step]
+            peak = max(peak, float(np.sqrt(np.einsum("ij,ij->i", part, part).max())))
+        return peak
+
+    def dense_shortlists(
+        self,
+        queries32: np.ndarray,
+        k: int,
+        *,
+        row_filter: RowFilter | None = None,
+        alpha: float | None = None,
+    ) -> Shortlists:
+        """The same shortlists from one dense ``(B, N)`` score matrix and an argpartition —
+        the reference the blocked scan is tested against (memory grows with B·N)."""
+        m = int(min(len(self.z), np.ceil((self.alpha if alpha is None else alpha) * k)))
+        pq = queries32 @ self.components.T
         approx = pq @ self.z.T  # (B, N); q·μ is common to every row and dropped
         n = approx.shape[1]
         if row_filter is not None:
@@ -157,11 +181,9 @@ class ReducedIndex:
         out = Shortlists()
         out.likely = []
         for i, p in enumerate(part):
-            # every row tying with the m-th (duplicated keys) joins: ties are broken by id later
             edge = approx[i, p].min()
             p = np.flatnonzero(approx[i] >= edge - TIE_SLACK * max(1.0, abs(float(edge))))
             p = p[np.isfinite(approx[i, p])] if row_filter is not None else p
-            # the K best by projection: the re-score takes them to float64 at once
             v = approx[i, p]
             out.append(p)
             out.likely.append(v >= np.partition(v, len(v) - k)[len(v) - k])
@@ -225,3 +247,41 @@ def _tune(keys, comp, z, dims, k, queries, holdout, target, max_alpha, alpha, se
     if alpha is not None:
         out = [t if t["recall"] >= target else {**t, "alpha": None} for t in out]  # type: ignore[dict-item]
     return tuple(out)
+
+
+def _blocked_shortlists(
+    z: np.ndarray, pq: np.ndarray, k: int, m: int, row_filter: RowFilter | None, z_norm: float
+) -> Shortlists:
+    """Per query the ``m`` rows of best projected score (and every row tying with the m-th
+    within :data:`TIE_SLACK`), scanning ``z`` in blocks with a running top-m pool — memory
+    O(block·B + B·m), not O(B·N) — plus the mask of the ``k`` best by projection among them."""
+    from .flat import _Pool, default_chunk_rows
+
+    n, b = len(z), len(pq)
+    # the pool keeps everything within an absolute slack of the running m-th score; the dense
+    # rule's relative slack at the final edge is at most TIE_SLACK·max(1, |score|) with
+    # |score| <= |Pq|·max|z_row|, so this band holds every row that rule keeps
+    bound = float(np.linalg.norm(pq, axis=1).max()) * z_norm
+    pool = _Pool(b, m, np.float32(2 * TIE_SLACK * max(1.0, bound)))
+    chunk = default_chunk_rows(n, b)
+    q_t = np.ascontiguousarray(pq.T)
+    buf = np.empty((min(chunk, n), b), dtype=np.float32)
+    for start in range(0, n, chunk):
+        block = z[start : start + chunk]
+        scores = np.matmul(block, q_t, out=buf[: len(block)])
+        if row_filter is not None:
+            row_filter.apply(scores.T, start)
+        pool.add(scores, start)
+    out = Shortlists()
+    out.likely = []
+    for rows, v in pool.shortlists_with_scores():
+        if len(rows) < k:
+            raise InvalidKError(f"k={k} exceeds the rows left after exclusions ({len(rows)})")
+        edge = np.partition(v, len(v) - min(m, len(v)))[len(v) - min(m, len(v))]
+        keep = v >= edge - TIE_SLACK * max(1.0, abs(float(edge)))
+        rows, v = rows[keep], v[keep]
+        order = np.argsort(rows, kind="stable")  # ascending rows, as the dense scan gives them
+        rows, v = rows[order], v[order]
+        out.append(rows)
+        out.likely.append(v >= np.partition(v, len(v) - k)[len(v) - k])
+    return out

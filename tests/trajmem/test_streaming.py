@@ -1,0 +1,131 @@
+"""Memories larger than RAM, at small scale: keys that are already unit and read-only are used
+where they lie (a memory map stays on disk), and appends write into reserved room instead of
+copying the rows already in the memory."""
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+import trajmem
+from trajmem.keys import normalize
+
+FP = "test:streaming"
+
+
+def unit_keys(n, d, seed=42):
+    k = np.random.default_rng(seed).standard_normal((n, d)).astype(np.float32)
+    return normalize(k, "flat", (1, d))
+
+
+def trajectories(n, seed=42):
+    rng = np.random.default_rng(seed)
+    t = np.zeros((n, 8, 3), np.float32)
+    t[..., 0] = np.cumsum(rng.uniform(0.5, 5, (n, 8)), axis=1)
+    return t
+
+
+def test_normalize_returns_read_only_unit_keys_as_they_are_and_copies_the_rest():
+    k = unit_keys(300, 64)
+    k.setflags(write=False)
+    assert normalize(k, "flat", (1, 64)) is k or np.shares_memory(normalize(k, "flat", (1, 64)), k)
+    writable = k.copy()
+    out = normalize(writable, "flat", (1, 64))
+    assert not np.shares_memory(out, writable)  # the caller may change its array later
+    np.testing.assert_array_equal(out, writable)
+    mixed = k.copy()
+    mixed[250] *= 3.0  # one row not unit: a copy, every other row bit for bit
+    mixed.setflags(write=False)
+    out = normalize(mixed, "flat", (1, 64))
+    assert not np.shares_memory(out, mixed)
+    np.testing.assert_array_equal(np.delete(out, 250, 0), np.delete(k, 250, 0))
+    np.testing.assert_allclose(out[250], k[250], rtol=1e-6)
+
+
+def test_a_memory_from_a_memory_map_keeps_its_keys_on_disk(tmp_path):
+    n, d = 24_000, 1024  # 98 MB of keys
+    path = tmp_path / "keys.npy"
+    mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=(n, d))
+    for s in range(0, n, 4000):
+        mm[s : s + 4000] = unit_keys(min(4000, n - s), d, seed=s)
+    mm.flush()
+    del mm
+    keys = np.load(path, mmap_mode="r")
+    traj = trajectories(n)
+    tracemalloc.start()
+    mem = trajmem.TrajectoryMemory.from_keys(keys, traj, fingerprint=FP)
+    res = mem.search(trajmem.Query(np.asarray(keys[:2]), FP), 5)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < keys.nbytes / 4, f"peak {peak / 1e6:.1f} MB for {keys.nbytes / 1e6:.0f} MB of keys"
+    assert np.shares_memory(mem._store.keys, keys)
+    assert res.ids[:, 0].tolist() == [0, 1]
+
+
+def test_appends_write_into_reserved_room_and_never_move_existing_rows():
+    d = 32
+    k0, k1, k2 = unit_keys(500, d, 1), unit_keys(300, d, 2), unit_keys(200, d, 3)
+    t = trajectories(1000)
+    mem = trajmem.TrajectoryMemory.from_keys(k0, t[:500], fingerprint=FP, metadata={"log": ["a"] * 500})
+    mem.add_keys(k1, t[500:800], fingerprint=FP, metadata={"log": ["bb"] * 300})
+    after_one = mem._store
+    mem.add_keys(k2, t[800:], fingerprint=FP, metadata={"log": ["ccc"] * 200})  # a wider string dtype
+    after_two = mem._store
+    assert np.shares_memory(after_one.keys, after_two.keys)  # the second append copied nothing
+    assert np.shares_memory(after_one.trajectories, after_two.trajectories)
+    assert len(after_one.keys) == 800 and not after_one.keys.flags.writeable  # the old snapshot holds
+    whole = trajmem.TrajectoryMemory.from_keys(
+        np.concatenate([k0, k1, k2]),
+        t,
+        fingerprint=FP,
+        metadata={"log": ["a"] * 500 + ["bb"] * 300 + ["ccc"] * 200},
+    )
+    q = trajmem.Query(unit_keys(7, d, 9), FP)
+    a, b = (
+        mem.search(q, 20, exclude={"log": np.array(["bb"] * 7)}),
+        whole.search(q, 20, exclude={"log": np.array(["bb"] * 7)}),
+    )
+    np.testing.assert_array_equal(a.ids, b.ids)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    assert mem._store.metadata["log"][-1] == "ccc" and mem._store.ids.tolist() == list(range(1000))
+
+
+def test_a_failed_append_leaves_the_memory_and_its_room_usable():
+    d = 16
+    mem = trajmem.TrajectoryMemory.from_keys(unit_keys(100, d), trajectories(100), fingerprint=FP)
+    mem.add_keys(unit_keys(10, d, 2), trajectories(10), fingerprint=FP)
+    before = mem._store
+    with pytest.raises(trajmem.errors.DuplicateIdError):
+        mem.add_keys(unit_keys(5, d, 3), trajectories(5), fingerprint=FP, ids=[0, 200, 201, 202, 203])
+    assert mem._store is before and len(mem) == 110
+    mem.add_keys(unit_keys(5, d, 4), trajectories(5), fingerprint=FP)
+    assert len(mem) == 115 and mem._store.ids[-1] == 114
+
+
+@pytest.mark.parametrize("batch", [1, 7])
+def test_the_blocked_reduced_scan_returns_the_dense_shortlists(batch):
+    from trajmem.index.filters import RowFilter
+    from trajmem.index.reduced import ReducedIndex
+
+    pytest.importorskip("sklearn")
+    rng = np.random.default_rng(42)
+    basis = rng.standard_normal((12, 64))  # keys near a 12-dim subspace, as trajectory keys are
+    keys = (rng.standard_normal((9000, 12)) @ basis + 1e-3 * rng.standard_normal((9000, 64))).astype(np.float32)
+    keys[5000:5050] = keys[100]  # duplicated keys: ties at the shortlist's edge join together
+    keys = normalize(keys, "flat", (1, 64))
+    idx = ReducedIndex.build(keys, dim=16, alpha=3.0)
+    q = np.ascontiguousarray(keys[rng.integers(0, 9000, batch)])
+    excl = RowFilter(rows=tuple(np.sort(rng.choice(9000, 500, replace=False)) for _ in range(batch)))
+    for k in (1, 40, 300):
+        for row_filter in (None, excl):
+            a = idx.shortlists(q, k, row_filter=row_filter)
+            b = idx.dense_shortlists(q, k, row_filter=row_filter)
+            for ra, rb, la, lb in zip(a, b, a.likely, b.likely):
+                np.testing.assert_array_equal(ra, rb)
+                np.testing.assert_array_equal(la, lb)
+    mem = trajmem.TrajectoryMemory.from_keys(keys, trajectories(9000), fingerprint=FP)
+    mem.add_index("reduced", dim=16, alpha=3.0)
+    query = trajmem.Query(q, FP)
+    exact, fast = mem.search(query, 50), mem.search(query, 50, index="reduced")
+    np.testing.assert_array_equal(exact.ids, fast.ids)  # the canonical re-score: bit-identical
+    np.testing.assert_array_equal(exact.scores, fast.scores)
