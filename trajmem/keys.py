@@ -30,6 +30,7 @@ def normalize(
     latent_shape: tuple[int, int],
     *,
     name: str = "latents",
+    row_offset: int = 0,
 ) -> np.ndarray:
     """Keys ``(N, T·D)`` float32 of unit norm from latents ``(N, T, D)`` or ``(N, T·D)``.
 
@@ -40,7 +41,8 @@ def normalize(
     keys saved and loaded again, or passed back as queries, never move.
 
     Norms are computed in float64. Raises :class:`ZeroNormError` for a zero-norm row (or, with
-    ``"per_token"``, a zero-norm token), naming the row.
+    ``"per_token"``, a zero-norm token), naming the row (plus ``row_offset``: where a chunk of a
+    larger matrix starts).
 
     No copy where none is needed: read-only float32 input (``np.load(..., mmap_mode="r")``, a
     read-only ``np.memmap``) whose rows are all unit keys comes back as itself (a 2-D view), so
@@ -63,7 +65,7 @@ def normalize(
     out: np.ndarray | None = None if alias else np.empty((n, t * d), dtype=np.float32)
     step = max(1, _CHUNK_ELEMENTS // max(t * d, 1))
     for start in range(0, n, step):  # float64 work in bounded chunks
-        check_finite(given[start : start + step], name, offset=start)  # index as given
+        check_finite(given[start : start + step], name, offset=row_offset + start)  # index as given
         part = arr[start : start + step].astype(np.float64)
         # squares would overflow or underflow: bring to unit scale first — the whole row for
         # "flat", each token for "per_token" (its tokens are normalised one by one)
@@ -77,12 +79,12 @@ def normalize(
         rescaled = extreme if normalization == "flat" else extreme.any(axis=1)
         if normalization == "flat":
             norms = np.sqrt(np.einsum("ntd,ntd->n", part, part))
-            _reject_zero(norms, name, start)
+            _reject_zero(norms, name, row_offset + start)
             unit = np.abs(norms - 1.0) <= _UNIT_TOL
             part /= norms[:, None, None]
         else:
             norms = np.linalg.norm(part, axis=2)
-            _reject_zero(norms, name, start, per_token=True)
+            _reject_zero(norms, name, row_offset + start, per_token=True)
             unit = (np.abs(norms * np.sqrt(t) - 1.0) <= _UNIT_TOL).all(axis=1)
             part /= norms[:, :, None] * np.sqrt(t)
         unit &= ~rescaled  # a rescaled row was not unit as given

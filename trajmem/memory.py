@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ._validate import as_ids, as_metadata, check_k
-from .encoders.base import Encoder, encode_batched
+from .encoders.base import Encoder, encode_batched, encode_keys
 from .errors import (
     ConfigError,
     FingerprintMismatchError,
@@ -162,11 +162,12 @@ class TrajectoryMemory(PersistentMemory):
             traj = traj[keep]
             ids_arr = keep.astype(np.int64) if ids_arr is None else ids_arr[keep]
             meta = {c: v[keep] for c, v in meta.items()}
+        keys, latent_shape = encode_keys(encoder, traj, batch_size, progress)
         return cls._create(
-            encode_batched(encoder, traj, batch_size, progress),
+            keys,
             traj,
             fingerprint=encoder.fingerprint,
-            latent_shape=None,
+            latent_shape=latent_shape,
             normalization=encoder.normalization,
             ids=ids_arr,
             metadata=meta,

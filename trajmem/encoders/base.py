@@ -145,3 +145,36 @@ def encode_batched(encoder: Encoder, traj: np.ndarray, batch_size: int, progress
             parts.append(lat)
             bar.update(len(lat))
     return np.concatenate(parts)
+
+
+def encode_keys(
+    encoder: Encoder, traj: np.ndarray, batch_size: int, progress: bool
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Read-only unit keys ``(N, T·D)`` float32 of ``traj (N, T, 3)`` and the latent shape
+    ``(T, D)``: each batch's latents are normalised (``encoder.normalization``) straight into one
+    key matrix, so the peak is the keys plus one batch (no list of latents, no second copy)."""
+    from ..keys import normalize
+
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
+    n = len(traj)
+    out: np.ndarray | None = None
+    shape = (0, 0)
+    with tqdm(total=n, desc="encoding", unit="traj", disable=bar_disable(progress), leave=False) as bar:
+        for start in range(0, n, batch_size):
+            part = traj[start : start + batch_size]
+            lat = np.asarray(encoder.encode(part), dtype=np.float32)
+            if lat.ndim != 3 or len(lat) != len(part) or (out is not None and lat.shape[1:] != shape):
+                want = "(N, T, D)" if out is None else f"(N, {shape[0]}, {shape[1]}) like the first batch"
+                raise ShapeError(f"the encoder must return latents {want}, got shape {lat.shape}")
+            if out is None:
+                shape = (int(lat.shape[1]), int(lat.shape[2]))
+                out = np.empty((n, shape[0] * shape[1]), np.float32)
+            out[start : start + len(lat)] = normalize(
+                lat, encoder.normalization, shape, name="latents", row_offset=start
+            )
+            bar.update(len(lat))
+    if out is None:
+        raise ShapeError("no trajectories to encode")
+    out.setflags(write=False)
+    return out, shape
