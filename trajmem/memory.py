@@ -431,7 +431,7 @@ class TrajectoryMemory(PersistentMemory):
         reach after ``row_filter``."""
         idx = self._indexes.get(index, store.keys, chunk_rows)
         shortlists = idx.shortlists(q32, k, row_filter=row_filter, params=as_params(idx, index, params))
-        rows, scores = canonical_topk(store.keys, shortlists, q32.astype(np.float64), store.ids, k)
+        rows, scores = canonical_topk(store.gather_keys(), shortlists, q32.astype(np.float64), store.ids, k)
         return SearchResult(
             ids=store.ids[rows],
             scores=scores,

@@ -105,6 +105,13 @@ class Snapshot:
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _rooms: dict[str, _Room] = field(default_factory=dict)  # shared with the snapshots after it
 
+    def gather_keys(self) -> np.ndarray:
+        """The keys to gather re-scored rows from: the keys themselves, or for a memory-mapped
+        HDF5 memory their twin map advised for random access (:mod:`trajmem.storage.random_access`)."""
+        from .storage.random_access import random_access
+
+        return random_access(self.keys)
+
     def codes(self, column: str) -> tuple[np.ndarray, np.ndarray]:
         """(sorted unique values, ``(N,)`` int64 codes) of a metadata column, cached."""
         with self._lock:

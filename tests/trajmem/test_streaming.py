@@ -129,3 +129,29 @@ def test_the_blocked_reduced_scan_returns_the_dense_shortlists(batch):
     exact, fast = mem.search(query, 50), mem.search(query, 50, index="reduced")
     np.testing.assert_array_equal(exact.ids, fast.ids)  # the canonical re-score: bit-identical
     np.testing.assert_array_equal(exact.scores, fast.scores)
+
+
+def test_gathers_from_a_memory_mapped_file_go_through_a_random_access_twin(tmp_path):
+    import mmap
+
+    if not hasattr(mmap, "MADV_RANDOM"):
+        pytest.skip("this platform has no madvise(MADV_RANDOM)")
+    keys = unit_keys(5000, 128)
+    mem = trajmem.TrajectoryMemory.from_keys(keys, trajectories(5000), fingerprint=FP)
+    path = tmp_path / "m.h5"
+    mem.save(path)
+    back = trajmem.TrajectoryMemory.load(path, mmap=True)
+    scan, gather = back._store.keys, back._store.gather_keys()
+    assert isinstance(scan, np.memmap) and gather is not scan and not np.shares_memory(gather, scan)
+    rows = np.random.default_rng(42).choice(5000, 300, replace=False)
+    np.testing.assert_array_equal(gather[rows], scan[rows])
+    np.testing.assert_array_equal(gather, keys)
+    q = trajmem.Query(unit_keys(9, 128, 7), FP)
+    a, b = back.search(q, 40), mem.search(q, 40)
+    np.testing.assert_array_equal(a.ids, b.ids)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    # the file replaced under the loaded memory: both maps keep showing the bytes it loaded
+    other = trajmem.TrajectoryMemory.from_keys(unit_keys(5000, 128, 3), trajectories(5000), fingerprint=FP)
+    other.save(path, overwrite=True)
+    np.testing.assert_array_equal(back._store.gather_keys()[rows], keys[rows])
+    np.testing.assert_array_equal(back.search(q, 40).ids, b.ids)

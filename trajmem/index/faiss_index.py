@@ -27,6 +27,10 @@ def _faiss():
     return faiss
 
 
+#: Rows handed to FAISS's ``add`` at a time (a memory-mapped key matrix is never copied whole).
+ADD_ROWS = 1 << 16
+
+
 @dataclass(repr=False)
 class FaissIndex:
     factory: str
@@ -52,12 +56,12 @@ class FaissIndex:
             index = faiss.index_factory(keys.shape[1], factory, faiss.METRIC_INNER_PRODUCT)
         except Exception as exc:
             raise ConfigError(f"FAISS cannot build {factory!r}: {exc}") from None
-        x = np.ascontiguousarray(keys, dtype=np.float32)
         if not index.is_trained:
             rng = np.random.default_rng(seed)
-            rows = np.sort(rng.choice(len(x), size=min(train_rows, len(x)), replace=False))
-            index.train(x[rows])
-        index.add(x)
+            rows = np.sort(rng.choice(len(keys), size=min(train_rows, len(keys)), replace=False))
+            index.train(np.ascontiguousarray(keys[rows], dtype=np.float32))
+        for s in range(0, len(keys), ADD_ROWS):  # in chunks: the keys may be a memory map
+            index.add(np.ascontiguousarray(keys[s : s + ADD_ROWS], dtype=np.float32))
         return cls(factory=factory, index=index, alpha=float(alpha))
 
     @property

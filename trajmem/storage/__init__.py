@@ -348,6 +348,10 @@ def _check_claims(header: Header, keys: np.ndarray, where: str, *, full: bool) -
     rows = (
         None if full or len(keys) <= SAMPLE_ROWS else np.linspace(0, len(keys) - 1, SAMPLE_ROWS).astype(int)
     )
+    if rows is not None:  # a sample: gathered without the kernel's read-ahead of each row
+        from .random_access import random_access
+
+        keys = random_access(keys)
     why = check_unit_keys(keys, header.normalization, header.latent_shape, rows=rows)
     if why is not None:
         raise CorruptedFileError(f"{where}: {why}; the file does not hold what its header says")

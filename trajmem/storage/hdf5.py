@@ -30,6 +30,7 @@ import numpy as np
 
 from ..errors import StorageError
 from . import atomic
+from .random_access import attach_twin
 from .schema import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -331,7 +332,8 @@ def _read_open(f, fh, header: Header, where: str, mmap: bool) -> dict[str, np.nd
         arrays: dict[str, np.ndarray] = {}
         for name, (off, _cap, dt, rs) in offsets.items():
             if name == "keys" and mmap:
-                arrays[name] = np.memmap(fh, dtype=dt, mode="r", offset=off, shape=(header.n, *rs))
+                mm = np.memmap(fh, dtype=dt, mode="r", offset=off, shape=(header.n, *rs))
+                arrays[name] = attach_twin(mm, fh.fileno(), int(off))  # gathers without read-ahead
             else:
                 arrays[name] = f[_dataset_path(name)][: header.n]
         return arrays
