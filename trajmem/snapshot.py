@@ -104,13 +104,18 @@ class Snapshot:
     _codes: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _rooms: dict[str, _Room] = field(default_factory=dict)  # shared with the snapshots after it
+    _gather: list[np.ndarray] = field(default_factory=list)
 
     def gather_keys(self) -> np.ndarray:
-        """The keys to gather re-scored rows from: the keys themselves, or for a memory-mapped
-        HDF5 memory their twin map advised for random access (:mod:`trajmem.storage.random_access`)."""
-        from .storage.random_access import random_access
+        """The keys to gather re-scored rows from: the keys themselves, or for keys in a
+        memory-mapped file a twin map of it advised for random access
+        (:mod:`trajmem.storage.random_access`); decided once per snapshot."""
+        with self._lock:
+            if not self._gather:
+                from .storage.random_access import random_access
 
-        return random_access(self.keys)
+                self._gather.append(random_access(self.keys))
+            return self._gather[0]
 
     def codes(self, column: str) -> tuple[np.ndarray, np.ndarray]:
         """(sorted unique values, ``(N,)`` int64 codes) of a metadata column, cached."""

@@ -2,7 +2,9 @@
 where they lie (a memory map stays on disk), and appends write into reserved room instead of
 copying the rows already in the memory."""
 
+import os
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -60,6 +62,19 @@ def test_a_memory_from_a_memory_map_keeps_its_keys_on_disk(tmp_path):
     assert peak < keys.nbytes / 4, f"peak {peak / 1e6:.1f} MB for {keys.nbytes / 1e6:.0f} MB of keys"
     assert np.shares_memory(mem._store.keys, keys)
     assert res.ids[:, 0].tolist() == [0, 1]
+    import mmap
+
+    if hasattr(mmap, "MADV_RANDOM") and Path("/proc/self/maps").exists():
+        gather = mem._store.gather_keys()  # a twin of the same file, for gathers without read-ahead
+        assert gather is not mem._store.keys and not np.shares_memory(gather, keys)
+        np.testing.assert_array_equal(gather[[5, 17_000, 3]], keys[[5, 17_000, 3]])
+    # the path replaced by another file before a twin is made: none is (other bytes), results hold
+    again = trajmem.TrajectoryMemory.from_keys(np.load(path, mmap_mode="r"), traj, fingerprint=FP)
+    other = tmp_path / "other.npy"
+    np.save(other, unit_keys(n, d, seed=99))
+    os.replace(other, path)
+    assert again._store.gather_keys() is again._store.keys
+    np.testing.assert_array_equal(again.search(trajmem.Query(np.asarray(keys[:2]), FP), 5).ids, res.ids)
 
 
 def test_appends_write_into_reserved_room_and_never_move_existing_rows():

@@ -5,14 +5,18 @@ gathers a few hundred rows per query for the canonical re-score. Through the sam
 gathered row pulls in the kernel's read-ahead window (megabytes per 8 KB row), so a re-score of
 300 rows can read gigabytes from a cold file. The twin maps the same bytes of the same open file
 advised ``MADV_RANDOM`` (read exactly the pages touched); the scan map keeps its default
-advice. The twin is made from the file descriptor the loader holds (never by reopening the path:
-the file there may have been replaced since), so it always shows the bytes the scan map shows.
-Where the platform has no ``madvise`` there is no twin and gathers use the scan map.
+advice. An HDF5 memory gets its twin from the file descriptor the loader holds; a memory map
+made elsewhere (``np.load(path, mmap_mode="r")``) gets one by opening its path again, but only
+after checking in ``/proc/self/maps`` that the path still names the very file (device and inode)
+that is mapped — a file replaced since would show other bytes. Where that cannot be checked, or
+the platform has no ``madvise``, there is no twin and gathers use the scan map.
 """
 
 from __future__ import annotations
 
 import mmap
+import os
+from pathlib import Path
 
 import numpy as np
 
@@ -22,19 +26,67 @@ _TWIN = "_trajmem_random_access"
 def attach_twin(a: np.memmap, fileno: int, offset: int) -> np.memmap:
     """Give ``a`` (a C-contiguous map of ``fileno`` at byte ``offset``) a read-only twin over
     the same bytes advised ``MADV_RANDOM``; returns ``a``."""
-    if not hasattr(mmap, "MADV_RANDOM") or a.size == 0:
-        return a
-    base = offset - offset % mmap.ALLOCATIONGRANULARITY
-    mm = mmap.mmap(fileno, offset - base + a.nbytes, access=mmap.ACCESS_READ, offset=base)
-    mm.madvise(mmap.MADV_RANDOM)
-    twin = np.frombuffer(mm, dtype=a.dtype, count=a.size, offset=offset - base).reshape(a.shape)
-    twin.setflags(write=False)
-    setattr(a, _TWIN, twin)
+    if hasattr(mmap, "MADV_RANDOM") and a.size:
+        setattr(a, _TWIN, _map(fileno, offset, a.dtype, a.shape))
     return a
 
 
+def _map(fileno: int, offset: int, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+    """A read-only array over bytes ``offset..`` of open file ``fileno``, advised ``MADV_RANDOM``."""
+    count = int(np.prod(shape, dtype=np.int64))
+    base = offset - offset % mmap.ALLOCATIONGRANULARITY
+    mm = mmap.mmap(
+        fileno, offset - base + count * np.dtype(dtype).itemsize, access=mmap.ACCESS_READ, offset=base
+    )
+    mm.madvise(mmap.MADV_RANDOM)
+    twin = np.frombuffer(mm, dtype=dtype, count=count, offset=offset - base).reshape(shape)
+    twin.setflags(write=False)
+    return twin
+
+
 def random_access(a: np.ndarray) -> np.ndarray:
-    """The array to gather rows of ``a`` from: its random-access twin where it has one (an
-    HDF5 memory loaded memory-mapped), else ``a`` itself. Both hold the same values."""
+    """The array to gather rows of ``a`` from: its random-access twin where it has one or one
+    can be made safely (see the module docstring), else ``a`` itself. Both hold the same values.
+    Looks at ``/proc/self/maps`` for arrays that do not own their data: cache the result."""
     twin = getattr(a, _TWIN, None)
+    if twin is None and a.base is not None and a.size and a.flags.c_contiguous:
+        twin = _twin_by_path(a)
     return a if twin is None or twin.shape != a.shape else twin
+
+
+def _mapped_file(address: int) -> tuple[int, int, int, str] | None:
+    """``(device, inode, file offset, path)`` of the file mapping holding ``address``
+    (``/proc/self/maps``), or ``None`` (anonymous memory, no ``/proc``)."""
+    try:
+        lines = Path("/proc/self/maps").read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        parts = line.split(maxsplit=5)
+        lo, hi = (int(x, 16) for x in parts[0].split("-"))
+        if lo <= address < hi:
+            if len(parts) < 6 or int(parts[4]) == 0 or not parts[5].startswith("/"):
+                return None
+            major, minor = (int(x, 16) for x in parts[3].split(":"))
+            return os.makedev(major, minor), int(parts[4]), int(parts[2], 16) + address - lo, parts[5]
+    return None
+
+
+def _twin_by_path(a: np.ndarray) -> np.ndarray | None:
+    if not hasattr(mmap, "MADV_RANDOM"):
+        return None
+    where = _mapped_file(int(a.ctypes.data))
+    if where is None:
+        return None
+    dev, ino, offset, path = where
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        st = os.fstat(fd)
+        if (st.st_dev, st.st_ino) != (dev, ino) or st.st_size < offset + a.nbytes:
+            return None  # the path names another file now (replaced since it was mapped)
+        return _map(fd, offset, a.dtype, a.shape)
+    finally:
+        os.close(fd)
