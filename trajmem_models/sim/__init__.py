@@ -11,9 +11,18 @@ from tqdm.auto import tqdm
 from trajmem.util import bar_disable
 
 from ..scene.scene import Scene, load_scene, save_scene
-from .highway import ENVS, EXPORT_VERSION, SimConfig, config_for, simulate_scene, split_of
+from .highway import ENVS, EXPORT_VERSION, SimConfig, config_for, scene_name, simulate_scene, split_of
 
-__all__ = ["ENVS", "SimConfig", "config_for", "simulate_scene", "split_of", "split_seeds", "generate_scenes"]
+__all__ = [
+    "ENVS",
+    "SimConfig",
+    "config_for",
+    "scene_name",
+    "simulate_scene",
+    "split_of",
+    "split_seeds",
+    "generate_scenes",
+]
 
 
 def split_seeds(
@@ -62,11 +71,13 @@ def generate_scenes(
     out: str | Path | None = None,
     duration_s: float = 20.0,
     progress: bool = True,
+    road_seed: int | None = None,
 ) -> list[Path]:
     """Simulate scenes ``seed .. seed+n-1`` of ``env`` and write each as
-    ``<out>/scene-<env>-<seed>.npz`` (default ``out``: ``$TRAJMEM_CACHE/sim/<env>``). A scene
-    already there of the same duration and export version is kept (the export is
-    deterministic for its seed and duration); any other is made again. Returns the paths."""
+    ``<out>/scene-<name>.npz`` (:func:`.highway.scene_name`; default ``out``:
+    ``$TRAJMEM_CACHE/sim/<env>``), on the procedural road ``road_seed`` if given (:mod:`.roads`).
+    A scene already there of the same duration, road and export version is kept (the export is
+    deterministic for its seeds and duration); any other is made again. Returns the paths."""
     from trajmem.cache import cache_dir
     from trajmem.errors import ConfigError
 
@@ -76,10 +87,14 @@ def generate_scenes(
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for s in tqdm(range(seed, seed + n), desc=f"sim {env}", unit="scene", disable=bar_disable(progress)):
-        path = folder / f"scene-{env}-{s:06d}.npz"
+        path = folder / f"scene-{scene_name(env, s, road_seed)}.npz"
         meta = _cached_meta(path)
-        if meta.get("duration_s") != float(duration_s) or meta.get("export_version") != EXPORT_VERSION:
-            scene: Scene = simulate_scene(env, s, duration_s=duration_s)
+        if (
+            meta.get("duration_s") != float(duration_s)
+            or meta.get("export_version") != EXPORT_VERSION
+            or meta.get("road_seed") != road_seed
+        ):
+            scene: Scene = simulate_scene(env, s, duration_s=duration_s, road_seed=road_seed)
             save_scene(scene, path)
         paths.append(path)
     return paths

@@ -22,7 +22,6 @@ the route's length from the start.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -36,7 +35,7 @@ from ..dynamics.tracker import N_STATE, reference, simulate
 from ..labels.job import command_of
 from ..scene.scene import HZ
 from ..scene.vehicle import PACIFICA
-from .highway import ENVS, _boundaries, _gym, _lanes, _state, config_for
+from .highway import ENVS, _boundaries, _lanes, _state, config_for, make_environment
 
 #: How far beyond the vehicles' starting positions the live scene's lanes reach (m).
 LIVE_MAP_MARGIN = 600.0
@@ -198,26 +197,22 @@ def drive(
     replan_s: float = 0.5,
     render: bool = False,
     name: str | None = None,
+    road_seed: int | None = None,
 ) -> Episode:
     """One closed-loop episode of scene ``seed`` of ``env`` (:data:`ENVS`) with ``driver``
     controlling the ego (highway-env's controlled vehicle); see the module docstring.
-    ``render=True`` keeps a top-down frame per replan in :attr:`Episode.frames`."""
+    ``render=True`` keeps a top-down frame per replan in :attr:`Episode.frames`; ``road_seed``
+    drives on that procedural road (:mod:`.roads`) instead of the environment's own."""
     if env not in ENVS:
         raise ConfigError(f"unknown environment {env!r}: use one of {sorted(ENVS)}")
     steps_per_plan = int(round(replan_s * HZ))
     if steps_per_plan < 1:
         raise ConfigError(f"replan_s must be at least one 10 Hz step, got {replan_s!r}")
-    gym = _gym()
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.kinematics import Vehicle
 
     cfg = config_for(env, seed, duration_s=duration_s)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        genv = gym.make(
-            ENVS[env], config=cfg.highway_env_config(), render_mode="rgb_array" if render else None
-        )
-        genv.reset(seed=int(seed))
+    genv, _ = make_environment(cfg, road_seed, render_mode="rgb_array" if render else None)
     road = genv.unwrapped.road
     road.np_random = np.random.default_rng(int(seed))
     controlled = genv.unwrapped.vehicle
@@ -382,7 +377,7 @@ class _LiveScene:
         lanes, polys = _lanes(
             road, xy[:, 0].min() - m, xy[:, 0].max() + m, xy[:, 1].min() - m, xy[:, 1].max() + m
         )
-        self.name = f"{env}-{int(seed):06d}-live"
+        self.name = f"{env}-{int(seed):06d}-live"  # a live name: never a cached scene's
         self.lanes, self.polys, self.bounds = lanes, polys, _boundaries(polys)
         self.ego_id = id(ego)
         start = np.array(_state(ego))

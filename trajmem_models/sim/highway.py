@@ -182,17 +182,42 @@ def _boundaries(polys: list[np.ndarray]) -> list[np.ndarray]:
     return rings
 
 
-def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
-    """One seeded scene of ``env`` (:data:`ENVS`), ``duration_s`` at 10 Hz, as a ``Scene``;
-    the same ``(env, seed, duration_s)`` gives the same scene."""
-    cfg = config_for(env, seed, duration_s=duration_s)
+def make_environment(cfg: SimConfig, road_seed: int | None = None, render_mode: str | None = None) -> tuple:
+    """highway-env's environment of scene ``cfg`` — its named environment, or on the procedural
+    road ``road_seed`` (:mod:`.roads`) — reset with the scene's seed; and the road's parameters
+    (``None`` for the named geometry)."""
     gym = _gym()
-    from highway_env.vehicle.behavior import IDMVehicle
-
+    params = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # highway-env's deprecation notices of older env ids
-        genv = gym.make(ENVS[env], config=cfg.highway_env_config())
-        genv.reset(seed=int(seed))
+        if road_seed is None:
+            genv = gym.make(ENVS[cfg.env], config=cfg.highway_env_config(), render_mode=render_mode)
+        else:
+            from .roads import make_env, road_params
+
+            params = road_params(cfg.env, road_seed)
+            traffic = {**cfg.highway_env_config(), "vehicles_count": cfg.vehicles}
+            genv = make_env(cfg.env, traffic, params, render_mode=render_mode)
+        genv.reset(seed=int(cfg.seed))
+    return genv, params
+
+
+def scene_name(env: str, seed: int, road_seed: int | None = None) -> str:
+    """``<env>-<seed>`` on the named environment's road, ``<env>-r<road seed>-<seed>`` on a
+    procedural one (:mod:`.roads`)."""
+    road = "" if road_seed is None else f"r{int(road_seed):06d}-"
+    return f"{env}-{road}{int(seed):06d}"
+
+
+def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0, road_seed: int | None = None) -> Scene:
+    """One seeded scene of ``env`` (:data:`ENVS`), ``duration_s`` at 10 Hz, as a ``Scene``;
+    the same ``(env, seed, duration_s, road_seed)`` gives the same scene. ``road_seed``: the
+    traffic on a procedural road of that seed (:mod:`.roads`; its parameters go into the
+    scene's ``meta["road"]``) instead of the environment's fixed geometry."""
+    cfg = config_for(env, seed, duration_s=duration_s)
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    genv, road_params = make_environment(cfg, road_seed)
     base = genv.unwrapped
     road = base.road
     road.np_random = np.random.default_rng(int(seed))  # the drivers' own randomness, seeded too
@@ -228,7 +253,7 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
     (x_lo, y_lo), (x_hi, y_hi) = allxy.min(0), allxy.max(0)
     lanes, polys = _lanes(road, x_lo, x_hi, -y_hi, -y_lo)  # lanes sampled in highway-env's frame
     scene = Scene(
-        name=f"{env}-{int(seed):06d}",
+        name=scene_name(env, seed, road_seed),
         ts=np.arange(n) / HZ,  # seconds from the first step, as the nuScenes scenes
         ego=ego,
         agents=agents,
@@ -236,7 +261,7 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
         lanes=lanes,
         lane_polygons=polys,
         boundaries=_boundaries(polys),
-        map_name=f"highway-env:{ENVS[env]}",
+        map_name=f"highway-env:{ENVS[env]}" + ("" if road_seed is None else f":road-{int(road_seed)}"),
         lane_ids=[f"lane_{i}" for i in range(len(lanes))],
     )
     scene.meta = {
@@ -250,6 +275,8 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0) -> Scene:
         "ego_crashed": False,
         "export_version": EXPORT_VERSION,
     }
+    if road_seed is not None:
+        scene.meta |= {"road_seed": int(road_seed), "road": road_params}
     return scene
 
 
