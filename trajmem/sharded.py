@@ -29,6 +29,7 @@ without a client or with a threads-only cluster).
 from __future__ import annotations
 
 import json
+import os
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -302,7 +303,51 @@ def build_sharded(
 
 
 # -- search ------------------------------------------------------------------------------------
-_WORKER_CACHE: dict[tuple, Any] = {}
+_WORKER_CACHE: Any = None  # the shards this process holds: a byte-bounded LRU (zict), made on first use
+#: Environment variable: the bytes of shards a process keeps loaded (default: half of a Dask
+#: worker's ``memory_limit``; without one, no bound).
+CACHE_ENV = "TRAJMEM_SHARD_CACHE_BYTES"
+
+
+def shard_cache_budget() -> float:
+    """The bytes of loaded shards this process keeps: ``$TRAJMEM_SHARD_CACHE_BYTES``, else half
+    of the Dask worker's ``memory_limit`` it runs in, else unbounded (``inf``)."""
+    text = os.environ.get(CACHE_ENV)
+    if text:
+        try:
+            budget = int(float(text))
+        except ValueError:
+            raise ConfigError(f"{CACHE_ENV} must be a number of bytes, got {text!r}") from None
+        if budget < 0:
+            raise ConfigError(f"{CACHE_ENV} must be a number of bytes >= 0, got {text!r}")
+        return float(budget)
+    try:
+        from distributed import get_worker
+
+        limit = get_worker().memory_manager.memory_limit
+    except (ImportError, ValueError, AttributeError):
+        limit = None
+    return float(limit) / 2 if limit else float("inf")
+
+
+def _held_bytes(mem: Any) -> int:
+    """What a loaded shard costs in RAM (a memory-mapped key matrix costs none)."""
+    st = mem._store
+    arrays = [st.trajectories, st.ids, *st.metadata.values()] + (
+        [] if isinstance(st.keys, np.memmap) else [st.keys]
+    )
+    return int(sum(a.nbytes for a in arrays))
+
+
+def _shard_cache() -> Any:
+    """This process's cache of loaded shards: least recently used ones leave first once their
+    bytes pass :func:`shard_cache_budget` (a shard bigger than the budget is used, not kept)."""
+    global _WORKER_CACHE
+    if _WORKER_CACHE is None:
+        import zict
+
+        _WORKER_CACHE = zict.LRU(shard_cache_budget(), {}, weight=lambda _k, mem: _held_bytes(mem))
+    return _WORKER_CACHE
 
 
 def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None):
@@ -318,13 +363,14 @@ def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None
         key = (path, None)
     except (OSError, UnicodeDecodeError):
         key = (path, None)  # no readable pointer: the load below names the problem
+    cache = _shard_cache()
     try:
-        mem = _WORKER_CACHE.get(key) if key[1] is not None else None
+        mem = cache.get(key) if key[1] is not None else None
         if mem is None:
             mem = TrajectoryMemory.load(path, storage_options=storage_options)
-            for old in [k for k in _WORKER_CACHE if k[0] == path]:
-                del _WORKER_CACHE[old]  # a rebuilt shard replaces its stale copy
-            _WORKER_CACHE[key] = mem
+            for old in [k for k in cache if k[0] == path]:
+                del cache[old]  # a rebuilt shard replaces its stale copy
+            cache[key] = mem
     except StorageError as exc:
         raise StorageError(f"shard {name} of {parent} cannot be used: {exc}") from None
     if mem.fingerprint != fingerprint:

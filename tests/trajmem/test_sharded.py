@@ -270,6 +270,8 @@ def test_cli_build_and_search_on_dask(tmp_path, synth_set, capsys):
             "oracle",
             "--dask",
             "local:2",
+            "--worker-memory",
+            "1GB",
             "--json",
         ]
     )
@@ -441,3 +443,40 @@ def test_a_sharded_memory_is_a_memory_like_the_single_one(tmp_path):
     sharded.add_index("reduced", dim=16, alpha=4.0)  # no directory: no files
     sharded.search(q, 7, index="reduced")
     assert not [p for p in (tmp_path / "m").iterdir() if p.name.endswith(".indexes")]
+
+
+def test_a_shard_cache_within_a_memory_budget_gives_the_single_memorys_result(
+    source, synth_set, tmp_path, monkeypatch
+):
+    """Each process keeps loaded shards in a byte-bounded LRU: with room for one shard of four
+    the search still equals the single memory's, and what stays loaded never passes the budget."""
+    from trajmem import sharded as sh
+
+    src, traj = source
+    enc = FourierEncoder()
+    build_sharded(src, enc, tmp_path / "m", shard_rows=400)
+    one = sh._held_bytes(trajmem.TrajectoryMemory.load(tmp_path / "m" / "shard-00000.zarr"))
+    monkeypatch.setenv(sh.CACHE_ENV, str(int(1.5 * one)))
+    monkeypatch.setattr(sh, "_WORKER_CACHE", None)
+    sharded = ShardedMemory.open(tmp_path / "m")
+    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False)
+    q = _queries(synth_set)
+    for _ in range(2):
+        a, b = sharded.search(q, 30), single.search(q, 30)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.scores, b.scores)
+        cache = sh._shard_cache()
+        assert len(cache) == 1 and sum(sh._held_bytes(m) for m in cache.values()) <= 1.5 * one
+    monkeypatch.setenv(sh.CACHE_ENV, "lots")
+    with pytest.raises(ConfigError, match="number of bytes"):
+        sh.shard_cache_budget()
+
+
+def test_worker_memory_is_checked(capsys):
+    from trajmem.cli.common import dask_client
+
+    for bad in ("lots", "-1GB", "0"):
+        with pytest.raises(ConfigError, match="--worker-memory"):
+            dask_client("local:1", bad)
+    with pytest.raises(ConfigError, match="running cluster has its own"):
+        dask_client("tcp://127.0.0.1:1", "1GB")

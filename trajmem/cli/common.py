@@ -375,9 +375,21 @@ def memory_encoder(memory: Any, override: str | None) -> Any:
     return from_config(memory.encoder_config or {})
 
 
-def dask_client(address: str) -> Any:
+def add_worker_memory(parser: Any) -> None:
+    """``--worker-memory``: the memory of each local Dask worker (``local:N``)."""
+    parser.add_argument(
+        "--worker-memory",
+        default=None,
+        metavar="BYTES",
+        help="memory limit of each worker of --dask local:N (e.g. 2GB); a worker keeps loaded shards "
+        "within half of it (least recently used ones leave first)",
+    )
+
+
+def dask_client(address: str, worker_memory: str | None = None) -> Any:
     """A ``dask.distributed.Client`` for a scheduler address, or ``local:N`` for a LocalCluster
-    of N worker processes on this machine."""
+    of N worker processes on this machine (each limited to ``worker_memory``, e.g. ``"2GB"``;
+    a worker keeps loaded shards within half of its limit)."""
     try:
         from distributed import Client, LocalCluster
     except ImportError:
@@ -387,7 +399,23 @@ def dask_client(address: str) -> Any:
         if not text.isdigit() or int(text) < 1:
             raise ConfigError(f"--dask local:N needs a positive number of workers N, got {address!r}")
         n = int(text)
+        limit: Any = "auto"
+        if worker_memory is not None:
+            from dask.utils import parse_bytes
+
+            try:
+                limit = parse_bytes(worker_memory)
+            except (ValueError, TypeError):
+                raise ConfigError(
+                    f"--worker-memory must be bytes such as 2GB, got {worker_memory!r}"
+                ) from None
+            if limit <= 0:
+                raise ConfigError(f"--worker-memory must be positive, got {worker_memory!r}")
         return Client(
-            LocalCluster(n_workers=n, threads_per_worker=1, dashboard_address=None, silence_logs=40)
+            LocalCluster(
+                n_workers=n, threads_per_worker=1, dashboard_address=None, silence_logs=40, memory_limit=limit
+            )
         )
+    if worker_memory is not None:
+        raise ConfigError("--worker-memory sets the workers of --dask local:N; a running cluster has its own")
     return Client(address)

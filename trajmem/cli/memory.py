@@ -16,6 +16,7 @@ from ..producers import PRODUCERS
 from ..producers import by_name as producer_by_name
 from .common import (
     add_data_args,
+    add_worker_memory,
     dask_client,
     data_name,
     memory_encoder,
@@ -46,7 +47,7 @@ def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
             dtype="float32",
         )
         arr[:] = scenes.future
-    with dask_client(args.dask) as client:
+    with dask_client(args.dask, args.worker_memory) as client:
         rep = build_sharded(
             src,
             enc,
@@ -186,7 +187,7 @@ def _run_queries(args):
 
         if args.producer in ("medoid", "random"):
             raise ConfigError(f"the {args.producer} producer needs a single memory, not a sharded one")
-        client = dask_client(args.dask) if getattr(args, "dask", None) else None
+        client = dask_client(args.dask, args.worker_memory) if getattr(args, "dask", None) else None
         try:
             sm = ShardedMemory.open(args.memory, client=client)
             enc = by_name(args.encoder) if args.encoder else from_config(sm.manifest["encoder"])
@@ -345,6 +346,7 @@ def register(sub: Any) -> None:
         "s3://bucket/m) on this Dask scheduler address, or local:N for N local worker processes",
     )
     b.add_argument("--shard-rows", type=int, default=100_000, help="rows per shard with --dask")
+    add_worker_memory(b)
     b.add_argument(
         "--overwrite", action="store_true", help="replace a memory already at OUTPUT (refused otherwise)"
     )
@@ -374,6 +376,7 @@ def register(sub: Any) -> None:
         c.add_argument(
             "--dask", default=None, help="search a sharded memory on this Dask scheduler (or local:N)"
         )
+        add_worker_memory(c)
         if name == "search":
             c.add_argument("--out", default=None, help="write ids, scores, trajectories to this .npz")
             c.add_argument("--show", type=int, default=5, help="queries to print")
