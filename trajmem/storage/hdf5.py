@@ -182,25 +182,49 @@ def write_new(path: Path, header: Header, arrays: dict[str, tuple[np.ndarray, st
     atomic.write_file(path, write)
 
 
-def _find(buf: Any, value: np.int64) -> list[int]:
-    """Every byte offset of the little-endian int64 ``value`` in ``buf``."""
+def _find(buf: Any, value: np.int64, ranges: list[tuple[int, int]] | None = None) -> list[int]:
+    """Every byte offset of the little-endian int64 ``value`` in ``buf`` (within ``ranges``
+    ``[(start, stop), ...]`` if given)."""
     pat = np.int64(value).astype("<i8").tobytes()
-    out, i = [], buf.find(pat)
-    while i >= 0:
-        out.append(i)
-        i = buf.find(pat, i + 1)
+    out = []
+    for lo, hi in ranges if ranges is not None else [(0, len(buf))]:
+        i = buf.find(pat, lo, hi)
+        while i >= 0:
+            out.append(i)
+            i = buf.find(pat, i + 1, hi)
+    return out
+
+
+def _outside_data(path: Path, size: int) -> list[tuple[int, int]]:
+    """The byte ranges of the file that hold no dataset's raw data (HDF5's headers, attributes
+    and free space): where an attribute's value can lie. A multi-GB key matrix is not scanned."""
+    with h5file(path, "r") as f:
+        spans = []
+        for name in _all_datasets(f):
+            d = f[name]
+            off = d.id.get_offset()
+            if off is not None:
+                spans.append((int(off), int(off) + int(d.id.get_storage_size())))
+    out, at = [], 0
+    for lo, hi in sorted(spans):
+        if lo > at:
+            out.append((at, lo))
+        at = max(at, hi)
+    if at < size:
+        out.append((at, size))
     return out
 
 
 def _place_n_rows(path: Path, mark: np.int64, mark_at: np.int64, count: int, n: int) -> None:
     """Replace the sentinels of a freshly written (not yet renamed) file: every ``n_rows``
     value becomes ``n`` and ``trajmem_n_rows_at`` their byte offsets. Where the file's layout
-    does not show exactly the expected sentinels, the attributes are removed instead. The file
-    is scanned through a memory map (a multi-GB memory is never copied into RAM)."""
+    does not show exactly the expected sentinels, the attributes are removed instead. Only the
+    bytes outside the datasets' raw data are scanned (through a memory map)."""
     import mmap
 
+    ranges = _outside_data(path, path.stat().st_size)
     with open(path, "r+b") as fh, mmap.mmap(fh.fileno(), 0) as mm:
-        at, where = _find(mm, mark), _find(mm, mark_at)
+        at, where = _find(mm, mark, ranges), _find(mm, mark_at, ranges)
         fine = (
             len(at) == count and where == list(range(where[0], where[0] + 8 * count, 8)) if where else False
         )
