@@ -175,7 +175,8 @@ class Snapshot:
             new_ids = np.arange(n, dtype=np.int64) + first
         else:
             new_ids = as_ids(ids, n)
-        clash = [] if ids is None else np.intersect1d(old.ids, new_ids)  # default ids cannot clash
+        # default ids cannot clash
+        clash = np.zeros(0, np.int64) if ids is None else np.intersect1d(old.ids, new_ids)
         if len(clash):
             raise DuplicateIdError(
                 f"{len(clash)} new id(s) are already in the memory, e.g. {clash[:5].tolist()}"
@@ -208,6 +209,8 @@ class Snapshot:
             trajectories=grown("trajectories", old.trajectories, traj),
             ids=grown("ids", old.ids, new_ids),
             metadata={c: grown(f"meta/{c}", v, meta[c]) for c, v in old.metadata.items()},
-            counts=None if old.counts is None else grown("counts", old.counts, new_counts),
+            counts=None
+            if old.counts is None or new_counts is None
+            else grown("counts", old.counts, new_counts),
             _rooms=rooms,
         )

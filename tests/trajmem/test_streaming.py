@@ -125,7 +125,8 @@ def test_the_blocked_reduced_scan_returns_the_dense_shortlists(batch):
     pytest.importorskip("sklearn")
     rng = np.random.default_rng(42)
     basis = rng.standard_normal((12, 64))  # keys near a 12-dim subspace, as trajectory keys are
-    keys = (rng.standard_normal((9000, 12)) @ basis + 1e-3 * rng.standard_normal((9000, 64))).astype(np.float32)
+    keys = rng.standard_normal((9000, 12)) @ basis + 1e-3 * rng.standard_normal((9000, 64))
+    keys = keys.astype(np.float32)
     keys[5000:5050] = keys[100]  # duplicated keys: ties at the shortlist's edge join together
     keys = normalize(keys, "flat", (1, 64))
     idx = ReducedIndex.build(keys, dim=16, alpha=3.0)

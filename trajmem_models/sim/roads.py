@@ -91,7 +91,10 @@ def highway_network(p: dict[str, Any]) -> Any:
     c, s, n = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
     kinds = [[c if i == 0 else s, c if i == lanes - 1 else n] for i in range(lanes)]
     pos, h = np.zeros(2), 0.0  # lane 0's centre and the heading (highway-env's frame, y down)
-    sections = [{"kind": "straight", "length": float(p["start_length"])}, *p["sections"]]
+    sections: list[dict[str, Any]] = [
+        {"kind": "straight", "length": float(p["start_length"])},
+        *p["sections"],
+    ]
     for k, sec in enumerate(sections):
         d, right = np.array([np.cos(h), np.sin(h)]), np.array([-np.sin(h), np.cos(h)])
         if sec["kind"] == "straight":
