@@ -196,6 +196,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=2000, help="training scenes in all (split over the envs)")
     ap.add_argument("--test", type=int, default=300, help="held-out scenes in all")
+    ap.add_argument(
+        "--test-seeds", type=int, default=1, metavar="START", help="held-out seeds from START on (split_of's)"
+    )
     ap.add_argument("--duration", type=float, default=12.0)
     ap.add_argument("--stride", type=int, default=20, help="evaluate every STRIDE-th eligible time")
     ap.add_argument("--label-stride", type=int, default=20, help="label every N-th training time")
@@ -219,7 +222,7 @@ def main(argv: list[str] | None = None) -> dict:
     timing: dict[str, float] = {}
     envs = sorted(ENVS)
     # -- scenes, split by seed (made in parallel, cached) ---------------------------------------
-    seeds = split_seeds(a.train, a.test, envs)
+    seeds = split_seeds(a.train, a.test, envs, test_start=a.test_seeds)
     jobs = [(env, seeds[(env, w)][i :: a.workers], a.duration) for env in envs for w in ("train", "test")
             for i in range(a.workers)]  # fmt: skip
     with ProcessPoolExecutor(a.workers) as pool:
