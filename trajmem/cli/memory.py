@@ -244,6 +244,7 @@ def cmd_stats(args: Any) -> int:
 
 def _info_sharded(args: Any) -> int:
     """``info`` of a sharded memory: its manifest and shard 0's header (no keys are read)."""
+    from ..index.cpu import summary as cpu_summary
     from ..index.kernels import status as kernel_status
     from ..sharded import ShardedMemory, join
     from ..storage import inspect
@@ -284,6 +285,7 @@ def _info_sharded(args: Any) -> int:
         ("fingerprint", sm.fingerprint),
         ("metadata", ", ".join(sm.metadata_columns) or "-"),
         ("re-score kernel", kernel_status()),
+        ("this CPU", cpu_summary()),
     ]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
@@ -292,6 +294,8 @@ def _info_sharded(args: Any) -> int:
 
 
 def cmd_info(args: Any) -> int:
+    from ..index.cpu import features as cpu_features
+    from ..index.cpu import summary as cpu_summary
     from ..index.kernels import status as kernel_status
     from ..sharded import is_sharded
     from ..storage import inspect
@@ -300,7 +304,7 @@ def cmd_info(args: Any) -> int:
         return _info_sharded(args)
     info = inspect(args.path)
     if args.json:
-        print(to_json({**info.as_dict(), "rescore_kernel": kernel_status()}, indent=2))
+        print(to_json({**info.as_dict(), "rescore_kernel": kernel_status(), "cpu": cpu_features()}, indent=2))
         return 0
     enc = info.encoder or {}
     rows = [
@@ -323,6 +327,7 @@ def cmd_info(args: Any) -> int:
         ("duplicate counts", "yes" if info.has_counts else "no"),
         ("on disk", f"{info.bytes_on_disk / 1e6:,.1f} MB"),
         ("re-score kernel", kernel_status()),
+        ("this CPU", cpu_summary()),
     ]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:

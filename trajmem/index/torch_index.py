@@ -45,6 +45,7 @@ import numpy as np
 from ..errors import ConfigError, InvalidKError
 from ..torch_runtime import resolve_device
 from .base import SearchParams, Shortlists
+from .cpu import features as cpu_features
 from .filters import RowFilter
 from .rounding import float32_error_bound, float64_error_bound, shortlist_slack
 
@@ -68,6 +69,10 @@ def _as_alpha(alpha: object) -> float | None:
     ):
         raise ConfigError(f"alpha must be a number >= 1, got {alpha!r}")
     return None if alpha is None else float(alpha)
+
+
+class PerformanceWarning(UserWarning):
+    """An index that runs on a slow path on this machine (e.g. bf16 without bf16 instructions)."""
 
 
 class _TorchIndex:
@@ -211,7 +216,21 @@ class TorchBF16Index(_TorchIndex):
         super().__init__(keys.shape[0], keys.shape[1], device)
         a = _as_alpha(alpha)
         self.alpha = 1.0 if a is None else a
+        self.bf16 = "cuda" if self.device.type == "cuda" else str(cpu_features()["bf16"])
+        if self.bf16 == "emulated":
+            import warnings
+
+            warnings.warn(
+                f"{self.name!r} on a CPU without bf16 instructions (no AMX, no AVX-512 BF16): torch "
+                "emulates bf16 here, several times slower than the float32 indexes ('flat', 'torch', "
+                "'reduced'); use one of those on this machine",
+                PerformanceWarning,
+                stacklevel=3,
+            )
         self._build_bf16(keys, self._dim, seed)
+
+    def __repr__(self) -> str:
+        return super().__repr__()[:-1] + f", bf16 {self.bf16})"
 
     def _build_bf16(self, keys: np.ndarray, dim: int | None, seed: int) -> None:
         """The bf16 scan: centred keys ``k − μ`` ``(N, d)``, or with ``dim`` their coordinates
