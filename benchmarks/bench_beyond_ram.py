@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import print_table, write_json  # the script folder is on sys.path
+from _common import median_time, print_table, write_json  # the script folder is on sys.path
 
 K = 300
 FP = "bench:beyond-ram"
@@ -101,13 +101,8 @@ def drop_mapped(mem, path: Path) -> None:
 
 
 def timed(fn, repeat: int = 3) -> float:
-    fn()
-    t = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        t.append(time.perf_counter() - t0)
-    return float(np.median(t))
+    """Median of ``repeat`` timed calls after one untimed (:func:`_common.median_time`)."""
+    return median_time(fn, repeat=repeat, warmup=1)
 
 
 def numpy_topk(keys: np.ndarray, q: np.ndarray, k: int, chunk: int = 32768) -> np.ndarray:
