@@ -344,9 +344,18 @@ def _shard_cache() -> Any:
     bytes pass :func:`shard_cache_budget` (a shard bigger than the budget is used, not kept)."""
     global _WORKER_CACHE
     if _WORKER_CACHE is None:
-        import zict
-
-        _WORKER_CACHE = zict.LRU(shard_cache_budget(), {}, weight=lambda _k, mem: _held_bytes(mem))
+        budget = shard_cache_budget()
+        try:
+            import zict  # comes with dask.distributed
+        except ImportError:
+            if budget != float("inf"):
+                raise ConfigError(
+                    f"{CACHE_ENV} bounds the shard cache with zict, which the 'dask' extra installs: "
+                    "pip install trajmem[dask]"
+                ) from None
+            _WORKER_CACHE = {}  # no bound asked for: a plain cache
+            return _WORKER_CACHE
+        _WORKER_CACHE = zict.LRU(budget, {}, weight=lambda _k, mem: _held_bytes(mem))
     return _WORKER_CACHE
 
 
