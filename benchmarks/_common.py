@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from trajmem.index.cpu import features as cpu_features
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -37,24 +39,6 @@ def peak_bytes(fn: Callable[[], object]) -> int:
     finally:
         tracemalloc.stop()
     return int(peak)
-
-
-def _cpu() -> dict:
-    """The CPU model and the vector/matrix instruction sets the timings depend on."""
-    info = {"model": platform.processor() or platform.machine(), "flags": []}
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return info
-    for line in text.splitlines():
-        if line.startswith("model name") and info["model"] in ("", platform.machine()):
-            info["model"] = line.split(":", 1)[1].strip()
-        if line.startswith("flags"):
-            have = set(line.split(":", 1)[1].split())
-            wanted = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "avx512_vnni")
-            info["flags"] = [f for f in wanted if f in have]
-            break
-    return info
 
 
 def provenance() -> dict:
@@ -100,7 +84,7 @@ def machine() -> dict:
     return {
         "cpus": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
-        "cpu": _cpu(),
+        "cpu": cpu_features(),  # model, AVX2/AVX-512/AMX flags, bf16 native or emulated
         "python": platform.python_version(),
         "numpy": np.__version__,
         "blas": blas,

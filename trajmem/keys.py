@@ -92,8 +92,7 @@ def normalize(
             if unit.all():
                 continue  # still the input itself
             out = np.empty((n, t * d), dtype=np.float32)  # the first row that must change
-            for s0 in range(0, start, step):
-                out[s0 : s0 + step] = flat2d[s0 : min(s0 + step, start)]
+            out[:start] = flat2d[:start]  # the unit rows before it, as they are
         block = out[start : start + step]
         block[:] = part.reshape(len(part), t * d)
         if arr.dtype == np.float32 and unit.any():
