@@ -20,17 +20,22 @@ Selection, two recipes side by side:
 - ``cross-fit``: candidate pools from intent predictors trained without the pool's scene
   (``--folds``, :func:`trajmem_models.protocol.cross_fit`), ``--train-candidates`` of each
   top-K labelled, drawn one per rank stratum (GTRS's vocabulary dropout: every rank from 1 to K
-  is seen); a per-candidate scorer (``single-head`` layout, the retrieval cosine as an input)
-  and a per-candidate gate (so a candidate's score is the same in a 10-set and a 300-set);
-  the gate Platt-scaled on validation; the decision the fused score ``Σ w_m log p̂_m +
+  is seen); a per-candidate scorer (``single-head`` layout, the retrieval cosine as an input,
+  per-metric BCE plus an imitation head trained towards ``softmax(−L2 / 1 m)`` to the logged
+  future) and a per-candidate gate (so a candidate's score is the same in a 10-set and a
+  300-set), unbiased (positive weight 1) and kept at its best validation log-loss, then
+  Platt-scaled on validation (a second gate on NC + DAC failures, the same way); the decision
+  the fused score ``Σ w_m log p̂_m +
   λ log softmax(cos / T)`` (:func:`trajmem.gating.fuse_scores`) with ``w``, ``λ``, ``T`` and τ
   chosen on validation, the lowest failure probability when the gate rejects every candidate.
 
 Test: every ``--stride``-th eligible time of the test scenes; the full planner of both
 recipes at K = 1, 10, 50, 100, 200, 300 **scored on sets of that size** (the top-K of the
 search, each scored anew), the oracle-best at each K, the intent predictor's top-1 and the
-ablations (scorer without gate, gate without scorer); 95 % bootstrap intervals over scenes and
-**paired** intervals of the differences (:func:`trajmem_models.protocol.paired_difference`).
+ablations (scorer without gate, gate without scorer, the NC + DAC gate), constant-velocity and
+medoid queries into the same selection (what intent adds, apart from what selection adds);
+95 % bootstrap intervals over scenes and **paired** intervals of the differences
+(:func:`trajmem_models.protocol.paired_difference`).
 Writes ``benchmarks/results/bench_selection.json`` (the command, commit, seeds, versions, every
 validation grid) and ``results/selection_pdms_vs_k.png``.
 """
@@ -59,6 +64,9 @@ WEIGHTS = (  # metric weights of the fused score (PDMS's structure: NC, DAC gate
     {"pdms": 1.0},
     {"nc": 1.0, "dac": 1.0, "pdms": 1.0},
     {"nc": 2.0, "dac": 2.0, "ttc": 0.5, "ep": 0.5, "pdms": 1.0},
+    {"pdms": 1.0, "imitation": 0.3},  # with the imitation head (Hydra-MDP, GTRS)
+    {"pdms": 1.0, "imitation": 1.0},
+    {"nc": 1.0, "dac": 1.0, "pdms": 1.0, "imitation": 0.3},
 )
 
 
@@ -91,6 +99,7 @@ def main(argv: list[str] | None = None) -> dict:
         SelectionData,
         SelectionTrainConfig,
         failures,
+        imitation_distances,
         train_gate,
         train_scorer,
     )
@@ -251,7 +260,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     def sel_data(items):
         cat = np.concatenate
-        return SelectionData(
+        data = SelectionData(
             traj=torch.as_tensor(cat([p["res"].trajectories for p in items]), dtype=torch.float32),
             labels={
                 f: torch.as_tensor(cat([p["labels"][f] for p in items]), dtype=torch.float32) for f in SUB
@@ -261,6 +270,10 @@ def main(argv: list[str] | None = None) -> dict:
             scene=torch.as_tensor(cat([p["tok"] for p in items])),
             prior=torch.as_tensor(cat([p["res"].scores for p in items]), dtype=torch.float32),
         )
+        data.labels["l2"] = imitation_distances(
+            data.traj, torch.as_tensor(cat([p["win"].future for p in items]))
+        )
+        return data
 
     def split_items(items):  # the scorer's own checkpoint validation: a tenth, across environments
         perm = np.random.default_rng(42).permutation(len(items))
@@ -278,9 +291,19 @@ def main(argv: list[str] | None = None) -> dict:
     )
     g_paper, gi_paper = train_gate(sc_paper, tr_p, va_p, tc=gtc, progress=False)
     tr_c, va_c = split_items(cf_items)
-    cfg_c = ScorerConfig(scene_dim=vcfg.width, width=64, layout="single-head", prior=True)
+    cfg_c = ScorerConfig(scene_dim=vcfg.width, width=64, layout="single-head", prior=True, imitation=True)
     sc_cf, s_cf = train_scorer(tr_c, va_c, cfg=cfg_c, tc=stc, progress=False)
-    g_cf, gi_cf = train_gate(sc_cf, tr_c, va_c, across_candidates=False, tc=gtc, progress=False)
+    # unbiased (positive weight 1) and kept at its best validation log-loss: its threshold is
+    # chosen later, on validation, after calibration
+    unbiased = {
+        "across_candidates": False,
+        "pos_weight": 1.0,
+        "select": "log_loss",
+        "tc": gtc,
+        "progress": False,
+    }
+    g_cf, gi_cf = train_gate(sc_cf, tr_c, va_c, **unbiased)
+    g_nd, gi_nd = train_gate(sc_cf, tr_c, va_c, target="nc+dac", **unbiased)
     timing["selection_training"] = time.perf_counter() - t0
     del paper_items, cf_items, tr_p, va_p, tr_c, va_c
 
@@ -323,6 +346,7 @@ def main(argv: list[str] | None = None) -> dict:
                     "paper_fp": g_paper.failure_probability(r, c),
                     "cf_m": sc_cf.metric_probabilities(r, c),
                     "cf_fp": g_cf.failure_probability(r, c),
+                    "nd_fp": g_nd.failure_probability(r, c),
                 }
             )
         return out
@@ -335,10 +359,20 @@ def main(argv: list[str] | None = None) -> dict:
     )
     raw_v = np.concatenate([o["cf_fp"].ravel() for o in pv])
     platt = PlattScaling.fit(raw_v, fail_v)
+    fail_nd = np.concatenate(
+        [failures({f: torch.as_tensor(p["labels"][f]) for f in SUB}, "nc+dac").numpy().ravel() for p in val]
+    )
+    raw_nd = np.concatenate([o["nd_fp"].ravel() for o in pv])
+    platt_nd = PlattScaling.fit(raw_nd, fail_nd)
+    paper_v = np.concatenate([o["paper_fp"].ravel() for o in pv])
     ece = {
+        "paper gate (positive weight 8), validation": expected_calibration_error(paper_v, fail_v),
         "raw": expected_calibration_error(raw_v, fail_v),
         "platt (validation)": expected_calibration_error(platt(raw_v), fail_v),
+        "nc+dac raw": expected_calibration_error(raw_nd, fail_nd),
+        "nc+dac platt (validation)": expected_calibration_error(platt_nd(raw_nd), fail_nd),
     }
+    reliability = {"paper gate": (paper_v, fail_v), "cross-fit gate, Platt": (platt(raw_v), fail_v)}
 
     def cf_choice(o, setting, fp=None):
         (w, lam, temp), tau = setting
@@ -367,12 +401,17 @@ def main(argv: list[str] | None = None) -> dict:
     )
     for o in pv:
         o["cf_fp_cal"] = platt(o["cf_fp"])
+        o["nd_fp_cal"] = platt_nd(o["nd_fp"])
     tau = choose_on_validation(
         TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o["cf_fp_cal"]))
+    )
+    tau_nd = choose_on_validation(
+        TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o["nd_fp_cal"]))
     )
     timing["validation"] = time.perf_counter() - t0
     print(
         f"validation: fusion {fusion.setting} ({fusion.score:.4f}), tau {tau.setting} ({tau.score:.4f}), "
+        f"nc+dac tau {tau_nd.setting} ({tau_nd.score:.4f}), "
         f"ECE {ece}",
         flush=True,
     )
@@ -383,10 +422,13 @@ def main(argv: list[str] | None = None) -> dict:
     per_row: dict[str, dict[str, np.ndarray]] = {}
     scene_of = np.concatenate([[p["scene"].name] * len(p["times"]) for p in test])
 
-    def record(name, outs, choose):
+    def record(name, outs, choose, items=None):
+        """The metrics of the candidates ``choose`` picks from each of ``outs`` (of ``items``,
+        by default the intent predictor's test sets)."""
         idx = [choose(o) for o in outs]
         per_row[name] = {
-            f: np.concatenate([p["labels"][f][np.arange(len(i)), i] for p, i in zip(test, idx)]) for f in SUB
+            f: np.concatenate([p["labels"][f][np.arange(len(i)), i] for p, i in zip(items or test, idx)])
+            for f in SUB
         }
 
     zero = [np.zeros(len(p["times"]), int) for p in test]
@@ -405,12 +447,18 @@ def main(argv: list[str] | None = None) -> dict:
         )
         for o in po:
             o["cf_fp_cal"] = platt(o["cf_fp"])
+            o["nd_fp_cal"] = platt_nd(o["nd_fp"])
         record(
             f"cross-fit: full planner, K={kk}",
             po,
             lambda o: cf_choice(o, (fusion.setting, tau.setting), o["cf_fp_cal"]),
         )
         if kk == K:
+            record(
+                f"cross-fit: full planner, NC+DAC gate, K={kk}",
+                po,
+                lambda o: cf_choice(o, (fusion.setting, tau_nd.setting), o["nd_fp_cal"]),
+            )
             record("paper: scorer, no gate", po, lambda o: o["paper_s"].argmax(1))
             record(
                 "paper: gate, no scorer",
@@ -436,6 +484,26 @@ def main(argv: list[str] | None = None) -> dict:
             cal_t = np.concatenate([o["cf_fp_cal"].ravel() for o in po])
             ece["platt, test"] = expected_calibration_error(cal_t, fail_t)
     per_row["logged driver"] = {f: np.concatenate([p["human"][f] for p in test]) for f in SUB}
+    # other queries into the same selection: what intent adds, apart from what selection adds
+    cv, medoid = trajmem.ConstantVelocityProducer(enc), trajmem.MedoidProducer(mem)
+    for qname, producer in (("constant velocity", cv), ("medoid query", medoid)):
+        other = labelled(
+            [
+                item(sc, t, w, mem.search(producer.produce(w), K))
+                for sc, t, w in windows(split["test"], a.stride)
+            ]
+        )
+        oo = predictions(other, K)
+        for o in oo:
+            o["cf_fp_cal"] = platt(o["cf_fp"])
+        record(f"{qname}, K=1", [np.zeros(len(p["times"]), int) for p in other], lambda z: z, other)
+        record(
+            f"{qname} + cross-fit scorer + gate, K={K}",
+            oo,
+            lambda o: cf_choice(o, (fusion.setting, tau.setting), o["cf_fp_cal"]),
+            other,
+        )
+        del other, oo
     timing["test"] = time.perf_counter() - t0
 
     rows = []
@@ -463,6 +531,10 @@ def main(argv: list[str] | None = None) -> dict:
         diffs[f"{recipe}: full - gate, no scorer"] = paired_difference(
             full, pd[f"{recipe}: gate, no scorer"], scene_of
         )
+        full_dac, nogate_dac = (
+            100 * per_row[n]["dac"] for n in (f"{recipe}: full planner, K={K}", f"{recipe}: scorer, no gate")
+        )
+        diffs[f"{recipe}: DAC, full - scorer, no gate"] = paired_difference(full_dac, nogate_dac, scene_of)
         if 50 in ks and K != 50:
             diffs[f"{recipe}: K={K} - K=50"] = paired_difference(
                 full, pd[f"{recipe}: full planner, K=50"], scene_of
@@ -470,6 +542,13 @@ def main(argv: list[str] | None = None) -> dict:
         oracle = pd[f"oracle-best, K={K}"].mean() - pd["intent, K=1"].mean()
         diffs[f"{recipe}: gap to oracle closed"] = (full.mean() - pd["intent, K=1"].mean()) / max(
             oracle, 1e-9
+        )
+    diffs["cross-fit: NC+DAC gate - DAC gate"] = paired_difference(
+        pd[f"cross-fit: full planner, NC+DAC gate, K={K}"], pd[f"cross-fit: full planner, K={K}"], scene_of
+    )
+    for qname in ("constant velocity", "medoid query"):
+        diffs[f"{qname} + selection - {qname}, K=1"] = paired_difference(
+            pd[f"{qname} + cross-fit scorer + gate, K={K}"], pd[f"{qname}, K=1"], scene_of
         )
     drows = [
         {
@@ -481,6 +560,16 @@ def main(argv: list[str] | None = None) -> dict:
     ]
     print_table(drows, ["difference (paired, PDMS points)", "mean", "95% CI"])
     plot = _plot(ks, pd, Path(a.out).with_suffix(".png") if a.out else RESULTS / "selection_pdms_vs_k.png")
+    rel_path = (
+        Path(a.out).with_suffix(".reliability.png") if a.out else RESULTS / "selection_gate_reliability.png"
+    )
+    try:
+        from trajmem_models.calibration import plot_reliability
+
+        rel_path.parent.mkdir(parents=True, exist_ok=True)
+        plot_reliability(reliability, rel_path)  # validation scene times
+    except ImportError:  # no matplotlib (the plots extra)
+        rel_path = None
     payload = {
         "config": vars(a),
         "seeds": {f"{e}/{w}": s for (e, w), s in seeds.items()},
@@ -491,6 +580,8 @@ def main(argv: list[str] | None = None) -> dict:
             "fusion": {"chosen": list(fusion.setting), "grid": [[list(s), v] for s, v in fusion.grid]},
             "tau": {"chosen": tau.setting, "grid": tau.grid},
             "platt": platt.as_dict(),
+            "tau nc+dac": {"chosen": tau_nd.setting, "grid": tau_nd.grid},
+            "platt nc+dac": platt_nd.as_dict(),
         },
         "ece": ece,
         "training": {
@@ -501,13 +592,20 @@ def main(argv: list[str] | None = None) -> dict:
             "gate_paper": gi_paper,
             "scorer_cross_fit": s_cf,
             "gate_cross_fit": gi_cf,
+            "gate_cross_fit_nc_dac": gi_nd,
         },
         "timing_s": {**timing, "total": time.perf_counter() - t_start},
         "plot": str(plot) if plot else None,
     }
+    payload["reliability_plot"] = str(rel_path) if rel_path else None
     path = write_json("bench_selection", payload, a.out)
+    headline = {  # the committed tables (benchmarks/results/bench_selection.headline.json)
+        k: payload[k] for k in ("config", "k", "test", "differences", "ece", "timing_s")
+    }
+    headline["validation"] = {k: v["chosen"] for k, v in payload["validation"].items() if "chosen" in v}
+    headline["test_scenes"], headline["test_scene_times"] = len(set(scene_of)), len(scene_of)
+    write_json("bench_selection.headline", headline, str(path.with_name(path.stem + ".headline.json")))
     label.pool.shutdown(cancel_futures=True)
-    print(f"wrote {path}")
     return payload
 
 

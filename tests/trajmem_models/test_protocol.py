@@ -139,4 +139,12 @@ def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
     assert {f"paper: full planner, K={k}", "intent, K=1", f"oracle-best, K={k}", "logged driver"} <= rows
     assert got["validation"]["tau"]["chosen"] in [t for t, _ in got["validation"]["tau"]["grid"]]
     assert {"lo", "hi", "p_le_0"} <= set(got["differences"]["cross-fit: full - intent@1"])
-    assert out.with_suffix(".png").exists()
+    assert out.with_suffix(".png").exists() and out.with_suffix(".reliability.png").exists()
+    assert {f"cross-fit: full planner, NC+DAC gate, K={k}", "constant velocity, K=1",
+            f"constant velocity + cross-fit scorer + gate, K={k}", "medoid query, K=1",
+            f"medoid query + cross-fit scorer + gate, K={k}"} <= rows  # fmt: skip
+    assert got["training"]["gate_cross_fit"]["select"] == "log_loss"
+    assert got["training"]["gate_cross_fit_nc_dac"]["target"] == "nc+dac"
+    headline = json.loads(out.with_name("sel.headline.json").read_text())
+    assert headline["test"] == got["test"] and headline["provenance"]["git"] == got["provenance"]["git"]
+    assert headline["validation"]["tau"] == got["validation"]["tau"]["chosen"]

@@ -341,6 +341,14 @@ def test_training_on_random_set_sizes_with_the_prior(tmp_path):
     gtc = SelectionTrainConfig(steps=20, batch_size=16, lr=1e-3, ego_lr=1e-3, set_size=(1, 8))
     gate, ginfo = train_gate(a, data, val, across_candidates=False, progress=False, tc=gtc)
     assert ginfo["across_candidates"] is False and not gate.across_candidates
+    unbiased, uinfo = train_gate(
+        a, data, val, across_candidates=False, pos_weight=1.0, select="log_loss", progress=False, tc=gtc
+    )
+    assert uinfo["select"] == "log_loss" and uinfo["pos_weight"] == 1.0 and uinfo["val_neg_log_loss"] < 0
+    for kw, match in (({"select": "auc"}, "select must be one of"), ({"pos_weight": 0}, "pos_weight"),
+                      ({"pos_weight": float("nan")}, "pos_weight"), ({"tau": 1.5}, "tau")):  # fmt: skip
+        with pytest.raises(ConfigError, match=match):
+            train_gate(a, data, val, progress=False, tc=gtc, **kw)
     for bad in ((0, 4), (5, 2), (1.0, 3), 4):
         with pytest.raises(ConfigError, match="set_size"):
             SelectionTrainConfig(set_size=bad)

@@ -14,17 +14,22 @@ Loss ``L_comp + 0.5·L_rank``: ``L_comp`` is the binary cross-entropy of every
 head against its label (labels in {0, 0.5, 1}; the aggregate against PDMS; candidates that fail
 comfort weigh 5× in the C term), ``L_rank`` the listwise cross-entropy between the softmax of
 the aggregate at temperature 0.05 and the uniform distribution over the near-optimal candidates
-(PDMS within 0.02 of the best of the set).
+(PDMS within 0.02 of the best of the set). With ``ScorerConfig(imitation=True)`` an imitation
+logit is added, trained with the cross-entropy of its softmax over the set against
+``softmax(−L2 / σ)`` (``labels["l2"]``: each candidate's mean distance to the logged future,
+:func:`.losses.imitation_distances`; Hydra-MDP's and GTRS's imitation target).
 
 Gate: the scorer's frozen candidate features, 7 kinematic features (ego speed, the first two
 candidate speeds, signed and absolute initial speed mismatch, two finite-difference
 accelerations), candidate-set self-attention, hidden 256, dropout 0.1; loss weighted BCE
 (positive = failure, weight 8) + 0.3 × pairwise hinge ranking (margin 1.0) between failing and
-passing candidates of a set. A candidate fails when it fails a multiplicative metric
-(NC < 1 or DAC < 1).
+passing candidates of a set. What fails: DAC < 1 (the paper's) or, with ``target="nc+dac"``,
+NC < 1 or DAC < 1 (:func:`.losses.failures`). ``train_gate(pos_weight=1, select="log_loss")``
+trains a gate whose probabilities are unbiased, kept at its best validation log-loss, for a
+threshold chosen afterwards (after calibration, :class:`trajmem_models.calibration.PlattScaling`).
 """
 
-from .losses import failures, gate_loss, ranking_loss, scorer_loss
+from .losses import failures, gate_loss, imitation_distances, ranking_loss, scorer_loss
 from .models import (
     HEADS,
     SCORER_LAYOUTS,
@@ -50,6 +55,7 @@ __all__ = [
     "SelectionTrainConfig",
     "failures",
     "gate_loss",
+    "imitation_distances",
     "kinematic_features",
     "load_gate",
     "load_scorer",

@@ -20,10 +20,21 @@ def scorer_loss(
     near: float = 0.02,
     comfort_weight: float = 5.0,
     rank_weight: float = 0.5,
+    imitation_weight: float = 1.0,
+    imitation_sigma: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """``L_comp + 0.5·L_rank`` for ``logits (B, K, 6)`` and labels ``(B, K)`` per head + ``pdms``."""
-    if logits.shape[-1] != len(HEADS) + 1:
-        raise ShapeError(f"logits must be (B, K, {len(HEADS) + 1}), got {tuple(logits.shape)}")
+    """``L_comp + 0.5·L_rank`` for ``logits (B, K, 6)`` and labels ``(B, K)`` per head + ``pdms``.
+
+    ``logits (B, K, 7)`` (a scorer with ``imitation``): the sixth is the imitation logit, and
+    ``imitation_weight ·`` the cross-entropy of its softmax over the set against
+    ``softmax(−labels["l2"] / imitation_sigma)`` is added — ``labels["l2"] (B, K)``: each
+    candidate's mean L2 distance (m) to the logged future (:func:`imitation_distances`)."""
+    n = logits.shape[-1]
+    if n not in (len(HEADS) + 1, len(HEADS) + 2):
+        raise ShapeError(
+            f"logits must be (B, K, {len(HEADS) + 1}) or (B, K, {len(HEADS) + 2}) with an imitation "
+            f"logit, got {tuple(logits.shape)}"
+        )
     comp = logits.new_zeros(())
     for i, h in enumerate(HEADS):
         w = None
@@ -33,7 +44,35 @@ def scorer_loss(
     comp = comp + F.binary_cross_entropy_with_logits(logits[..., -1], labels["pdms"].float())
     rank = ranking_loss(logits[..., -1], labels["pdms"], temperature=temperature, near=near)
     total = comp + rank_weight * rank
-    return total, {"comp": float(comp.detach()), "rank": float(rank.detach()), "total": float(total.detach())}
+    parts = {"comp": float(comp.detach()), "rank": float(rank.detach())}
+    if n == len(HEADS) + 2:
+        if "l2" not in labels:
+            raise ConfigError(
+                'a scorer with an imitation logit needs labels["l2"]: distances to the logged future'
+            )
+        if not imitation_sigma > 0:
+            raise ConfigError(f"imitation_sigma must be > 0 m, got {imitation_sigma!r}")
+        target = torch.softmax(-labels["l2"].float() / imitation_sigma, dim=1)
+        im = -(target * F.log_softmax(logits[..., len(HEADS)], dim=1)).sum(1).mean()
+        total = total + imitation_weight * im
+        parts["imitation"] = float(im.detach())
+    return total, {**parts, "total": float(total.detach())}
+
+
+def imitation_distances(traj: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+    """``(B, K)`` mean L2 distance (m) over the horizon between candidates ``(B, K, T, 3)`` and
+    the logged future ``(B, T, 3)`` (positions only)."""
+    if (
+        traj.dim() != 4
+        or future.dim() != 3
+        or traj.shape[0] != future.shape[0]
+        or traj.shape[2:] != future.shape[1:]
+    ):
+        raise ShapeError(
+            "need candidates (B, K, T, 3) and futures (B, T, 3), "
+            f"got {tuple(traj.shape)} and {tuple(future.shape)}"
+        )
+    return torch.linalg.vector_norm(traj[..., :2] - future[:, None, :, :2], dim=-1).mean(-1)
 
 
 def ranking_loss(

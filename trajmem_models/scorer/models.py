@@ -49,6 +49,15 @@ class ScorerConfig:
     layout: str = "decoder"
     #: the candidate's retrieval cosine as an input (the retrieval prior; GTRS, Hydra-MDP)
     prior: bool = False
+    #: an imitation logit (Hydra-MDP, GTRS): trained towards ``softmax(−L2 / σ)`` over the set,
+    #: the L2 distance of each candidate to the logged future (:func:`~.losses.scorer_loss`)
+    imitation: bool = False
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """The logits in order: NC, DAC, TTC, C, EP, [``"imitation"``,] ``"pdms"`` (the aggregate,
+        always last)."""
+        return (*HEADS, *(("imitation",) if self.imitation else ()), "pdms")
 
     def __post_init__(self) -> None:
         if self.layout not in SCORER_LAYOUTS:
@@ -109,14 +118,14 @@ class SceneScorer(nn.Module):
                 w, cfg.heads, 4 * w, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
             )
             self.blocks = nn.TransformerDecoder(layer, cfg.depth)
-            self.heads = nn.Linear(w, len(HEADS) + 1)
+            self.heads = nn.Linear(w, len(cfg.outputs))
         else:
             self.q_norm = nn.LayerNorm(w)
             self.cross = nn.MultiheadAttention(w, 1, dropout=cfg.dropout, batch_first=True)
             self.ff = nn.Sequential(
                 nn.LayerNorm(w), nn.Linear(w, 4 * w), nn.GELU(), nn.Dropout(cfg.dropout), nn.Linear(4 * w, w)
             )
-            self.heads = _PerMetricHeads(w, len(HEADS) + 1)
+            self.heads = _PerMetricHeads(w, len(cfg.outputs))
 
     def features(
         self, traj: torch.Tensor, ctx: SelectionContext, prior: torch.Tensor | None = None
@@ -156,7 +165,8 @@ class SceneScorer(nn.Module):
     def forward(
         self, traj: torch.Tensor, ctx: SelectionContext, prior: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(logits (B, K, 6), features (B, K, width))``; logits of NC, DAC, TTC, C, EP, aggregate."""
+        """``(logits (B, K, n), features (B, K, width))``; logits of ``cfg.outputs`` (NC, DAC, TTC,
+        C, EP, [imitation,] aggregate)."""
         f = self.features(traj, ctx, prior)
         return self.heads(f), f
 
@@ -169,12 +179,20 @@ class SceneScorer(nn.Module):
     @torch.no_grad()
     def metric_probabilities(self, candidates: Any, context: SelectionContext) -> dict[str, np.ndarray]:
         """Per-metric probabilities ``{name: (B, K)}`` of NC, DAC, TTC, C, EP and ``"pdms"``
-        (the aggregate) — the inputs of :func:`trajmem.gating.fuse_scores`."""
+        (the aggregate) — the inputs of :func:`trajmem.gating.fuse_scores` — and, with
+        ``cfg.imitation``, ``"imitation"``: the softmax of the imitation logits over the set (its
+        log differs from the logit by one constant per set, so a choice made on it does not
+        depend on the other candidates)."""
         self.eval()
         dev = next(self.parameters()).device
         traj = torch.as_tensor(np.asarray(candidates.trajectories), dtype=torch.float32, device=dev)
-        p = torch.sigmoid(self(traj, context, self.prior_of(candidates, dev))[0]).cpu().numpy()
-        return {name: p[..., i].astype(np.float64) for i, name in enumerate((*HEADS, "pdms"))}
+        logits = self(traj, context, self.prior_of(candidates, dev))[0]
+        p = torch.sigmoid(logits)
+        out = {}
+        for i, name in enumerate(self.cfg.outputs):
+            v = torch.softmax(logits[..., i].double(), dim=-1) if name == "imitation" else p[..., i]
+            out[name] = v.cpu().numpy().astype(np.float64)
+        return out
 
     @torch.no_grad()
     def score(self, candidates: Any, context: SelectionContext) -> np.ndarray:

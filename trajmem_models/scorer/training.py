@@ -73,6 +73,9 @@ class SelectionTrainConfig:
         return float(pick[0]), float(pick[1])
 
 
+#: How :func:`train_gate` picks the state it keeps.
+GATE_SELECT = ("tau", "log_loss")
+
 #: The gate's recipe: AdamW lr 3e-4, weight decay 1e-3, the scorer's 8 epochs in one phase.
 GATE_TRAIN = SelectionTrainConfig(epochs=(8, 0), lr=3e-4, ego_lr=3e-4, weight_decay=1e-3)
 
@@ -303,6 +306,8 @@ def train_gate(
     tau: float = 0.2,
     target: str = "dac",
     across_candidates: bool = True,
+    pos_weight: float = 8.0,
+    select: str = "tau",
     tc: SelectionTrainConfig = GATE_TRAIN,
     device: str = "cpu",
     run_dir: str | Path | None = None,
@@ -315,7 +320,20 @@ def train_gate(
     sum is twice the balanced accuracy) is kept. (Recall plus the mean PDMS of the kept ones,
     the first measure, rewarded a gate that rejects nearly everything: on simulated scenes it
     then fell back to the top-1 retrieval at every scene time.) ``across_candidates``: see
-    :class:`FeasibilityGate`."""
+    :class:`FeasibilityGate`.
+
+    ``pos_weight``: the BCE weight of failures (the paper's 8 inflates the odds of failure about
+    8-fold: the probabilities then do not mean what they say; 1 leaves them unbiased).
+    ``select``: what picks the kept state — ``"tau"`` (the paper's: recall + specificity at
+    ``tau``, right only for a gate deployed at that ``tau``) or ``"log_loss"`` (the unweighted
+    validation BCE, a proper score that does not depend on a threshold: for a gate whose
+    threshold is chosen later, on validation, after calibration)."""
+    if select not in GATE_SELECT:
+        raise ConfigError(f"select must be one of {GATE_SELECT}, got {select!r}")
+    if isinstance(pos_weight, bool) or not isinstance(pos_weight, (int, float)) or not pos_weight > 0:
+        raise ConfigError(f"pos_weight must be a positive number, got {pos_weight!r}")
+    if not (isinstance(tau, (int, float)) and 0.0 <= tau <= 1.0):
+        raise ConfigError(f"tau must be a probability in [0, 1], got {tau!r}")
     torch.manual_seed(tc.seed)
     dev = rt.resolve_device(device)
     rt.init_distributed(dev)
@@ -330,7 +348,11 @@ def train_gate(
     def evaluate() -> float:
         gate.eval()
         with torch.no_grad():
-            p = torch.sigmoid(gate(val_d.traj, val_d.ctx(slice(None)), val_d.prior)).cpu().numpy()
+            logits = gate(val_d.traj, val_d.ctx(slice(None)), val_d.prior)
+            if select == "log_loss":
+                target_v = torch.as_tensor(fv, dtype=logits.dtype, device=logits.device)
+                return -float(torch.nn.functional.binary_cross_entropy_with_logits(logits, target_v))
+            p = torch.sigmoid(logits).cpu().numpy()
         rejected = p > tau
         recall = (rejected & (fv > 0)).sum() / max(1, (fv > 0).sum())
         specificity = (~rejected & (fv == 0)).sum() / max(1, (fv == 0).sum())
@@ -341,7 +363,7 @@ def train_gate(
     def batch_loss(idx: torch.Tensor) -> torch.Tensor:
         cand = candidate_subset(tc, train_d.traj.shape[1], gen)
         traj, ctx, prior, labels = train_d.batch(idx, None if cand is None else cand.to(idx.device))
-        return gate_loss(net(traj, ctx, prior), failures(labels, target))[0]
+        return gate_loss(net(traj, ctx, prior), failures(labels, target), pos_weight=float(pos_weight))[0]
 
     def schedule(phase: int) -> None:
         for g in opt.param_groups:
@@ -352,7 +374,9 @@ def train_gate(
     gate.to("cpu")
     scorer.to("cpu")
     return gate, {
-        "val_recall_plus_specificity": fit["best"],
+        ("val_recall_plus_specificity" if select == "tau" else "val_neg_log_loss"): fit["best"],
+        "pos_weight": float(pos_weight),
+        "select": select,
         "best_step": fit["best_step"],
         "steps": fit["steps"],
         "seconds": fit["seconds"],
