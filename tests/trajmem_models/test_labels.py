@@ -67,6 +67,52 @@ def label(scene, cands, t=20):
     return PDMEvaluator([scene]).label([(scene.name, t)], np.asarray(cands)[None])
 
 
+def ring_scene(radius=25.0, speed=12.0, half_width=2.0, n=120) -> Scene:
+    """The ego circling at ``speed`` on a ring lane of ``radius`` (72 lane segments, each
+    ``2 · half_width`` wide), 10 Hz."""
+    t = np.arange(n) * 0.1
+    a = speed / radius * t - np.pi / 2
+    ego = np.zeros((n, 7))
+    ego[:, 0], ego[:, 1], ego[:, 2] = radius * np.cos(a), radius * np.sin(a), a + np.pi / 2
+    ego[:, 3], ego[:, 4] = -speed * np.sin(a), speed * np.cos(a)
+    ego[:, 5], ego[:, 6] = 4.08, 1.73
+    th = np.linspace(0, 2 * np.pi, 73)
+    polys, lanes = [], []
+    for t0, t1 in zip(th[:-1], th[1:] + 1e-3):
+        ring = [(r, u) for r, u in ((radius - half_width, t0), (radius + half_width, t0),
+                                    (radius + half_width, t1), (radius - half_width, t1))]  # fmt: skip
+        polys.append(np.array([[r * np.cos(u), r * np.sin(u)] for r, u in ring]))
+        lanes.append(radius * np.array([[np.cos(t0), np.sin(t0)], [np.cos(t1), np.sin(t1)]]))
+    return Scene(name="ring", ts=t, ego=ego, agents=np.zeros((0, n, 7)), agent_type=np.array([], str),
+                 lanes=lanes, lane_polygons=polys, boundaries=[])  # fmt: skip
+
+
+def test_the_logged_driver_in_a_curve_starts_at_its_steering_angle_and_stays_on_the_road():
+    """A tracker started from a steering angle of 0 (nuPlan's logged states) first drives
+    straight and leaves a 4 m ring lane; started from the steering of the logged yaw rate,
+    ``atan(wheelbase · ω / v)``, the logged driver stays in it (DAC = 1)."""
+    from trajmem_models.dynamics.tracker import simulate
+    from trajmem_models.labels.pdm import score_states
+
+    scene, t = ring_scene(), 30
+    assert scene.ego_states[t, 7] == pytest.approx(np.arctan(3.089 / 25.0), rel=1e-6)
+    human = scene.window(t)[1][None].astype(np.float64)
+    dac = {}
+    for name, steer in (("logged yaw rate", None), ("zero", 0.0)):
+        initial = scene.local_state(t)
+        if steer is not None:
+            initial[7] = steer
+        states = simulate(reference(human), initial)
+        states[..., :3] = scene.to_world(t, states[..., :3])
+        dac[name] = float(score_states(scene, t, states)["dac"][0])
+    assert dac == {"logged yaw rate": 1.0, "zero": 0.0}
+    both = PDMEvaluator([scene]).label_one(scene, t, human.astype(np.float32))
+    assert both["_human"]["dac"] == 1.0 and both["dac"].tolist() == [1.0]
+    stopped = ring_scene()
+    stopped.ego[:, 3:5] = 0.0  # logged speed 0 while the heading turns: no steering is inferred
+    assert stopped.ego_states[:, 9].min() > 0.4 and not stopped.ego_states[:, 7].any()
+
+
 def test_driving_into_a_stopped_car_is_an_at_fault_collision():
     scene = straight_scene(agents=[(20 + 30.0, 0.0, 0.0)])  # a stopped car 30 m ahead at t = 20
     brake = profile([9, 7, 5, 3, 1.5, 0.5, 0, 0])  # stops ~13 m ahead

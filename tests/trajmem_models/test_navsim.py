@@ -313,6 +313,6 @@ def test_label_command_with_navsims_scorer(tmp_path, capsys):
     assert main([*args, "--out", str(tmp_path / "b.h5"), "--quiet"]) == 0
     capsys.readouterr()
     nav, ours = LabelSet.load(tmp_path / "n.h5"), LabelSet.load(tmp_path / "b.h5")
-    assert nav.provenance["evaluator"] == "navsim-2.2-pdm" and ours.provenance["evaluator"] == "trajmem-pdm-2"
+    assert nav.provenance["evaluator"] == "navsim-2.2-pdm" and ours.provenance["evaluator"] == "trajmem-pdm-3"
     np.testing.assert_allclose(nav.scores["pdms"], ours.scores["pdms"], atol=1e-6)
     assert json.dumps(nav.provenance)  # plain JSON, no pickle

@@ -67,6 +67,40 @@ def test_scorer_loss_weighs_comfort_failures_and_checks_shapes():
         scorer_loss(torch.zeros(1, 2, 5), labels)
 
 
+def test_the_imitation_term_is_the_cross_entropy_to_softmax_of_minus_l2_and_needs_distances():
+    from trajmem_models.scorer import imitation_distances
+
+    future = torch.zeros(1, 8, 3)
+    future[0, :, 0] = torch.arange(1, 9, dtype=torch.float32)
+    traj = future[:, None].repeat(1, 3, 1, 1)
+    traj[0, 1, :, 1] += 1.0  # 1 m to the side everywhere
+    traj[0, 2, :, 1] += 3.0
+    l2 = imitation_distances(traj, future)
+    torch.testing.assert_close(l2, torch.tensor([[0.0, 1.0, 3.0]]))
+    labels = {h: torch.ones(1, 3) for h in ("nc", "dac", "ttc", "c", "ep", "pdms")}
+    logits = torch.zeros(1, 3, 7)
+    logits[0, :, 5] = torch.tensor([2.0, 0.0, -1.0])  # the imitation logit sits before the aggregate
+    plain, _ = scorer_loss(logits[..., [0, 1, 2, 3, 4, 6]], labels)
+    total, parts = scorer_loss(logits, {**labels, "l2": l2}, imitation_weight=2.0, imitation_sigma=0.5)
+    target = torch.softmax(-l2 / 0.5, 1)
+    expect = -(target * F.log_softmax(logits[..., 5], 1)).sum()
+    assert parts["imitation"] == pytest.approx(float(expect), rel=1e-6)
+    torch.testing.assert_close(total, plain + 2.0 * expect)
+    with pytest.raises(ConfigError, match=r'labels\["l2"\]'):
+        scorer_loss(logits, labels)
+    with pytest.raises(ShapeError, match="futures"):
+        imitation_distances(traj, future[:, :4])
+    cfg = ScorerConfig(scene_dim=8, width=16, layout="single-head", imitation=True)
+    assert cfg.outputs[-2:] == ("imitation", "pdms")
+    torch.manual_seed(42)
+    scorer = SceneScorer(cfg)
+    ctx = SelectionContext(speed=torch.tensor([4.0]), command=torch.tensor([1]), scene=torch.randn(1, 3, 8))
+    cands = _result(traj.numpy(), np.zeros((1, 3)))
+    probs = scorer.metric_probabilities(cands, ctx)
+    assert probs["imitation"].sum() == pytest.approx(1.0) and probs["pdms"].shape == (1, 3)
+    np.testing.assert_allclose(probs["pdms"], scorer.score(cands, ctx))
+
+
 def test_kinematic_features_and_schedule():
     traj = torch.zeros(1, 1, 8, 3)
     traj[0, 0, :, 0] = torch.arange(1, 9) * 5.0  # 10 m/s

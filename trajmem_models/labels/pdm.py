@@ -55,7 +55,7 @@ from ..dynamics.tracker import DT, reference, simulate
 from ..scene.scene import AGENT_TYPES, HZ, Scene, points_in
 from ..scene.vehicle import PACIFICA
 
-VERSION = "trajmem-pdm-2"
+VERSION = "trajmem-pdm-3"  # 3: the ego starts at the steering angle of its logged yaw rate
 STOPPED_TTC = 5e-3  # ego speed below which TTC is not judged (m/s)
 STOPPED_COLLISION = 5e-2  # ego / track speed below which it counts as stopped in NC (m/s)
 PROGRESS_THRESHOLD = 5.0

@@ -35,6 +35,7 @@ from .vehicle import PACIFICA
 HZ = 10
 STATIC_TYPES = ("TRAFFIC_CONE", "TRAFFIC_BARRIER")
 AGENT_TYPES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")  # nuPlan's AGENT_TYPES (vehicle, pedestrian, bicycle)
+STEER_MIN_SPEED = 0.5  # m/s: below it the steering angle is not inferred from the yaw rate
 MAP_RADIUS = 100.0  # map polygons nearer than this to the ego centre are scored (m)
 
 
@@ -221,7 +222,12 @@ class Scene:
         """``(T, 11)`` logged ego states at the rear axle, world pose and body-frame
         kinematics (:data:`.tracker.STATE`): speed along the heading, its derivative,
         centripetal lateral acceleration, yaw rate and its derivative (Savitzky–Golay, window 7,
-        order 2, on the 10 Hz log), steering angle 0 (as NAVSIM's logged states)."""
+        order 2, on the 10 Hz log), and the steering angle of the kinematic bicycle that turns at
+        that yaw rate, ``atan(wheelbase · yaw rate / speed)`` (0 below 0.5 m/s, where the yaw
+        rate does not tell it). nuPlan's logged states carry a steering angle of 0; a tracker
+        started from 0 in a curve first drives straight and lags it (the logged driver then
+        left the drivable area at 13 % of roundabout times, and 3 % at intersections, of
+        highway-env scenes: ``benchmarks/bench_logged_driver.py``)."""
         from scipy.signal import savgol_filter
 
         ok = np.isfinite(self.ego[:, :5]).all(1)
@@ -242,6 +248,9 @@ class Scene:
         out[:, 6] = v * yaw
         out[:, 9] = yaw
         out[:, 10] = savgol_filter(h, deriv=2, **kw)
+        moving = v > STEER_MIN_SPEED
+        steer = np.arctan(PACIFICA.wheel_base * yaw / np.where(moving, v, 1.0))
+        out[:, 7] = np.where(moving, np.clip(steer, -PACIFICA.max_steering, PACIFICA.max_steering), 0.0)
         return out
 
     def local_state(self, t: int) -> np.ndarray:

@@ -13,6 +13,8 @@ class Vehicle:
     front_length: float = 4.049
     rear_length: float = 1.127
     wheel_base: float = 3.089
+    #: the steering limit of nuPlan's (and NAVSIM's) kinematic bicycle model (rad)
+    max_steering: float = 1.0471975511965976  # pi / 3
 
     @property
     def length(self) -> float:
