@@ -13,7 +13,9 @@ For every ``--stride``-th eligible time (10 Hz steps) of each scene, the DAC of:
   tracked by the LQR + bicycle model from the scene's ego state at ``t`` — what
   ``PDMEvaluator`` and ``NavsimScorer`` score as the human (``"_human"``);
 - ``tracked, 10 Hz reference``: the logged 10 Hz poses as the reference (no 2 Hz interpolation),
-  to separate interpolation from tracking.
+  to separate interpolation from tracking;
+- ``tracked, steering 0``: tracked from the ego state with a steering angle of 0, as nuPlan's
+  logged states have it (``Scene.ego_states`` carries the steering of the logged yaw rate).
 
 Scenes: the cached simulated scenes of ``benchmarks/bench_sim_planner.py`` (generated when
 missing, seeds 1…N of each env) and the shared nuScenes-mini scenes (``../shared/data``, skipped
@@ -44,8 +46,13 @@ def logged_dac(scene, t: int) -> dict[str, float]:
     d = scene.rear_axle[t : t + 41] - scene.rear_axle[t]
     ref10 = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], np.unwrap(d[:, 2])], -1)[None]
     tracked10 = simulate(ref10, scene.local_state(t))
+    zero = scene.local_state(t)
+    zero[7] = 0.0
+    tracked0 = simulate(reference(human), zero)
     out = {}
-    for name, st in (("raw", raw), ("tracked", tracked), ("tracked, 10 Hz reference", tracked10)):
+    variants = (("raw", raw), ("tracked", tracked), ("tracked, 10 Hz reference", tracked10),
+                ("tracked, steering 0", tracked0))  # fmt: skip
+    for name, st in variants:
         if name != "raw":
             st = st.copy()
             st[..., :3] = scene.to_world(t, st[..., :3])

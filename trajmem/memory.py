@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ._validate import as_ids, as_metadata, check_k
+from ._validate import as_ids, as_metadata, check_finite, check_k
 from .encoders.base import Encoder, encode_batched, encode_keys
 from .errors import (
     ConfigError,
@@ -460,6 +460,14 @@ class TrajectoryMemory(PersistentMemory):
         q32 = np.ascontiguousarray(keys, dtype=np.float32)
         if q32.ndim != 2 or q32.shape[1] != self.dim:
             raise ShapeError(f"keys must have shape (B, {self.dim}), got {q32.shape}")
+        check_finite(q32, "keys")
+        norms = np.linalg.norm(q32, axis=1)
+        off = np.flatnonzero(np.abs(norms - 1.0) > 1e-3)
+        if len(off):  # a key that is not unit would rank by a score that is not a cosine
+            raise ShapeError(
+                f"keys must be unit rows (as query_keys makes them); row {int(off[0])} has norm "
+                f"{float(norms[off[0]]):.6g}"
+            )
         b, n = len(q32), len(store.ids)
         row_filter = store.row_filter(exclude, b, where)
         avail = np.full(b, n) if row_filter is None else row_filter.available(n, b)

@@ -42,3 +42,20 @@ def test_knn_over_a_memory_mapped_matrix_checks_it_in_small_pieces(tmp_path):
     assert peak < 16e6  # a full mask would be 25.6 MB
     res = trajmem.knn(np.asarray(mapped[:2]), mapped, 3)
     assert res.ids.shape == (2, 3)
+
+
+def test_search_available_refuses_keys_that_are_not_finite_unit_rows():
+    """``search_available`` takes keys as ``query_keys`` makes them: a NaN or a row that is not
+    unit would rank by something that is not a cosine (silently), so both are refused by row."""
+    mem = trajmem.TrajectoryMemory.build(
+        trajmem.synth.trajectories(64, seed=42), trajmem.encoders.FourierEncoder()
+    )
+    keys = mem.query_keys(mem.keys[:3].reshape(3, -1), fingerprint=mem.fingerprint)
+    got = mem.search_available(keys, 5)
+    np.testing.assert_array_equal(got.ids, mem.search(keys, 5, fingerprint=mem.fingerprint).ids)
+    bad = keys.copy()
+    bad[1, 2] = np.nan
+    with pytest.raises(NonFiniteError, match=r"keys"):
+        mem.search_available(bad, 5)
+    with pytest.raises(trajmem.errors.ShapeError, match=r"unit rows.*row 2 has norm 2"):
+        mem.search_available(np.concatenate([keys[:2], 2 * keys[2:]]), 5)
