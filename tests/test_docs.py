@@ -100,3 +100,35 @@ def test_code_block_runs_as_written(doc, index, tmp_path, monkeypatch):
     for lang_b, template_b, code_b, _ in all_blocks[: index + 1]:  # a document's blocks build on each other
         if lang_b == "python" and not template_b:
             exec(compile(code_b, f"{doc}:{index}", "exec"), namespace)
+
+
+def test_the_selection_tables_of_benchmarks_readme_are_the_committed_headline():
+    """Every row of the selection tables in benchmarks/README.md that names a row of
+    ``benchmarks/results/bench_selection.headline.json`` shows its figures (to the digits shown),
+    and the README names the commit that produced them."""
+    import json
+
+    path = REPO / "benchmarks" / "results" / "bench_selection.headline.json"
+    head = json.loads(path.read_text())
+    text = (REPO / "benchmarks" / "README.md").read_text()
+    section = text.split("## The selection stage under a protocol that cannot be tuned on the test set", 1)[1]
+    section = section.split("\n## ", 1)[0]
+    assert str(head["provenance"]["git"]).split("-dirty")[0][-7:] in section
+    cells = {}
+    for line in section.splitlines():
+        if line.startswith("| ") and not line.startswith("| row") and "---" not in line:
+            parts = [c.strip() for c in line.strip().strip("|").split("|")]
+            cells[parts[0]] = parts[1:]
+    rows = {r["row"]: r for r in head["test"]}
+    shown = [name for name in rows if name in cells]
+    assert len(shown) >= 5, f"the README shows {shown} of the committed rows"
+    for name in shown:
+        r, got = rows[name], cells[name]
+        assert float(got[0]) == pytest.approx(r["PDMS"], abs=0.051), name
+        assert got[1] == r["95% CI"], name
+        for col, cell in zip(("NC", "DAC", "TTC", "C", "EP"), got[2:7]):
+            assert float(cell) == pytest.approx(r[col], abs=0.051), (name, col)
+    diffs = {n: d for n, d in head["differences"].items() if isinstance(d, dict)}
+    for name, d in diffs.items():
+        if name in cells:
+            assert float(cells[name][0]) == pytest.approx(d["mean"], abs=0.051), name
