@@ -41,10 +41,9 @@ def logged_dac(scene, t: int) -> dict[str, float]:
     human = scene.window(t)[1][None].astype(np.float64)  # (1, 8, 3) rear-axle frame of t
     raw = scene.ego_states[t : t + 41][None]
     tracked = simulate(reference(human), scene.local_state(t))
-    x0, y0, h0 = scene.rear_axle[t]
-    c, s = np.cos(h0), np.sin(h0)
-    d = scene.rear_axle[t : t + 41] - scene.rear_axle[t]
-    ref10 = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], np.unwrap(d[:, 2])], -1)[None]
+    logged = scene.rear_axle[t : t + 41]
+    heading = np.unwrap(logged[:, 2] - logged[0, 2])
+    ref10 = np.concatenate([scene.to_ego(t, logged[:, :2]), heading[:, None]], -1)[None]
     tracked10 = simulate(ref10, scene.local_state(t))
     zero = scene.local_state(t)
     zero[7] = 0.0
