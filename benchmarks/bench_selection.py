@@ -354,14 +354,20 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     val = evaluated(split["validation"])
     pv = predictions(val, K)
-    fail_v = np.concatenate(
-        [failures({f: torch.as_tensor(p["labels"][f]) for f in SUB}, "dac").numpy().ravel() for p in val]
-    )
+
+    def failed(items, target):
+        """The gate's positives ``(n,)`` of every labelled candidate of ``items``, flattened."""
+        return np.concatenate(
+            [
+                failures({f: torch.as_tensor(p["labels"][f]) for f in SUB}, target).numpy().ravel()
+                for p in items
+            ]
+        )
+
+    fail_v = failed(val, "dac")
     raw_v = np.concatenate([o["cf_fp"].ravel() for o in pv])
     platt = PlattScaling.fit(raw_v, fail_v)
-    fail_nd = np.concatenate(
-        [failures({f: torch.as_tensor(p["labels"][f]) for f in SUB}, "nc+dac").numpy().ravel() for p in val]
-    )
+    fail_nd = failed(val, "nc+dac")
     raw_nd = np.concatenate([o["nd_fp"].ravel() for o in pv])
     platt_nd = PlattScaling.fit(raw_nd, fail_nd)
     paper_v = np.concatenate([o["paper_fp"].ravel() for o in pv])
@@ -475,12 +481,7 @@ def main(argv: list[str] | None = None) -> dict:
                     ).index
                 ),
             )
-            fail_t = np.concatenate(
-                [
-                    failures({f: torch.as_tensor(p["labels"][f]) for f in SUB}, "dac").numpy().ravel()
-                    for p in test
-                ]
-            )
+            fail_t = failed(test, "dac")
             cal_t = np.concatenate([o["cf_fp_cal"].ravel() for o in po])
             ece["platt, test"] = expected_calibration_error(cal_t, fail_t)
     per_row["logged driver"] = {f: np.concatenate([p["human"][f] for p in test]) for f in SUB}
