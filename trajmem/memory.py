@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from . import persistence
 from ._validate import as_ids, as_metadata, check_finite, check_k
 from .encoders.base import Encoder, encode_batched, encode_keys
 from .errors import (
@@ -28,17 +29,16 @@ from .index.base import FlatParams, Index, SearchParams, as_params
 from .index.canonical import canonical_topk
 from .index.filters import RowFilter, check_exclusion_values
 from .keys import check_normalization, normalize
-from .persistence import PersistentMemory
 from .query import Query, query_keys
 from .result import PaddedResult, SearchResult
 from .snapshot import Snapshot, canonical_keys
-
-if TYPE_CHECKING:
-    pass
 from .trajectory import as_trajectories, exact_dedup
 
+if TYPE_CHECKING:
+    from .storage import Info, Origin
 
-class TrajectoryMemory(PersistentMemory):
+
+class TrajectoryMemory:
     """A fixed memory of recorded trajectories ``(N, T, 3)`` and their unit keys ``(N, T·D)``.
 
     Build it with :meth:`build` (from trajectories and an encoder), :meth:`from_keys` (keys
@@ -51,7 +51,8 @@ class TrajectoryMemory(PersistentMemory):
     _fingerprint: str
     _encoder_config: dict[str, Any] | None
     _lock: threading.Lock
-    _origin: Any  # trajmem.storage.Origin | None: where this memory lives on disk
+    _origin: Origin | None  # where this memory lives on disk
+    _origins: dict[Path | str, Origin]  # every local path it was loaded from or saved to
     _indexes: AttachedIndexes
     _store: Snapshot
 
@@ -276,6 +277,72 @@ class TrajectoryMemory(PersistentMemory):
     def counts(self) -> np.ndarray | None:
         return self._store.counts
 
+    # -- persistence --------------------------------------------------------------------
+    def save(
+        self,
+        path: str | Path,
+        *,
+        reserve: int | None = None,
+        storage_options: dict[str, Any] | None = None,
+        overwrite: bool = False,
+    ) -> None:
+        """Save to ``path`` (``.h5``/``.hdf5``: HDF5; ``.zarr``: zarr v3), atomically.
+
+        Saving again to a file this memory was loaded from or saved to (any of them: the memory
+        remembers every path and the version it last read or wrote there, so a backup copy
+        saved elsewhere changes nothing), after :meth:`add`, appends the new rows without
+        rewriting the existing keys. ``reserve`` (HDF5) is the room, in rows, kept for such
+        appends (sparse on disk; default ``n/4 + 1024``). A path that holds another memory, or
+        this one changed by another writer since it was loaded or saved, raises
+        :class:`~trajmem.errors.ConcurrentWriteError` unless ``overwrite=True`` (see
+        :func:`trajmem.storage.save`; saves hold a writer lock). ``path`` may also be an fsspec
+        URL of a zarr store (``memory://…/m.zarr``, ``s3://bucket/m.zarr``; ``storage_options``
+        go to fsspec), always written whole.
+        """
+        with self._lock:
+            new = persistence.save_memory(
+                self, path, self._origins, reserve=reserve, storage_options=storage_options,
+                overwrite=overwrite,
+            )  # fmt: skip
+            self._origin = new
+            if new is not None:
+                self._origins[new.path] = new
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        *,
+        mmap: bool | None = None,
+        verify: bool = True,
+        storage_options: dict[str, Any] | None = None,
+    ) -> TrajectoryMemory:
+        """Load a memory saved by :meth:`save`, checking format, version, shapes and (unless
+        ``verify=False``) every block checksum. ``mmap`` (HDF5 only; its default) maps the keys
+        instead of reading them into memory. ``path`` may be an fsspec URL of a zarr store."""
+        record, origin = persistence.load_record(
+            path, mmap=mmap, verify=verify, storage_options=storage_options
+        )
+        mem = persistence.check_loaded(
+            lambda: cls._create(
+                record.keys, record.trajectories, fingerprint=record.fingerprint,
+                latent_shape=record.latent_shape, normalization=record.normalization, ids=record.ids,
+                metadata=record.metadata, counts=record.counts, encoder_config=record.encoder_config,
+                trusted=True,
+            ),
+            path,
+        )  # fmt: skip
+        mem._origin = origin
+        mem._origins = {} if origin is None else {origin.path: origin}
+        return mem
+
+    @staticmethod
+    def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) -> Info:
+        """The header of a saved memory (:class:`trajmem.storage.Info`); no array is read."""
+        from .storage import inspect
+
+        return inspect(path, storage_options=storage_options)
+
     # -- indexes ------------------------------------------------------------------------
     def add_index(
         self,
@@ -313,10 +380,10 @@ class TrajectoryMemory(PersistentMemory):
     def save_index(self, name: str, directory: str | Path | None = None) -> Path:
         """Write the attached index ``name`` beside the memory's file (``<file>.indexes/``) or
         to ``directory``; returns the folder. Only reduced and FAISS indexes have files."""
-        from .index.registry import persists
+        from .index.base import capabilities
 
         spec = self._indexes.spec_of(name)
-        if not persists(spec):
+        if not capabilities(self.index(name)).persists:
             raise ConfigError(f"index {name!r} ({spec}) has no file form: it is rebuilt on load")
         folder = self._index_directory(True if directory is None else directory)
         assert folder is not None

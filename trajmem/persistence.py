@@ -1,11 +1,14 @@
-"""Saving and loading a memory: the persistence half of :class:`~trajmem.TrajectoryMemory`.
+"""Saving and loading a memory: what :meth:`TrajectoryMemory.save` and
+:meth:`~trajmem.TrajectoryMemory.load` do between the memory and storage.
 
 The memory hands storage a plain :class:`~trajmem.storage.MemoryRecord` and the origin it was
-loaded from or last saved to; storage never touches a memory (docs/design/persistence.md).
+loaded from or last saved to; storage never touches a memory (docs/design/persistence.md). On
+load, the header's encoder claim is checked here, in the memory layer: storage knows no encoders.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -14,9 +17,10 @@ import numpy as np
 from .errors import StorageError
 
 if TYPE_CHECKING:
-    from .storage import Info, MemoryRecord
+    from .memory import TrajectoryMemory
+    from .storage import MemoryRecord, Origin
 
-M = TypeVar("M", bound="PersistentMemory")
+M = TypeVar("M", bound="TrajectoryMemory")
 
 #: encoders a load rebuilds from the header alone to check the keys against (no weights needed)
 REBUILDABLE = ("trajmem.encoders.FourierEncoder", "trajmem.encoders.CoordinateEncoder")
@@ -25,7 +29,7 @@ CLAIM_SAMPLE_ROWS = 64
 CLAIM_TOLERANCE = 1e-4
 
 
-def _check_encoder_claim(mem: Any, where: str) -> None:
+def check_encoder_claim(mem: TrajectoryMemory, where: str) -> None:
     """What the header says made the keys, checked on every load where the encoder can be rebuilt
     from the header alone: its fingerprint must be the header's, and re-encoding an even sample
     of the stored trajectories must give the stored keys (a header rewritten to claim another encoder,
@@ -58,114 +62,66 @@ def _check_encoder_claim(mem: Any, where: str) -> None:
         )
 
 
-class PersistentMemory:
-    """``save``, ``load`` and ``inspect`` of a memory (mixed into ``TrajectoryMemory``)."""
+def record_of(mem: TrajectoryMemory) -> MemoryRecord:
+    """The plain record of ``mem``'s current snapshot that storage writes."""
+    from .storage import MemoryRecord
 
-    _origin: Any
-    _origins: dict[Any, Any]
-    _lock: Any
-    _store: Any
-    _fingerprint: str
-    _latent_shape: tuple[int, int]
-    _normalization: str
-    _encoder_config: dict[str, Any] | None
+    return MemoryRecord(
+        keys=mem.keys,
+        trajectories=mem.trajectories,
+        ids=mem.ids,
+        metadata=mem.metadata,
+        counts=mem.counts,
+        fingerprint=mem.fingerprint,
+        latent_shape=mem.latent_shape,
+        normalization=mem.normalization,
+        encoder_config=mem.encoder_config,
+    )
 
-    @classmethod
-    def _create(cls: type[M], *args: Any, **kwargs: Any) -> M:  # the memory's one constructor
-        raise NotImplementedError
 
-    def _record(self) -> MemoryRecord:
-        from .storage import MemoryRecord
+def save_memory(
+    mem: TrajectoryMemory,
+    path: str | Path,
+    origins: dict[Path | str, Origin],
+    *,
+    reserve: int | None,
+    storage_options: dict[str, Any] | None,
+    overwrite: bool,
+) -> Origin | None:
+    """Write ``mem`` to ``path`` through storage, given the ``origins`` it remembers (path →
+    the version it last read or wrote there); the new origin (``None`` for fsspec URLs)."""
+    from .storage import resolved_path, save
 
-        s = self._store
-        return MemoryRecord(
-            keys=s.keys,
-            trajectories=s.trajectories,
-            ids=s.ids,
-            metadata=s.metadata,
-            counts=s.counts,
-            fingerprint=self._fingerprint,
-            latent_shape=self._latent_shape,
-            normalization=self._normalization,
-            encoder_config=self._encoder_config,
-        )
+    return save(
+        record_of(mem),
+        path,
+        origin=origins.get(resolved_path(path)),
+        reserve=reserve,
+        storage_options=storage_options,
+        overwrite=overwrite,
+    )
 
-    def save(
-        self,
-        path: str | Path,
-        *,
-        reserve: int | None = None,
-        storage_options: dict[str, Any] | None = None,
-        overwrite: bool = False,
-    ) -> None:
-        """Save to ``path`` (``.h5``/``.hdf5``: HDF5; ``.zarr``: zarr v3), atomically.
 
-        Saving again to a file this memory was loaded from or saved to (any of them: the memory
-        remembers every path and the version it last read or wrote there, so a backup copy
-        saved elsewhere changes nothing), after :meth:`add`, appends the new rows without
-        rewriting the existing keys. ``reserve`` (HDF5) is the
-        room, in rows, kept for such appends (sparse on disk; default ``n/4 + 1024``).
-        A path that holds another memory, or this one changed by another writer since it was
-        loaded or saved, raises :class:`~trajmem.errors.ConcurrentWriteError` unless
-        ``overwrite=True`` (see :func:`trajmem.storage.save`; saves hold a writer lock).
-        ``path`` may also be an fsspec URL of a zarr store (``memory://…/m.zarr``,
-        ``s3://bucket/m.zarr``; ``storage_options`` go to fsspec), always written whole.
-        """
-        from .storage import resolved_path, save
+def load_record(
+    path: str | Path, *, mmap: bool | None, verify: bool, storage_options: dict[str, Any] | None
+) -> tuple[MemoryRecord, Origin | None]:
+    """The record at ``path`` and its origin (storage's :func:`~trajmem.storage.load`)."""
+    from .storage import load
 
-        with self._lock:
-            new = save(
-                self._record(),
-                path,
-                origin=self._origins.get(resolved_path(path)),
-                reserve=reserve,
-                storage_options=storage_options,
-                overwrite=overwrite,
-            )
-            self._origin = new
-            if new is not None:
-                self._origins[new.path] = new
+    return load(path, mmap=mmap, verify=verify, storage_options=storage_options)
 
-    @classmethod
-    def load(
-        cls: type[M],
-        path: str | Path,
-        *,
-        mmap: bool | None = None,
-        verify: bool = True,
-        storage_options: dict[str, Any] | None = None,
-    ) -> M:
-        """Load a memory saved by :meth:`save`, checking format, version, shapes and (unless
-        ``verify=False``) every block checksum. ``mmap`` (HDF5 only; its default) maps the keys
-        instead of reading them into memory. ``path`` may be an fsspec URL of a zarr store."""
-        from .storage import CorruptedFileError, load
 
-        record, origin = load(path, mmap=mmap, verify=verify, storage_options=storage_options)
-        try:
-            mem = cls._create(
-                record.keys,
-                record.trajectories,
-                fingerprint=record.fingerprint,
-                latent_shape=record.latent_shape,
-                normalization=record.normalization,
-                ids=record.ids,
-                metadata=record.metadata,
-                counts=record.counts,
-                encoder_config=record.encoder_config,
-                trusted=True,
-            )
-        except StorageError:
-            raise
-        except Exception as exc:
-            raise CorruptedFileError(f"{str(path)!r}: the arrays are inconsistent ({exc})") from None
-        _check_encoder_claim(mem, repr(str(path)))  # the memory layer: storage knows no encoders
-        mem._origin = origin
-        mem._origins = {} if origin is None else {origin.path: origin}
-        return mem
+def check_loaded(build: Callable[[], M], path: str | Path) -> M:
+    """``build()`` — the memory made from a loaded record — with inconsistent arrays turned into
+    a :class:`~trajmem.storage.CorruptedFileError` naming ``path``, and the header's encoder
+    claim checked (:func:`check_encoder_claim`)."""
+    from .storage import CorruptedFileError
 
-    @staticmethod
-    def inspect(path: str | Path, *, storage_options: dict[str, Any] | None = None) -> Info:
-        """The header of a saved memory (:class:`trajmem.storage.Info`); no array is read."""
-        from .storage import inspect
-
-        return inspect(path, storage_options=storage_options)
+    try:
+        mem = build()
+    except StorageError:
+        raise
+    except Exception as exc:
+        raise CorruptedFileError(f"{str(path)!r}: the arrays are inconsistent ({exc})") from None
+    check_encoder_claim(mem, repr(str(path)))  # the memory layer: storage knows no encoders
+    return mem

@@ -5,7 +5,8 @@ The paper's recipe by default: AdamW (lr 1e-5, weight decay 0.05), 8 samples per
 epochs, the last epoch's weights (``keep="best"``: the best validation cosine instead), dropout
 0.1 (in the model), gradient clipping 1.0, bf16 autocast where the device supports it, seed 42.
 Each step draws, per sample, one of its cached views (clean or augmented, with the paired
-history poses masked), from a generator seeded by (seed, epoch, rank). Under ``torchrun`` every
+history poses masked), from the batch's generator (seeded by seed, epoch, rank and batch).
+Training runs through the one loop, :func:`trajmem.training.fit`: under ``torchrun`` every
 process trains on its share of each epoch (a ``DistributedSampler``) in DDP — NCCL on CUDA,
 gloo on the CPU — and the InfoNCE targets are gathered across processes; rank 0 logs, shows
 progress and writes the training state after every epoch (``run_dir``; ``resume=True``
@@ -14,18 +15,17 @@ continues exactly).
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from trajmem import torch_runtime as rt
+from trajmem import training
 from trajmem.errors import ConfigError, FingerprintMismatchError
-from trajmem.util import bar_disable
+from trajmem.training import Stage, TrainRun
 
 from .feature_cache import FeatureCache
 from .intent import IntentConfig, IntentPredictor
@@ -178,9 +178,8 @@ def train_intent(
     fp = trajectory_encoder.fingerprint
     if init is not None:
         init.check_space(fp)
-    dev = rt.resolve_device(device)
-    world = rt.init_distributed(dev)
-    rt.seed_everything(tc.seed)
+    run = TrainRun.start(device, amp=tc.amp, seed=tc.seed)
+    dev, world, precision = run.device, run.world, run.precision
     targets = torch.as_tensor(trajectory_encoder.encode(samples.future))  # frozen encoder: fixed targets
     if config is None:
         config = init.config if init is not None else IntentConfig.small()
@@ -218,107 +217,41 @@ def train_intent(
     # what the optimizer trains: the predictor, with the vector scene encoder in front of it
     trained = model if vector is None else _WithSceneEncoder(model, vector.encoder).to(dev)
     targets = targets.to(dev)
-    net = rt.wrap_ddp(trained, dev)
     opt = torch.optim.AdamW(trained.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    precision = rt.precision_for(dev, tc.amp)
     train_rows = np.asarray(train_rows)
     per_epoch = rt.steps_per_epoch(len(train_rows), tc.batch_size, world)
     total = tc.steps if tc.steps is not None else tc.epochs * per_epoch
-    epochs = -(-total // per_epoch)
-    eval_every = tc.eval_every or per_epoch
-    init_cos = best_cos = validation_cosine(pred, samples, val_rows, targets, cache, dev, vector_scenes)
-    best_state = {k: v.detach().clone() for k, v in trained.state_dict().items()}
-    best_step, step, first_epoch, losses = 0, 0, 0, []
-    states = None if run_dir is None else Path(run_dir)
-    skip = 0
-    if resume:
-        st, first_epoch, skip = rt.resume_point(  # a constant rate: the run may be extended
-            states, device=dev, train_config=asdict(tc), allow_changes=resume_with_changes,
-            free=(*rt.RESUME_FREE_SETTINGS, "epochs", "steps"),
-        )  # fmt: skip
-        rt.load_module_state(trained, st["model"], "the saved intent predictor")
-        opt.load_state_dict(st["optimizer"])
-        step = int(st["step"])
-        best_state, best_cos, best_step = st["best"], float(st["best_cos"]), int(st["best_step"])
-        init_cos, losses = float(st["initial_cos"]), list(st["losses"])
-    t0 = time.perf_counter()
-    bar = tqdm(total=total, initial=step, desc="train-intent", disable=bar_disable(progress and world.main))
-    pace = rt.Pace("train-intent", total, done=step, epochs=epochs - first_epoch, states=states,
-                   enabled=progress and world.main)  # fmt: skip
 
-    def state(epoch: int) -> dict[str, Any]:
-        return {
-            "model": trained.state_dict(),
-            "optimizer": opt.state_dict(),
-            "step": step,
-            "epoch": epoch,
-            "best": best_state,
-            "best_cos": best_cos,
-            "best_step": best_step,
-            "initial_cos": init_cos,
-            "losses": losses,
-            "train_config": asdict(tc),
-            "precision": precision,
-        }
+    def loss(b: training.Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        batch = train_rows[b.rows]
+        scene = keep = None
+        if vector is None and config.use_images:
+            views = b.rng.integers(0, cache.n_views, size=len(batch))  # type: ignore[union-attr]
+            scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)  # type: ignore[union-attr]
+            scene, keep = scene.to(dev), keep.to(dev)
+        hist = torch.as_tensor(samples.history[batch], device=dev)
+        command = torch.as_tensor(samples.command[batch], device=dev)
+        with b.autocast():
+            if vector is not None:
+                agents = torch.as_tensor(vector.agents[batch], device=dev)
+                lanes = torch.as_tensor(vector.lanes[batch], device=dev)
+                out = b.net(hist, command, agents, lanes)
+            else:
+                out = b.net(hist, command, scene, keep)
+        return intent_loss(out.float(), targets[torch.as_tensor(batch, device=dev)])
 
-    ctl = rt.DeferredInterrupt(states is not None and world.size == 1).install()
-    try:
-        for epoch in range(first_epoch, epochs):
-            if step >= total:
-                break
-            views_rng = np.random.default_rng([tc.seed, epoch, world.rank])
-            batches = rt.epoch_batches(len(train_rows), tc.batch_size, epoch=epoch, seed=tc.seed, world=world)
-            for b, idx in enumerate(batches):
-                batch = train_rows[idx]
-                if cache is not None and config.use_images:
-                    views = views_rng.integers(0, cache.n_views, size=len(batch))
-                if epoch == first_epoch and b < skip:
-                    continue  # done before the interruption this run resumes from
-                trained.train()
-                scene = keep = None
-                if vector is None and config.use_images:
-                    scene, keep = cache.get(cache.rows([samples.ids[i] for i in batch]), views)  # type: ignore[union-attr]
-                    scene, keep = scene.to(dev), keep.to(dev)
-                hist = torch.as_tensor(samples.history[batch], device=dev)
-                command = torch.as_tensor(samples.command[batch], device=dev)
-                with rt.autocast(dev, precision):
-                    if vector is not None:
-                        agents = torch.as_tensor(vector.agents[batch], device=dev)
-                        lanes = torch.as_tensor(vector.lanes[batch], device=dev)
-                        out = net(hist, command, agents, lanes)
-                    else:
-                        out = net(hist, command, scene, keep)
-                loss, parts = intent_loss(out.float(), targets[torch.as_tensor(batch, device=dev)])
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(trained.parameters(), tc.clip)
-                opt.step()
-                step += 1
-                losses.append(parts)
-                bar.update(1)
-                pace.step()
-                bar.set_postfix(loss=f"{parts['total']:.4f}", best_val_cos=f"{best_cos:.4f}")
-                if step % eval_every == 0 or step == total:
-                    cos = validation_cosine(pred, samples, val_rows, targets, cache, dev, vector)
-                    if cos > best_cos:
-                        best_cos, best_step = cos, step
-                        best_state = {k: v.detach().clone() for k, v in trained.state_dict().items()}
-                if ctl.requested and states is not None:  # Ctrl-C: keep where we are, then stop
-                    rt.save_state(states / rt.interrupted_name(epoch), {**state(epoch), "batch": b + 1})
-                    raise KeyboardInterrupt
-                if step >= total:
-                    break
-            if states is not None and world.main:
-                rt.save_state(states / f"epoch-{epoch:04d}", state(epoch))
-                rt.drop_interrupted(states)
-    except KeyboardInterrupt:
-        pace.interrupted(step)
-        raise
-    finally:
-        ctl.restore()
-    bar.close()
-    if tc.keep == "best":
-        trained.load_state_dict(best_state)
+    def validate() -> dict[str, float]:
+        return {"val_cos": validation_cosine(pred, samples, val_rows, targets, cache, dev, vector)}
+
+    stage = Stage(
+        name="train-intent", module=trained, optimizer=opt, loss=loss, evaluate=validate, metric="val_cos",
+        n_train=len(train_rows), batch_size=tc.batch_size, steps=total, seed=tc.seed, clip=tc.clip,
+        settings=asdict(tc), eval_every=tc.eval_every, keep=tc.keep, record_steps=True,
+        resume_free=(*rt.RESUME_FREE_SETTINGS, "epochs", "steps"),  # a constant rate: it may be extended
+    )  # fmt: skip
+    fit = training.fit(stage, run, run_dir=run_dir, resume=resume, resume_with_changes=resume_with_changes,
+                       progress=progress)  # fmt: skip
+    step, best_step, best_cos = fit.steps, fit.best_step, fit.best
     trained.to("cpu")  # checkpoints and queries on the host; move it for GPU inference
     trained.eval()
     pred.extra = {
@@ -341,11 +274,11 @@ def train_intent(
     return IntentTrainResult(
         predictor=pred,
         steps=step,
-        seconds=time.perf_counter() - t0,
+        seconds=fit.seconds,
         best_step=best_step,
         best_val_cos=best_cos,
-        initial_val_cos=init_cos,
-        losses=losses,
+        initial_val_cos=fit.initial,
+        losses=fit.step_losses,
     )
 
 

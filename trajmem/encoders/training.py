@@ -7,7 +7,6 @@ warm-up, the weights of the lowest validation ADE kept, seed 42 for Python, nump
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -15,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .._progress import bar_disable
+from .. import torch_runtime as rt
 from ..errors import ConfigError
 from ..trajectory import as_trajectories
 from .transformer import TrajectoryEncoder, TrajectoryEncoderConfig, _torch, reconstruction_loss
@@ -123,24 +122,20 @@ def train_autoencoder(
     every process after each epoch with its history record.
     """
     torch = _torch()
-    from tqdm.auto import tqdm
-
-    from .. import torch_runtime as rt
+    from .. import training
+    from ..training import Stage, TrainRun
 
     tc = train_config or TrainConfig()
-    dev = rt.resolve_device(device)
-    world = rt.init_distributed(dev)
-    rt.seed_everything(tc.seed)
+    run = TrainRun.start(device, amp=tc.amp, seed=tc.seed)
+    dev, world, precision = run.device, run.world, run.precision
     enc = encoder or TrajectoryEncoder(config or TrajectoryEncoderConfig(), seed=tc.seed, device=str(dev))
     enc.to(dev)
     cfg = enc.cfg
     tr = as_trajectories(train, "train", horizon=cfg.horizon)
     va = as_trajectories(val, "val", horizon=cfg.horizon)
     xy_tr = torch.from_numpy(np.ascontiguousarray(tr[..., : len(cfg.channels)]))
-    precision = rt.precision_for(dev, tc.amp)
-    params = list(enc.encoder.parameters()) + list(enc.decoder.parameters())
-    net = rt.wrap_ddp(torch.nn.Sequential(enc.encoder, enc.decoder), dev)  # what DDP wraps
-    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    model = torch.nn.Sequential(enc.encoder, enc.decoder)  # what the optimizer trains and DDP wraps
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     per_epoch = rt.steps_per_epoch(len(tr), tc.batch_size, world)
     total = tc.epochs * per_epoch if tc.max_steps is None else min(tc.max_steps, tc.epochs * per_epoch)
     warm = per_epoch
@@ -153,126 +148,44 @@ def train_autoencoder(
         frac = (step - warm) / max(1, total - warm)
         return tc.lr * 0.5 * (1 + np.cos(np.pi * min(frac, 1.0)))
 
-    result = TrainResult(encoder=enc, amp="bf16" if precision == "bf16" else "off")
-    result.untrained_val_ade = evaluate(enc, va)["ade"]
-    best_state = None
-    step, first_epoch, skip, partial = 0, 0, 0, (0.0, 0)
+    def set_rates(step: int) -> None:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step)
+
+    def loss(batch: training.Batch) -> tuple[Any, dict[str, float]]:
+        x = xy_tr[torch.from_numpy(batch.rows)].to(dev)
+        with batch.autocast():
+            pred = batch.net(x)
+        value, _ = reconstruction_loss(pred.float(), x)
+        return value, {}
+
+    def validate() -> dict[str, float]:
+        enc.invalidate_fingerprint()
+        ev = evaluate(enc, va)
+        return {"val_ade": ev["ade"], "val_fde": ev["fde"]}
+
     states = Path(run_dir) if run_dir is not None else None
     if states is None and checkpoint_dir is not None:
         states = Path(checkpoint_dir) / "train-state"
-    if resume:
-        st, first_epoch, skip = rt.resume_point(
-            states, device=dev, train_config=asdict(tc), allow_changes=resume_with_changes
-        )
-        rt.load_module_state(enc.encoder, st["encoder"], "the saved encoder")
-        rt.load_module_state(enc.decoder, st["decoder"], "the saved decoder")
-        opt.load_state_dict(st["optimizer"])
-        step = int(st["step"])
-        if skip:  # the loss so far of the epoch it continues
-            partial = (st["running"], int(st["seen"]))
-        best_state = st["best"]
-        result.history = list(st["history"])
-        result.best_epoch, result.best_val_ade = int(st["best_epoch"]), float(st["best_val_ade"])
-        result.untrained_val_ade = float(st["untrained_val_ade"])
-    t0 = time.perf_counter()
-    bar = tqdm(
-        total=total,
-        initial=step,
-        desc="train-encoder",
-        unit="step",
-        disable=bar_disable(progress and world.main),
-    )
-    stop = step >= total
-    pace = rt.Pace("train-encoder", total, done=step, epochs=tc.epochs - first_epoch, states=states,
-                   enabled=progress and world.main)  # fmt: skip
-
-    def state(epoch: int) -> dict[str, Any]:
-        return {
-            "encoder": enc.encoder.state_dict(),
-            "decoder": enc.decoder.state_dict(),
-            "optimizer": opt.state_dict(),
-            "step": step,
-            "epoch": epoch,
-            "best": best_state,
-            "best_epoch": result.best_epoch,
-            "best_val_ade": result.best_val_ade,
-            "untrained_val_ade": result.untrained_val_ade,
-            "history": result.history,
-            "train_config": asdict(tc),
-            "precision": precision,
-        }
-
-    ctl = rt.DeferredInterrupt(states is not None and world.size == 1).install()
-    try:
-        for epoch in range(first_epoch, tc.epochs):
-            if stop:
-                break
-            enc.encoder.train()
-            enc.decoder.train()
-            running, seen = partial if epoch == first_epoch else (0.0, 0)
-            batches = rt.epoch_batches(len(tr), tc.batch_size, epoch=epoch, seed=tc.seed, world=world)
-            for b, rows in enumerate(batches):
-                if epoch == first_epoch and b < skip:
-                    continue  # done before the interruption this run resumes from
-                x = xy_tr[torch.from_numpy(rows)].to(dev)
-                for g in opt.param_groups:
-                    g["lr"] = lr_at(step)
-                with rt.autocast(dev, precision):
-                    pred = net(x)
-                loss, _ = reconstruction_loss(pred.float(), x)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
-                opt.step()
-                step += 1
-                running += float(loss.detach()) * len(x)
-                seen += len(x)
-                bar.update(1)
-                pace.step()
-                bar.set_postfix(loss=f"{running / seen:.4f}", best_val_ade=f"{result.best_val_ade:.4f}")
-                if ctl.requested and states is not None:  # Ctrl-C: keep where we are, then stop
-                    where = {"batch": b + 1, "running": running, "seen": seen}
-                    rt.save_state(states / rt.interrupted_name(epoch), {**state(epoch), **where})
-                    raise KeyboardInterrupt
-                if step >= total or (
-                    tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds
-                ):
-                    stop = True
-                    break
-            enc.invalidate_fingerprint()
-            ev = evaluate(enc, va)
-            record = {
-                "epoch": epoch,
-                "steps": step,
-                "train_loss": rt.all_reduce_mean(running / max(seen, 1), dev),
-                "val_ade": ev["ade"],
-                "val_fde": ev["fde"],
-                "seconds": time.perf_counter() - t0,
-            }
-            result.history.append(record)
-            if ev["ade"] < result.best_val_ade:
-                result.best_val_ade, result.best_epoch = ev["ade"], epoch
-                best_state = {
-                    "encoder": {k: v.detach().clone() for k, v in enc.encoder.state_dict().items()},
-                    "decoder": {k: v.detach().clone() for k, v in enc.decoder.state_dict().items()},
-                }
-            if states is not None and world.main:
-                rt.save_state(states / f"epoch-{epoch:04d}", state(epoch))
-                rt.drop_interrupted(states)
-            if on_epoch_end is not None:
-                on_epoch_end(record)
-    except KeyboardInterrupt:
-        pace.interrupted(step)
-        raise
-    finally:
-        ctl.restore()
-    bar.close()
-    if best_state is not None:
-        enc.encoder.load_state_dict(best_state["encoder"])
-        enc.decoder.load_state_dict(best_state["decoder"])
+    stage = Stage(
+        name="train-encoder", module=model, optimizer=opt, loss=loss, evaluate=validate,
+        metric="val_ade", higher_is_better=False, n_train=len(tr), batch_size=tc.batch_size,
+        steps=total, seed=tc.seed, clip=tc.grad_clip, settings=asdict(tc), set_rates=set_rates,
+        max_seconds=tc.max_seconds,
+    )  # fmt: skip
+    fit = training.fit(stage, run, run_dir=states, resume=resume, resume_with_changes=resume_with_changes,
+                       progress=progress, on_epoch_end=on_epoch_end)  # fmt: skip
     enc.invalidate_fingerprint()
-    result.seconds = time.perf_counter() - t0
-    result.steps = step
+    result = TrainResult(
+        encoder=enc,
+        history=fit.history,
+        best_epoch=fit.best_epoch,
+        best_val_ade=fit.best,
+        untrained_val_ade=fit.initial,
+        seconds=fit.seconds,
+        steps=fit.steps,
+        amp="bf16" if precision == "bf16" else "off",
+    )
     if checkpoint_dir is not None and world.main:
         enc.save(
             checkpoint_dir,

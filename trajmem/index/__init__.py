@@ -2,7 +2,16 @@
 the torch indexes (:mod:`trajmem.index.registry` lists the specs). Every index keeps the
 :class:`Index` protocol: it proposes shortlists and the memory re-scores them canonically."""
 
-from .base import FlatParams, HNSWParams, Index, IVFParams, SearchParams, Shortlists
+from .base import (
+    Capabilities,
+    FlatParams,
+    HNSWParams,
+    Index,
+    IVFParams,
+    SearchParams,
+    Shortlists,
+    capabilities,
+)
 from .bench import IndexReport, bench_indexes, recall_at_k
 from .canonical import canonical_topk, rescore
 from .filters import RowFilter
@@ -11,6 +20,8 @@ from .registry import SPECS
 from .rounding import shortlist_slack
 
 __all__ = [
+    "Capabilities",
+    "capabilities",
     "Index",
     "SearchParams",
     "IVFParams",

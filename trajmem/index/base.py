@@ -17,6 +17,8 @@ from ..errors import ConfigError
 from .filters import RowFilter
 
 __all__ = [
+    "Capabilities",
+    "capabilities",
     "Index",
     "SearchParams",
     "FlatParams",
@@ -93,6 +95,42 @@ class Shortlists(list):
     likely: list[np.ndarray] | None = None
 
 
+@dataclass(frozen=True)
+class Capabilities:
+    """What an index promises (FAISS's ``is_trained``/``ntotal`` flags in spirit: read, never
+    guessed from a class name).
+
+    ``exact``: its shortlists always hold the exact top-K, so results equal the flat index's
+    (``False``: approximate, with a recall below 1 possible). ``persists``: it has a file form
+    (:meth:`~trajmem.TrajectoryMemory.save_index`; otherwise it is rebuilt). ``device``: where
+    it scores (``"cpu"``, ``"cuda:0"``). ``precision``: what its scan computes in before the
+    memory's canonical re-score (``"float32"``, ``"bfloat16"``, ``"quantized"``; results are
+    canonical float64 scores whatever it is). ``native``: that precision runs in the hardware's
+    own instructions (``False``: emulated, e.g. bf16 on a CPU without AVX-512 BF16 or AMX —
+    correct but slower than float32)."""
+
+    exact: bool
+    persists: bool
+    device: str = "cpu"
+    precision: str = "float32"
+    native: bool = True
+
+
+#: what an index that declares nothing is assumed to promise: nothing beyond the protocol
+UNDECLARED = Capabilities(exact=False, persists=False)
+
+
+def capabilities(index: object) -> Capabilities:
+    """``index.capabilities`` where it declares them (every built-in index does), else
+    :data:`UNDECLARED` (approximate, no file form: a user's index keeps working unchanged)."""
+    caps = getattr(index, "capabilities", None)
+    if caps is None:
+        return UNDECLARED
+    if not isinstance(caps, Capabilities):
+        raise ConfigError(f"{index!r}.capabilities must be a Capabilities, got {type(caps).__name__}")
+    return caps
+
+
 @runtime_checkable
 class Index(Protocol):
     """A structure that finds, for each query, a shortlist containing its exact top-K.
@@ -100,7 +138,8 @@ class Index(Protocol):
     ``params_type``: the :class:`SearchParams` class its searches take (``None``: none).
     ``shortlists(queries32 (B, d) float32 unit rows, k, row_filter=, params=)`` returns
     :class:`Shortlists` (``B`` int64 row arrays, each holding the top-``k`` after
-    ``row_filter``; ``likely`` optional)."""
+    ``row_filter``; ``likely`` optional). An index may also declare its
+    :class:`Capabilities` as ``capabilities`` (read through :func:`capabilities`)."""
 
     @property
     def name(self) -> str: ...

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError
-from .base import HNSWParams, IVFParams, SearchParams, Shortlists
+from .base import Capabilities, HNSWParams, IVFParams, SearchParams, Shortlists
 from .filters import RowFilter
 
 
@@ -63,6 +63,14 @@ class FaissIndex:
         for s in range(0, len(keys), ADD_ROWS):  # in chunks: the keys may be a memory map
             index.add(np.ascontiguousarray(keys[s : s + ADD_ROWS], dtype=np.float32))
         return cls(factory=factory, index=index, alpha=float(alpha))
+
+    @property
+    def capabilities(self) -> Capabilities:
+        """Never certified exact: even ``Flat`` returns a fixed ``ceil(α·K)`` rows by float32
+        score, with no slack for rows that float32 rounding moves across the K-th (the flat
+        index keeps those); quantizing factories (PQ, SQ, LSH) scan in reduced precision."""
+        quantized = any(t in self.factory for t in ("PQ", "SQ", "LSH", "RaBitQ"))
+        return Capabilities(exact=False, persists=True, precision="quantized" if quantized else "float32")
 
     @property
     def params_type(self) -> type[SearchParams]:

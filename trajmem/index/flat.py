@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, ShapeError
-from .base import FlatParams, SearchParams, Shortlists
+from .base import Capabilities, FlatParams, SearchParams, Shortlists
 from .canonical import canonical_topk
 from .filters import RowFilter
 from .rounding import shortlist_slack
@@ -122,6 +122,7 @@ class FlatIndex:
 
     name = "flat"
     params_type = FlatParams
+    capabilities = Capabilities(exact=True, persists=False)
 
     def __init__(self, keys: np.ndarray, *, chunk_rows: int | None = None) -> None:
         self.keys = keys

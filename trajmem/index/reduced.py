@@ -17,7 +17,7 @@ from typing import ClassVar
 import numpy as np
 
 from ..errors import ConfigError, InvalidKError
-from .base import SearchParams, Shortlists
+from .base import Capabilities, SearchParams, Shortlists
 from .bench import recall_at_k  # noqa: F401  (re-exported)
 from .filters import RowFilter
 
@@ -45,6 +45,8 @@ class ReducedIndex:
     tuning: tuple[dict, ...] = ()
     #: per-call parameters: ``alpha`` (the shortlist is ``ceil(alpha·K)`` rows)
     params_type: ClassVar[type[SearchParams]] = SearchParams
+    #: approximate: the shortlist is the best ``ceil(alpha·K)`` rows by projection (recall tuned)
+    capabilities: ClassVar[Capabilities] = Capabilities(exact=False, persists=True)
 
     def __repr__(self) -> str:
         return (

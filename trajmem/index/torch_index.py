@@ -44,7 +44,7 @@ import numpy as np
 
 from ..errors import ConfigError, InvalidKError
 from ..torch_runtime import resolve_device
-from .base import SearchParams, Shortlists
+from .base import Capabilities, SearchParams, Shortlists
 from .cpu import features as cpu_features
 from .filters import RowFilter
 from .rounding import float32_error_bound, float64_error_bound, shortlist_slack
@@ -92,6 +92,20 @@ class _TorchIndex:
         return (
             f"{type(self).__name__}({self.name!r}: {self.n:,} keys of {self.d:,} dims on "
             f"{self.device}, alpha {self.alpha:g})"
+        )
+
+    #: certified exact (float32, or bf16 with per-score error bounds), or approximate
+    exact = False
+
+    @property
+    def capabilities(self) -> Capabilities:
+        bf16 = getattr(self, "bf16", None)  # "cuda", "native" or "emulated" on bf16 indexes
+        return Capabilities(
+            exact=self.exact,
+            persists=False,
+            device=str(self.device),
+            precision="float32" if bf16 is None else "bfloat16",
+            native=bf16 != "emulated",
         )
 
     def shortlists(
@@ -147,6 +161,7 @@ class TorchFlatIndex(_TorchIndex):
 
     name = "torch"
     params_type = None
+    exact = True
 
     def __init__(self, keys: np.ndarray, *, device: str = "cpu") -> None:
         super().__init__(keys.shape[0], keys.shape[1], device)
@@ -209,6 +224,7 @@ class TorchBF16Index(_TorchIndex):
 
     name = "torch:bfloat16"
     _dim: int | None = None
+    exact = True  # the certified shortlist holds the true top-K
 
     def __init__(
         self, keys: np.ndarray, *, device: str = "cpu", alpha: float | None = None, seed: int = 42

@@ -4,7 +4,6 @@ validation kept (:func:`train_scorer`, :func:`train_gate`), on any device, and i
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -12,11 +11,11 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 from trajmem import torch_runtime as rt
+from trajmem import training
 from trajmem.errors import ConfigError
-from trajmem.util import bar_disable
+from trajmem.training import Stage, TrainRun
 
 from .losses import failures, gate_loss, scorer_loss
 from .models import FeasibilityGate, SceneScorer, ScorerConfig, SelectionContext
@@ -126,13 +125,14 @@ class SelectionData:
         return len(self.traj)
 
 
-def candidate_subset(tc: SelectionTrainConfig, k: int, gen: torch.Generator) -> torch.Tensor | None:
-    """The candidates one training step sees (``tc.set_size``), or ``None`` for all ``k``."""
+def candidate_subset(tc: SelectionTrainConfig, k: int, rng: np.random.Generator) -> torch.Tensor | None:
+    """The candidates ``(m,)`` int64, sorted, one training step sees (``tc.set_size``), drawn
+    from the step's ``rng``; ``None`` for all ``k``."""
     if tc.set_size is None:
         return None
     lo, hi = min(tc.set_size[0], k), min(tc.set_size[1], k)
-    m = int(torch.randint(lo, hi + 1, (1,), generator=gen))
-    return torch.randperm(k, generator=gen)[:m].sort().values
+    m = int(rng.integers(lo, hi + 1))
+    return torch.as_tensor(np.sort(rng.permutation(k)[:m]), dtype=torch.int64)
 
 
 @torch.no_grad()
@@ -155,11 +155,9 @@ def train_scorer(
     """Train the scorer on ``device``; the state of best validation selected PDMS is kept.
     ``run_dir``: a training state per epoch (and on Ctrl-C); ``resume=True`` continues from the
     newest exactly."""
-    torch.manual_seed(tc.seed)
-    dev = rt.resolve_device(device)
-    rt.init_distributed(dev)
+    run = TrainRun.start(device, seed=tc.seed)
+    dev = run.device
     model = SceneScorer(cfg).to(dev)
-    net = rt.wrap_ddp(model, dev)
     ego = list(model.ego_adapter.parameters())
     ego_ids = {id(p) for p in ego}
     lr, ego_lr = tc.rates(0)
@@ -172,130 +170,63 @@ def train_scorer(
     )
     val_d, train_d = val.to(dev), train.to(dev)
 
-    def evaluate() -> float:
+    def evaluate() -> dict[str, float]:
         model.eval()
         with torch.no_grad():
             logits, _ = model(val_d.traj, val_d.ctx(slice(None)), val_d.prior)
-        return selected_pdms(torch.sigmoid(logits[..., -1]).cpu().numpy(), val_d.labels["pdms"].cpu().numpy())
+        pdms = selected_pdms(torch.sigmoid(logits[..., -1]).cpu().numpy(), val_d.labels["pdms"].cpu().numpy())
+        return {"val_selected_pdms": pdms}
 
-    gen = torch.Generator().manual_seed(tc.seed)
+    def loss(b: training.Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        idx = torch.as_tensor(b.rows, device=dev)
+        cand = candidate_subset(tc, train_d.traj.shape[1], b.rng)
+        traj, ctx, prior, labels = train_d.batch(idx, None if cand is None else cand.to(dev))
+        logits, _ = b.net(traj, ctx, prior)
+        return scorer_loss(logits, labels)[0], {}
 
-    def batch_loss(idx: torch.Tensor) -> torch.Tensor:
-        cand = candidate_subset(tc, train_d.traj.shape[1], gen)
-        traj, ctx, prior, labels = train_d.batch(idx, None if cand is None else cand.to(idx.device))
-        logits, _ = net(traj, ctx, prior)
-        return scorer_loss(logits, labels)[0]
-
-    def schedule(phase: int) -> None:
-        for g, rate in zip(opt.param_groups, tc.rates(phase)):
-            g["lr"] = rate
-
-    fit = _fit(model, list(model.parameters()), opt, batch_loss, evaluate, len(train), tc, "train-scorer",
-               progress, schedule, dev, None if run_dir is None else Path(run_dir), resume)  # fmt: skip
+    fit = training.fit(
+        _selection_stage("train-scorer", model, opt, loss, evaluate, "val_selected_pdms", len(train), tc),
+        run, run_dir=run_dir, resume=resume, progress=progress,
+    )  # fmt: skip
     model.to("cpu")
     return model, {
-        "val_selected_pdms": fit["best"],
-        "initial": fit["initial"],
-        "best_step": fit["best_step"],
-        "steps": fit["steps"],
-        "seconds": fit["seconds"],
+        "val_selected_pdms": fit.best,
+        "initial": fit.initial,
+        "best_step": fit.best_step,
+        "steps": fit.steps,
+        "seconds": fit.seconds,
         "device": str(dev),
         **asdict(tc),
     }
 
 
-def _fit(
+def _selection_stage(
+    name: str,
     module: nn.Module,
-    params: list,
     opt: Any,
-    batch_loss: Any,
+    loss: Any,
     evaluate: Any,
+    metric: str,
     n_train: int,
     tc: SelectionTrainConfig,
-    desc: str,
-    progress: bool,
-    schedule: Any,
-    device: Any,
-    run_dir: Path | None = None,
-    resume: bool = False,
-) -> dict[str, Any]:
-    """The loop both selection models share: epochs of seeded batches in two phases (or
-    ``tc.steps`` in all), clipping, validation every epoch (or ``eval_every`` steps), and the
-    state of best validation restored at the end. With ``run_dir`` a training state after every
-    epoch (and, on a first Ctrl-C, of the step reached); ``resume`` continues from the newest
-    one exactly."""
-    world = rt.current_world()  # under torchrun: every process its share of each epoch
+) -> Stage:
+    """What both selection models give the loop: epochs (or ``tc.steps``) in two phases whose
+    rates ``tc.rates(phase)`` are set on the optimizer's groups in order, clipping, validation
+    every epoch (or ``eval_every`` steps), the state of best validation kept."""
+    world = rt.current_world()
     per_epoch = rt.steps_per_epoch(n_train, tc.batch_size, world)
-    n_epochs = sum(tc.epochs)
-    total = tc.steps if tc.steps is not None else n_epochs * per_epoch
-    frac = tc.epochs[0] / n_epochs
-    eval_every = tc.eval_every or per_epoch
-    step, epoch, skip = 0, 0, 0
-    if resume:
-        st, epoch, skip = rt.resume_point(run_dir, device=device, train_config=asdict(tc))
-        rt.load_module_state(module, st["model"], f"the saved {desc} model")
-        opt.load_state_dict(st["optimizer"])
-        step = int(st["step"])
-        best, init = float(st["best"]), float(st["initial"])
-        best_step, best_state = int(st["best_step"]), st["best_state"]
-    else:
-        best = init = evaluate()
-        best_state, best_step = {k: v.clone() for k, v in module.state_dict().items()}, 0
+    total = tc.steps if tc.steps is not None else sum(tc.epochs) * per_epoch
+    frac = tc.epochs[0] / sum(tc.epochs)
 
-    def state(at_epoch: int) -> dict[str, Any]:
-        return {"model": module.state_dict(), "optimizer": opt.state_dict(), "step": step, "epoch": at_epoch,
-                "best": best, "initial": init, "best_step": best_step, "best_state": best_state,
-                "train_config": asdict(tc)}  # fmt: skip
+    def set_rates(step: int) -> None:
+        for g, rate in zip(opt.param_groups, tc.rates(two_phase(step, total, frac))):
+            g["lr"] = rate
 
-    t0 = time.perf_counter()
-    bar = tqdm(total=total, initial=step, desc=desc, disable=bar_disable(progress and world.main))
-    pace = rt.Pace(desc, total, done=step, states=run_dir, enabled=progress and world.main)
-    ctl = rt.DeferredInterrupt(run_dir is not None and world.size == 1).install()
-    try:
-        while step < total:
-            batches = rt.epoch_batches(n_train, tc.batch_size, epoch=epoch, seed=tc.seed, world=world)
-            for b, rows in enumerate(batches):
-                if b < skip:
-                    continue  # done before the interruption this run resumes from
-                schedule(two_phase(step, total, frac))
-                module.train()
-                loss = batch_loss(torch.as_tensor(rows, device=device))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, tc.clip)
-                opt.step()
-                step += 1
-                bar.update(1)
-                pace.step()
-                if step % eval_every == 0 or step == total:
-                    v = evaluate()
-                    if v > best:
-                        best, best_step = v, step
-                        best_state = {k: t.clone() for k, t in module.state_dict().items()}
-                if ctl.requested and run_dir is not None:  # Ctrl-C: keep where we are, then stop
-                    rt.save_state(run_dir / rt.interrupted_name(epoch), {**state(epoch), "batch": b + 1})
-                    raise KeyboardInterrupt
-                if step >= total:
-                    break
-            skip = 0
-            if run_dir is not None and world.main:
-                rt.save_state(run_dir / f"epoch-{epoch:04d}", state(epoch))
-                rt.drop_interrupted(run_dir)
-            epoch += 1
-    except KeyboardInterrupt:
-        pace.interrupted(step)
-        raise
-    finally:
-        ctl.restore()
-    bar.close()
-    module.load_state_dict(best_state)
-    return {
-        "best": best,
-        "initial": init,
-        "best_step": best_step,
-        "steps": step,
-        "seconds": time.perf_counter() - t0,
-    }
+    return Stage(
+        name=name, module=module, optimizer=opt, loss=loss, evaluate=evaluate, metric=metric, n_train=n_train,
+        batch_size=tc.batch_size, steps=total, seed=tc.seed, clip=tc.clip, settings=asdict(tc),
+        eval_every=tc.eval_every, set_rates=set_rates,
+    )  # fmt: skip
 
 
 def train_gate(
@@ -334,52 +265,48 @@ def train_gate(
         raise ConfigError(f"pos_weight must be a positive number, got {pos_weight!r}")
     if not (isinstance(tau, (int, float)) and 0.0 <= tau <= 1.0):
         raise ConfigError(f"tau must be a probability in [0, 1], got {tau!r}")
-    torch.manual_seed(tc.seed)
-    dev = rt.resolve_device(device)
-    rt.init_distributed(dev)
+    run = TrainRun.start(device, seed=tc.seed)
+    dev = run.device
     scorer.to(dev)
     gate = FeasibilityGate(scorer, across_candidates=across_candidates).to(dev)
-    net = rt.wrap_ddp(gate, dev)
     params = [p for p in gate.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tc.rates(0)[0], weight_decay=tc.weight_decay)
     val_d, train_d = val.to(dev), train.to(dev)
     fv = failures(val_d.labels, target).cpu().numpy()
+    metric = "val_recall_plus_specificity" if select == "tau" else "val_neg_log_loss"
 
-    def evaluate() -> float:
+    def evaluate() -> dict[str, float]:
         gate.eval()
         with torch.no_grad():
             logits = gate(val_d.traj, val_d.ctx(slice(None)), val_d.prior)
             if select == "log_loss":
                 target_v = torch.as_tensor(fv, dtype=logits.dtype, device=logits.device)
-                return -float(torch.nn.functional.binary_cross_entropy_with_logits(logits, target_v))
+                bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, target_v)
+                return {metric: -float(bce)}
             p = torch.sigmoid(logits).cpu().numpy()
         rejected = p > tau
         recall = (rejected & (fv > 0)).sum() / max(1, (fv > 0).sum())
         specificity = (~rejected & (fv == 0)).sum() / max(1, (fv == 0).sum())
-        return float(recall + specificity)
+        return {metric: float(recall + specificity)}
 
-    gen = torch.Generator().manual_seed(tc.seed)
+    def loss(b: training.Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        idx = torch.as_tensor(b.rows, device=dev)
+        cand = candidate_subset(tc, train_d.traj.shape[1], b.rng)
+        traj, ctx, prior, labels = train_d.batch(idx, None if cand is None else cand.to(dev))
+        value = gate_loss(b.net(traj, ctx, prior), failures(labels, target), pos_weight=float(pos_weight))[0]
+        return value, {}
 
-    def batch_loss(idx: torch.Tensor) -> torch.Tensor:
-        cand = candidate_subset(tc, train_d.traj.shape[1], gen)
-        traj, ctx, prior, labels = train_d.batch(idx, None if cand is None else cand.to(idx.device))
-        return gate_loss(net(traj, ctx, prior), failures(labels, target), pos_weight=float(pos_weight))[0]
-
-    def schedule(phase: int) -> None:
-        for g in opt.param_groups:
-            g["lr"] = tc.rates(phase)[0]
-
-    fit = _fit(gate, params, opt, batch_loss, evaluate, len(train), tc, "train-gate", progress, schedule, dev,
-               None if run_dir is None else Path(run_dir), resume)  # fmt: skip
+    fit = training.fit(_selection_stage("train-gate", gate, opt, loss, evaluate, metric, len(train), tc), run,
+                       run_dir=run_dir, resume=resume, progress=progress)  # fmt: skip
     gate.to("cpu")
     scorer.to("cpu")
     return gate, {
-        ("val_recall_plus_specificity" if select == "tau" else "val_neg_log_loss"): fit["best"],
+        metric: fit.best,
         "pos_weight": float(pos_weight),
         "select": select,
-        "best_step": fit["best_step"],
-        "steps": fit["steps"],
-        "seconds": fit["seconds"],
+        "best_step": fit.best_step,
+        "steps": fit.steps,
+        "seconds": fit.seconds,
         "target": target,
         "across_candidates": bool(across_candidates),
         "device": str(dev),
