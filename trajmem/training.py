@@ -41,7 +41,29 @@ import numpy as np
 
 from . import torch_runtime as rt
 from ._progress import bar_disable
-from .errors import ConfigError
+from .errors import CheckpointError, ConfigError
+
+#: what every training state of this loop holds
+STATE_FIELDS = (
+    "model", "optimizer", "step", "epoch", "best_state", "best", "initial", "best_step", "best_epoch",
+    "history", "step_losses", "running", "seen", "stage", "train_config",
+)  # fmt: skip
+
+
+def _check_schema(st: dict[str, Any], name: str, where: Path | None) -> None:
+    """A state this loop can continue: its fields, and written by the same stage."""
+    missing = [k for k in STATE_FIELDS if k not in st]
+    if missing:
+        raise CheckpointError(
+            f"the training state in {str(where)!r} was not written by this training loop (it lacks "
+            f"{', '.join(missing)}; states of trajmem 0.1 do not resume): finish that run with the "
+            "version that started it, or train again without resume"
+        )
+    if st["stage"] != name:
+        raise CheckpointError(
+            f"the training state in {str(where)!r} is one of {st['stage']!r}, not of {name!r}: "
+            "resume each stage from its own run directory"
+        )
 
 
 @dataclass(frozen=True)
@@ -195,6 +217,7 @@ def fit(
             states, device=dev, train_config=stage.settings, allow_changes=resume_with_changes,
             free=stage.resume_free,
         )  # fmt: skip
+        _check_schema(st, stage.name, states)
         rt.load_module_state(module, st["model"], f"the saved {stage.name} model")
         opt.load_state_dict(st["optimizer"])
         step = int(st["step"])

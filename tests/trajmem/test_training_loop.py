@@ -12,7 +12,7 @@ import pytest
 torch = pytest.importorskip("torch", reason="training needs the torch extra")
 
 from trajmem import torch_runtime as rt  # noqa: E402
-from trajmem.errors import ConfigError  # noqa: E402
+from trajmem.errors import CheckpointError, ConfigError  # noqa: E402
 from trajmem.training import Stage, TrainRun, fit  # noqa: E402
 
 X = np.random.default_rng(42).normal(size=(48, 6)).astype(np.float32)
@@ -95,3 +95,18 @@ def test_a_non_finite_loss_is_an_error_naming_the_step():
         fit(_stage(run, scale=float("nan")), run, progress=False)
     with pytest.raises(ConfigError, match="keep must be"):
         _stage(run, keep="first")
+
+
+def test_a_resume_over_a_state_of_another_loop_or_stage_is_refused_by_name(tmp_path):
+    run = TrainRun.start("cpu", seed=42)
+    fit(_stage(run), run, run_dir=tmp_path / "a", progress=False)
+    other = _stage(run)
+    other.name = "train-other"
+    with pytest.raises(CheckpointError, match="is one of 'train-toy', not of 'train-other'"):
+        fit(other, run, run_dir=tmp_path / "a", resume=True, progress=False)
+    model = torch.nn.Linear(2, 1)
+    opt = torch.optim.AdamW(model.parameters())
+    old = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": 3, "epoch": 0, "best": None}
+    rt.save_state(tmp_path / "old" / "epoch-0000", {**old, "train_config": {"lr": 1e-2, "batch_size": 8}})
+    with pytest.raises(CheckpointError, match="not written by this training loop.*best_state"):
+        fit(_stage(run), run, run_dir=tmp_path / "old", resume=True, progress=False)
