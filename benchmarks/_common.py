@@ -114,3 +114,13 @@ def write_json(name: str, payload: dict, out: str | None = None) -> Path:
     path.write_text(json.dumps(payload, indent=2, default=float))
     print(f"wrote {path}")
     return path
+
+
+def vendor_on_path(vendor: Path) -> None:
+    """NAVSIM's and nuPlan-devkit's sources (``../shared/vendor``; not on the registries) on the
+    import path, appended so that nothing installed is shadowed (the vendor README's way)."""
+    import sys
+
+    for sub in ("navsim", "nuplan-devkit"):
+        if (vendor / sub).is_dir() and str(vendor / sub) not in sys.path:
+            sys.path.append(str(vendor / sub))

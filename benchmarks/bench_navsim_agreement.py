@@ -25,19 +25,13 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from _common import RESULTS, print_table, write_json  # the script folder is on sys.path
+from _common import RESULTS, print_table, vendor_on_path, write_json  # the script folder is on sys.path
 
 ROOT = Path(__file__).resolve().parents[1].parent / "shared"
 DATA = ROOT / "data"
 VENDOR = ROOT / "vendor"
 BINARY = ("nc", "dac", "ddc", "tlc", "ttc", "lk", "c", "hc")
 CONTINUOUS = ("ep", "pdms", "epdms")
-
-
-def _vendor_path(vendor: Path) -> None:
-    for sub in ("navsim", "nuplan-devkit"):
-        if str(vendor / sub) not in sys.path:
-            sys.path.append(str(vendor / sub))
 
 
 def intent_producer(data: Path, steps: int):
@@ -77,7 +71,7 @@ def intent_producer(data: Path, steps: int):
 def label_scene(job: tuple) -> dict:
     """Both evaluators on every listed time of one scene (run in a worker process)."""
     data, vendor, name, times, cand_ids, trajectories = job
-    _vendor_path(vendor)
+    vendor_on_path(vendor)
     from trajmem_models.labels import PDMEvaluator, load_scene
     from trajmem_models.labels.navsim_scorer import NavsimScorer
 

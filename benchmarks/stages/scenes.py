@@ -1,0 +1,136 @@
+"""Scenes by split, their windows, labels from worker processes, and the memory's encoder: what
+the simulated-scene benchmarks share."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import trajmem
+
+#: the built-in evaluator's fields every benchmark row reports
+SUB = ("nc", "dac", "ttc", "c", "ep", "pdms")
+
+# -- labelling in worker processes ------------------------------------------------------------
+_SCENES: dict = {}
+_PATHS: dict[str, str] = {}
+
+
+def _init_worker(paths: dict[str, str]) -> None:
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    _PATHS.update(paths)
+
+
+def _label_job(job: tuple[str, np.ndarray, np.ndarray]) -> dict:
+    from trajmem_models.labels import PDMEvaluator, load_scene
+
+    name, times, cands = job
+    if name not in _SCENES:
+        _SCENES.clear()  # one scene at a time per worker: memory stays flat
+        _SCENES[name] = load_scene(_PATHS[name])
+    sc = _SCENES[name]
+    ev = PDMEvaluator([sc])
+    labs = [ev.label_one(sc, int(t), cands[i]) for i, t in enumerate(times)]
+    return {
+        "labels": {f: np.stack([x[f] for x in labs]) for f in SUB},
+        "human": {f: np.array([x["_human"][f] for x in labs]) for f in SUB},
+    }
+
+
+class Labeller:
+    """The built-in evaluator over a pool of processes; counts candidates and seconds.
+    ``labeller([(scene name, times (n,), candidates (n, K, 8, 3)), ...])`` → per job
+    ``{"labels": {field: (n, K)}, "human": {field: (n,)}}``."""
+
+    def __init__(self, paths: dict[str, str], workers: int) -> None:
+        self.pool = ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(paths,))
+        self.n, self.seconds = 0, 0.0
+
+    def __call__(self, jobs: list[tuple[str, np.ndarray, np.ndarray]]) -> list[dict]:
+        t0 = time.perf_counter()
+        out = list(self.pool.map(_label_job, jobs, chunksize=4))
+        self.seconds += time.perf_counter() - t0
+        self.n += sum(int(np.prod(c.shape[:2])) for _, _, c in jobs)
+        return out
+
+    def close(self) -> None:
+        self.pool.shutdown(cancel_futures=True)
+
+
+# -- scenes -----------------------------------------------------------------------------------
+def _gen(job: tuple[str, list[int], float]) -> list[str]:
+    from trajmem_models.sim import generate_scenes
+
+    env, seeds, duration = job
+    return [str(generate_scenes(env, 1, seed=s, duration_s=duration, progress=False)[0]) for s in seeds]
+
+
+def make_splits(
+    seeds: dict[tuple[str, str], list[int]], splits: tuple[str, ...], duration: float, workers: int
+) -> tuple[dict[str, list], dict[str, str]]:
+    """The scenes of every ``(env, split)`` seed list (made in ``workers`` processes, cached in
+    ``$TRAJMEM_CACHE/sim``): ``({split: [Scene, ...]}, {scene name: path})``."""
+    from trajmem_models.labels import load_scene
+
+    envs = sorted({env for env, _ in seeds})
+    jobs = [
+        (env, seeds[(env, w)][i::workers], duration) for env in envs for w in splits for i in range(workers)
+    ]
+    with ProcessPoolExecutor(workers) as pool:
+        paths = [p for part in pool.map(_gen, jobs) for p in part]
+    scenes = {sc.name: sc for sc in map(load_scene, paths)}
+    split = {w: [scenes[f"{env}-{s:06d}"] for env in envs for s in seeds[(env, w)]] for w in splits}
+    return split, {sc.name: p for sc, p in zip(scenes.values(), paths)}
+
+
+def windows(scene_list: list, stride: int) -> list[tuple[Any, np.ndarray, Any]]:
+    """``(scene, times, SceneWindows)`` of every ``stride``-th eligible time of each scene that
+    has one."""
+    from trajmem_models.labels.job import SceneWindows
+
+    return [(sc, t, SceneWindows(sc, t)) for sc in scene_list if len(t := sc.eligible_times()[::stride])]
+
+
+# -- the memory's encoder ---------------------------------------------------------------------
+def memory_encoder(a: Any, tr_w: list, directory: Path) -> tuple[Any, dict]:
+    """The memory's trajectory encoder: Fourier keys (``a.keys == "fourier"``), or a small
+    Stage-1 encoder trained on the training scenes' futures (a twentieth of the scenes
+    validates; dropout 0, lr 2e-3, batch 256, float32: the recipe of benchmarks/README's best
+    small encoder; ``a.stage1_epochs`` epochs), reused from ``directory`` when it was trained
+    with the same recipe on the same scenes. Returns ``(encoder, training info)``."""
+    from trajmem.encoders import TrainConfig, TrajectoryEncoder, TrajectoryEncoderConfig, train_autoencoder
+
+    if a.keys == "fourier":
+        return trajmem.encoders.FourierEncoder(), {"keys": "fourier"}
+    names = [sc.name for sc, _, _ in tr_w]
+    held = {n for i, n in enumerate(sorted(names)) if i % 20 == 0}
+    tr = np.concatenate([w.future for sc, _, w in tr_w if sc.name not in held])
+    va = np.concatenate([w.future for sc, _, w in tr_w if sc.name in held])
+    cfg = TrajectoryEncoderConfig.small(dropout=0.0)
+    tc = TrainConfig(epochs=a.stage1_epochs, lr=2e-3, batch_size=256, amp="off")
+    recipe = {
+        "config": cfg.to_json(),
+        "train": {k: getattr(tc, k) for k in ("epochs", "lr", "batch_size", "seed")},
+        "scenes": hashlib.sha256("\n".join(names).encode()).hexdigest()[:16],
+        "n_train": len(tr),
+    }
+    meta = directory / "config.json"
+    if meta.exists() and json.loads(meta.read_text()).get("training", {}).get("recipe") == recipe:
+        print(f"stage 1: reusing {directory}", flush=True)
+        return TrajectoryEncoder.load(directory), json.loads(meta.read_text())["training"]
+    r = train_autoencoder(tr, va, config=cfg, train_config=tc, progress=True)
+    info = {**r.summary(), "recipe": recipe}
+    r.encoder.save(directory, extra={"training": info})
+    print(
+        f"stage 1: val ADE {r.untrained_val_ade:.2f} -> {r.best_val_ade:.3f} m in {r.seconds:.0f} s",
+        flush=True,
+    )
+    return r.encoder, info
