@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from .encoders.portable import encoder_from_spec, encoder_spec
 from .errors import (
     ConfigError,
     FingerprintMismatchError,
@@ -50,73 +51,14 @@ from .index.filters import check_exclusion_values
 from .memory import PaddedResult, TrajectoryMemory
 from .query import Query
 from .result import SearchResult
-from .storage import atomic, inspect
-from .storage.fsspec_store import filesystem, is_url, put
+from .storage import inspect
+from .storage.fsspec_store import is_url
+from .storage.locations import exists, join, read_text, write_text_atomic
 from .storage.schema import MANIFEST, make_manifest, parse_manifest
-
-
-# -- the encoder as it travels to workers -----------------------------------------------------
-def encoder_spec(encoder: Any) -> dict[str, Any]:
-    """The encoder as plain data: its configuration and (for learned ones) its weights."""
-    weights = getattr(encoder, "encoder_weights", None)
-    return {
-        "config": encoder.config(),
-        "weights": None if weights is None else {k: np.asarray(v) for k, v in weights().items()},
-        "fingerprint": encoder.fingerprint,
-    }
-
-
-def encoder_from_spec(spec: dict[str, Any]) -> Any:
-    """Rebuild the encoder on a worker and check that it is the one the client meant."""
-    from .encoders import from_config
-
-    cfg = dict(spec["config"])
-    enc: Any
-    if spec.get("weights") is not None:
-        from .encoders.transformer import TrajectoryEncoder, TrajectoryEncoderConfig
-
-        model_cfg = {k: v for k, v in cfg.items() if k not in ("class", "version", "checkpoint")}
-        enc = TrajectoryEncoder.from_weights(TrajectoryEncoderConfig.from_json(model_cfg), spec["weights"])
-    else:
-        enc = from_config(cfg)
-    if enc.fingerprint != spec["fingerprint"]:
-        raise FingerprintMismatchError(
-            f"the encoder rebuilt on this worker has fingerprint {enc.fingerprint}, not the client's "
-            f"{spec['fingerprint']}: versions of trajmem or torch differ between client and worker"
-        )
-    return enc
 
 
 def _shard_name(i: int) -> str:
     return f"shard-{i:05d}.zarr"
-
-
-# -- locations: local paths or fsspec URLs ----------------------------------------------------
-def join(root: str | Path, name: str) -> str:
-    """``root/name`` for a local path or a URL."""
-    return f"{str(root).rstrip('/')}/{name}" if is_url(str(root)) else str(Path(root) / name)
-
-
-def exists(path: str | Path, storage_options: dict | None = None) -> bool:
-    if is_url(str(path)):
-        fs, p = filesystem(str(path), storage_options)
-        return bool(fs.exists(p))
-    return Path(path).exists()
-
-
-def _read_text(path: str, storage_options: dict | None) -> str:
-    if is_url(path):
-        fs, p = filesystem(path, storage_options)
-        return fs.cat_file(p).decode()
-    return Path(path).read_text()
-
-
-def _write_atomic(path: str, text: str, storage_options: dict | None) -> None:
-    """Put ``text`` at ``path`` so that a reader sees the old content or the new, never a part."""
-    if is_url(path):
-        put(path, text.encode(), storage_options)
-        return
-    atomic.write_text(path, text)
 
 
 def is_sharded(root: str | Path, storage_options: dict | None = None) -> bool:
@@ -204,7 +146,7 @@ def build_shard(
     if exists(out, storage_options) and exists(_provenance_path(out), storage_options):
         try:
             info = inspect(out, storage_options=storage_options)
-            had = json.loads(_read_text(_provenance_path(out), storage_options))
+            had = json.loads(read_text(_provenance_path(out), storage_options))
             if had == prov and info.n == stop - start and info.fingerprint == spec["fingerprint"]:
                 return record | {"n": info.n, "skipped": True}
         except Exception:  # noqa: BLE001 - a damaged or foreign shard is rebuilt below
@@ -215,7 +157,7 @@ def build_shard(
     )
     # atomic: no shard or a complete one; a stale shard of this root is replaced on purpose
     mem.save(out, storage_options=storage_options, overwrite=True)
-    _write_atomic(_provenance_path(out), json.dumps(prov, indent=1), storage_options)
+    write_text_atomic(_provenance_path(out), json.dumps(prov, indent=1), storage_options)
     return record | {"n": stop - start, "skipped": False}
 
 
@@ -297,7 +239,7 @@ def build_sharded(
         shards=results,
     )
     # written last: the memory exists from this instant
-    _write_atomic(join(root, MANIFEST), json.dumps(manifest, indent=1), storage_options)
+    write_text_atomic(join(root, MANIFEST), json.dumps(manifest, indent=1), storage_options)
     built = sum(not r["skipped"] for r in results)
     return BuildReport(shards=len(results), built=built, skipped=len(results) - built, rows=n)
 
@@ -392,7 +334,7 @@ def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None
 
 def _pointer_of(path: str, storage_options: dict | None) -> str:
     """The shard's root ``zarr.json`` (names the current version and its sequence number)."""
-    return _read_text(join(path, "zarr.json"), storage_options)
+    return read_text(join(path, "zarr.json"), storage_options)
 
 
 def add_shard_index(
@@ -537,7 +479,7 @@ class ShardedMemory:
                 f"{root!r} has no {MANIFEST}: it is not a sharded memory, or its build did not "
                 "finish (run the build again: it resumes where it stopped)"
             )
-        manifest = parse_manifest(_read_text(mpath, storage_options), repr(mpath))
+        manifest = parse_manifest(read_text(mpath, storage_options), repr(mpath))
         for s in manifest["shards"]:
             if not exists(join(root, s["path"]), storage_options):
                 raise StorageError(f"shard {s['path']} named by {mpath!r} is missing")

@@ -30,7 +30,9 @@ from .common import (
 def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
     import zarr
 
-    from ..sharded import build_sharded, exists, is_url, join
+    from ..sharded import build_sharded
+    from ..storage.fsspec_store import is_url
+    from ..storage.locations import exists, join
 
     root = args.output  # a directory or an fsspec URL
     if not is_url(root):
@@ -246,8 +248,9 @@ def _info_sharded(args: Any) -> int:
     """``info`` of a sharded memory: its manifest and shard 0's header (no keys are read)."""
     from ..index.cpu import summary as cpu_summary
     from ..index.kernels import status as kernel_status
-    from ..sharded import ShardedMemory, join
+    from ..sharded import ShardedMemory
     from ..storage import inspect
+    from ..storage.locations import join
 
     sm = ShardedMemory.open(args.path)
     first = inspect(join(sm.root, sm.shards[0]["path"])) if sm.shards else None
