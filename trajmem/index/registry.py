@@ -8,9 +8,10 @@ spec                      index                                             buil
                                                                             ``target_recall`` …
 ``"faiss:<factory>"``     any FAISS factory string (:class:`FaissIndex`)    ``alpha``
 ``"torch"``               float32 on a torch device (exact)                 ``device``
-``"torch:bfloat16"``      centred bf16 keys, certified shortlist            ``device``, ``alpha``
+``"torch:bfloat16"``      centred bf16 keys, certified shortlist            ``device``, ``alpha``,
+                                                                            ``precision``
 ``"torch:bfloat16-pca"``  bf16 coordinates in a principal basis             ``dim``, ``device``,
-                                                                            ``alpha``
+                                                                            ``alpha``, ``precision``
 ``"torch:reduced"``       a reduced index's projected keys on a device      ``device`` and the
                                                                             reduced parameters
 ========================  ================================================  =====================

@@ -99,14 +99,7 @@ class _TorchIndex:
 
     @property
     def capabilities(self) -> Capabilities:
-        bf16 = getattr(self, "bf16", None)  # "cuda", "native" or "emulated" on bf16 indexes
-        return Capabilities(
-            exact=self.exact,
-            persists=False,
-            device=str(self.device),
-            precision="float32" if bf16 is None else "bfloat16",
-            native=bf16 != "emulated",
-        )
+        return Capabilities(exact=self.exact, persists=False, device=str(self.device))
 
     def shortlists(
         self,
@@ -227,26 +220,30 @@ class TorchBF16Index(_TorchIndex):
     exact = True  # the certified shortlist holds the true top-K
 
     def __init__(
-        self, keys: np.ndarray, *, device: str = "cpu", alpha: float | None = None, seed: int = 42
+        self,
+        keys: np.ndarray,
+        *,
+        device: str = "cpu",
+        alpha: float | None = None,
+        seed: int = 42,
+        precision: str = "auto",
     ) -> None:
         super().__init__(keys.shape[0], keys.shape[1], device)
         a = _as_alpha(alpha)
         self.alpha = 1.0 if a is None else a
         self.bf16 = "cuda" if self.device.type == "cuda" else str(cpu_features()["bf16"])
-        if self.bf16 == "emulated":
-            import warnings
-
-            warnings.warn(
-                f"{self.name!r} on a CPU without bf16 instructions (no AMX, no AVX-512 BF16): torch "
-                "emulates bf16 here, several times slower than the float32 indexes ('flat', 'torch', "
-                "'reduced'); use one of those on this machine",
-                PerformanceWarning,
-                stacklevel=3,
-            )
+        self.precision = _scan_precision(precision, self.bf16, self.name)
+        self._dtype = getattr(self.torch, self.precision)
+        self._unit, self._rel = _UNIT[self.precision], _REL[self.precision]
         self._build_bf16(keys, self._dim, seed)
 
     def __repr__(self) -> str:
-        return super().__repr__()[:-1] + f", bf16 {self.bf16})"
+        return super().__repr__()[:-1] + f", scan {self.precision}, bf16 {self.bf16})"
+
+    @property
+    def capabilities(self) -> Capabilities:
+        return Capabilities(exact=True, persists=False, device=str(self.device), precision=self.precision,
+                            native=self.precision == "float32" or self.bf16 != "emulated")  # fmt: skip
 
     def _build_bf16(self, keys: np.ndarray, dim: int | None, seed: int) -> None:
         """The bf16 scan: centred keys ``k − μ`` ``(N, d)``, or with ``dim`` their coordinates
@@ -262,7 +259,7 @@ class TorchBF16Index(_TorchIndex):
             self.basis = torch.as_tensor(_pca_basis(keys, mean, int(dim), seed), device=self.device)
         width = self.d if dim is None else int(dim)
         self._width = width
-        scan = torch.zeros((self.n, width + _PAD), dtype=torch.bfloat16, device=self.device)
+        scan = torch.zeros((self.n, width + _PAD), dtype=self._dtype, device=self.device)
         var = torch.zeros(width, dtype=torch.float64, device=self.device)
         norms = torch.empty(self.n, dtype=torch.float32, device=self.device)
         resid: Any = (
@@ -273,13 +270,13 @@ class TorchBF16Index(_TorchIndex):
             blk = torch.as_tensor(np.asarray(keys[s : s + 4096]), device=self.device)
             if self.basis is None:
                 var += ((blk.double() - mean64) ** 2).sum(0)
-                b16 = (blk - self.mean).to(torch.bfloat16)
+                b16 = (blk - self.mean).to(self._dtype)
             else:
                 c = blk.double() - mean64
                 z = c @ self.basis
                 var += (z * z).sum(0)
                 resid[s : s + len(z)] = _residual_norm(c, z)
-                b16 = z.to(torch.bfloat16)
+                b16 = z.to(self._dtype)
             scan[s : s + len(b16), :width] = b16
             norms[s : s + len(b16)] = torch.linalg.vector_norm(b16.float(), dim=1)
         scan[:, width] = 1.0
@@ -298,11 +295,11 @@ class TorchBF16Index(_TorchIndex):
         m = int(min(self.n, np.ceil(alpha * k)))
         scores, cutoff, err = self._bf16_scores(qq, k, m)
         if row_filter is None:
-            return list(_top_above(scores, cutoff, m, err, (self._norms, self._resid), k))
+            return list(_top_above(scores, cutoff, m, err, (self._norms, self._resid), k, self._rel))
         # with exclusions: the same certificate over whole rows
         scores = self._filtered(scores, k, row_filter, s)
         e = _row_err(err, self._norms, self._resid)
-        keep = _kept(scores, e, k, m)[0] & torch.isfinite(scores)
+        keep = _kept(scores, e, k, m, self._rel)[0] & torch.isfinite(scores)
         return [(torch.nonzero(row)[:, 0], None) for row in keep]
 
     def _bf16_scores(self, qq, k: int, m: int):
@@ -324,8 +321,8 @@ class TorchBF16Index(_TorchIndex):
             q64 = qq.double()
             proj = q64 @ self.basis
             resid = (_residual_norm(q64, proj) * (1 + 1e-6)).float() * (1 + 2.0**-23)
-        qb = torch.zeros((len(qq), w + _PAD), dtype=torch.bfloat16, device=self.device)
-        qb[:, :w] = proj.to(torch.bfloat16)
+        qb = torch.zeros((len(qq), w + _PAD), dtype=self._dtype, device=self.device)
+        qb[:, :w] = proj.to(self._dtype)
         est = (qb @ self._sample_scan.T).float()  # (b, S): centred scores of a seeded sample
         n_s = est.shape[1]
 
@@ -334,7 +331,7 @@ class TorchBF16Index(_TorchIndex):
 
         srt = torch.topk(est, rank(4 * m) + 1, dim=1).values
         c = srt[:, rank(k)]
-        c_b = c.to(torch.bfloat16)
+        c_b = c.to(self._dtype)
         qb[:, w] = -c_b
         # one query: a matrix-vector product (a one-column matmul is ~2.5x slower); small batches:
         # (N, d) @ (d, b) (its transpose used as a view) beats (b, d) @ (d, N) until ~128
@@ -358,7 +355,7 @@ class TorchBF16Index(_TorchIndex):
         to 8 significant bits (u = 2⁻⁸), error variance u²/3 · Σ qᵢ² E[cᵢ²] for each, cᵢ the
         stored coordinates (a failure probability of ~2e-9 per score under that model)."""
         torch = self.torch
-        u = 2.0**-8
+        u = self._unit
         return 6.0 * u * np.sqrt(2.0 / 3.0) * torch.sqrt((qq.float() ** 2) @ self._var)
 
     @property
@@ -366,7 +363,8 @@ class TorchBF16Index(_TorchIndex):
         """Bytes of the scan structure: bf16 rows and sample rows, norms (and with a basis, the
         basis and the residual norms)."""
         extra = 0 if self.basis is None else self.basis.numel() * 8 + self._resid.numel() * 4
-        return int((self.scan.numel() + self._sample_scan.numel()) * 2 + self._norms.numel() * 4 + extra)
+        size = self.scan.element_size()
+        return int((self.scan.numel() + self._sample_scan.numel()) * size + self._norms.numel() * 4 + extra)
 
 
 class TorchPCABF16Index(TorchBF16Index):
@@ -377,20 +375,52 @@ class TorchPCABF16Index(TorchBF16Index):
     name = "torch:bfloat16-pca"
 
     def __init__(
-        self, keys: np.ndarray, *, dim: int, device: str = "cpu", alpha: float | None = None, seed: int = 42
+        self,
+        keys: np.ndarray,
+        *,
+        dim: int,
+        device: str = "cpu",
+        alpha: float | None = None,
+        seed: int = 42,
+        precision: str = "auto",
     ) -> None:
         if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or not 1 <= dim < keys.shape[1]:
             raise ConfigError(f"dim must be an integer in 1..{keys.shape[1] - 1}, got {dim!r}")
         self._dim = int(dim)
-        super().__init__(keys, device=device, alpha=alpha, seed=seed)
+        super().__init__(keys, device=device, alpha=alpha, seed=seed, precision=precision)
         self.name = f"torch:bfloat16-pca-{self._dim}"
 
 
 #: bf16's unit roundoff (8 significant bits), with room for the division in |x| <= |v|/(1 − u)
 _BF16_REL = 2.0**-8 * (1 + 2.0**-7)
+#: per scan precision: the unit roundoff of a stored coordinate, and the relative bound on the
+#: rounding of a matmul's output (bf16 rounds its outputs to 8 bits; float32 to 24)
+_UNIT = {"bfloat16": 2.0**-8, "float32": 2.0**-24}
+_REL = {"bfloat16": _BF16_REL, "float32": 2.0**-24 * (1 + 2.0**-23)}
+SCAN_PRECISIONS = ("auto", "bfloat16", "float32")
 
 
-def _kept(vals, err, k: int, m: int):
+def _scan_precision(precision: object, bf16: str, name: str) -> str:
+    """The scan's precision for ``precision`` (``"auto"``: bfloat16 where the device computes
+    in it natively — a GPU, or a CPU with AMX or AVX-512 BF16 — float32 elsewhere, where torch
+    would emulate bf16 several times slower than float32); asking for bfloat16 where it is
+    emulated warns (:class:`PerformanceWarning`)."""
+    if precision not in SCAN_PRECISIONS:
+        raise ConfigError(f"precision must be one of {SCAN_PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        return "float32" if bf16 == "emulated" else "bfloat16"
+    if precision == "bfloat16" and bf16 == "emulated":
+        warnings.warn(
+            f"{name!r} with precision='bfloat16' on a CPU without bf16 instructions (no AMX, no AVX-512 "
+            "BF16): torch emulates bf16 here, several times slower than float32; precision='auto' "
+            "scans in float32 on this machine",
+            PerformanceWarning,
+            stacklevel=4,
+        )
+    return str(precision)
+
+
+def _kept(vals, err, k: int, m: int, a: float = _BF16_REL):
     """Which of the bf16 scores ``vals (..., n)`` (float; ``-inf`` for rows excluded) can still
     tie or beat the true K-th score, the ``m`` best (m = ⌈α·K⌉ ≥ K) kept in any case: a bool
     mask of the same shape, and the lower bound on the true K-th score ``(..., 1)``. ``err``
@@ -402,7 +432,6 @@ def _kept(vals, err, k: int, m: int):
     cannot reach it. Over a subset of the rows that holds the K best, the K-th largest ``lo`` is
     lower still: the subset keeps every row the whole would."""
     torch = _torch()
-    a = _BF16_REL
     pos = vals >= 0
     hi = torch.where(pos, vals * (1 + a), vals * (1 - a)) + err
     lo = torch.where(pos, vals * (1 - a), vals * (1 + a)) - err
@@ -425,7 +454,7 @@ def _row_err(err, norms, resid, i: int | None = None, idx=None):
     return e if rq is None else e + rq[i] * (resid if idx is None else resid[idx])
 
 
-def _top_above(scores, cutoff, m: int, err, rownorms, k: int) -> list:
+def _top_above(scores, cutoff, m: int, err, rownorms, k: int, a: float = _BF16_REL) -> list:
     """Per row, every entry of ``scores (b, N)`` that :func:`_kept` keeps, from the error bound
     of :func:`_row_err` (``err = (base, slope, resid)`` per query, ``rownorms = (norms (N,),
     residuals (N,) or None)``): all go to the re-score, with a mask of the ``k`` best among
@@ -442,7 +471,7 @@ def _top_above(scores, cutoff, m: int, err, rownorms, k: int) -> list:
     base, slope, rq = err
     # the largest hi of an entry below low (hi grows with v, and every row's norm <= the largest)
     lowf = low.float()
-    below = lowf + _BF16_REL * lowf.abs() + base + slope * float(norms.max())
+    below = lowf + a * lowf.abs() + base + slope * float(norms.max())
     if rq is not None:
         below = below + rq * float(resid.max())
     below = below.tolist()
@@ -452,12 +481,12 @@ def _top_above(scores, cutoff, m: int, err, rownorms, k: int) -> list:
         whole = len(idx) < m
         if not whole:
             vals = scores[i, idx].float()
-            keep, kth_lo = _kept(vals, _row_err(err, norms, resid, i, idx), k, m)
+            keep, kth_lo = _kept(vals, _row_err(err, norms, resid, i, idx), k, m, a)
             whole = below[i] >= float(kth_lo)
         if whole:  # the subset is not enough: the whole row
             idx = torch.arange(scores.shape[1], device=scores.device)
             vals = scores[i].float()
-            keep, _ = _kept(vals, _row_err(err, norms, resid, i), k, m)
+            keep, _ = _kept(vals, _row_err(err, norms, resid, i), k, m, a)
         idx, vals = idx[keep], vals[keep]
         hint = torch.zeros(len(idx), dtype=torch.bool, device=scores.device)
         if len(idx) <= 4 * m:  # where bf16 cannot order the candidates its K best say nothing
