@@ -318,8 +318,10 @@ class TrajectoryMemory:
         storage_options: dict[str, Any] | None = None,
     ) -> TrajectoryMemory:
         """Load a memory saved by :meth:`save`, checking format, version, shapes and (unless
-        ``verify=False``) every block checksum. ``mmap`` (HDF5 only; its default) maps the keys
-        instead of reading them into memory. ``path`` may be an fsspec URL of a zarr store."""
+        ``verify=False``) every block checksum. ``mmap`` maps the keys instead of reading them
+        into memory: HDF5 in place (its default), zarr through an unlinked spill file the keys
+        stream into chunk by chunk (its default above 256 MB of keys). ``path`` may be an fsspec
+        URL of a zarr store."""
         record, origin = persistence.load_record(
             path, mmap=mmap, verify=verify, storage_options=storage_options
         )

@@ -50,12 +50,8 @@ def test_round_trip_is_bit_identical(tmp_path, ext, mmap, counts):
     mem = make_memory(counts=counts)
     path = tmp_path / f"m.{ext}"
     mem.save(path)
-    if ext == "zarr" and mmap:
-        with pytest.raises(ConfigError, match="memory-mapped"):
-            trajmem.TrajectoryMemory.load(path, mmap=True)
-        return
     back = trajmem.TrajectoryMemory.load(path, mmap=mmap)
-    assert isinstance(back.keys, np.memmap) == (ext == "h5" and mmap)
+    assert isinstance(back.keys, np.memmap) == mmap  # zarr: through a spill file
     np.testing.assert_array_equal(back.keys, mem.keys)
     np.testing.assert_array_equal(back.ids, mem.ids)
     assert back.fingerprint == mem.fingerprint and back.encoder_config == mem.encoder_config

@@ -171,3 +171,38 @@ def test_gathers_from_a_memory_mapped_file_go_through_a_random_access_twin(tmp_p
     other.save(path, overwrite=True)
     np.testing.assert_array_equal(back._store.gather_keys()[rows], keys[rows])
     np.testing.assert_array_equal(back.search(q, 40).ids, b.ids)
+
+
+def test_a_zarr_memory_loads_its_keys_through_an_unlinked_spill_file(tmp_path, monkeypatch):
+    """zarr chunks carry a checksum codec, so they cannot be mapped in place: a load with
+    mmap=True streams the keys chunk by chunk into an unlinked file of the spill directory and
+    maps that — peak traced memory well below the keys, nothing left in the directory, the same
+    answers as a load into RAM. The default spills only large keys."""
+    from trajmem.storage import zarr_store
+
+    n, d = 24_000, 1024  # 98 MB of keys, in 16 MB chunks
+    keys = unit_keys(n, d)
+    mem = trajmem.TrajectoryMemory.from_keys(keys, trajectories(n), fingerprint=FP)
+    mem.save(tmp_path / "m.zarr")
+    spill = tmp_path / "spill"
+    monkeypatch.setenv("TRAJMEM_SPILL", str(spill))
+    tracemalloc.start()
+    mapped = trajmem.TrajectoryMemory.load(tmp_path / "m.zarr", mmap=True)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert isinstance(mapped.keys, np.memmap) and not mapped.keys.flags.writeable
+    # a chunk and its decoded copy at a time, whatever the number of rows
+    assert peak < 48e6 < keys.nbytes / 2, f"traced peak {peak / 1e6:.1f} MB for {keys.nbytes / 1e6:.0f} MB"
+    assert list(spill.iterdir()) == []  # unlinked as soon as mapped
+    in_ram = trajmem.TrajectoryMemory.load(tmp_path / "m.zarr", mmap=False)
+    assert not isinstance(in_ram.keys, np.memmap)
+    q = trajmem.Query(keys[[5, 700, 23_999]], FP)
+    a, b = mapped.search(q, 20), in_ram.search(q, 20)
+    assert np.array_equal(a.ids, b.ids) and np.array_equal(a.scores, b.scores)
+    assert not isinstance(trajmem.TrajectoryMemory.load(tmp_path / "m.zarr").keys, np.memmap)  # small
+    monkeypatch.setattr(zarr_store, "SPILL_BYTES", 1 << 20)
+    assert isinstance(trajmem.TrajectoryMemory.load(tmp_path / "m.zarr").keys, np.memmap)
+    (tmp_path / "not-a-dir").write_text("x")
+    monkeypatch.setenv("TRAJMEM_SPILL", str(tmp_path / "not-a-dir"))
+    with pytest.raises(trajmem.errors.StorageError, match="cannot spill array 'keys'.*TRAJMEM_SPILL"):
+        trajmem.TrajectoryMemory.load(tmp_path / "m.zarr", mmap=True)

@@ -365,7 +365,10 @@ def load(
     storage_options: dict[str, Any] | None = None,
 ) -> tuple[MemoryRecord, Origin | None]:
     """Read a memory: its :class:`MemoryRecord` and where it came from (``None`` for a URL,
-    which is always saved whole). ``mmap`` (default: HDF5 yes, zarr no) memory-maps the HDF5 keys;
+    which is always saved whole). ``mmap`` memory-maps the keys: HDF5 maps them in place (the
+    default); zarr, whose chunks carry a checksum codec, streams them chunk by chunk into an
+    unlinked spill file and maps that (the default above 256 MB of keys;
+    ``$TRAJMEM_SPILL``, else ``<cache directory>/spill``); ``False`` reads them into RAM.
     ``verify`` checks every block checksum (turn it off only for speed). ``path`` may be an
     fsspec URL of a ``.zarr`` store."""
     url = fsspec_store.is_url(path)
@@ -379,9 +382,7 @@ def load(
         elif container == "hdf5":
             header, arrays = hdf5.read_arrays(Path(path), mmap=True if mmap is None else mmap)
         else:
-            if mmap:
-                raise ConfigError("zarr stores cannot be memory-mapped; use an .h5 file for mmap=True")
-            header, arrays = zarr_store.read_arrays(Path(path))
+            header, arrays = zarr_store.read_arrays(Path(path), spill=mmap)
     except (StorageError, ConfigError):
         raise
     except Exception as exc:  # anything a damaged file can make a library raise

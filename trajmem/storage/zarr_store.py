@@ -254,32 +254,78 @@ def _link_full_chunks(old: Path, new: Path, full: int) -> int:
     return full
 
 
-def read_arrays(path: Path) -> tuple[Header, dict[str, np.ndarray]]:
+#: keys above this many bytes are spilled to disk on a default load (``mmap=None``)
+SPILL_BYTES = 1 << 28
+
+
+def read_arrays(path: Path, *, spill: bool | None = None) -> tuple[Header, dict[str, np.ndarray]]:
     """Header and arrays of the current version. A writer may replace the version (and delete
-    the one before the previous) while this reads: then the read starts over on the new one."""
+    the one before the previous) while this reads: then the read starts over on the new one.
+
+    ``spill``: the keys are streamed, chunk by chunk, into an unlinked file of the spill
+    directory (``$TRAJMEM_SPILL``, else ``<cache directory>/spill``: a disk, not a RAM-backed
+    ``/tmp``; the file is unlinked before the first byte is written, so nothing is left behind,
+    even after a kill -9) and returned memory-mapped, so a memory larger than RAM
+    loads with one chunk in memory at a time (zarr chunks carry a checksum codec: they cannot
+    be mapped in place). ``None``: spill keys above :data:`SPILL_BYTES`."""
     for _ in range(5):
         before = _root_attrs(path)["current"]
         try:
-            return _read_version(path)
+            return _read_version(path, spill)
         except StorageError:
             if _root_attrs(path)["current"] == before:
                 raise
     raise StorageError(f"{str(path)!r} kept being replaced while it was read; try again")
 
 
-def _read_version(path: Path) -> tuple[Header, dict[str, np.ndarray]]:
+def _read_version(path: Path, spill: bool | None) -> tuple[Header, dict[str, np.ndarray]]:
     where = repr(str(path))
     header, vdir = read_header(path)
     try:
         group = _open_group(vdir, "r")
     except Exception as exc:
         raise CorruptedFileError(f"{where}: cannot open version {vdir.name!r} ({exc!r})") from None
-    return header, read_group(group, header, where, lambda name, z: _missing_chunks(vdir / name, z))
+    spec = header.arrays.get("keys")
+    if spill is None and spec is not None:
+        row_bytes = np.dtype(spec.dtype).itemsize * int(np.prod(spec.row_shape))
+        spill = header.n * row_bytes > SPILL_BYTES
+    missing = lambda name, z: _missing_chunks(vdir / name, z)  # noqa: E731
+    return header, read_group(group, header, where, missing, spill=("keys",) if spill else ())
 
 
-def read_group(group, header: Header, where: str, missing_chunks) -> dict[str, np.ndarray]:
+def _spilled(z, where: str, name: str) -> np.ndarray:
+    """``z`` copied chunk by chunk into an unlinked file, returned as a read-only memory map."""
+    import os
+    import tempfile
+
+    from ..cache import cache_root
+
+    d = Path(os.environ["TRAJMEM_SPILL"]) if os.environ.get("TRAJMEM_SPILL") else cache_root() / "spill"
+    rows = z.chunks[0]
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=d, prefix="trajmem-keys-") as f:
+            f.truncate(max(1, int(np.prod(z.shape)) * z.dtype.itemsize))
+            out = np.memmap(f, dtype=z.dtype, mode="r+", shape=tuple(z.shape))
+            for s in range(0, z.shape[0], rows):
+                out[s : s + rows] = z[s : s + rows]
+            out.flush()
+            view = np.memmap(f, dtype=z.dtype, mode="r", shape=tuple(z.shape))
+            del out
+    except OSError as exc:
+        raise StorageError(
+            f"{where}: cannot spill array {name!r} ({z.nbytes / 1e9:.2f} GB) to {str(d)!r} "
+            f"({exc.strerror or exc}); set TRAJMEM_SPILL to a directory with room, or load with mmap=False"
+        ) from None
+    return view
+
+
+def read_group(
+    group, header: Header, where: str, missing_chunks, *, spill: tuple[str, ...] = ()
+) -> dict[str, np.ndarray]:
     """Every array the header names, read from ``group`` after checking dtype, shape and that
-    no chunk is missing (``missing_chunks(name, z)`` lists the absent chunk numbers)."""
+    no chunk is missing (``missing_chunks(name, z)`` lists the absent chunk numbers); the arrays
+    named in ``spill`` stream into a memory-mapped spill file instead of RAM."""
     arrays = {}
     for name, spec in header.arrays.items():
         try:
@@ -298,7 +344,9 @@ def read_group(group, header: Header, where: str, missing_chunks) -> dict[str, n
                 f"(rows {missing[0] * z.chunks[0]}..)"
             )
         try:
-            arrays[name] = z[:]
+            arrays[name] = _spilled(z, where, name) if name in spill else z[:]
+        except StorageError:
+            raise
         except Exception as exc:
             raise CorruptedFileError(f"{where}: array {name!r} cannot be read ({exc!r})") from None
         # zarr reads a chunk that vanished mid-read (a writer's clean-up of an old version) as
