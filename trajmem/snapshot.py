@@ -65,9 +65,14 @@ class _Room:
         self.base, self.n = base, n
 
     @staticmethod
-    def extend(room: _Room | None, old: np.ndarray, new: np.ndarray) -> tuple[np.ndarray, _Room]:
+    def extend(
+        room: _Room | None, old: np.ndarray, new: np.ndarray, *, what: str = "rows"
+    ) -> tuple[np.ndarray, _Room]:
         """``old`` followed by ``new``, as a read-only view into ``room`` when ``old`` is its
-        newest view and the dtype still holds both (else into a new room)."""
+        newest view and the dtype still holds both (else into a new room). A new room for rows
+        that lie in a memory map (a memory larger than RAM) is a spill file on disk
+        (:mod:`trajmem.storage.spill`), not RAM: the rows are copied into it once, in bounded
+        chunks, and later appends write into its capacity."""
         n, m = len(old), len(new)
         dtype = np.result_type(old.dtype, new.dtype)
         if (
@@ -79,7 +84,13 @@ class _Room:
         ):
             room.base[n : n + m] = new
         else:
-            room = _Room(np.empty((max(2 * (n + m), 16), *old.shape[1:]), dtype), n)
+            shape = (max(2 * (n + m), 16), *old.shape[1:])
+            if isinstance(old, np.memmap) or (room is not None and isinstance(room.base, np.memmap)):
+                from .storage.spill import spill_array
+
+                room = _Room(spill_array(shape, dtype, f"the memory's {what}"), n)
+            else:
+                room = _Room(np.empty(shape, dtype), n)
             for s in range(0, n, _COPY_ROWS):  # bounded chunks (old may be a memory map)
                 room.base[s : min(s + _COPY_ROWS, n)] = old[s : s + _COPY_ROWS]
             room.base[n : n + m] = new
@@ -201,7 +212,7 @@ class Snapshot:
         rooms = dict(old._rooms)
 
         def grown(name: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-            view, rooms[name] = _Room.extend(rooms.get(name), a, b)
+            view, rooms[name] = _Room.extend(rooms.get(name), a, b, what=name)
             return view
 
         return Snapshot(

@@ -204,5 +204,36 @@ def test_a_zarr_memory_loads_its_keys_through_an_unlinked_spill_file(tmp_path, m
     assert isinstance(trajmem.TrajectoryMemory.load(tmp_path / "m.zarr").keys, np.memmap)
     (tmp_path / "not-a-dir").write_text("x")
     monkeypatch.setenv("TRAJMEM_SPILL", str(tmp_path / "not-a-dir"))
-    with pytest.raises(trajmem.errors.StorageError, match="cannot spill array 'keys'.*TRAJMEM_SPILL"):
+    with pytest.raises(trajmem.errors.StorageError, match="cannot spill .*array .keys.*TRAJMEM_SPILL"):
         trajmem.TrajectoryMemory.load(tmp_path / "m.zarr", mmap=True)
+
+
+def test_appends_to_a_memory_mapped_memory_grow_a_spill_file_not_ram(tmp_path, monkeypatch):
+    """A memory whose keys lie in a memory map (larger than RAM) appends into a spill file on
+    disk: the existing keys are copied into it once in bounded chunks (traced memory stays far
+    below the keys), later appends write into its capacity (the same buffer), searches and the
+    saved file see every row, and the spill directory is left empty."""
+    n, d = 24_000, 1024  # 98 MB of keys
+    keys = unit_keys(n, d)
+    trajmem.TrajectoryMemory.from_keys(keys, trajectories(n), fingerprint=FP).save(tmp_path / "m.h5")
+    spill = tmp_path / "spill"
+    monkeypatch.setenv("TRAJMEM_SPILL", str(spill))
+    mem = trajmem.TrajectoryMemory.load(tmp_path / "m.h5")
+    assert isinstance(mem.keys, np.memmap)
+    more = unit_keys(500, d, seed=7)
+    tracemalloc.start()
+    mem.add_keys(more, trajectories(500, seed=7), fingerprint=FP)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < keys.nbytes / 4, f"traced peak {peak / 1e6:.1f} MB for {keys.nbytes / 1e6:.0f} MB of keys"
+    first = mem.keys
+    assert isinstance(first, np.memmap) and len(first) == n + 500 and list(spill.iterdir()) == []
+    mem.add_keys(unit_keys(300, d, seed=8), trajectories(300, seed=8), fingerprint=FP)
+    assert np.shares_memory(mem.keys[:1], first[:1])  # into the same room: nothing copied again
+    np.testing.assert_array_equal(mem.keys[:n], keys)
+    np.testing.assert_array_equal(mem.keys[n : n + 500], more)
+    q = trajmem.Query(more[[3, 499]], FP)
+    assert mem.search(q, 1).ids[:, 0].tolist() == [n + 3, n + 499]
+    mem.save(tmp_path / "m.h5")  # appends the new rows into the file's reserved room
+    back = trajmem.TrajectoryMemory.load(tmp_path / "m.h5")
+    assert len(back) == n + 800 and np.array_equal(back.search(q, 1).ids, mem.search(q, 1).ids)

@@ -294,30 +294,20 @@ def _read_version(path: Path, spill: bool | None) -> tuple[Header, dict[str, np.
 
 
 def _spilled(z, where: str, name: str) -> np.ndarray:
-    """``z`` copied chunk by chunk into an unlinked file, returned as a read-only memory map."""
-    import os
-    import tempfile
+    """``z`` copied chunk by chunk into a spill file (:mod:`trajmem.storage.spill`), returned as
+    a read-only memory map."""
+    from .spill import spill_array
 
-    from ..cache import cache_root
-
-    d = Path(os.environ["TRAJMEM_SPILL"]) if os.environ.get("TRAJMEM_SPILL") else cache_root() / "spill"
+    out = spill_array(tuple(z.shape), z.dtype, f"{where}: array {name!r}")
     rows = z.chunks[0]
     try:
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=d, prefix="trajmem-keys-") as f:
-            f.truncate(max(1, int(np.prod(z.shape)) * z.dtype.itemsize))
-            out = np.memmap(f, dtype=z.dtype, mode="r+", shape=tuple(z.shape))
-            for s in range(0, z.shape[0], rows):
-                out[s : s + rows] = z[s : s + rows]
-            out.flush()
-            view = np.memmap(f, dtype=z.dtype, mode="r", shape=tuple(z.shape))
-            del out
-    except OSError as exc:
-        raise StorageError(
-            f"{where}: cannot spill array {name!r} ({z.nbytes / 1e9:.2f} GB) to {str(d)!r} "
-            f"({exc.strerror or exc}); set TRAJMEM_SPILL to a directory with room, or load with mmap=False"
-        ) from None
-    return view
+        for s in range(0, z.shape[0], rows):
+            out[s : s + rows] = z[s : s + rows]
+        out.flush()
+    except OSError as exc:  # the disk filled while spilling
+        raise StorageError(f"{where}: spilling array {name!r} failed ({exc.strerror or exc})") from None
+    out.setflags(write=False)
+    return out
 
 
 def read_group(
