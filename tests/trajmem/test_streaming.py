@@ -162,6 +162,14 @@ def test_gathers_from_a_memory_mapped_file_go_through_a_random_access_twin(tmp_p
     rows = np.random.default_rng(42).choice(5000, 300, replace=False)
     np.testing.assert_array_equal(gather[rows], scan[rows])
     np.testing.assert_array_equal(gather, keys)
+    # a gather asks for all its rows at once (MADV_WILLNEED), nearby rows as one range
+    from trajmem.storage.random_access import prefetch
+
+    if hasattr(mmap, "MADV_WILLNEED"):
+        assert prefetch(gather, np.arange(10)) == 1  # 10 adjacent rows of 512 B: one range
+        assert prefetch(gather, np.array([0, 4999])) == 2  # 2.5 MB apart: two
+        assert 1 <= prefetch(gather, np.sort(rows)) <= len(rows)
+    assert prefetch(keys, np.arange(10)) == 0  # an array in RAM: nothing to ask for
     q = trajmem.Query(unit_keys(9, 128, 7), FP)
     a, b = back.search(q, 40), mem.search(q, 40)
     np.testing.assert_array_equal(a.ids, b.ids)

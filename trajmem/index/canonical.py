@@ -355,6 +355,10 @@ def canonical_topk(
     dist = [_distinct(shortlists[i], None if likely is None else likely[i]) for i in range(b)]
     for i, (r, _) in enumerate(dist):
         _check(keys, r, k, i)
+    if getattr(keys, "_mm", None) is not None:  # keys on disk: ask for every row at once
+        from ..storage.random_access import prefetch
+
+        prefetch(keys, np.unique(np.concatenate([r for r, _ in dist])) if b > 1 else dist[0][0])
     todo = list(range(b))
     dense = [i for i in todo if len(dist[i][0]) >= SHARED_MIN_ROWS]
     if len(dense) > 1:  # read together where that reads each row at most half as often

@@ -31,6 +31,14 @@ def attach_twin(a: np.memmap, fileno: int, offset: int) -> np.memmap:
     return a
 
 
+class _Twin(np.ndarray):
+    """A random-access map (an ndarray over an ``mmap``) that can ask the kernel for the rows a
+    gather is about to read, all at once (:func:`prefetch`)."""
+
+    _mm: mmap.mmap | None = None
+    _start: int = 0  # byte offset of row 0 within the mmap
+
+
 def _map(fileno: int, offset: int, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
     """A read-only array over bytes ``offset..`` of open file ``fileno``, advised ``MADV_RANDOM``."""
     count = int(np.prod(shape, dtype=np.int64))
@@ -39,9 +47,38 @@ def _map(fileno: int, offset: int, dtype: np.dtype, shape: tuple[int, ...]) -> n
         fileno, offset - base + count * np.dtype(dtype).itemsize, access=mmap.ACCESS_READ, offset=base
     )
     mm.madvise(mmap.MADV_RANDOM)
-    twin = np.frombuffer(mm, dtype=dtype, count=count, offset=offset - base).reshape(shape)
+    twin = np.frombuffer(mm, dtype=dtype, count=count, offset=offset - base).reshape(shape).view(_Twin)
     twin.setflags(write=False)
+    twin._mm, twin._start = mm, offset - base
     return twin
+
+
+#: row ranges closer than this many bytes are asked for as one range
+_COALESCE = 64 << 10
+
+
+def prefetch(a: np.ndarray, rows: np.ndarray) -> int:
+    """Ask the kernel to read the pages of ``rows`` (sorted distinct row numbers) of a
+    random-access twin now, all at once (``MADV_WILLNEED``: asynchronous, so the reads of a
+    cold gather overlap instead of following one another). A no-op for any other array.
+    Returns the number of ranges asked for."""
+    mm = getattr(a, "_mm", None)
+    if mm is None or not len(rows) or not hasattr(mmap, "MADV_WILLNEED") or a.ndim != 2:
+        return 0
+    row = a.shape[1] * a.itemsize
+    page = mmap.PAGESIZE
+    lo = int(getattr(a, "_start", 0)) + rows.astype(np.int64) * row
+    hi = lo + row
+    lo -= lo % page
+    # coalesce ranges whose gap is small: one madvise per run of nearby rows
+    cut = np.flatnonzero(lo[1:] - hi[:-1] > _COALESCE) + 1
+    starts, ends = lo[np.r_[0, cut]], hi[np.r_[cut - 1, len(hi) - 1]]
+    for s, e in zip(starts.tolist(), ends.tolist()):
+        try:
+            mm.madvise(mmap.MADV_WILLNEED, s, min(e, len(mm)) - s)
+        except (OSError, ValueError):  # advice only: a refusal changes no result
+            return 0
+    return len(starts)
 
 
 def random_access(a: np.ndarray) -> np.ndarray:
