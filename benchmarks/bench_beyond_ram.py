@@ -173,6 +173,45 @@ def step(name: str, d: Path) -> dict:
         out["b1_s"] = timed(lambda: mem.search(trajmem.Query(q1, FP), K), 2)
         out["b64_s"] = timed(lambda: mem.search(trajmem.Query(q64, FP), K), 2)
         out |= probe.done()
+    elif name == "save-zarr":
+        evict(keys_path)
+        probe = Probe()
+        keys = np.load(keys_path, mmap_mode="r")
+        mem = trajmem.TrajectoryMemory.from_keys(
+            keys, np.load(d / "trajectories.npy", mmap_mode="r"), fingerprint=FP
+        )
+        t0 = time.perf_counter()
+        mem.save(d / "memory.zarr", overwrite=True)
+        out["save_s"] = time.perf_counter() - t0
+        out |= probe.done()
+    elif name == "load-zarr":  # the keys stream into a spill file and are mapped
+        os.environ.setdefault("TRAJMEM_SPILL", str(d / "spill"))
+        probe = Probe()
+        t0 = time.perf_counter()
+        mem = trajmem.TrajectoryMemory.load(d / "memory.zarr", mmap=True, verify=False)
+        out["load_s"] = time.perf_counter() - t0
+        out["keys_mapped"] = isinstance(mem.keys, np.memmap)
+        out["b1_s"] = timed(lambda: mem.search(trajmem.Query(q1, FP), K), 2)
+        out["b64_s"] = timed(lambda: mem.search(trajmem.Query(q64, FP), K), 2)
+        out |= probe.done()
+    elif name == "append-h5":  # appends to a memory larger than RAM, then saved into the file
+        os.environ.setdefault("TRAJMEM_SPILL", str(d / "spill"))
+        evict(h5)
+        probe = Probe()
+        mem = trajmem.TrajectoryMemory.load(h5, mmap=True, verify=False)
+        n0 = len(mem)
+        more = np.load(keys_path, mmap_mode="r")
+        traj = np.load(d / "trajectories.npy", mmap_mode="r")
+        t0 = time.perf_counter()
+        for s in range(0, 50_000, 10_000):  # 50k rows in chunks, as an ingest would
+            mem.add_keys(np.asarray(more[s : s + 10_000]), np.asarray(traj[s : s + 10_000]), fingerprint=FP)
+        out["add_50k_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        mem.save(h5)  # appends the new rows into the file's reserved room
+        out["save_append_s"] = time.perf_counter() - t0
+        out["rows"] = [n0, len(mem)]
+        out["b1_s"] = timed(lambda: mem.search(trajmem.Query(q1, FP), K), 2)
+        out |= probe.done()
     elif name == "reduced":
         import gc
 
@@ -295,7 +334,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument(
         "--dir", default="/tmp/trajmem-beyond-ram", help="where the keys and memories are written"
     )
-    ap.add_argument("--steps", default="numpy,faiss,trajmem-exact,save-h5,load-h5,reduced")
+    ap.add_argument(
+        "--steps", default="numpy,faiss,trajmem-exact,save-h5,load-h5,reduced,save-zarr,load-zarr,append-h5"
+    )
     ap.add_argument("--step", default=None, help=argparse.SUPPRESS)  # inside a child process
     ap.add_argument("--cgroup", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=None)
