@@ -245,3 +245,24 @@ def test_appends_to_a_memory_mapped_memory_grow_a_spill_file_not_ram(tmp_path, m
     mem.save(tmp_path / "m.h5")  # appends the new rows into the file's reserved room
     back = trajmem.TrajectoryMemory.load(tmp_path / "m.h5")
     assert len(back) == n + 800 and np.array_equal(back.search(q, 1).ids, mem.search(q, 1).ids)
+
+
+def test_spilled_and_appended_keys_gather_through_a_random_access_twin(tmp_path, monkeypatch):
+    """Keys in a spill file (a zarr load, or appends to a memory-mapped memory) have no path
+    to open again: the spill file's own twin (MADV_RANDOM) serves their gathers and prefetches,
+    also for the leading rows a room's capacity holds."""
+    from trajmem.storage.random_access import mapped, prefetch
+
+    monkeypatch.setenv("TRAJMEM_SPILL", str(tmp_path / "spill"))
+    keys = unit_keys(3000, 256)
+    trajmem.TrajectoryMemory.from_keys(keys, trajectories(3000), fingerprint=FP).save(tmp_path / "m.zarr")
+    mem = trajmem.TrajectoryMemory.load(tmp_path / "m.zarr", mmap=True)
+    g = mem._store.gather_keys()
+    assert g is not mem.keys and mapped(g) and prefetch(g, np.arange(5)) == 1
+    np.testing.assert_array_equal(g, keys)
+    mem.add_keys(unit_keys(40, 256, seed=9), trajectories(40, seed=9), fingerprint=FP)
+    g = mem._store.gather_keys()  # the leading 3,040 rows of the room's twin
+    assert g is not mem.keys and mapped(g) and len(g) == 3040
+    np.testing.assert_array_equal(g, mem.keys)
+    q = trajmem.Query(keys[[1, 2999]], FP)
+    assert mem.search(q, 1).ids[:, 0].tolist() == [1, 2999]

@@ -21,6 +21,7 @@ from contextlib import nullcontext
 import numpy as np
 
 from ..errors import ConfigError
+from ..storage.random_access import mapped, prefetch
 from . import kernels
 from .pool import each, one_blas_thread, thread_pool
 from .rounding import centred_error_bound, correctly_rounded, shortlist_slack
@@ -355,9 +356,7 @@ def canonical_topk(
     dist = [_distinct(shortlists[i], None if likely is None else likely[i]) for i in range(b)]
     for i, (r, _) in enumerate(dist):
         _check(keys, r, k, i)
-    if getattr(keys, "_mm", None) is not None:  # keys on disk: ask for every row at once
-        from ..storage.random_access import prefetch
-
+    if mapped(keys):  # a file on disk: ask for every row at once
         prefetch(keys, np.unique(np.concatenate([r for r, _ in dist])) if b > 1 else dist[0][0])
     todo = list(range(b))
     dense = [i for i in todo if len(dist[i][0]) >= SHARED_MIN_ROWS]

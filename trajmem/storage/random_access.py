@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +32,31 @@ def attach_twin(a: np.memmap, fileno: int, offset: int) -> np.memmap:
     return a
 
 
-class _Twin(np.ndarray):
-    """A random-access map (an ndarray over an ``mmap``) that can ask the kernel for the rows a
-    gather is about to read, all at once (:func:`prefetch`)."""
+#: the mmap behind each twin (and leading slice of one), by ``id``: ``(weakref, mmap, byte offset
+#: of row 0)``; the twins stay plain ndarrays (ndarrays are unhashable: no WeakKeyDictionary)
+_MAPS: dict[int, tuple[weakref.ref, mmap.mmap, int]] = {}
 
-    _mm: mmap.mmap | None = None
-    _start: int = 0  # byte offset of row 0 within the mmap
+
+def _remember(a: np.ndarray, mm: mmap.mmap, start: int) -> np.ndarray:
+    key = id(a)
+
+    def forget(_: object) -> None:
+        _MAPS.pop(key, None)
+
+    _MAPS[key] = (weakref.ref(a, forget), mm, start)
+    return a
+
+
+def mapped(a: np.ndarray) -> bool:
+    """Whether ``a`` is a random-access twin (of a file on disk) that :func:`prefetch` serves."""
+    return _map_of(a) is not None
+
+
+def _map_of(a: np.ndarray) -> tuple[mmap.mmap, int] | None:
+    entry = _MAPS.get(id(a))
+    if entry is None or entry[0]() is not a:
+        return None
+    return entry[1], entry[2]
 
 
 def _map(fileno: int, offset: int, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
@@ -47,10 +67,9 @@ def _map(fileno: int, offset: int, dtype: np.dtype, shape: tuple[int, ...]) -> n
         fileno, offset - base + count * np.dtype(dtype).itemsize, access=mmap.ACCESS_READ, offset=base
     )
     mm.madvise(mmap.MADV_RANDOM)
-    twin = np.frombuffer(mm, dtype=dtype, count=count, offset=offset - base).reshape(shape).view(_Twin)
+    twin = np.frombuffer(mm, dtype=dtype, count=count, offset=offset - base).reshape(shape)
     twin.setflags(write=False)
-    twin._mm, twin._start = mm, offset - base
-    return twin
+    return _remember(twin, mm, offset - base)
 
 
 #: row ranges closer than this many bytes are asked for as one range
@@ -62,12 +81,13 @@ def prefetch(a: np.ndarray, rows: np.ndarray) -> int:
     random-access twin now, all at once (``MADV_WILLNEED``: asynchronous, so the reads of a
     cold gather overlap instead of following one another). A no-op for any other array.
     Returns the number of ranges asked for."""
-    mm = getattr(a, "_mm", None)
-    if mm is None or not len(rows) or not hasattr(mmap, "MADV_WILLNEED") or a.ndim != 2:
+    found = _map_of(a)
+    if found is None or not len(rows) or not hasattr(mmap, "MADV_WILLNEED") or a.ndim != 2:
         return 0
+    mm, start = found
     row = a.shape[1] * a.itemsize
     page = mmap.PAGESIZE
-    lo = int(getattr(a, "_start", 0)) + rows.astype(np.int64) * row
+    lo = start + rows.astype(np.int64) * row
     hi = lo + row
     lo -= lo % page
     # coalesce ranges whose gap is small: one madvise per run of nearby rows
@@ -86,9 +106,37 @@ def random_access(a: np.ndarray) -> np.ndarray:
     can be made safely (see the module docstring), else ``a`` itself. Both hold the same values.
     Looks at ``/proc/self/maps`` for arrays that do not own their data: cache the result."""
     twin = getattr(a, _TWIN, None)
+    if twin is None:
+        twin = _twin_of_owner(a)
     if twin is None and a.base is not None and a.size and a.flags.c_contiguous:
         twin = _twin_by_path(a)
     return a if twin is None or twin.shape != a.shape else twin
+
+
+def _twin_of_owner(a: np.ndarray) -> np.ndarray | None:
+    """The leading rows of the twin of the array ``a`` is a leading slice of (a memory's rows in
+    a room with capacity: ``base[:n]``), or ``None``."""
+    owner = a.base
+    for _ in range(4):
+        if owner is None or not isinstance(owner, np.ndarray):
+            return None
+        twin = getattr(owner, _TWIN, None)
+        if twin is not None:
+            same = (
+                a.ndim == owner.ndim
+                and a.shape[1:] == owner.shape[1:]
+                and len(a) <= len(owner)
+                and a.dtype == owner.dtype
+                and a.flags.c_contiguous
+                and a.ctypes.data == owner.ctypes.data
+            )
+            if not same:
+                return None
+            head = twin[: len(a)]
+            found = _map_of(twin)
+            return head if found is None else _remember(head, *found)
+        owner = owner.base
+    return None
 
 
 def _mapped_file(address: int) -> tuple[int, int, int, str] | None:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .random_access import attach_twin
 from .schema import StorageError
 
 
@@ -39,7 +40,9 @@ def spill_array(shape: tuple[int, ...], dtype: np.dtype | str, what: str) -> np.
                 os.posix_fallocate(f.fileno(), 0, nbytes)
             else:  # pragma: no cover - not Linux
                 f.truncate(nbytes)
-            return np.memmap(f, dtype=dtype, mode="r+", shape=shape)
+            out = np.memmap(f, dtype=dtype, mode="r+", shape=shape)
+            # gathers read through a twin advised MADV_RANDOM (no read-ahead per gathered row)
+            return attach_twin(out, f.fileno(), 0)
     except OSError as exc:
         raise StorageError(
             f"cannot spill {what} ({nbytes / 1e9:.2f} GB) to {str(d)!r} ({exc.strerror or exc}); set "
