@@ -89,3 +89,28 @@ def test_an_index_that_declares_nothing_is_taken_as_approximate_and_a_wrong_decl
     bad.capabilities = {"exact": True}
     with pytest.raises(ConfigError, match="must be a Capabilities"):
         capabilities(bad)
+
+
+def test_inverted_lists_of_full_vectors_default_to_a_shortlist_of_k():
+    """``IVF…,Flat`` scores the probed lists exactly: a longer shortlist from the same lists
+    adds no recall, so its default α is 1; everything else keeps 2."""
+    pytest.importorskip("faiss", reason="FAISS indexes need the faiss extra")
+    from trajmem.index.faiss_index import default_alpha
+
+    assert default_alpha("IVF64,Flat") == 1.0 and default_alpha("IVF4096_HNSW32,Flat") == 1.0
+    for other in ("Flat", "HNSW32", "IVF64,SQ8", "IVF64,PQ8", "PCA16,IVF8,Flat", "OPQ8,IVF8,PQ8"):
+        assert default_alpha(other) == 2.0, other
+    rng = np.random.default_rng(42)
+    keys = rng.normal(size=(4000, 32)).astype(np.float32)
+    mem = trajmem.TrajectoryMemory.from_keys(keys, np.zeros((4000, 8, 3), np.float32), fingerprint="sha256:t")
+    idx = mem.add_index("faiss:IVF32,Flat", name="ivf")
+    assert idx.alpha == 1.0
+    q = keys[rng.choice(4000, 50, replace=False)] + 0.3 * rng.normal(size=(50, 32)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    exact = mem.search(q, 40, fingerprint="sha256:t").ids
+    got = {}
+    for alpha in (1.0, 2.0):
+        res = mem.search(q, 40, fingerprint="sha256:t", index="ivf",
+                         params=trajmem.IVFParams(nprobe=4, alpha=alpha))  # fmt: skip
+        got[alpha] = np.mean([len(np.intersect1d(a, b)) / 40 for a, b in zip(res.ids, exact)])
+    assert got[1.0] == got[2.0] < 1.0  # the same recall: the lists probed decide it

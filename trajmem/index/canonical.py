@@ -26,6 +26,8 @@ from . import kernels
 from .pool import each, one_blas_thread, thread_pool
 from .rounding import centred_error_bound, correctly_rounded, shortlist_slack
 
+_CPUS = os.cpu_count() or 1  # read once: os.cpu_count() costs a syscall per search
+
 __all__ = ["canonical_topk", "rescore"]
 
 
@@ -351,7 +353,7 @@ def canonical_topk(
         likely = getattr(shortlists, "likely", None)
     out_rows = np.empty((b, k), dtype=np.int64)
     out_scores = np.empty((b, k), dtype=np.float32)
-    pool_threads = (os.cpu_count() or 1) if threads is None else max(1, threads)
+    pool_threads = _CPUS if threads is None else max(1, threads)
     n_threads = min(b, pool_threads)
     dist = [_distinct(shortlists[i], None if likely is None else likely[i]) for i in range(b)]
     for i, (r, _) in enumerate(dist):

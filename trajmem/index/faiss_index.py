@@ -31,6 +31,18 @@ def _faiss():
 ADD_ROWS = 1 << 16
 
 
+def default_alpha(factory: str) -> float:
+    """The default shortlist factor of a FAISS ``factory``: 1 for inverted lists of full
+    vectors (``IVF…,Flat``): they score the probed lists exactly in float32, so a longer
+    shortlist from the same lists adds no recall (measured: recall@300 equal at α 1 and 2 for
+    nprobe 8–64), only re-score work; 2 elsewhere (HNSW's search widens with it, quantized
+    codes and transformed vectors are re-ranked, ``Flat`` keeps a margin for float32 rounding
+    at the K-th)."""
+    parts = [p.strip() for p in factory.split(",")]
+    # only the plain form: a transform in front (PCA, OPQ…) scores the lists in another space
+    return 1.0 if len(parts) == 2 and parts[0].startswith("IVF") and parts[1] == "Flat" else 2.0
+
+
 @dataclass(repr=False)
 class FaissIndex:
     factory: str
@@ -49,9 +61,18 @@ class FaissIndex:
 
     @classmethod
     def build(
-        cls, keys: np.ndarray, factory: str, *, alpha: float = 2.0, seed: int = 42, train_rows: int = 100_000
+        cls,
+        keys: np.ndarray,
+        factory: str,
+        *,
+        alpha: float | None = None,
+        seed: int = 42,
+        train_rows: int = 100_000,
     ) -> FaissIndex:
+        """Train (on up to ``train_rows`` seeded rows) and fill a FAISS ``factory`` index.
+        ``alpha`` (the shortlist is ``ceil(alpha·K)`` rows; default :func:`default_alpha`)."""
         faiss = _faiss()
+        alpha = default_alpha(factory) if alpha is None else alpha
         try:
             index = faiss.index_factory(keys.shape[1], factory, faiss.METRIC_INNER_PRODUCT)
         except Exception as exc:
