@@ -153,7 +153,7 @@ def step(name: str, d: Path) -> dict:
         out["b1_s"] = timed(lambda: mem.search(trajmem.Query(q1, FP), K), 2)
         out["b64_s"] = timed(lambda: mem.search(trajmem.Query(q64, FP), K), 2)
         out |= probe.done()
-    elif name == "save-h5":
+    elif name in ("save-h5", "save-zarr"):  # the memory of the memory-mapped keys, saved
         evict(keys_path)
         probe = Probe()
         keys = np.load(keys_path, mmap_mode="r")
@@ -161,7 +161,7 @@ def step(name: str, d: Path) -> dict:
             keys, np.load(d / "trajectories.npy", mmap_mode="r"), fingerprint=FP
         )
         t0 = time.perf_counter()
-        mem.save(h5, overwrite=True)
+        mem.save(h5 if name == "save-h5" else d / "memory.zarr", overwrite=True)
         out["save_s"] = time.perf_counter() - t0
         out |= probe.done()
     elif name == "load-h5":
@@ -172,17 +172,6 @@ def step(name: str, d: Path) -> dict:
         out["load_s"] = time.perf_counter() - t0
         out["b1_s"] = timed(lambda: mem.search(trajmem.Query(q1, FP), K), 2)
         out["b64_s"] = timed(lambda: mem.search(trajmem.Query(q64, FP), K), 2)
-        out |= probe.done()
-    elif name == "save-zarr":
-        evict(keys_path)
-        probe = Probe()
-        keys = np.load(keys_path, mmap_mode="r")
-        mem = trajmem.TrajectoryMemory.from_keys(
-            keys, np.load(d / "trajectories.npy", mmap_mode="r"), fingerprint=FP
-        )
-        t0 = time.perf_counter()
-        mem.save(d / "memory.zarr", overwrite=True)
-        out["save_s"] = time.perf_counter() - t0
         out |= probe.done()
     elif name == "load-zarr":  # the keys stream into a spill file and are mapped
         os.environ.setdefault("TRAJMEM_SPILL", str(d / "spill"))
