@@ -201,6 +201,40 @@ def step(name: str, d: Path) -> dict:
         out["rows"] = [n0, len(mem)]
         out["b1_s"] = timed(lambda: mem.search(trajmem.Query(q1, FP), K), 2)
         out |= probe.done()
+    elif name == "sharded":  # build and search a sharded memory larger than the limit on 2 workers
+        import zarr
+        from dask.distributed import Client, LocalCluster
+
+        os.environ.setdefault("TRAJMEM_SPILL", str(d / "spill"))
+        traj = np.load(d / "trajectories.npy", mmap_mode="r")
+        src = zarr.open_array(str(d / "traj.zarr"), mode="w", shape=traj.shape, chunks=(50_000, 8, 3),
+                              dtype="float32")  # fmt: skip
+        for s in range(0, len(traj), 50_000):
+            src[s : s + 50_000] = traj[s : s + 50_000]
+        enc = trajmem.encoders.FourierEncoder(n_bands=42)  # 8 x 252 = 2,016-d keys: 8.1 GB at 1 M rows
+        probe = Probe()
+        with LocalCluster(n_workers=2, threads_per_worker=1, memory_limit="1.2GB", processes=True,
+                          dashboard_address=None) as cluster, Client(cluster) as client:  # fmt: skip
+            t0 = time.perf_counter()
+            report = trajmem.build_sharded(str(d / "traj.zarr"), enc, str(d / "sharded"), shard_rows=50_000,
+                                           client=client)  # fmt: skip
+            out["build_s"] = time.perf_counter() - t0
+            out["shards"], out["rows_built"] = report.shards, report.rows
+            sm = trajmem.ShardedMemory.open(str(d / "sharded"), client=client)
+            rows = np.array([7, len(traj) // 2 + 1, len(traj) - 1])
+            q = trajmem.Query(enc.encode(np.asarray(traj[rows])), enc.fingerprint)
+            t0 = time.perf_counter()
+            res = sm.search(q, K)
+            out["b3_s"] = time.perf_counter() - t0
+            out["top1_is_the_query_row"] = bool((res.ids[:, 0] == rows).all())
+            q64 = trajmem.Query(enc.encode(np.asarray(traj[:64]) + 0.05), enc.fingerprint)
+            t0 = time.perf_counter()
+            sm.search(q64, K)
+            out["b64_s"] = time.perf_counter() - t0
+        out |= probe.done()
+        peak = Path(os.environ.get("TRAJMEM_CGROUP", "")) / "memory.peak"
+        if os.environ.get("TRAJMEM_CGROUP") and peak.exists():
+            out["cgroup_peak_mb"] = int(peak.read_text()) / 1e6
     elif name == "reduced":
         import gc
 
@@ -334,6 +368,7 @@ def main(argv: list[str] | None = None) -> dict:
     if a.step:  # a child: join the cgroup, run, print JSON
         if a.cgroup:
             (Path(a.cgroup) / "cgroup.procs").write_text(str(os.getpid()))
+            os.environ["TRAJMEM_CGROUP"] = a.cgroup  # the workers a step starts join it too
         print(json.dumps(step(a.step, d)))
         return {}
     t0 = time.perf_counter()
