@@ -273,12 +273,30 @@ def shard_cache_budget() -> float:
 
 
 def _held_bytes(mem: Any) -> int:
-    """What a loaded shard costs in RAM (a memory-mapped key matrix costs none)."""
+    """What a loaded shard costs a worker: every array, a memory-mapped key matrix included —
+    once searched its pages are resident, and the process's resident memory is what a Dask
+    worker's memory limit is enforced on (the nanny restarts a worker past 95 % of it)."""
     st = mem._store
-    arrays = [st.trajectories, st.ids, *st.metadata.values()] + (
-        [] if isinstance(st.keys, np.memmap) else [st.keys]
-    )
+    arrays = [st.keys, st.trajectories, st.ids, *st.metadata.values()]
     return int(sum(a.nbytes for a in arrays))
+
+
+def _incoming_bytes(path: str, storage_options: dict | None) -> int:
+    """What loading the shard at ``path`` will hold, from its header alone: its keys, its
+    trajectories and ids (metadata columns are small beside them)."""
+    try:
+        info = TrajectoryMemory.inspect(path, storage_options=storage_options)
+    except StorageError:
+        return 0  # the load itself names the problem
+    return int(info.key_bytes + info.n * (info.horizon * 3 * 4 + 8))
+
+
+def _make_room(cache: Any, incoming: int) -> None:
+    """Evict least recently used shards until ``incoming`` more bytes fit the budget: the cache
+    and the shard being loaded never hold more than the budget together."""
+    budget = getattr(cache, "n", float("inf"))
+    while len(cache) and getattr(cache, "total_weight", 0) + incoming > budget:
+        cache.evict()
 
 
 def _shard_cache() -> Any:
@@ -318,6 +336,7 @@ def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None
     try:
         mem = cache.get(key) if key[1] is not None else None
         if mem is None:
+            _make_room(cache, _incoming_bytes(path, storage_options))
             mem = TrajectoryMemory.load(path, storage_options=storage_options)
             for old in [k for k in cache if k[0] == path]:
                 del cache[old]  # a rebuilt shard replaces its stale copy

@@ -467,6 +467,24 @@ def test_a_shard_cache_within_a_memory_budget_gives_the_single_memorys_result(
         np.testing.assert_array_equal(a.scores, b.scores)
         cache = sh._shard_cache()
         assert len(cache) == 1 and sum(sh._held_bytes(m) for m in cache.values()) <= 1.5 * one
+    # room is made before a load: the shards held and the one coming never pass the budget
+    real_load, seen = sh.TrajectoryMemory.load, []
+
+    def load(path, **kw):
+        seen.append(sh._shard_cache().total_weight)
+        return real_load(path, **kw)
+
+    monkeypatch.setattr(sh.TrajectoryMemory, "load", staticmethod(load))
+    sharded.search(q, 30)
+    assert seen and max(seen) + one <= 1.5 * one
+    # a memory-mapped (spilled) shard's keys count: once searched they are resident
+    from trajmem.storage import zarr_store
+
+    monkeypatch.setattr(sh.TrajectoryMemory, "load", real_load)
+    monkeypatch.setattr(zarr_store, "SPILL_BYTES", 0)
+    monkeypatch.setenv("TRAJMEM_SPILL", str(tmp_path / "spill"))
+    mapped = trajmem.TrajectoryMemory.load(tmp_path / "m" / "shard-00000.zarr")
+    assert isinstance(mapped.keys, np.memmap) and sh._held_bytes(mapped) >= mapped.keys.nbytes
     monkeypatch.setenv(sh.CACHE_ENV, "lots")
     with pytest.raises(ConfigError, match="number of bytes"):
         sh.shard_cache_budget()
