@@ -97,9 +97,15 @@ class _TorchIndex:
     #: certified exact (float32, or bf16 with per-score error bounds), or approximate
     exact = False
 
+    #: what the scan computes in (the bf16 indexes choose per device)
+    precision = "float32"
+
     @property
     def capabilities(self) -> Capabilities:
-        return Capabilities(exact=self.exact, persists=False, device=str(self.device))
+        native = self.precision == "float32" or getattr(self, "bf16", "native") != "emulated"
+        return Capabilities(
+            exact=self.exact, persists=False, device=str(self.device), precision=self.precision, native=native
+        )
 
     def shortlists(
         self,
@@ -239,11 +245,6 @@ class TorchBF16Index(_TorchIndex):
 
     def __repr__(self) -> str:
         return super().__repr__()[:-1] + f", scan {self.precision}, bf16 {self.bf16})"
-
-    @property
-    def capabilities(self) -> Capabilities:
-        return Capabilities(exact=True, persists=False, device=str(self.device), precision=self.precision,
-                            native=self.precision == "float32" or self.bf16 != "emulated")  # fmt: skip
 
     def _build_bf16(self, keys: np.ndarray, dim: int | None, seed: int) -> None:
         """The bf16 scan: centred keys ``k − μ`` ``(N, d)``, or with ``dim`` their coordinates

@@ -132,9 +132,8 @@ def _twin_of_owner(a: np.ndarray) -> np.ndarray | None:
             )
             if not same:
                 return None
-            head = twin[: len(a)]
-            found = _map_of(twin)
-            return head if found is None else _remember(head, *found)
+            found = _map_of(twin)  # every twin is made by _map, which remembers its mmap
+            return _remember(twin[: len(a)], *found) if found is not None else twin[: len(a)]
         owner = owner.base
     return None
 
