@@ -68,12 +68,56 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         "--reuse", action="store_true", help="evaluate the models saved in --checkpoints (no training)"
     )
     ap.add_argument("--closed-loop", type=int, default=8, help="episodes per environment and driver")
+    ap.add_argument(
+        "--closed-loop-k", type=int, default=300, help="the full planner's K in closed loop (the paper's)"
+    )
+    ap.add_argument(
+        "--replan", type=float, nargs="+", default=[0.5], help="closed-loop replanning periods (s)"
+    )
+    roads = (
+        "procedural roads: every training scene on a training road of its own; held-out rows on the "
+        "training roads (new traffic) and on test roads (new roads); closed loop on new roads"
+    )
+    ap.add_argument("--roads", action="store_true", help=roads)
     ap.add_argument("--navsim", type=int, default=40, help="held-out scene times NAVSIM's scorer labels too")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="labelling processes")
     ap.add_argument("--data", default=str(ROOT / "data"), help="real data: windows, vocabulary, nuScenes")
     ap.add_argument("--vendor", default=str(ROOT / "vendor"), help="NAVSIM's sources")
     ap.add_argument("--out", default=None)
     return ap.parse_args(argv)
+
+
+#: What each held-out set is, with procedural roads.
+HELD_OUT = {"test": "same roads, new traffic", "test-new-roads": "new roads"}
+
+
+def on_roads(seeds: dict[tuple[str, str], list[int]], envs: list[str]) -> dict[tuple[str, str], list]:
+    """Procedural roads for the splits of ``seeds``: the i-th training scene of an environment
+    on its i-th training road; the held-out traffic on the training roads (``"test"``: same
+    roads, new traffic) and on the test roads (``"test-new-roads"``), the i-th on the i-th."""
+    from trajmem_models.sim.roads import road_seeds
+
+    out: dict[tuple[str, str], list] = {}
+    for env in envs:
+        tr, te = seeds[(env, "train")], seeds[(env, "test")]
+        train_roads, test_roads = road_seeds("train", len(tr)), road_seeds("test", len(te))
+        out[(env, "train")] = list(zip(tr, train_roads))
+        out[(env, "test")] = [(s, train_roads[i % len(train_roads)]) for i, s in enumerate(te)]
+        out[(env, "test-new-roads")] = list(zip(te, test_roads))
+    return out
+
+
+def closed_loop_episodes(
+    envs: list[str], n: int, roads: bool, test_start: int
+) -> list[tuple[str, int, int | None]]:
+    """``n`` closed-loop episodes per environment: held-out traffic seeds (from ``test_start``),
+    each on a test road of its own with ``roads``, else on the environment's own road."""
+    from trajmem_models.sim import split_seeds
+    from trajmem_models.sim.roads import road_seeds
+
+    seeds = split_seeds(0, n * len(envs), envs, test_start=test_start)
+    test_roads = road_seeds("test", n) if roads else [None] * n
+    return [(env, s, road) for env in envs for s, road in zip(seeds[(env, "test")][:n], test_roads)]
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -87,13 +131,17 @@ def main(argv: list[str] | None = None) -> dict:
     t_start = time.perf_counter()
     timing: dict[str, float] = {}
     envs = sorted(ENVS)
-    seeds = split_seeds(a.train, a.test, envs, test_start=a.test_seeds)
-    split, paths = make_splits(seeds, ("train", "test"), a.duration, a.workers)
+    seeds: dict = split_seeds(a.train, a.test, envs, test_start=a.test_seeds)
+    held_out = ("test",)
+    if a.roads:
+        seeds, held_out = on_roads(seeds, envs), ("test", "test-new-roads")
+    split, paths = make_splits(seeds, ("train", *held_out), a.duration, a.workers)
     train, test = split["train"], split["test"]
-    env_of = {sc.name: sc.meta["env"] for sc in train + test}
+    env_of = {sc.name: sc.meta["env"] for w in ("train", *held_out) for sc in split[w]}
     timing["scenes"] = time.perf_counter() - t_start
     print(f"{len(train)} training and {len(test)} held-out scenes ({timing['scenes']:.0f} s)", flush=True)
-    ckpt = Path(a.checkpoints) if a.checkpoints else cache_dir("sim_planner", f"{a.train}x{a.test}-{a.keys}")
+    run = f"{a.train}x{a.test}-{a.keys}" + ("-roads" if a.roads else "")
+    ckpt = Path(a.checkpoints) if a.checkpoints else cache_dir("sim_planner", run)
     tr_w = windows(train, 1)
     t0 = time.perf_counter()
     enc, stage1_info = memory_encoder(a, tr_w, ckpt / "stage1")
@@ -110,23 +158,33 @@ def main(argv: list[str] | None = None) -> dict:
         sp.load_selection(models, r, lab_w, ckpt)
     else:
         sp.train_selection(models, r, lab_w, ckpt, timing)
-    # -- held-out evaluation -------------------------------------------------------------------
-    t0 = time.perf_counter()
-    lab_te = r.with_labels(r.retrieve(windows(test, a.stride), mems.k, exclude_own=False))
-    rows = sp.Rows(env_of)
-    sp.planner_rows(lab_te, rows, r, models)
-    timing["evaluation"] = time.perf_counter() - t0
-    for key, (fell, kept, n) in rows.gate_stats.items():
-        print(f"gate at {key}: every candidate rejected at {fell / max(n, 1):.1%} of scene times, "
-              f"{kept / max(n, 1):.1%} of candidates kept")  # fmt: skip
+    # -- held-out evaluation: the test split (same roads, new traffic) and, with --roads, new roads
     rng = np.random.default_rng(42)  # the bootstrap of every table, in order
     cols = ["row", "PDMS", "95% CI", "NC", "DAC", "TTC", "C", "EP", "minADE@1", "scenes"]
-    tables = {}
-    print(f"\nheld-out scenes, every {a.stride}-th time, K = {mems.k}")
-    for env in [None, *envs]:
-        print(f"\n{env or 'pooled'}")
-        tables[env or "pooled"] = sp.table(rows, rng, env)
-        print_table(tables[env or "pooled"], cols)
+    all_tables: dict[str, dict] = {}
+    gate_stats: dict[str, dict] = {}
+    t0 = time.perf_counter()
+    for w in held_out:
+        lab = r.with_labels(r.retrieve(windows(split[w], a.stride), mems.k, exclude_own=False))
+        rows = sp.Rows(env_of)
+        sp.planner_rows(lab, rows, r, models)
+        if w == "test":
+            lab_te = lab
+        what = HELD_OUT[w] if a.roads else "held-out scenes"
+        for key, (fell, kept, n) in rows.gate_stats.items():
+            print(f"{what}: gate at {key}: every candidate rejected at {fell / max(n, 1):.1%} of times, "
+                  f"{kept / max(n, 1):.1%} of candidates kept")  # fmt: skip
+        gate_stats[w] = {k: {"fell_back": g[0] / max(g[2], 1), "kept": g[1] / max(g[2], 1)}
+                         for k, g in rows.gate_stats.items()}  # fmt: skip
+        print(f"\n{what}, every {a.stride}-th time, K = {mems.k}")
+        tables_w = {}
+        for env in [None, *envs]:
+            print(f"\n{what}: {env or 'pooled'}")
+            tables_w[env or "pooled"] = sp.table(rows, rng, env)
+            print_table(tables_w[env or "pooled"], cols)
+        all_tables[w] = tables_w
+    timing["evaluation"] = time.perf_counter() - t0
+    tables = all_tables["test"]
     navsim = None
     if a.navsim and (Path(a.vendor) / "navsim").is_dir():  # NAVSIM's own scorer on simulated scenes
         vendor_on_path(Path(a.vendor))
@@ -143,17 +201,25 @@ def main(argv: list[str] | None = None) -> dict:
         print_table(transfer, cols)
     r.label.pool.shutdown()
     plot = sp.plot_k(tables, envs, RESULTS / "sim_planner_pdms_vs_k.png")
-    cl_rows, strips = [], {}
+    cl_rows, strips, cl_plot = [], {}, None
     if a.closed_loop:
         t0 = time.perf_counter()
-        cl_rows, strips = sp.closed_loop(models, r, test, envs, a.closed_loop, a.duration, RESULTS)
+        episodes = closed_loop_episodes(envs, a.closed_loop, a.roads, a.test_seeds)
+        cl_rows, strips = sp.closed_loop(
+            models, r, episodes, a.duration, tuple(a.replan), a.closed_loop_k, RESULTS
+        )
         timing["closed_loop"] = time.perf_counter() - t0
-        print("\nclosed loop")
-        print_table(cl_rows, ["env", "driver", "episodes", "collisions_per_km", "collided", "offroad_s",
-                              "progress_m", "uncomfortable_plans", "completion", "route_completion",
-                              "commands_lsr"])  # fmt: skip
+        print(
+            f"\nclosed loop ({'new roads' if a.roads else 'held-out traffic'}; 95 % intervals over episodes)"
+        )
+        print_table([sp.with_intervals(row) for row in cl_rows],
+                    ["env", "driver", "episodes", *sp.CL_FIGURES, "commands_lsr"])  # fmt: skip
+        cl_plot = sp.plot_collisions(cl_rows, RESULTS / "sim_closed_loop_collisions.png")
     payload = {
         "tables": tables,
+        "tables_new_roads": all_tables.get("test-new-roads"),
+        "roads": a.roads,
+        "closed_loop_plot": None if cl_plot is None else str(cl_plot),
         "transfer_nuscenes": transfer,
         "navsim_agreement": navsim,
         "closed_loop": cl_rows,
@@ -170,10 +236,7 @@ def main(argv: list[str] | None = None) -> dict:
         "scorer": models.info["scorer"],
         "gate": models.info["gate"],
         "gate_tau_validation": {"tau": models.tau, "curve": {str(k): v for k, v in models.tau_curve.items()}},
-        "gate_stats": {
-            k: {"fell_back": g[0] / max(g[2], 1), "kept": g[1] / max(g[2], 1)}
-            for k, g in rows.gate_stats.items()
-        },  # fmt: skip
+        "gate_stats": gate_stats,
         "label_throughput": r.label.n / max(r.label.seconds, 1e-9),
         "timing_s": timing,
         "plot": None if plot is None else str(plot),

@@ -7,6 +7,8 @@ folds of cross-fitting.
   the interval of a *difference* of two methods on the same scenes (each resample draws scenes
   once and takes both methods' values of them), which is much narrower than two overlapping
   intervals suggest.
+- :func:`ratio_interval` is the interval of a rate, a ratio of sums over units (collisions per
+  km over closed-loop episodes).
 - :func:`cross_fit_folds` splits training scenes into folds so that the candidate pools of a fold
   come from a model trained without it (:func:`out_of_fold`).
 - :func:`choose_on_validation` picks a setting (a K, a threshold, fusion weights) by a score
@@ -95,6 +97,23 @@ def paired_difference(a: Any, b: Any, scenes: Any, *, n_boot: int = 1000, seed: 
     means = d[_resample(len(d), n_boot, seed)].mean(1)
     lo, hi = np.percentile(means, [2.5, 97.5])
     return Interval(float(d.mean()), float(lo), float(hi), len(d), float((means <= 0).mean()))
+
+
+def ratio_interval(numerator: Any, denominator: Any, *, n_boot: int = 1000, seed: int = 42) -> Interval:
+    """``sum(numerator) / sum(denominator)`` over units ``(N,)`` (episodes: collisions over km
+    driven) and its 95 % percentile interval, resampling units with replacement (a rate is a
+    ratio of sums, not a mean of per-unit rates: a short episode with one collision would
+    otherwise count as a huge rate). ``denominator`` must be positive in sum."""
+    num, den = _values(numerator, "numerator"), _values(denominator, "denominator")
+    if num.shape != den.shape:
+        raise ShapeError(f"numerator and denominator must hold the same units: {num.shape} and {den.shape}")
+    if (den < 0).any() or den.sum() <= 0:
+        raise ConfigError(f"the denominators must be >= 0 with a positive sum, got sum {den.sum()!r}")
+    idx = _resample(len(num), n_boot, seed)
+    dens = den[idx].sum(1)
+    ratios = num[idx].sum(1) / np.where(dens > 0, dens, np.nan)
+    lo, hi = np.nanpercentile(ratios, [2.5, 97.5])
+    return Interval(float(num.sum() / den.sum()), float(lo), float(hi), len(num))
 
 
 def cross_fit_folds(names: Sequence[T], n_folds: int, *, seed: int = 42) -> dict[T, int]:

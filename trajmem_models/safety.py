@@ -90,6 +90,26 @@ def colliding(
     return out
 
 
+def scene_agents(scene: Any, t: int) -> np.ndarray:
+    """``(A, 7)`` (:data:`AGENT_FIELDS`): the agents of ``scene`` (a
+    :class:`~trajmem_models.scene.Scene`) observed at time index ``t``, in the ego's rear-axle
+    frame of ``t`` — positions, heading and velocity rotated into it, boxes as they are."""
+    if not 0 <= int(t) < scene.n_steps:
+        raise ConfigError(
+            f"t must be a time index of scene {scene.name!r} (0..{scene.n_steps - 1}), got {t!r}"
+        )
+    a = np.asarray(scene.agents, np.float64)[:, int(t)] if len(scene.agents) else np.zeros((0, 7))
+    a = a[np.isfinite(a).all(1)]
+    h0 = float(scene.rear_axle[int(t), 2])
+    c, s_ = np.cos(h0), np.sin(h0)
+    out = a.copy()
+    out[:, :2] = scene.to_ego(int(t), a[:, :2])
+    out[:, 2] = a[:, 2] - h0
+    out[:, 3] = c * a[:, 3] + s_ * a[:, 4]
+    out[:, 4] = -s_ * a[:, 3] + c * a[:, 4]
+    return out
+
+
 @dataclass(frozen=True)
 class SafetyContext:
     """Per scene of a batch: the ego state (``speed (B,)`` m/s, optional ``acceleration`` and

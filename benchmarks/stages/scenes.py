@@ -66,28 +66,37 @@ class Labeller:
 
 
 # -- scenes -----------------------------------------------------------------------------------
-def _gen(job: tuple[str, list[int], float]) -> list[str]:
+def _gen(job: tuple[str, list[tuple[int, int | None]], float]) -> list[str]:
     from trajmem_models.sim import generate_scenes
 
     env, seeds, duration = job
-    return [str(generate_scenes(env, 1, seed=s, duration_s=duration, progress=False)[0]) for s in seeds]
+    return [
+        str(generate_scenes(env, 1, seed=s, duration_s=duration, progress=False, road_seed=road)[0])
+        for s, road in seeds
+    ]
 
 
 def make_splits(
-    seeds: dict[tuple[str, str], list[int]], splits: tuple[str, ...], duration: float, workers: int
+    seeds: dict[tuple[str, str], list], splits: tuple[str, ...], duration: float, workers: int
 ) -> tuple[dict[str, list], dict[str, str]]:
     """The scenes of every ``(env, split)`` seed list (made in ``workers`` processes, cached in
-    ``$TRAJMEM_CACHE/sim``): ``({split: [Scene, ...]}, {scene name: path})``."""
+    ``$TRAJMEM_CACHE/sim``): ``({split: [Scene, ...]}, {scene name: path})``. A seed is a
+    traffic seed on highway-env's own road, or a ``(traffic seed, road seed)`` pair on that
+    procedural road (:mod:`trajmem_models.sim.roads`)."""
     from trajmem_models.labels import load_scene
+    from trajmem_models.sim import scene_name
 
     envs = sorted({env for env, _ in seeds})
+    pairs = {
+        key: [(s, None) if isinstance(s, int) else (int(s[0]), s[1]) for s in v] for key, v in seeds.items()
+    }
     jobs = [
-        (env, seeds[(env, w)][i::workers], duration) for env in envs for w in splits for i in range(workers)
+        (env, pairs[(env, w)][i::workers], duration) for env in envs for w in splits for i in range(workers)
     ]
     with ProcessPoolExecutor(workers) as pool:
         paths = [p for part in pool.map(_gen, jobs) for p in part]
     scenes = {sc.name: sc for sc in map(load_scene, paths)}
-    split = {w: [scenes[f"{env}-{s:06d}"] for env in envs for s in seeds[(env, w)]] for w in splits}
+    split = {w: [scenes[scene_name(env, s, r)] for env in envs for s, r in pairs[(env, w)]] for w in splits}
     return split, {sc.name: p for sc, p in zip(scenes.values(), paths)}
 
 

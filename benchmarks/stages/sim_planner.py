@@ -17,7 +17,9 @@ import trajmem
 from .scenes import SUB, Labeller, windows
 
 KS = (1, 10, 50, 100, 200, 300)
-CLOSED_LOOP_K = 50
+#: The rows beyond the paper: the full planner whose gate also rejects candidates the safety
+#: filter finds colliding with constant-velocity forecasts of the live agents.
+SAFETY_ROW = "full planner + safety filter (beyond the paper)"
 PAPER_TAU = 0.2
 MODEL_NAMES = ("intent-history", "intent-scene", "vector-encoder", "scorer", "gate")
 
@@ -27,12 +29,6 @@ def head(res: Any, kk: int) -> Any:
     return trajmem.SearchResult(ids=res.ids[:, :kk], scores=res.scores[:, :kk],
                                 trajectories=res.trajectories[:, :kk], rows=res.rows[:, :kk],
                                 fingerprint=res.fingerprint)  # fmt: skip
-
-
-def route_completion(episodes: list) -> float | None:
-    """Mean route completion of the episodes that have a route (None where none has)."""
-    got = [e.route_completion for e in episodes if e.route_completion is not None]
-    return float(np.mean(got)) if got else None
 
 
 def tau_from_validation(
@@ -320,6 +316,20 @@ class Rows:
         r["ade1"] += list(np.linalg.norm(chosen_traj[..., :2] - p["win"].future[..., :2], axis=-1).mean(-1))
 
 
+def safety_failures(scene: Any, times: np.ndarray, trajectories: np.ndarray) -> np.ndarray:
+    """``(T, K)`` 1.0 where the safety filter rejects candidate ``k`` at scene time ``t``: its
+    rollout, tracked from the logged ego state, meets a constant-velocity forecast of the agents
+    observed at ``t`` (:func:`trajmem_models.safety.colliding`)."""
+    from trajmem_models.safety import colliding, scene_agents
+
+    out = np.zeros(trajectories.shape[:2])
+    for i, t in enumerate(times):
+        st = scene.ego_states[int(t)]
+        out[i] = colliding(trajectories[i], scene_agents(scene, int(t)), speed=float(st[3]),
+                           acceleration=float(st[5]), yaw_rate=float(st[9]))  # fmt: skip
+    return out
+
+
 def pick(lab: dict, res: Any, idx: np.ndarray) -> tuple[dict, np.ndarray]:
     b = np.arange(len(idx))
     return {f: lab[f][b, idx] for f in SUB}, res.trajectories[b, idx]
@@ -413,6 +423,9 @@ def planner_rows(
             out.add(prefix + f"intent, K=1, memory: {name}", p, *pick(ml, mr, zero))
             out.add(prefix + f"full planner, K={mr.k}, memory: {name}", p, *pick(ml, mr, choose(mr, ctx)))
             out.add(prefix + f"oracle-best of {mr.k}, memory: {name}", p, *pick(ml, mr, ml["pdms"].argmax(1)))
+        fps = np.maximum(fp, safety_failures(p["scene"], p["times"], res.trajectories))
+        sel = trajmem.select(res, scores=s, failure_probability=fps, tau=PAPER_TAU)
+        out.add(prefix + f"{SAFETY_ROW}, K={res.k}", p, *pick(lab, res, sel.index))
         out.add(prefix + "oracle-best candidate", p, *pick(lab, res, lab["pdms"].argmax(1)))
         out.add(prefix + "logged driver", p, p["human"], w.future)
         p.pop("extra")
@@ -516,50 +529,125 @@ def plot_k(tables: dict[str, list[dict]], envs: list[str], path: Path) -> Path |
 
 
 # -- closed loop ------------------------------------------------------------------------------
-def closed_loop(m: Models, r: Retrieval, test: list, envs: list[str], episodes: int, duration: float,
-                strips_dir: Path) -> tuple[list[dict], dict[str, str]]:  # fmt: skip
-    """``episodes`` held-out scenes per environment driven by constant-velocity retrieval, the
-    scene-token predictor at K = 1, the full planner (K = 50) and IDM/MOBIL; one row per
-    environment and driver, and an image strip of one full-planner episode per environment."""
+#: The closed-loop figures with their intervals (trajmem_models.sim.episodes.summarize).
+CL_FIGURES = ("collisions_per_km", "collided", "offroad_s", "progress_m", "uncomfortable_plans", "completion",
+              "route_completion")  # fmt: skip
+
+
+def closed_loop_drivers(m: Models, r: Retrieval, k: int) -> dict[str, Any]:
+    """The learned drivers of the closed loop: constant-velocity retrieval, the scene-token
+    predictor at K = 1, the full planner at ``k`` and (beyond the paper) the full planner whose
+    gate is the safety filter around the learned gate."""
     from trajmem_models.planner import RetrievalPlanner
-    from trajmem_models.sim.closed_loop import RetrievalDriver, SceneRetrievalDriver, drive
+    from trajmem_models.safety import SafetyFilter
+    from trajmem_models.sim.closed_loop import RetrievalDriver, SceneRetrievalDriver
 
     mem = r.mems.mem
     cv = trajmem.ConstantVelocityProducer(r.mems.enc)
-    full = RetrievalPlanner(m.pred, mem, k=CLOSED_LOOP_K, scorer=m.scorer, gate=m.gate, tau=PAPER_TAU,
-                            exclude_column=None)  # fmt: skip
-    drivers = {
+
+    def full(gate: Any) -> Any:
+        return RetrievalPlanner(
+            m.pred, mem, k=k, scorer=m.scorer, gate=gate, tau=PAPER_TAU, exclude_column=None
+        )
+
+    return {
         "constant-velocity retrieval": RetrievalDriver(RetrievalPlanner(cv, mem, k=1, exclude_column=None)),
         "intent (+ scene tokens), K=1": SceneRetrievalDriver(
             RetrievalPlanner(m.pred, mem, k=1, exclude_column=None), m.vec
         ),  # fmt: skip
-        f"full planner, K={CLOSED_LOOP_K}": SceneRetrievalDriver(full, m.vec),
-        "IDM/MOBIL (highway-env)": "idm",
+        f"full planner, K={k}": SceneRetrievalDriver(full(m.gate), m.vec),
+        f"{SAFETY_ROW}, K={k}": SceneRetrievalDriver(full(SafetyFilter(m.gate)), m.vec, safety=True),
     }
+
+
+Spec = tuple[str, int, "int | None"]  # an episode: environment, traffic seed, road seed
+
+
+def closed_loop(m: Models, r: Retrieval, episodes: list[Spec], duration: float, periods: tuple[float, ...],
+                k: int, strips_dir: Path) -> tuple[list[dict], dict[str, str]]:  # fmt: skip
+    """Every episode ``(env, traffic seed, road seed or None)`` driven by each learned driver
+    (:func:`closed_loop_drivers`) replanning every ``periods`` seconds, by IDM/MOBIL at each of
+    those control periods and at its native 0.1 s; one row per environment, driver and period
+    with 95 % intervals over episodes (:func:`trajmem_models.sim.episodes.summarize`), and an
+    image strip of one full-planner episode per environment."""
+    from tqdm.auto import tqdm
+
+    from trajmem_models.sim.closed_loop import drive
+    from trajmem_models.sim.episodes import summarize
+
+    learned = closed_loop_drivers(m, r, k)
+    runs: list[tuple[str, Any, dict]] = [("IDM/MOBIL (highway-env), native 0.1 s", "idm", {})]
+    for period in periods:
+        runs += [(f"IDM/MOBIL (highway-env), {period:g} s", "idm", {"idm_period_s": period})]
+        runs += [(f"{name}, {period:g} s", drv, {"replan_s": period}) for name, drv in learned.items()]
     rows, strips = [], {}
+    envs = sorted({e for e, _, _ in episodes})
+    bar = tqdm(total=len(episodes) * len(runs), desc="closed loop", unit="episode")
     for env in envs:
-        env_seeds = [sc.meta["seed"] for sc in test if sc.meta["env"] == env][:episodes]
-        for name, drv in drivers.items():
-            eps = [drive(env, s, drv, duration_s=duration, name=name) for s in env_seeds]
-            dist = sum(e.distance_m for e in eps)
-            turns = np.sum([e.commands for e in eps], axis=0)
-            rows.append({"env": env, "driver": name, "episodes": len(eps),
-                         "collisions_per_km": sum(e.collisions for e in eps) / max(dist / 1000, 1e-9),
-                         "collided": float(np.mean([e.collisions for e in eps])),
-                         "offroad_s": float(np.mean([e.offroad_s for e in eps])),
-                         "progress_m": float(np.mean([e.distance_m for e in eps])),
-                         "uncomfortable_plans": float(np.mean([e.uncomfortable_plans for e in eps])),
-                         "completion": float(np.mean([e.completed for e in eps])),
-                         "commands_lsr": "/".join(str(int(c)) for c in turns),
-                         "route_completion": route_completion(eps)})  # fmt: skip
-        if env_seeds:
-            path = strip(env, env_seeds[0], drivers[f"full planner, K={CLOSED_LOOP_K}"], duration, strips_dir)
+        mine = [(s, road) for e, s, road in episodes if e == env]
+        for name, drv, kw in runs:
+            eps = []
+            for s, road in mine:
+                eps.append(drive(env, s, drv, duration_s=duration, name=name, road_seed=road, **kw))
+                bar.update()
+            stats = summarize(eps)
+            row: dict[str, Any] = {"env": env, "driver": name, "episodes": len(eps)}
+            for f in CL_FIGURES:
+                iv = stats[f]
+                row[f] = None if iv is None else iv.mean
+                row[f + "_ci"] = None if iv is None else [iv.lo, iv.hi]
+            row["commands_lsr"] = "/".join(str(int(c)) for c in np.sum([e.commands for e in eps], axis=0))
+            rows.append(row)
+        if mine:
+            path = strip(env, mine[0][0], learned[f"full planner, K={k}"], duration, strips_dir, mine[0][1])
             if path is not None:
                 strips[env] = str(path)
+    bar.close()
     return rows, strips
 
 
-def strip(env: str, seed: int, driver: Any, duration: float, directory: Path) -> Path | None:
+def with_intervals(row: dict) -> dict:
+    """A closed-loop row for printing: each figure as ``mean [lo, hi]``."""
+    out = {k: v for k, v in row.items() if not k.endswith("_ci")}
+    for f in CL_FIGURES:
+        if row.get(f) is not None:
+            lo, hi = row[f + "_ci"]
+            out[f] = f"{row[f]:.3g} [{lo:.3g}, {hi:.3g}]"
+    return out
+
+
+def plot_collisions(rows: list[dict], path: Path) -> Path | None:
+    """Collisions per km with their 95 % intervals, per environment and driver (None without
+    matplotlib)."""
+    try:
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    envs = sorted({r["env"] for r in rows})
+    drivers = list(dict.fromkeys(r["driver"] for r in rows))
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 0.32 * len(drivers) + 1.6), sharey=True)
+    for axi, env in zip(np.atleast_1d(axes), envs):
+        for y, drv in enumerate(drivers):
+            got = [r for r in rows if r["env"] == env and r["driver"] == drv]
+            if got:
+                r = got[0]
+                (lo, hi), x = r["collisions_per_km_ci"], r["collisions_per_km"]
+                color = "tab:green" if drv.startswith("IDM") else "tab:blue"
+                axi.errorbar(x, y, xerr=[[x - lo], [hi - x]], fmt="o", color=color, capsize=3)
+        axi.set_title(env, fontsize=9)
+        axi.set_xlabel("collisions per km (95 % CI)", fontsize=8)
+        axi.set_yticks(range(len(drivers)))
+        axi.set_yticklabels(drivers, fontsize=7)
+        axi.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def strip(
+    env: str, seed: int, driver: Any, duration: float, directory: Path, road_seed: int | None = None
+) -> Path | None:
     """Six frames of one episode of ``driver`` as an image strip (None without matplotlib)."""
     try:
         import matplotlib.pyplot as plt
@@ -567,7 +655,7 @@ def strip(env: str, seed: int, driver: Any, duration: float, directory: Path) ->
         return None
     from trajmem_models.sim.closed_loop import drive
 
-    ep = drive(env, seed, driver, duration_s=duration, render=True)
+    ep = drive(env, seed, driver, duration_s=duration, render=True, road_seed=road_seed)
     frames = ep.frames[:: max(1, len(ep.frames) // 6)][:6]
     fig, axes = plt.subplots(1, len(frames), figsize=(2.6 * len(frames), 2.2))
     for i, (axi, fr) in enumerate(zip(np.atleast_1d(axes), frames)):
@@ -575,7 +663,9 @@ def strip(env: str, seed: int, driver: Any, duration: float, directory: Path) ->
         axi.set_axis_off()
         axi.set_title(f"t = {i * max(1, len(ep.frames) // 6) * 0.5:.1f} s", fontsize=8)
     fig.suptitle(
-        f"{env}, seed {seed}: the full planner driving (collided: {bool(ep.collisions)})", fontsize=9
+        f"{env}, seed {seed}{'' if road_seed is None else f', road {road_seed}'}: the full planner driving "
+        f"(collided: {bool(ep.collisions)})",
+        fontsize=9,
     )
     fig.tight_layout()
     path = directory / f"sim_closed_loop_{env}.png"

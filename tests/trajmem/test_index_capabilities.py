@@ -56,9 +56,11 @@ def test_each_index_keeps_what_it_declares(spec, params, tmp_path, recwarn):
         a = mem.search(q, 25, fingerprint="sha256:t")
         b = mem.search(q, 25, index=spec, fingerprint="sha256:t")
         assert np.array_equal(a.ids, b.ids) and np.array_equal(a.scores, b.scores)
-    assert caps.precision == ("bfloat16" if "bfloat16" in spec else "float32")
-    if "bfloat16" in spec:
-        assert caps.native == (features()["bf16"] != "emulated")
+    # precision="auto": bf16 where this CPU has bf16 instructions, float32 (native) elsewhere
+    # (a forced bf16 scan on an emulating CPU: test_cpu_paths)
+    bf16_here = features()["bf16"] != "emulated"
+    assert caps.precision == ("bfloat16" if "bfloat16" in spec and bf16_here else "float32")
+    assert caps.native
     assert caps.device == "cpu"
 
 

@@ -69,8 +69,9 @@ def test_torch_reduced_matches_numpy_reduced(real):
 def test_bf16_shortlist_then_canonical_rescore(real):
     mem, q, exact = real
     idx = mem.add_index("torch:bfloat16", name="bf16")
-    # bf16 rows and sample rows, and one float32 norm per row
-    assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (mem.dim + 32) * 2 + len(mem) * 4
+    # bf16 rows and sample rows (float32 where this CPU would emulate bf16), one float32 norm per row
+    size = 2 if idx.precision == "bfloat16" else 4
+    assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (mem.dim + 32) * size + len(mem) * 4
     res = mem.search(q, 300, index="bf16")
     np.testing.assert_array_equal(res.ids, exact.ids)  # its certificate keeps the true top-K
     np.testing.assert_array_equal(res.scores, exact.scores)
@@ -96,7 +97,10 @@ def test_projected_bf16_shortlist_is_exact_too(real):
     c = mem.keys[:50].astype(np.float64) - mem.keys.astype(np.float64).mean(0)
     true = np.linalg.norm(c - (c @ basis) @ basis.T, axis=1)
     assert (idx._resid[:50].numpy() >= true).all()
-    assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (dim + 32) * 2 + len(mem) * 8 + mem.dim * dim * 8
+    size = 2 if idx.precision == "bfloat16" else 4  # float32 where this CPU would emulate bf16
+    assert (
+        idx.nbytes == (len(mem) + min(4096, len(mem))) * (dim + 32) * size + len(mem) * 8 + mem.dim * dim * 8
+    )
     res = mem.search(q, 300, index="bf16-proj")
     np.testing.assert_array_equal(res.ids, exact.ids)
     np.testing.assert_array_equal(res.scores, exact.scores)

@@ -9,6 +9,7 @@ import pytest
 pytest.importorskip("shapely", reason="the labels need the models extra (shapely)")
 
 import trajmem  # noqa: E402
+from trajmem.errors import ConfigError  # noqa: E402
 from trajmem_models.safety import SafetyContext, SafetyFilter, colliding, forecast  # noqa: E402
 
 T = 0.5 * np.arange(1, 9)
@@ -50,3 +51,30 @@ def test_the_filter_as_a_gate_makes_select_choose_the_safe_candidate():
     assert p.tolist() == [[1.0, 0.0]]
     assert trajmem.select(res, failure_probability=p, tau=0.5).index.tolist() == [1]
     assert trajmem.select(res).index.tolist() == [0]  # without it: the retrieval's first
+
+
+def test_scene_agents_are_the_live_agents_in_the_ego_frame():
+    from trajmem_models.safety import scene_agents
+    from trajmem_models.scene.scene import Scene
+    from trajmem_models.scene.vehicle import PACIFICA
+
+    n = 3
+    ego = np.zeros((n, 7))
+    ego[:, 2] = np.pi / 2  # heading north
+    ego[:, 4] = 5.0  # moving north at 5 m/s
+    ego[:, 5:] = PACIFICA.length, PACIFICA.width
+    agents = np.full((2, n, 7), np.nan)
+    agents[0] = [0.0, 20.0, np.pi / 2, 0.0, 8.0, 4.5, 1.9]  # 20 m north of the ego's centre, faster
+    agents[1, 0] = [3.0, 0.0, 0.0, 0.0, 0.0, 4.0, 2.0]  # seen only at t = 0
+    scene = Scene(
+        name="s", ts=0.1 * np.arange(n), ego=ego, agents=agents, agent_type=np.array(["car", "car"]),
+        lanes=[np.array([[0.0, -50.0], [0.0, 50.0]])],
+        lane_polygons=[np.array([[-2.0, -50.0], [2.0, -50.0], [2.0, 50.0], [-2.0, 50.0]])], boundaries=[],
+    )  # fmt: skip
+    live = scene_agents(scene, 1)
+    assert live.shape == (1, 7)  # the agent not observed at t = 1 is left out
+    ahead = 20.0 + PACIFICA.rear_axle_to_center  # measured from the rear axle
+    np.testing.assert_allclose(live[0], [ahead, 0.0, 0.0, 8.0, 0.0, 4.5, 1.9], atol=1e-9)
+    assert scene_agents(scene, 0).shape == (2, 7)
+    with pytest.raises(ConfigError, match="time index"):
+        scene_agents(scene, 3)

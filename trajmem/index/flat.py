@@ -7,7 +7,9 @@ canonical re-score makes the result independent of chunking and threading.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from threading import Lock, current_thread
 
 import numpy as np
 
@@ -15,15 +17,25 @@ from ..errors import ConfigError, ShapeError
 from .base import Capabilities, FlatParams, SearchParams, Shortlists
 from .canonical import canonical_topk
 from .filters import RowFilter
+from .pool import POOL_PREFIX, one_blas_thread, thread_pool
 from .rounding import shortlist_slack
 
+#: Scans of at least this many (row, query) scores are split across the cores.
+PARALLEL_SCAN_MIN = 1 << 20
+CPUS = os.cpu_count() or 1  # read once: a syscall per search otherwise
 
-def default_chunk_rows(n: int, batch: int) -> int:
+
+def default_chunk_rows(n: int, batch: int, threads: int = 1) -> int:
     """Rows scored per block. One query streams the keys through gemv in large blocks; a
-    batch uses blocks of about 2,048 rows, where ``block @ queries.T`` runs at the speed of
-    FAISS's own blocked GEMM (256 rows: 10 % slower; 16,384 and more: 5–15 % slower here)."""
+    batch on one thread uses blocks of about 2,048 rows, where ``block @ queries.T`` runs at
+    the speed of FAISS's own blocked GEMM (256 rows: 10 % slower; 16,384 and more: 5–15 %
+    slower); a batch scanned on several threads, blocks of 512 rows (one-threaded GEMM of each
+    block; at 1 M × 2,048 on AVX2, 512 rows were the fastest or within noise of it from batch
+    2 to 256: 2,048 rows 5–25 % slower at batch 2–8)."""
     if batch == 1:
         return int(min(n, 1 << 18))
+    if threads > 1:
+        return int(min(n, 512))
     return int(min(n, max(2048, (1 << 17) // batch)))
 
 
@@ -44,9 +56,11 @@ class _Pool:
 
     def add(self, scores: np.ndarray, start: int) -> None:
         """Add the entries of a ``(C, B)`` block (rows ``start..``) at or above the thresholds."""
-        r, q = np.nonzero(scores >= self.thr[None, :])
-        if len(r):
-            self.parts.append((q.astype(np.int64), r.astype(np.int64) + start, scores[r, q]))
+        # flatnonzero of the C-ordered mask: np.nonzero of a 2-d mask is 15x slower
+        hits = np.flatnonzero(scores >= self.thr[None, :])
+        if len(hits):
+            r, q = np.divmod(hits, scores.shape[1])
+            self.parts.append((q, r + start, scores.ravel()[hits]))
             self.size += len(r)
             if self.size > 2 * self.pruned_size + self.b * self.k:
                 self.prune()
@@ -97,23 +111,63 @@ def flat_shortlists(
     """Per query, the rows (int64) whose float32 score may place them in the exact top-``k``.
 
     ``keys (N, d)`` float32 unit rows (may be a memory map), ``queries32 (B, d)`` float32.
-    The working set is one ``(chunk_rows, B)`` score block plus the candidate pool.
+    The working set is one ``(chunk_rows, B)`` score block plus the candidate pool per scan
+    thread. A batch over many rows is scanned on every core at once, each thread taking the
+    next block (so the keys are still read front to back) with one-threaded BLAS and its own
+    pool: OpenBLAS's own threading of a ``(C, d) @ (d, B)`` product synchronises per block and
+    leaves the pool's selection on one core (7–12 % slower at 1 M × 2,048, batch 64, AVX2).
     """
     n, d = keys.shape
     b = len(queries32)
-    chunk = default_chunk_rows(n, b) if chunk_rows is None else int(chunk_rows)
-    pool = _Pool(b, k, np.float32(shortlist_slack(d)))
+    slack = np.float32(shortlist_slack(d))
     q_t = np.ascontiguousarray(queries32.T) if b > 1 else queries32[0]
-    buf = np.empty((min(chunk, n), b) if b > 1 else min(chunk, n), dtype=np.float32)
-    for start in range(0, n, chunk):
-        block = keys[start : start + chunk]
-        scores = np.matmul(block, q_t, out=buf[: len(block)])  # no fresh pages per block
-        if b == 1:
-            scores = scores[:, None]
-        if row_filter is not None:
-            row_filter.apply(scores.T, start)
-        pool.add(scores, start)
-    return pool.shortlists()
+    threads = scan_threads(n, b) if chunk_rows is None else 1
+    chunk = default_chunk_rows(n, b, threads) if chunk_rows is None else int(chunk_rows)
+    starts = iter(range(0, n, chunk))
+    pools = [_Pool(b, k, slack) for _ in range(threads)]
+    lock = Lock()
+
+    def scan(i: int) -> None:
+        pool = pools[i]
+        buf = np.empty((min(chunk, n), b) if b > 1 else min(chunk, n), dtype=np.float32)
+        while True:
+            with lock:
+                start = next(starts, None)
+            if start is None:
+                return
+            block = keys[start : start + chunk]
+            scores = np.matmul(block, q_t, out=buf[: len(block)])  # no fresh pages per block
+            if b == 1:
+                scores = scores[:, None]
+            if row_filter is not None:
+                row_filter.apply(scores.T, start)
+            pool.add(scores, start)
+
+    if threads == 1:
+        scan(0)
+    else:
+        with one_blas_thread():
+            list(thread_pool().map(scan, range(threads)))
+    return _merge(pools).shortlists()
+
+
+def scan_threads(n: int, batch: int) -> int:
+    """Threads that scan a batch: every core once the scan is large enough to be worth it (one
+    inside a worker of the shared pool, which must not wait on its own pool)."""
+    if batch == 1 or n * batch < PARALLEL_SCAN_MIN or current_thread().name.startswith(POOL_PREFIX):
+        return 1
+    return max(1, min(CPUS, n // (4 * default_chunk_rows(n, batch, CPUS))))
+
+
+def _merge(pools: list[_Pool]) -> _Pool:
+    """One pool of the candidates of several: each pool's thresholds are lower bounds of the
+    whole scan's (its K-th best over fewer rows), so their maximum is one too."""
+    first = pools[0]
+    for other in pools[1:]:
+        first.parts.extend(other.parts)
+        first.size += other.size
+        np.maximum(first.thr, other.thr, out=first.thr)
+    return first
 
 
 class FlatIndex:

@@ -10,6 +10,8 @@ from threading import Lock
 from threadpoolctl import ThreadpoolController
 
 _POOL: ThreadPoolExecutor | None = None
+#: The names of the shared pool's threads begin with this.
+POOL_PREFIX = "trajmem"
 
 
 _POOL_LOCK = Lock()
@@ -20,7 +22,7 @@ def thread_pool() -> ThreadPoolExecutor:
     global _POOL
     with _POOL_LOCK:
         if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="trajmem")
+            _POOL = ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix=POOL_PREFIX)
         return _POOL
 
 

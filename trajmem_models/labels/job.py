@@ -17,14 +17,21 @@ from .store import LabelSet
 
 
 class SceneWindows:
-    """The scene inputs of trajmem's baseline producers for a batch of scene times."""
+    """The scene inputs of trajmem's baseline producers for a batch of scene times. The driving
+    command: the route's where the scene records one per step (``meta["route_command"]``:
+    simulated scenes, the rule closed loop drives with), else :func:`command_of` the logged
+    future (docs/conventions.md, "Driving commands")."""
 
     def __init__(self, scene: Scene, times: Sequence[int]) -> None:
         w = [scene.window(int(t)) for t in times]
         self.history = np.stack([x[0] for x in w])
         self.future = np.stack([x[1] for x in w])
         self.speed = np.array([x[2] for x in w], np.float32)
-        self.command = np.array([command_of(f) for f in self.future])
+        route = (scene.meta or {}).get("route_command")
+        if route is not None and len(route) == scene.n_steps:
+            self.command = np.asarray(route, np.int64)[np.asarray(times, np.int64)]
+        else:
+            self.command = np.array([command_of(f) for f in self.future])
 
 
 def command_of(future: np.ndarray, threshold_m: float = 2.0) -> int:

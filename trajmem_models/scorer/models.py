@@ -22,11 +22,13 @@ HEADS = ("nc", "dac", "ttc", "c", "ep")
 @dataclass
 class SelectionContext:
     """What the scorer and gate see besides the candidates: ``speed (B,)`` m/s, ``command
-    (B,)`` int, ``scene (B, N, D)`` scene tokens (torch)."""
+    (B,)`` int, ``scene (B, N, D)`` scene tokens (torch); ``safety``: the live agents for a
+    :class:`~trajmem_models.safety.SafetyFilter` gate (a ``SafetyContext``), if one is used."""
 
     speed: Any
     command: Any
     scene: Any
+    safety: Any = None
 
 
 #: ``"decoder"``: ``depth`` blocks of candidate self-attention + cross-attention to the scene

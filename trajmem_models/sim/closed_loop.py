@@ -32,10 +32,10 @@ from trajmem.errors import ConfigError
 
 from ..dynamics.comfort import is_comfortable
 from ..dynamics.tracker import N_STATE, reference, simulate
-from ..labels.job import command_of
 from ..scene.scene import HZ
 from ..scene.vehicle import PACIFICA
 from .highway import ENVS, _boundaries, _lanes, _state, config_for, make_environment
+from .route import _rear_axle, _route_lane, _to_local, route_command
 
 #: How far beyond the vehicles' starting positions the live scene's lanes reach (m).
 LIVE_MAP_MARGIN = 600.0
@@ -85,13 +85,6 @@ class Episode:
         }
 
 
-def _rear_axle(v: Any) -> np.ndarray:
-    """The vehicle's rear-axle pose in trajmem's frame (y up): ``(x, y, heading)``."""
-    x, y, h = float(v.position[0]), -float(v.position[1]), -float(v.heading)
-    d = PACIFICA.rear_axle_to_center
-    return np.array([x - d * np.cos(h), y - d * np.sin(h), h])
-
-
 def _place(v: Any, pose: np.ndarray, speed: float) -> None:
     """Put highway-env's vehicle at the rear-axle ``pose`` (trajmem frame) with ``speed``."""
     d = PACIFICA.rear_axle_to_center
@@ -99,40 +92,6 @@ def _place(v: Any, pose: np.ndarray, speed: float) -> None:
     v.position = np.array([x + d * np.cos(h), -(y + d * np.sin(h))])
     v.heading = -float(h)
     v.speed = float(speed)
-
-
-def _route_lane(road: Any, index: tuple, lane_id: int) -> Any:
-    """The lane of route entry ``index``: its own lane number, or (a segment given as ``None``,
-    or a number the segment lacks) ``lane_id`` clipped to the segment's lanes."""
-    a, b, lane = index
-    lanes = road.network.graph[a][b]
-    if lane is None or not 0 <= lane < len(lanes):
-        lane = min(max(int(lane_id), 0), len(lanes) - 1)
-    return lanes[lane]
-
-
-def route_command(road: Any, ego: Any, route: list | None, horizon_s: float = 4.0) -> int:
-    """The driving command of ``route`` (highway-env lane indices) for ``ego`` now: the route's
-    point ``horizon_s`` ahead at the ego's speed (at least 2 m/s), in the ego's frame, through
-    :func:`command_of`. "Straight" (1) without a route or where the ego is on none of its lanes."""
-    if not route:
-        return 1
-    here = ego.lane_index
-    at = [i for i, lane in enumerate(route) if lane[:2] == here[:2]]
-    if not at:
-        return 1
-    s, _ = road.network.get_lane(here).local_coordinates(ego.position)
-    left = float(s) + max(float(ego.speed), 2.0) * horizon_s
-    lanes = [road.network.get_lane(here)] + [_route_lane(road, r, here[2]) for r in route[at[0] + 1 :]]
-    for lane in lanes[:-1]:  # walk the route's lanes (highway-env's own walk can pick a missing lane)
-        if left <= lane.length:
-            break
-        left -= lane.length
-    else:
-        lane = lanes[-1]
-    point = lane.position(left, 0.0)
-    local = _to_local(_rear_axle(ego), np.array([[point[0], -point[1], 0.0]]))
-    return command_of(local[:, :2])
 
 
 class _RouteProgress:
@@ -167,17 +126,6 @@ class _RouteProgress:
         return float(min(1.0, self.best / self.total))
 
 
-def _to_local(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    x0, y0, h0 = origin
-    c, s = np.cos(h0), np.sin(h0)
-    d = poses[..., :2] - (x0, y0)
-    out = np.empty(poses.shape[:-1] + (3,))
-    out[..., 0] = c * d[..., 0] + s * d[..., 1]
-    out[..., 1] = -s * d[..., 0] + c * d[..., 1]
-    out[..., 2] = np.unwrap(poses[..., 2] - h0)
-    return out
-
-
 def _to_world(origin: np.ndarray, local: np.ndarray) -> np.ndarray:
     x0, y0, h0 = origin
     c, s = np.cos(h0), np.sin(h0)
@@ -198,16 +146,24 @@ def drive(
     render: bool = False,
     name: str | None = None,
     road_seed: int | None = None,
+    idm_period_s: float | None = None,
 ) -> Episode:
     """One closed-loop episode of scene ``seed`` of ``env`` (:data:`ENVS`) with ``driver``
     controlling the ego (highway-env's controlled vehicle); see the module docstring.
     ``render=True`` keeps a top-down frame per replan in :attr:`Episode.frames`; ``road_seed``
-    drives on that procedural road (:mod:`.roads`) instead of the environment's own."""
+    drives on that procedural road (:mod:`.roads`) instead of the environment's own.
+    ``idm_period_s`` (``driver="idm"`` only): the ego's IDM/MOBIL control period — its
+    acceleration and steering computed every ``idm_period_s`` and held in between, as a learned
+    planner's plan is followed until the next one; ``None``: IDM's native 0.1 s (every step)."""
     if env not in ENVS:
         raise ConfigError(f"unknown environment {env!r}: use one of {sorted(ENVS)}")
-    steps_per_plan = int(round(replan_s * HZ))
-    if steps_per_plan < 1:
-        raise ConfigError(f"replan_s must be at least one 10 Hz step, got {replan_s!r}")
+    steps_per_plan = _steps(replan_s, "replan_s")
+    idm = isinstance(driver, str) and driver == "idm"
+    if isinstance(driver, str) and not idm:
+        raise ConfigError(f"the only driver named by a string is 'idm', got {driver!r}")
+    if idm_period_s is not None and not idm:
+        raise ConfigError(f"idm_period_s is IDM's control period; the driver is {driver!r}, not 'idm'")
+    idm_steps = 1 if idm_period_s is None else _steps(idm_period_s, "idm_period_s")
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.kinematics import Vehicle
 
@@ -216,7 +172,6 @@ def drive(
     road = genv.unwrapped.road
     road.np_random = np.random.default_rng(int(seed))
     controlled = genv.unwrapped.vehicle
-    idm = driver == "idm"
     route: list = []
     for i, v in enumerate(list(road.vehicles)):
         if v is controlled:
@@ -282,7 +237,9 @@ def drive(
                 _place(ego, world, tracked[j - 1, 3])
                 ego.action = {"steering": 0.0, "acceleration": 0.0}
             if idm:
-                road.act()
+                for v in road.vehicles:  # the ego decides every idm_steps steps and holds its action
+                    if v is not ego or step % idm_steps == 0:
+                        v.act()
             else:
                 for v in road.vehicles:
                     if v is not ego:  # the ego's motion comes from the tracked plan
@@ -322,6 +279,16 @@ def drive(
         commands=commands,
         route_completion=None if progress is None else progress.completion,
     )
+
+
+def _steps(seconds: object, name: str) -> int:
+    """``seconds`` as a whole number of 10 Hz steps (at least one), or a :class:`ConfigError`."""
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not np.isfinite(seconds):
+        raise ConfigError(f"{name} must be a number of seconds, got {seconds!r}")
+    steps = int(round(float(seconds) * HZ))
+    if steps < 1 or abs(steps / HZ - float(seconds)) > 1e-6:
+        raise ConfigError(f"{name} must be a whole number of 10 Hz steps (0.1, 0.2, ... s), got {seconds!r}")
+    return steps
 
 
 def _check_command(command: int | None) -> int | None:
@@ -431,13 +398,23 @@ class SceneRetrievalDriver:
     scene encoder (:mod:`trajmem_models.vector_scene`) the models were trained with, gives the
     tokens to the query producer (an intent predictor that uses scene tokens) and to the scorer
     and gate (``SelectionContext``), and returns the planner's choice. ``command`` as for
-    :class:`RetrievalDriver` (default: the route's)."""
+    :class:`RetrievalDriver` (default: the route's). ``safety=True`` hands the planner's gate
+    the live agents as well (``SelectionContext.safety``): the planner's gate is then a
+    :class:`~trajmem_models.safety.SafetyFilter` (around the learned gate), which rejects every
+    candidate whose tracked rollout meets a constant-velocity forecast of them."""
 
     uses_scene = True
     uses_command = True
 
-    def __init__(self, planner: Any, scene_encoder: Any, command: int | None = None) -> None:
+    def __init__(
+        self, planner: Any, scene_encoder: Any, command: int | None = None, *, safety: bool = False
+    ) -> None:
         self.planner, self.scene_encoder, self.command = planner, scene_encoder, _check_command(command)
+        self.safety = bool(safety)
+        if self.safety and type(getattr(planner, "gate", None)).__name__ != "SafetyFilter":
+            raise ConfigError(
+                "safety=True needs a planner whose gate is a SafetyFilter (trajmem_models.safety)"
+            )
 
     def plan(self, history: np.ndarray, speed: float, scene: Any, t: int, command: int = 1) -> np.ndarray:
         from types import SimpleNamespace
@@ -458,7 +435,15 @@ class SceneRetrievalDriver:
             scene=tok.numpy(),
             history_keep=None,
         )
+        safety = None
+        if self.safety:
+            from ..safety import SafetyContext, scene_agents
+
+            safety = SafetyContext(speed=np.array([speed]), agents=[scene_agents(scene, int(t))])
         ctx = SelectionContext(
-            speed=torch.tensor([speed], dtype=torch.float32), command=torch.tensor([cmd]), scene=tok
+            speed=torch.tensor([speed], dtype=torch.float32),
+            command=torch.tensor([cmd]),
+            scene=tok,
+            safety=safety,
         )
         return self.planner.plan(batch, ctx).trajectory[0]

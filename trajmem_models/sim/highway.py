@@ -29,6 +29,7 @@ from trajmem.errors import ConfigError
 from trajmem.util import require
 
 from ..scene.scene import HZ, Scene
+from .route import route_command
 
 #: trajmem's names of the environments and highway-env's ids.
 ENVS = {
@@ -88,8 +89,9 @@ def config_for(env: str, seed: int, *, duration_s: float = 20.0) -> SimConfig:
 
 
 #: Version of the export: scenes cached by an older one are made again (2: ``ts`` in seconds,
-#: as the nuScenes scenes; version 1 wrote microseconds, which NAVSIM's scorer read as seconds).
-EXPORT_VERSION = 2
+#: as the nuScenes scenes; version 1 wrote microseconds, which NAVSIM's scorer read as seconds;
+#: 3: ``meta["route_command"]``, the ego's route command per step, the rule of closed loop).
+EXPORT_VERSION = 3
 
 
 def _gym() -> Any:
@@ -226,13 +228,18 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0, road_seed: 
             road.vehicles[i] = IDMVehicle.create_from(v)
     n = int(round(duration_s * HZ)) + 1
     tracks: dict[int, np.ndarray] = {}
+    commands: dict[int, np.ndarray] = {}  # each driver's route command per step (route.py's rule)
+    routes: dict[int, list] = {}  # each driver's route as first seen, as closed loop keeps the ego's
     crashed: set[int] = set()
     for t in range(n):
         for v in road.vehicles:
             key = id(v)
             if key not in tracks:
                 tracks[key] = np.full((n, 7), np.nan)
+                commands[key] = np.ones(n, np.int64)
+                routes[key] = list(getattr(v, "route", None) or [])
             tracks[key][t] = _state(v)
+            commands[key][t] = route_command(road, v, routes[key])
             if v.crashed:
                 crashed.add(key)
         if t + 1 < n:
@@ -274,6 +281,7 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0, road_seed: 
         "driver": cfg.driver,
         "ego_crashed": False,
         "export_version": EXPORT_VERSION,
+        "route_command": commands[ego_key].tolist(),
     }
     if road_seed is not None:
         scene.meta |= {"road_seed": int(road_seed), "road": road_params}

@@ -43,6 +43,23 @@ def road_split_of(road_seed: int, *, test_every: int = 8, validation: bool = Tru
     return split_of(road_seed, test_every=test_every, validation=validation)
 
 
+def road_seeds(split: str, n: int, *, start: int = 1) -> list[int]:
+    """The first ``n`` road seeds ``>= start`` of ``split`` (``"train"``, ``"validation"`` or
+    ``"test"``, :func:`road_split_of`)."""
+    if split not in ("train", "validation", "test"):
+        raise ConfigError(f"split must be 'train', 'validation' or 'test', got {split!r}")
+    for name, v in (("n", n), ("start", start)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < (1 if name == "start" else 0):
+            raise ConfigError(f"{name} must be an integer >= {1 if name == 'start' else 0}, got {v!r}")
+    out: list[int] = []
+    s = start
+    while len(out) < n:
+        if road_split_of(s) == split:
+            out.append(s)
+        s += 1
+    return out
+
+
 def road_params(env: str, road_seed: int) -> dict[str, Any]:
     """The geometry of road ``road_seed`` of ``env`` (JSON-able; the same seed, the same road)."""
     if env not in ROAD_ENVS:
