@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> dict:
             q = qs[:b]
 
             def ours(q=q):
-                return mem.search(q, k, index=spec, fingerprint="bench:inram")
+                return mem.search(q, k, index=spec or "flat", fingerprint="bench:inram")
 
             def peer(q=q):
                 return faiss.knn(q, keys, k, metric=faiss.METRIC_INNER_PRODUCT)
