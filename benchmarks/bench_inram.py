@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     d = Path(a.dir)
     make(d, a.rows, a.dim)
     keys = np.load(d / "keys.npy")  # into RAM
+    keys.setflags(write=False)  # read-only unit keys: the memory keeps them as they are, no copy
     qs = np.load(d / "queries.npy").astype(np.float32)
     traj = np.zeros((len(keys), 8, 3), np.float32)  # geometry does not matter for speed
     mem = trajmem.TrajectoryMemory.from_keys(keys, traj, fingerprint="bench:inram", latent_shape=(1, a.dim))

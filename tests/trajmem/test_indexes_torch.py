@@ -69,9 +69,10 @@ def test_torch_reduced_matches_numpy_reduced(real):
 def test_bf16_shortlist_then_canonical_rescore(real):
     mem, q, exact = real
     idx = mem.add_index("torch:bfloat16", name="bf16")
-    # bf16 rows and sample rows (float32 where this CPU would emulate bf16), one float32 norm per row
-    size = 2 if idx.precision == "bfloat16" else 4
-    assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (mem.dim + 32) * size + len(mem) * 4
+    if idx.precision == "bfloat16":  # bf16 rows and sample rows, and one float32 norm per row
+        assert idx.nbytes == (len(mem) + min(4096, len(mem))) * (mem.dim + 32) * 2 + len(mem) * 4
+    else:  # a CPU that would emulate bf16: the flat scan of the memory's own keys, no copy
+        assert idx.nbytes == 0 and "the flat index's" in repr(idx)
     res = mem.search(q, 300, index="bf16")
     np.testing.assert_array_equal(res.ids, exact.ids)  # its certificate keeps the true top-K
     np.testing.assert_array_equal(res.scores, exact.scores)

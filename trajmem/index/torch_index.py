@@ -156,7 +156,10 @@ class _TorchIndex:
 
 class TorchFlatIndex(_TorchIndex):
     """Exact: float32 keys ``(N, d)`` on ``device``; every row within :func:`shortlist_slack`
-    of the K-th float32 score is kept, so results are bit-identical to the flat index."""
+    of the K-th float32 score is kept, so results are bit-identical to the flat index. On the
+    CPU the keys are the memory's own (zero-copy) and the scan is the flat index's blocked one:
+    one ``(B, N)`` product and a top-k over it were 1.8× slower than ``faiss.knn`` at 1 M ×
+    2,048, batch 64 (AVX2); the tensor product serves other devices."""
 
     name = "torch"
     params_type = None
@@ -176,6 +179,10 @@ class TorchFlatIndex(_TorchIndex):
     ) -> Shortlists:
         if params is not None:
             raise ConfigError(f"the exact torch index takes no search parameters, got {params!r}")
+        if self.device.type == "cpu":  # the same keys (zero-copy): the flat index's blocked scan
+            from .flat import flat_shortlists
+
+            return Shortlists(flat_shortlists(self.keys.numpy(), queries32, k, row_filter=row_filter))
         return super().shortlists(queries32, k, row_filter=row_filter)
 
     def _block(self, qq, k, alpha, row_filter, s):
@@ -219,7 +226,10 @@ class TorchReducedIndex(_TorchIndex):
 class TorchBF16Index(_TorchIndex):
     """Centred bf16 keys ``k − μ`` on ``device`` and a certified shortlist (module docstring):
     exact whenever each score's error is within its bound. ``alpha`` (default 1): the
-    ``ceil(α·K)`` best rows by bf16 are kept in any case."""
+    ``ceil(α·K)`` best rows by bf16 are kept in any case. ``precision="auto"`` on a CPU that
+    would emulate bf16 scans in float32, and over all dimensions that is the flat index's scan
+    of the memory's own keys (no copy; a centred float32 copy and one ``(B, N)`` product were
+    1.8× slower than ``faiss.knn`` at 1 M × 2,048, batch 64, AVX2)."""
 
     name = "torch:bfloat16"
     _dim: int | None = None
@@ -241,10 +251,31 @@ class TorchBF16Index(_TorchIndex):
         self.precision = _scan_precision(precision, self.bf16, self.name)
         self._dtype = getattr(self.torch, self.precision)
         self._unit, self._rel = _UNIT[self.precision], _REL[self.precision]
-        self._build_bf16(keys, self._dim, seed)
+        # all dimensions in float32 on the CPU: the flat index's scan of the memory's own keys
+        # does the same exactly, without a centred float32 copy of them (N·(d+32)·4 bytes)
+        self._flat = np.asarray(keys) if self._dim is None and self.precision == "float32" and (
+            self.device.type == "cpu") else None  # fmt: skip
+        if self._flat is None:
+            self._build_bf16(keys, self._dim, seed)
+
+    def shortlists(
+        self,
+        queries32: np.ndarray,
+        k: int,
+        *,
+        row_filter: RowFilter | None = None,
+        params: SearchParams | None = None,
+    ) -> Shortlists:
+        if self._flat is None:
+            return super().shortlists(queries32, k, row_filter=row_filter, params=params)
+        from .flat import flat_shortlists
+
+        _as_alpha(None if params is None else params.alpha)  # a bad alpha is still refused
+        return Shortlists(flat_shortlists(self._flat, queries32, k, row_filter=row_filter))
 
     def __repr__(self) -> str:
-        return super().__repr__()[:-1] + f", scan {self.precision}, bf16 {self.bf16})"
+        how = " (the flat index's, of the memory's keys)" if self._flat is not None else ""
+        return super().__repr__()[:-1] + f", scan {self.precision}{how}, bf16 {self.bf16})"
 
     def _build_bf16(self, keys: np.ndarray, dim: int | None, seed: int) -> None:
         """The bf16 scan: centred keys ``k − μ`` ``(N, d)``, or with ``dim`` their coordinates
@@ -362,7 +393,9 @@ class TorchBF16Index(_TorchIndex):
     @property
     def nbytes(self) -> int:
         """Bytes of the scan structure: bf16 rows and sample rows, norms (and with a basis, the
-        basis and the residual norms)."""
+        basis and the residual norms); 0 where it scans the memory's own keys."""
+        if self._flat is not None:
+            return 0
         extra = 0 if self.basis is None else self.basis.numel() * 8 + self._resid.numel() * 4
         size = self.scan.element_size()
         return int((self.scan.numel() + self._sample_scan.numel()) * size + self._norms.numel() * 4 + extra)
