@@ -25,17 +25,18 @@ PARALLEL_SCAN_MIN = 1 << 20
 CPUS = os.cpu_count() or 1  # read once: a syscall per search otherwise
 
 
-def default_chunk_rows(n: int, batch: int, threads: int = 1) -> int:
+def default_chunk_rows(n: int, batch: int, threads: int = 1, width: int = 2048) -> int:
     """Rows scored per block. One query streams the keys through gemv in large blocks; a
     batch on one thread uses blocks of about 2,048 rows, where ``block @ queries.T`` runs at
     the speed of FAISS's own blocked GEMM (256 rows: 10 % slower; 16,384 and more: 5–15 %
-    slower); a batch scanned on several threads, blocks of 512 rows (one-threaded GEMM of each
-    block; at 1 M × 2,048 on AVX2, 512 rows were the fastest or within noise of it from batch
-    2 to 256: 2,048 rows 5–25 % slower at batch 2–8)."""
+    slower); a batch scanned on several threads, blocks of 4 MB of keys, at least 512 rows
+    (one-threaded GEMM of each block; at 1 M × 2,048 on AVX2, 512 rows were the fastest or
+    within noise of it from batch 2 to 256, 2,048 rows 5–25 % slower at batch 2–8; over
+    128-wide projected keys 8,192 rows were 25 % faster than 512: fewer, larger products)."""
     if batch == 1:
         return int(min(n, 1 << 18))
     if threads > 1:
-        return int(min(n, 512))
+        return int(min(n, max(512, (1 << 20) // max(1, width))))
     return int(min(n, max(2048, (1 << 17) // batch)))
 
 
@@ -112,22 +113,38 @@ def flat_shortlists(
 
     ``keys (N, d)`` float32 unit rows (may be a memory map), ``queries32 (B, d)`` float32.
     The working set is one ``(chunk_rows, B)`` score block plus the candidate pool per scan
-    thread. A batch over many rows is scanned on every core at once, each thread taking the
-    next block (so the keys are still read front to back) with one-threaded BLAS and its own
-    pool: OpenBLAS's own threading of a ``(C, d) @ (d, B)`` product synchronises per block and
-    leaves the pool's selection on one core (7–12 % slower at 1 M × 2,048, batch 64, AVX2).
+    thread (:func:`scan`).
     """
-    n, d = keys.shape
+    slack = np.float32(shortlist_slack(keys.shape[1]))
+    return scan(keys, queries32, k, slack, row_filter=row_filter, chunk_rows=chunk_rows).shortlists()
+
+
+def scan(
+    keys: np.ndarray,
+    queries32: np.ndarray,
+    k: int,
+    slack: np.float32,
+    *,
+    row_filter: RowFilter | None = None,
+    chunk_rows: int | None = None,
+) -> _Pool:
+    """The pool of every (query, row, float32 score) within ``slack`` of each query's running
+    K-th score over ``keys (N, w) @ queries32 (B, w).T`` (the flat index's scan; the reduced
+    index's over its projected keys). A batch over many rows is scanned on every core at once,
+    each thread taking the next block (so the keys are still read front to back) with
+    one-threaded BLAS and its own pool: OpenBLAS's own threading of a ``(C, w) @ (w, B)``
+    product synchronises per block and leaves the pool's selection on one core (7–12 % slower
+    at 1 M × 2,048, batch 64, AVX2)."""
+    n = keys.shape[0]
     b = len(queries32)
-    slack = np.float32(shortlist_slack(d))
     q_t = np.ascontiguousarray(queries32.T) if b > 1 else queries32[0]
-    threads = scan_threads(n, b) if chunk_rows is None else 1
-    chunk = default_chunk_rows(n, b, threads) if chunk_rows is None else int(chunk_rows)
+    threads = scan_threads(n, b, keys.shape[1]) if chunk_rows is None else 1
+    chunk = default_chunk_rows(n, b, threads, keys.shape[1]) if chunk_rows is None else int(chunk_rows)
     starts = iter(range(0, n, chunk))
     pools = [_Pool(b, k, slack) for _ in range(threads)]
     lock = Lock()
 
-    def scan(i: int) -> None:
+    def work(i: int) -> None:
         pool = pools[i]
         buf = np.empty((min(chunk, n), b) if b > 1 else min(chunk, n), dtype=np.float32)
         while True:
@@ -144,19 +161,19 @@ def flat_shortlists(
             pool.add(scores, start)
 
     if threads == 1:
-        scan(0)
+        work(0)
     else:
         with one_blas_thread():
-            list(thread_pool().map(scan, range(threads)))
-    return _merge(pools).shortlists()
+            list(thread_pool().map(work, range(threads)))
+    return _merge(pools)
 
 
-def scan_threads(n: int, batch: int) -> int:
+def scan_threads(n: int, batch: int, width: int = 2048) -> int:
     """Threads that scan a batch: every core once the scan is large enough to be worth it (one
     inside a worker of the shared pool, which must not wait on its own pool)."""
     if batch == 1 or n * batch < PARALLEL_SCAN_MIN or current_thread().name.startswith(POOL_PREFIX):
         return 1
-    return max(1, min(CPUS, n // (4 * default_chunk_rows(n, batch, CPUS))))
+    return max(1, min(CPUS, n // (4 * default_chunk_rows(n, batch, CPUS, width))))
 
 
 def _merge(pools: list[_Pool]) -> _Pool:

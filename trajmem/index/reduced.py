@@ -257,23 +257,13 @@ def _blocked_shortlists(
     """Per query the ``m`` rows of best projected score (and every row tying with the m-th
     within :data:`TIE_SLACK`), scanning ``z`` in blocks with a running top-m pool — memory
     O(block·B + B·m), not O(B·N) — plus the mask of the ``k`` best by projection among them."""
-    from .flat import _Pool, default_chunk_rows
+    from .flat import scan
 
-    n, b = len(z), len(pq)
     # the pool keeps everything within an absolute slack of the running m-th score; the dense
     # rule's relative slack at the final edge is at most TIE_SLACK·max(1, |score|) with
     # |score| <= |Pq|·max|z_row|, so this band holds every row that rule keeps
     bound = float(np.linalg.norm(pq, axis=1).max()) * z_norm
-    pool = _Pool(b, m, np.float32(2 * TIE_SLACK * max(1.0, bound)))
-    chunk = default_chunk_rows(n, b)
-    q_t = np.ascontiguousarray(pq.T)
-    buf = np.empty((min(chunk, n), b), dtype=np.float32)
-    for start in range(0, n, chunk):
-        block = z[start : start + chunk]
-        scores = np.matmul(block, q_t, out=buf[: len(block)])
-        if row_filter is not None:
-            row_filter.apply(scores.T, start)
-        pool.add(scores, start)
+    pool = scan(z, pq, m, np.float32(2 * TIE_SLACK * max(1.0, bound)), row_filter=row_filter)
     out = Shortlists()
     out.likely = []
     for rows, v in pool.shortlists_with_scores():
