@@ -22,11 +22,19 @@ gate without scorer, the full planner (and with a speed window ``where={"speed0"
 2)}``), the K sweep, the other memories, the oracle-best candidate, the logged driver; minADE@1
 of the chosen trajectory. NAVSIM's own scorer labels the candidates of ``--navsim`` held-out
 scene times too (agreement with the built-in one). The same models then run on the seven real
-nuScenes scenes of ``--data``. Closed loop: held-out scenes of each environment driven by
-constant-velocity retrieval, the scene-token intent predictor at K = 1, the full planner (K =
-50) and highway-env's IDM/MOBIL driver, the driving command from the ego's route
-(``closed_loop.route_command``), with an image strip of one full-planner episode per
-environment. Labels are computed in two processes. Every trained model is saved under
+nuScenes scenes of ``--data``. ``--roads``: procedural roads (``trajmem_models.sim.roads``)
+— every training scene on a training road of its own, the memory from those only, and every
+table twice: the held-out traffic on the training roads (*same roads, new traffic*) and on test
+roads (*new roads*). Beyond the paper, a row of its own: the full planner whose gate also
+rejects candidates the safety filter finds colliding with constant-velocity forecasts of the
+agents (``trajmem_models.safety``). Closed loop (``--closed-loop`` episodes per environment,
+on new roads with ``--roads``): constant-velocity retrieval, the scene-token intent predictor
+at K = 1, the full planner at ``--closed-loop-k`` (the paper's 300) and the same with the
+safety filter, each replanning every ``--replan`` seconds, against highway-env's IDM/MOBIL at
+the same control periods and at its native 0.1 s; 95 % intervals over episodes (collisions per
+km as a ratio of sums), a plot of collisions per km, the driving command from the ego's route
+(``trajmem_models.sim.route``: the rule the training windows use too), and an image strip of
+one full-planner episode per environment. Labels are computed in two processes. Every trained model is saved under
 ``--checkpoints`` (default ``$TRAJMEM_CACHE/sim_planner/<train>x<test>-<keys>``): ``stage1``
 (reused when its recipe and training set match), ``vector-encoder``, ``intent-history``,
 ``intent-scene``, ``scorer``, ``gate``. Writes ``benchmarks/results/bench_sim_planner.json``, a
