@@ -578,7 +578,8 @@ def closed_loop(m: Models, r: Retrieval, episodes: list[Spec], duration: float, 
     learned = closed_loop_drivers(m, r, k)
     runs: list[tuple[str, Any, dict]] = [("IDM/MOBIL (highway-env), native 0.1 s", "idm", {})]
     for period in periods:
-        runs += [(f"IDM/MOBIL (highway-env), {period:g} s", "idm", {"idm_period_s": period})]
+        if abs(period - 0.1) > 1e-9:  # at 0.1 s IDM's own period: the native row
+            runs += [(f"IDM/MOBIL (highway-env), {period:g} s", "idm", {"idm_period_s": period})]
         runs += [(f"{name}, {period:g} s", drv, {"replan_s": period}) for name, drv in learned.items()]
     rows, strips = [], {}
     envs = sorted({e for e, _, _ in episodes})

@@ -40,6 +40,20 @@ def test_road_splits_are_disjoint_and_keep_test_seeds():
     )
 
 
+def test_road_seeds_of_each_split_are_disjoint_and_the_benchmark_keeps_new_roads_new():
+    from trajmem_models.sim.roads import road_seeds
+
+    got = {w: road_seeds(w, 40) for w in ("train", "validation", "test")}
+    assert all(len(v) == 40 == len(set(v)) for v in got.values())
+    assert not set(got["train"]) & set(got["test"]) and not set(got["validation"]) & set(got["test"])
+    assert all(road_split_of(s) == w for w, v in got.items() for s in v)
+    assert road_seeds("test", 3, start=9) == [16, 24, 32]
+    with pytest.raises(ConfigError, match="split"):
+        road_seeds("holdout", 3)
+    with pytest.raises(ConfigError, match="start"):
+        road_seeds("test", 3, start=0)
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3, 11])
 def test_the_highway_network_is_connected_and_continuous(seed):
     p = road_params("highway", seed)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -228,7 +229,7 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0, road_seed: 
             road.vehicles[i] = IDMVehicle.create_from(v)
     n = int(round(duration_s * HZ)) + 1
     tracks: dict[int, np.ndarray] = {}
-    commands: dict[int, np.ndarray] = {}  # each driver's route command per step (route.py's rule)
+    where: dict[int, list] = {}  # each driver's lane, position, speed and heading per step
     routes: dict[int, list] = {}  # each driver's route as first seen, as closed loop keeps the ego's
     crashed: set[int] = set()
     for t in range(n):
@@ -236,10 +237,10 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0, road_seed: 
             key = id(v)
             if key not in tracks:
                 tracks[key] = np.full((n, 7), np.nan)
-                commands[key] = np.ones(n, np.int64)
+                where[key] = [None] * n
                 routes[key] = list(getattr(v, "route", None) or [])
             tracks[key][t] = _state(v)
-            commands[key][t] = route_command(road, v, routes[key])
+            where[key][t] = (v.lane_index, np.array(v.position, float), float(v.speed), float(v.heading))
             if v.crashed:
                 crashed.add(key)
         if t + 1 < n:
@@ -254,6 +255,10 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0, road_seed: 
         raise ConfigError(f"{env} seed {seed}: no vehicle drove the whole scene without a crash")
     ego_key = pool[int(np.random.default_rng(int(seed)).integers(len(pool)))]
     ego = tracks[ego_key]
+    commands = [  # the ego's route command per step (route.py's rule, as closed loop drives)
+        route_command(road, SimpleNamespace(lane_index=li, position=pos, speed=v, heading=h), routes[ego_key])
+        for li, pos, v, h in where[ego_key]
+    ]
     agents = np.stack([tracks[k] for k in keys if k != ego_key]) if len(keys) > 1 else np.zeros((0, n, 7))
     allxy = np.concatenate([tr[:, :2] for tr in tracks.values()])
     allxy = allxy[np.isfinite(allxy[:, 0])]
@@ -281,7 +286,7 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0, road_seed: 
         "driver": cfg.driver,
         "ego_crashed": False,
         "export_version": EXPORT_VERSION,
-        "route_command": commands[ego_key].tolist(),
+        "route_command": [int(c) for c in commands],
     }
     if road_seed is not None:
         scene.meta |= {"road_seed": int(road_seed), "road": road_params}
