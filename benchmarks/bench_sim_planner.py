@@ -35,10 +35,11 @@ the same control periods and at its native 0.1 s; 95 % intervals over episodes (
 km as a ratio of sums), a plot of collisions per km, the driving command from the ego's route
 (``trajmem_models.sim.route``: the rule the training windows use too), and an image strip of
 one full-planner episode per environment. Labels are computed in two processes. Every trained
-model is saved under ``--checkpoints`` (default ``$TRAJMEM_CACHE/sim_planner/<train>x<test>-<keys>``): ``stage1``
-(reused when its recipe and training set match), ``vector-encoder``, ``intent-history``,
-``intent-scene``, ``scorer``, ``gate``. Writes ``benchmarks/results/bench_sim_planner.json``, a
-plot of PDMS against K and the strips.
+model is saved under ``--checkpoints`` (default
+``$TRAJMEM_CACHE/sim_planner/<train>x<test>-<keys>[-roads]``): ``stage1`` (reused when its recipe
+and training set match), ``vector-encoder``, ``intent-history``, ``intent-scene``, ``scorer``,
+``gate``. Writes ``benchmarks/results/bench_sim_planner.json``, a plot of PDMS against K, a plot
+of closed-loop collisions per km and the strips.
 """
 
 from __future__ import annotations
