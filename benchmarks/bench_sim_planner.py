@@ -88,6 +88,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         "training roads (new traffic) and on test roads (new roads); closed loop on new roads"
     )
     ap.add_argument("--roads", action="store_true", help=roads)
+    ap.add_argument(
+        "--closed-loop-only",
+        action="store_true",
+        help="with --reuse: only the closed loop of the saved models",
+    )
     ap.add_argument("--navsim", type=int, default=40, help="held-out scene times NAVSIM's scorer labels too")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="labelling processes")
     ap.add_argument("--data", default=str(ROOT / "data"), help="real data: windows, vocabulary, nuScenes")
@@ -173,7 +178,8 @@ def main(argv: list[str] | None = None) -> dict:
     all_tables: dict[str, dict] = {}
     gate_stats: dict[str, dict] = {}
     t0 = time.perf_counter()
-    for w in held_out:
+    lab_te: list = []
+    for w in held_out if not (reuse and a.closed_loop_only) else ():
         lab = r.with_labels(r.retrieve(windows(split[w], a.stride), mems.k, exclude_own=False))
         rows = sp.Rows(env_of)
         sp.planner_rows(lab, rows, r, models)
@@ -193,23 +199,25 @@ def main(argv: list[str] | None = None) -> dict:
             print_table(tables_w[env or "pooled"], cols)
         all_tables[w] = tables_w
     timing["evaluation"] = time.perf_counter() - t0
-    tables = all_tables["test"]
+    tables = all_tables.get("test", {})
     navsim = None
-    if a.navsim and (Path(a.vendor) / "navsim").is_dir():  # NAVSIM's own scorer on simulated scenes
+    if (
+        a.navsim and lab_te and (Path(a.vendor) / "navsim").is_dir()
+    ):  # NAVSIM's own scorer on simulated scenes
         vendor_on_path(Path(a.vendor))
         navsim = sp.navsim_agreement(lab_te, a.navsim)
         print(
             f"\nNAVSIM's scorer vs the built-in one on {navsim['candidates']} simulated candidates: {navsim}"
         )
     transfer = None
-    if (data / "scenes_nuscenes_mini").is_dir():  # the seven real nuScenes scenes
+    if lab_te and (data / "scenes_nuscenes_mini").is_dir():  # the seven real nuScenes scenes
         t0 = time.perf_counter()
         transfer = sp.transfer(r, models, data, a.workers, rng)
         timing["transfer"] = time.perf_counter() - t0
         print("\nthe same models on the seven nuScenes scenes (every 10th eligible time)")
         print_table(transfer, cols)
     r.label.pool.shutdown()
-    plot = sp.plot_k(tables, envs, RESULTS / "sim_planner_pdms_vs_k.png")
+    plot = sp.plot_k(tables, envs, RESULTS / "sim_planner_pdms_vs_k.png") if tables else None
     cl_rows, strips, cl_plot = [], {}, None
     if a.closed_loop:
         t0 = time.perf_counter()
