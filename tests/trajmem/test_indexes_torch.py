@@ -124,6 +124,41 @@ def test_a_tiny_projection_still_keeps_the_true_top_k(real):
     np.testing.assert_array_equal(res.scores, exact.scores[:, :30])
 
 
+def test_a_loose_projection_scans_the_keys_for_a_batch_and_stays_exact(real):
+    """Where the certified shortlists of a batch would re-score as many rows as the memory
+    holds (the residual bound of a 4-d projection keeps most rows), the batch goes through
+    the flat scan of the memory's own keys instead; one query keeps the projected path, and
+    an 8-d projection of keys that live in 8 dimensions keeps it for the batch too. Results
+    equal exact search on every path, and the estimate that decides is close to the truth."""
+    mem, q, exact = real
+    idx = mem.add_index("torch:bfloat16-pca", name="p4-batch", dim=4)
+    res = mem.search(q, 30, index="p4-batch")
+    assert idx.paths == {"flat": 1}
+    np.testing.assert_array_equal(res.ids, exact.ids[:, :30])
+    np.testing.assert_array_equal(res.scores, exact.scores[:, :30])
+    lone = trajmem.Query(q.latents[3:4], q.fingerprint)
+    np.testing.assert_array_equal(mem.search(lone, 30, index="p4-batch").ids, exact.ids[3:4, :30])
+    assert idx.paths == {"flat": 1, "projected": 1}
+    rng = np.random.default_rng(42)
+    low = rng.standard_normal((3000, 8)) @ rng.standard_normal((8, 64))
+    keys = (low / np.linalg.norm(low, axis=1, keepdims=True)).astype(np.float32)
+    m8 = trajmem.TrajectoryMemory.from_keys(keys, np.zeros((3000, 8, 3), np.float32), fingerprint="sha256:r8")
+    tight = m8.add_index("torch:bfloat16-pca", name="p8", dim=8)
+    qs = keys[:16] + 0.01 * rng.standard_normal((16, 64)).astype(np.float32)
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+    got = m8.search(qs, 20, index="p8", fingerprint="sha256:r8")
+    want = m8.search(qs, 20, fingerprint="sha256:r8")
+    assert tight.paths == {"projected": 1}
+    np.testing.assert_array_equal(got.ids, want.ids)
+    np.testing.assert_array_equal(got.scores, want.scores)
+    from trajmem.index.torch_index import _TorchIndex
+
+    for ix, keys_q in ((idx, mem.query_keys(q)), (tight, qs)):
+        truth = sum(len(r) for r in _TorchIndex.shortlists(ix, keys_q, 20))
+        est = ix._expected_rows(torch.as_tensor(keys_q), 20)
+        assert 0.5 * truth <= est <= 2 * truth + len(keys_q) * 20
+
+
 def test_residual_bound_holds_where_cauchy_schwarz_is_tight():
     """Keys in a 4-d subspace, and 30 of them leaning along one more direction e; queries lean
     along e too. A 4-d projection misses exactly that shared lean, which the residual bound

@@ -38,6 +38,7 @@ bit-identical to the numpy backends.
 from __future__ import annotations
 
 import warnings
+from collections import Counter
 from typing import Any
 
 import numpy as np
@@ -255,6 +256,11 @@ class TorchBF16Index(_TorchIndex):
         # does the same exactly, without a centred float32 copy of them (N·(d+32)·4 bytes)
         self._flat = np.asarray(keys) if self._dim is None and self.precision == "float32" and (
             self.device.type == "cpu") else None  # fmt: skip
+        # with a projection, on the CPU: the memory's keys for batches whose shortlists would
+        # re-score as many rows as the memory holds (a loose residual bound), where one scan
+        # of the keys reads less (1 M × 2,048 structured keys, dim 256, batch 64: 0.59× faiss.knn)
+        self._keys = np.asarray(keys) if self._dim is not None and self.device.type == "cpu" else None
+        self.paths: Counter[str] = Counter()  # how many calls took each path
         if self._flat is None:
             self._build_bf16(keys, self._dim, seed)
 
@@ -266,15 +272,40 @@ class TorchBF16Index(_TorchIndex):
         row_filter: RowFilter | None = None,
         params: SearchParams | None = None,
     ) -> Shortlists:
-        if self._flat is None:
+        keys = self._flat
+        if keys is None and self._keys is not None and len(queries32) > 1:
+            q = self.torch.as_tensor(np.ascontiguousarray(queries32), device=self.device)
+            if self._expected_rows(q, k) >= self.n:  # re-scoring more rows than a scan reads
+                keys = self._keys
+        if keys is None:
+            self.paths["projected"] += 1
             return super().shortlists(queries32, k, row_filter=row_filter, params=params)
         from .flat import flat_shortlists
 
         _as_alpha(None if params is None else params.alpha)  # a bad alpha is still refused
-        return Shortlists(flat_shortlists(self._flat, queries32, k, row_filter=row_filter))
+        self.paths["flat"] += 1
+        return Shortlists(flat_shortlists(keys, queries32, k, row_filter=row_filter))
+
+    def _expected_rows(self, qq, k: int) -> float:
+        """The rows the certified shortlists of the queries ``qq (b, d)`` would hold in all,
+        estimated on the seeded sample from the bound's dominant term, the projection's
+        residual ``‖q − VVᵀq‖·ρ`` (rows whose upper bound reaches the sample's K-th lower
+        bound, scaled to N)."""
+        torch = self.torch
+        q64 = qq.double()
+        proj = q64 @ self.basis
+        rq = _residual_norm(q64, proj).float()
+        est = proj.float() @ self._sample_scan[:, : self._width].float().T  # (b, S)
+        err = rq[:, None] * self._sample_resid[None, :]
+        n_s = est.shape[1]
+        kth = int(min(n_s, max(1, np.ceil(k * n_s / self.n))))
+        kth_lo = torch.topk(est - err, kth, dim=1).values[:, -1:]
+        return float(((est + err) >= kth_lo).float().mean(1).sum()) * self.n
 
     def __repr__(self) -> str:
         how = " (the flat index's, of the memory's keys)" if self._flat is not None else ""
+        if self._keys is not None:
+            how = "; the flat scan of the memory's keys for batches whose shortlists would hold N rows"
         return super().__repr__()[:-1] + f", scan {self.precision}{how}, bf16 {self.bf16})"
 
     def _build_bf16(self, keys: np.ndarray, dim: int | None, seed: int) -> None:
@@ -321,6 +352,7 @@ class TorchBF16Index(_TorchIndex):
         rng = np.random.default_rng(seed)
         sample = torch.as_tensor(np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)))
         self._sample_scan = scan[sample.to(self.device)].contiguous()  # for the offset estimate
+        self._sample_resid = None if resid is None else self._resid[sample.to(self.device)]
 
     def _block(self, qq, k, alpha, row_filter, s):
         torch = self.torch
@@ -498,10 +530,7 @@ def _top_above(scores, cutoff, m: int, err, rownorms, k: int, a: float = _BF16_R
     norms, resid = rownorms
     low = cutoff.to(scores.dtype)
     low = torch.where(low.float() > cutoff, torch.nextafter(low, torch.full_like(low, -1.0)), low)
-    mask = (scores >= low[:, None]).contiguous()  # low <= cutoff: never fewer rows than the cutoff keeps
-    hit = torch.nonzero(mask)
-    bounds = torch.searchsorted(hit[:, 0].contiguous(), torch.arange(len(scores) + 1, device=scores.device))
-    bounds = bounds.tolist()
+    hit, bounds = _hits(scores >= low[:, None])  # low <= cutoff: never fewer rows than the cutoff keeps
     base, slope, rq = err
     # the largest hi of an entry below low (hi grows with v, and every row's norm <= the largest)
     lowf = low.float()
@@ -509,24 +538,54 @@ def _top_above(scores, cutoff, m: int, err, rownorms, k: int, a: float = _BF16_R
     if rq is not None:
         below = below + rq * float(resid.max())
     below = below.tolist()
+    wide: dict[int, float] = {}  # query -> the lowest score whose row can still be kept
+    found: dict[int, tuple] = {}
+    for i in range(len(scores)):
+        idx = hit[bounds[i] : bounds[i + 1]]
+        if len(idx) < m:  # too few above the cutoff to bound the K-th score: the whole row
+            wide[i] = -float("inf")
+            continue
+        vals = scores[i, idx].float()
+        keep, kth_lo = _kept(vals, _row_err(err, norms, resid, i, idx), k, m, a)
+        if below[i] >= float(kth_lo):  # rows below the cutoff can still be kept: widen to the
+            # lowest score whose largest possible hi (the largest row error) reaches kth_lo
+            top = float(kth_lo) - (below[i] - lowf[i].item() - a * abs(lowf[i].item()))
+            t = top / (1 + a) if top >= 0 else top / (1 - a)
+            wide[i] = min(t - abs(t) * 1e-6 - 1e-30, lowf[i].item())  # room for float32's rounding of t
+        else:
+            found[i] = (idx[keep], vals[keep])
+    if wide:  # one more pass over the rows of those queries only, from each one's own threshold
+        thr = torch.full((len(scores),), float("inf"), dtype=torch.float32, device=scores.device)
+        thr[list(wide)] = torch.tensor(list(wide.values()), dtype=torch.float32, device=scores.device)
+        hit2, b2 = _hits(scores >= thr[:, None])  # no gather of the rows: a strided view is slow
+        for i in wide:
+            idx = hit2[b2[i] : b2[i + 1]]
+            vals = scores[i, idx].float()
+            keep, _ = _kept(vals, _row_err(err, norms, resid, i, idx), k, m, a)
+            found[i] = (idx[keep], vals[keep])
     out = []
     for i in range(len(scores)):
-        idx = hit[bounds[i] : bounds[i + 1], 1]
-        whole = len(idx) < m
-        if not whole:
-            vals = scores[i, idx].float()
-            keep, kth_lo = _kept(vals, _row_err(err, norms, resid, i, idx), k, m, a)
-            whole = below[i] >= float(kth_lo)
-        if whole:  # the subset is not enough: the whole row
-            idx = torch.arange(scores.shape[1], device=scores.device)
-            vals = scores[i].float()
-            keep, _ = _kept(vals, _row_err(err, norms, resid, i), k, m, a)
-        idx, vals = idx[keep], vals[keep]
+        idx, vals = found[i]
         hint = torch.zeros(len(idx), dtype=torch.bool, device=scores.device)
         if len(idx) <= 4 * m:  # where bf16 cannot order the candidates its K best say nothing
             hint[torch.topk(vals, min(k, len(vals)), sorted=False).indices] = True
         out.append((idx, hint))
     return out
+
+
+def _hits(mask) -> tuple:
+    """The columns of the true entries of ``mask (b, N)``, row after row, as one int64 tensor,
+    and the bounds of each row's part (a list of ``b + 1``). On the CPU through numpy's
+    ``flatnonzero``, ~10× faster than ``torch.nonzero`` on a matrix of millions of entries."""
+    torch = _torch()
+    b, n = mask.shape
+    if mask.device.type == "cpu":
+        flat = np.flatnonzero(mask.contiguous().numpy())
+        bounds = np.searchsorted(flat, np.arange(b + 1, dtype=np.int64) * n).tolist()
+        return torch.from_numpy(flat % n), bounds
+    hit = torch.nonzero(mask)
+    bounds = torch.searchsorted(hit[:, 0].contiguous(), torch.arange(b + 1, device=mask.device))
+    return hit[:, 1], bounds.tolist()
 
 
 def _residual_norm(x, z):
