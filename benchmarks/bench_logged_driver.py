@@ -4,6 +4,7 @@ it, and where a failure comes from.
 
     python benchmarks/bench_logged_driver.py                 # 60 scenes per simulated env + nuScenes
     python benchmarks/bench_logged_driver.py --scenes 8      # a quick look
+    python benchmarks/bench_logged_driver.py --roads         # and as many on procedural test roads
 
 For every ``--stride``-th eligible time (10 Hz steps) of each scene, the DAC of:
 
@@ -67,6 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--scenes", type=int, default=60, help="simulated scenes per environment")
     ap.add_argument("--duration", type=float, default=12.0)
     ap.add_argument("--stride", type=int, default=5, help="every STRIDE-th eligible time")
+    ap.add_argument("--roads", action="store_true", help="also each env's scenes on test roads of their own")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     sources: dict[str, list] = {}
@@ -76,6 +78,15 @@ def main(argv: list[str] | None = None) -> dict:
             for s in range(1, a.scenes + 1)
         ]
         sources[f"highway-env {env}"] = [load_scene(p) for p in paths]
+    if a.roads:  # scene i on the i-th test road (procedural roads, trajmem_models.sim.roads)
+        from trajmem_models.sim.roads import ROAD_ENVS, road_seeds
+
+        for env in ROAD_ENVS:
+            paths = [
+                generate_scenes(env, 1, seed=s, duration_s=a.duration, progress=False, road_seed=r)[0]
+                for s, r in zip(range(1, a.scenes + 1), road_seeds("test", a.scenes))
+            ]
+            sources[f"highway-env {env}, new roads"] = [load_scene(p) for p in paths]
     nus = DATA / "scenes_nuscenes_mini"
     if nus.is_dir():
         sources["nuScenes-mini (real)"] = list(load_scenes(nus))

@@ -50,8 +50,28 @@ def test_the_export_is_deterministic_for_a_seed_and_varies_across_seeds(tmp_path
     assert back.meta == json.loads(json.dumps(a.meta)) and back.name == "merge-000011"
 
 
-@pytest.mark.parametrize("env", ["highway", "merge"])
-def test_the_logged_driver_scores_nc_and_dac_1_on_straight_roads(env, scenes):
+def test_roundabout_drivers_keep_to_the_rings_curve_speed(scenes):
+    """highway-env's drivers took its 20 m ring at 15–17 m/s (10–15 m/s² sideways): capped at
+    √(4 m/s² · 20 m) on every lane of the roundabout, approaches included; a road without
+    curves keeps its limits."""
+    from trajmem_models.sim.highway import ROUNDABOUT_LAT_ACC, keep_to_curve_speed, make_environment
+
+    cap = np.sqrt(ROUNDABOUT_LAT_ACC * 20.0)
+    tracks = np.concatenate([scenes["roundabout"].ego[None], scenes["roundabout"].agents])
+    speed = np.hypot(tracks[..., 3], tracks[..., 4])
+    assert np.nanmax(speed) <= cap + 1e-6 and np.nanmax(speed) > 0.8 * cap
+    assert np.nanmax(np.hypot(scenes["highway"].ego[:, 3], scenes["highway"].ego[:, 4])) > 20  # untouched
+    genv, _ = make_environment(config_for("highway", 3))
+    road = genv.unwrapped.road
+    limits = [lane.speed_limit for ends in road.network.graph.values() for g in ends.values() for lane in g]
+    assert keep_to_curve_speed(road) == float("inf")
+    assert limits == [
+        lane.speed_limit for ends in road.network.graph.values() for g in ends.values() for lane in g
+    ]
+
+
+@pytest.mark.parametrize("env", ["highway", "merge", "roundabout"])
+def test_the_logged_driver_scores_nc_and_dac_1_on_highway_merge_and_roundabout(env, scenes):
     sc = scenes[env]
     ev = PDMEvaluator([sc])
     for t in sc.eligible_times()[::10]:

@@ -91,8 +91,39 @@ def config_for(env: str, seed: int, *, duration_s: float = 20.0) -> SimConfig:
 
 #: Version of the export: scenes cached by an older one are made again (2: ``ts`` in seconds,
 #: as the nuScenes scenes; version 1 wrote microseconds, which NAVSIM's scorer read as seconds;
-#: 3: ``meta["route_command"]``, the ego's route command per step, the rule of closed loop).
-EXPORT_VERSION = 3
+#: 3: ``meta["route_command"]``, the ego's route command per step, the rule of closed loop;
+#: 4: roundabout drivers keep to the ring's curve speed, :func:`keep_to_curve_speed`).
+EXPORT_VERSION = 4
+#: The lateral acceleration (m/s²) roundabout drivers keep to, below NAVSIM's comfort bound of
+#: 4.89: highway-env's own drivers take its 20 m ring at 15–17 m/s (10–15 m/s², beyond any
+#: car's grip), which no tracker follows (the logged driver failed DAC at 10.6 % of roundabout
+#: times, benchmarks/README.md "Does the logged driver pass DAC?").
+ROUNDABOUT_LAT_ACC = 4.0
+
+
+def keep_to_curve_speed(road: Any, lat_acc: float = ROUNDABOUT_LAT_ACC) -> float:
+    """Caps every lane's speed limit of ``road`` (which highway-env's IDM drivers keep to) at the
+    speed ``√(lat_acc / κ)`` of its sharpest curve (κ the largest curvature of any lane, from
+    its heading every metre), and the drivers' speeds and target speeds with it: the approaches
+    too, so drivers reach the ring at its speed instead of braking in it. Returns that speed
+    (m/s); ``inf`` on a road without curves."""
+    kappa = 0.0
+    lanes = [lane for ends in road.network.graph.values() for group in ends.values() for lane in group]
+    for lane in lanes:
+        s = np.arange(0.0, float(lane.length) + 1e-9, 1.0)
+        if len(s) > 1:
+            h = np.unwrap([lane.heading_at(x) for x in s])
+            kappa = max(kappa, float(np.abs(np.diff(h)).max()))
+    if kappa <= 0:
+        return float("inf")
+    v = float(np.sqrt(lat_acc / kappa))
+    for lane in lanes:
+        lane.speed_limit = v if lane.speed_limit is None else min(float(lane.speed_limit), v)
+    for veh in road.vehicles:
+        veh.speed = min(float(veh.speed), v)
+        if getattr(veh, "target_speed", None) is not None:
+            veh.target_speed = min(float(veh.target_speed), v)
+    return v
 
 
 def _gym() -> Any:
@@ -202,6 +233,8 @@ def make_environment(cfg: SimConfig, road_seed: int | None = None, render_mode: 
             traffic = {**cfg.highway_env_config(), "vehicles_count": cfg.vehicles}
             genv = make_env(cfg.env, traffic, params, render_mode=render_mode)
         genv.reset(seed=int(cfg.seed))
+    if cfg.env == "roundabout":
+        keep_to_curve_speed(genv.unwrapped.road)
     return genv, params
 
 

@@ -13,6 +13,7 @@ environments around it (no new simulator):
   m), of the converging sine lane (50–120 m), of the parallel merge lane (50–150 m) and after
   it (90–200 m).
 - ``roundabout``: highway-env's ``RoundaboutGenericEnv``: radius 15–32 m, 1–3 ring lanes.
+  Its drivers keep to the ring's curve speed (``highway.keep_to_curve_speed``), as on the named one.
 - ``intersection``: highway-env's ``IntersectionEnv`` geometry with lane width 3.0–4.0 m,
   right-turn radius 3–9 m beyond a lane width and approaches of 70–140 m. (The approaches meet
   at right angles: the turn lanes of highway-env's junction are quarter circles.)
