@@ -110,3 +110,26 @@ def test_one_closed_loop_episode_on_a_new_road_at_a_tenth_of_a_second():
     assert ep.driver == "brake" and 0 < ep.seconds <= 2.0 and ep.distance_m > 5
     ref = drive("highway", 4, "idm", duration_s=2.0, replan_s=0.1, road_seed=13)
     assert ref.distance_m > 5
+
+
+def test_an_exit_goes_on_straight_instead_of_turning_round_onto_the_approach():
+    """An intersection's exit ends where the opposite approach starts: highway-env's drivers took
+    that approach at the end (a U-turn across the map's edge, outside the drivable area). Every
+    exit now goes on straight, and a driver at its end takes the straight on; the logged driver
+    of a scene that made that U-turn passes DAC at its last eligible time."""
+    from trajmem_models.sim.highway import config_for, make_environment
+
+    genv, _ = make_environment(config_for("intersection", 4), road_seed=32)
+    net = genv.unwrapped.road.network
+    exits = [(a, b) for a, tos in net.graph.items() for b in tos if a.startswith("il")]
+    assert len(exits) == 4
+    for a, b in exits:
+        lane = net.get_lane((a, b, 0))
+        end = lane.position(lane.length, 0.0)
+        nxt = net.next_lane((a, b, 0), position=end)
+        assert nxt[1] == f"{b}:away-from-{a}"
+        np.testing.assert_allclose(net.get_lane(nxt).position(0.0, 0.0), end, atol=1e-9)
+    sc = simulate_scene("intersection", 4, duration_s=12.0, road_seed=32)
+    t = int(sc.eligible_times()[-1])
+    lab = PDMEvaluator([sc]).label_one(sc, t, sc.window(t)[1][None])
+    assert lab["dac"][0] == 1

@@ -46,7 +46,7 @@ DRIVERS = {
 }
 #: Lanes are sampled this far beyond the traffic (m); highway-env's highway lanes are 10 km long.
 LANE_MARGIN = 80.0
-#: A lane leaving the map goes on straight this far (m).
+#: A lane leaving the map goes on straight this far (m) at least, and as far as the traffic goes.
 DEAD_END_EXTENSION = 150.0
 
 
@@ -92,7 +92,8 @@ def config_for(env: str, seed: int, *, duration_s: float = 20.0) -> SimConfig:
 #: Version of the export: scenes cached by an older one are made again (2: ``ts`` in seconds,
 #: as the nuScenes scenes; version 1 wrote microseconds, which NAVSIM's scorer read as seconds;
 #: 3: ``meta["route_command"]``, the ego's route command per step, the rule of closed loop;
-#: 4: roundabout drivers keep to the ring's curve speed, :func:`keep_to_curve_speed`).
+#: 4: roundabout drivers keep to the ring's curve speed, :func:`keep_to_curve_speed`; a dead
+#: end goes on as far as the traffic goes; exits go on straight, :func:`extend_exits`).
 EXPORT_VERSION = 4
 #: The lateral acceleration (m/s²) roundabout drivers keep to, below NAVSIM's comfort bound of
 #: 4.89: highway-env's own drivers take its 20 m ring at 15–17 m/s (10–15 m/s², beyond any
@@ -143,8 +144,8 @@ def _state(v: Any) -> list[float]:
 def _lanes(road: Any, x_lo: float, x_hi: float, y_lo: float, y_hi: float) -> tuple[list, list]:
     """Centre lines (driving direction) and polygons of every lane, sampled every metre where
     they come within :data:`LANE_MARGIN` of the traffic's bounding box; mirrored to y up. A lane
-    that leads nowhere (a road leaving the map) goes on straight for :data:`DEAD_END_EXTENSION`,
-    as highway-env's vehicles do past its end."""
+    that leads nowhere (a road leaving the map) goes on straight for :data:`DEAD_END_EXTENSION`
+    or as far as the traffic goes, as highway-env's vehicles do past its end."""
     centres, polys = [], []
     graph = road.network.graph
     for _from, tos in graph.items():
@@ -164,7 +165,10 @@ def _sample(lane: Any, dead_end: bool, x_lo: float, x_hi: float, y_lo: float, y_
     if s[-1] < length:
         s = np.append(s, length)
     end, heading = np.asarray(lane.position(length, 0.0), np.float64), float(lane.heading_at(length))
-    ahead = np.arange(1.0, DEAD_END_EXTENSION + 1e-9, 1.0) if dead_end else np.zeros(0)
+    # as far as the traffic goes beyond the end (a fast road's traffic drives on past it)
+    reach = max(np.hypot(x - end[0], y - end[1]) for x in (x_lo, x_hi) for y in (y_lo, y_hi)) + LANE_MARGIN
+    extension = max(DEAD_END_EXTENSION, float(np.ceil(reach)))
+    ahead = np.arange(1.0, extension + 1e-9, 1.0) if dead_end else np.zeros(0)
 
     def position(si: float, lateral: float) -> np.ndarray:
         if si <= length:
@@ -216,6 +220,36 @@ def _boundaries(polys: list[np.ndarray]) -> list[np.ndarray]:
     return rings
 
 
+def extend_exits(road: Any, length: float = 500.0) -> int:
+    """Lets every exit of ``road`` go on straight for ``length`` m: an exit is a lane no lane
+    continues although lanes leave its end node (an intersection's exit ends where the opposite
+    approach starts, a lane width away). highway-env's drivers otherwise take the closest next
+    lane at its end, that approach: a U-turn across the map's edge, which ``IntersectionEnv``
+    hides by removing them (``_clear_vehicles``). Returns the number of lanes added."""
+    from highway_env.road.lane import StraightLane
+
+    graph = road.network.graph
+    added = 0
+    for _from, tos in list(graph.items()):
+        for _to, lanes in list(tos.items()):
+            if not graph.get(_to):
+                continue  # a road leaving the map: vehicles drive on past its end anyway
+            starts = [np.asarray(nxt.position(0.0, 0.0), float) for ls in graph[_to].values() for nxt in ls]
+            ends = [np.asarray(lane.position(float(lane.length), 0.0), float) for lane in lanes]
+            if any(np.hypot(*(st - e)) < 0.5 for st in starts for e in ends):
+                continue
+            away = f"{_to}:away-from-{_from}"
+            for lane, e in zip(lanes, ends):
+                h = float(lane.heading_at(float(lane.length)))
+                ahead = e + length * np.array([np.cos(h), np.sin(h)])
+                road.network.add_lane(
+                    _to, away, StraightLane(e, ahead, width=float(lane.width_at(float(lane.length))),
+                                            line_types=lane.line_types, speed_limit=lane.speed_limit),
+                )  # fmt: skip
+                added += 1
+    return added
+
+
 def make_environment(cfg: SimConfig, road_seed: int | None = None, render_mode: str | None = None) -> tuple:
     """highway-env's environment of scene ``cfg`` — its named environment, or on the procedural
     road ``road_seed`` (:mod:`.roads`) — reset with the scene's seed; and the road's parameters
@@ -233,6 +267,7 @@ def make_environment(cfg: SimConfig, road_seed: int | None = None, render_mode: 
             traffic = {**cfg.highway_env_config(), "vehicles_count": cfg.vehicles}
             genv = make_env(cfg.env, traffic, params, render_mode=render_mode)
         genv.reset(seed=int(cfg.seed))
+    extend_exits(genv.unwrapped.road)
     if cfg.env == "roundabout":
         keep_to_curve_speed(genv.unwrapped.road)
     return genv, params
