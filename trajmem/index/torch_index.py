@@ -352,7 +352,7 @@ class TorchBF16Index(_TorchIndex):
         rng = np.random.default_rng(seed)
         sample = torch.as_tensor(np.sort(rng.choice(self.n, size=min(_SAMPLE, self.n), replace=False)))
         self._sample_scan = scan[sample.to(self.device)].contiguous()  # for the offset estimate
-        self._sample_resid = None if resid is None else self._resid[sample.to(self.device)]
+        self._sample_resid: Any = None if resid is None else self._resid[sample.to(self.device)]
 
     def _block(self, qq, k, alpha, row_filter, s):
         torch = self.torch
