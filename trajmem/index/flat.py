@@ -57,6 +57,11 @@ class _Pool:
 
     def add(self, scores: np.ndarray, start: int) -> None:
         """Add the entries of a ``(C, B)`` block (rows ``start..``) at or above the thresholds."""
+        if not self.size and len(scores) >= self.k:
+            # a fresh pool: the block's own K-th best per query bounds the scan's from below, so
+            # the first block adds ~K rows per query instead of all C (then sorted in a prune)
+            kth = np.partition(scores, len(scores) - self.k, axis=0)[len(scores) - self.k]
+            np.maximum(self.thr, kth - self.slack, out=self.thr)
         # flatnonzero of the C-ordered mask: np.nonzero of a 2-d mask is 15x slower
         hits = np.flatnonzero(scores >= self.thr[None, :])
         if len(hits):
