@@ -32,11 +32,13 @@ def default_chunk_rows(n: int, batch: int, threads: int = 1, width: int = 2048) 
     slower); a batch scanned on several threads, blocks of 4 MB of keys, at least 512 rows
     (one-threaded GEMM of each block; at 1 M × 2,048 on AVX2, 512 rows were the fastest or
     within noise of it from batch 2 to 256, 2,048 rows 5–25 % slower at batch 2–8; over
-    128-wide projected keys 8,192 rows were 25 % faster than 512: fewer, larger products)."""
+    128-wide projected keys 8,192 rows were 25 % faster than 512: fewer, larger products), and
+    at most 4 MB of scores (over 16-wide keys at batch 64: 16,384 rows, 93 ms against 129 ms
+    for 65,536, whose 16 MB score block left the cache)."""
     if batch == 1:
         return int(min(n, 1 << 18))
     if threads > 1:
-        return int(min(n, max(512, (1 << 20) // max(1, width))))
+        return int(min(n, max(512, (1 << 20) // max(1, width)), max(512, (1 << 20) // batch)))
     return int(min(n, max(2048, (1 << 17) // batch)))
 
 
