@@ -252,17 +252,21 @@ class TorchBF16Index(_TorchIndex):
         self.precision = _scan_precision(precision, self.bf16, self.name)
         self._dtype = getattr(self.torch, self.precision)
         self._unit, self._rel = _UNIT[self.precision], _REL[self.precision]
-        # all dimensions in float32 on the CPU: the flat index's scan of the memory's own keys
-        # does the same exactly, without a centred float32 copy of them (N·(d+32)·4 bytes)
-        self._flat = np.asarray(keys) if self._dim is None and self.precision == "float32" and (
-            self.device.type == "cpu") else None  # fmt: skip
-        # with a projection, on the CPU: the memory's keys for batches whose shortlists would
-        # re-score as many rows as the memory holds (a loose residual bound), where one scan
-        # of the keys reads less (1 M × 2,048 structured keys, dim 256, batch 64: 0.59× faiss.knn)
-        self._keys = np.asarray(keys) if self._dim is not None and self.device.type == "cpu" else None
+        # the memory's own keys, for the flat index's scan of them on the CPU: over all
+        # dimensions in float32 for every call (the same exactly, without a centred float32 copy,
+        # N·(d+32)·4 bytes); with a projection for the batches whose shortlists would re-score
+        # as many rows as the memory holds (a loose residual bound), where one scan reads less
+        # (1 M × 2,048 structured keys, dim 256, batch 64: 0.59× faiss.knn)
+        scans_keys = self.device.type == "cpu" and (self._dim is not None or self.precision == "float32")
+        self._keys = np.asarray(keys) if scans_keys else None
         self.paths: Counter[str] = Counter()  # how many calls took each path
-        if self._flat is None:
+        if not self._flat_only:
             self._build_bf16(keys, self._dim, seed)
+
+    @property
+    def _flat_only(self) -> bool:
+        """Every call is the flat scan of the memory's keys (no bf16 structure is built)."""
+        return self._keys is not None and self._dim is None
 
     def shortlists(
         self,
@@ -272,12 +276,12 @@ class TorchBF16Index(_TorchIndex):
         row_filter: RowFilter | None = None,
         params: SearchParams | None = None,
     ) -> Shortlists:
-        keys = self._flat
-        if keys is None and self._keys is not None and len(queries32) > 1:
-            q = self.torch.as_tensor(np.ascontiguousarray(queries32), device=self.device)
-            if self._expected_rows(q, k) >= self.n:  # re-scoring more rows than a scan reads
-                keys = self._keys
-        if keys is None:
+        keys = self._keys
+        flat = keys is not None and (
+            self._flat_only  # or a batch whose shortlists would re-score more rows than a scan reads
+            or (len(queries32) > 1 and self._expected_rows(np.ascontiguousarray(queries32), k) >= self.n)
+        )
+        if keys is None or not flat:
             self.paths["projected"] += 1
             return super().shortlists(queries32, k, row_filter=row_filter, params=params)
         from .flat import flat_shortlists
@@ -287,12 +291,12 @@ class TorchBF16Index(_TorchIndex):
         return Shortlists(flat_shortlists(keys, queries32, k, row_filter=row_filter))
 
     def _expected_rows(self, qq, k: int) -> float:
-        """The rows the certified shortlists of the queries ``qq (b, d)`` would hold in all,
-        estimated on the seeded sample from the bound's dominant term, the projection's
-        residual ``‖q − VVᵀq‖·ρ`` (rows whose upper bound reaches the sample's K-th lower
-        bound, scaled to N)."""
+        """The rows the certified shortlists of the queries ``qq (b, d)`` (an array or a tensor)
+        would hold in all, estimated on the seeded sample from the bound's dominant term, the
+        projection's residual ``‖q − VVᵀq‖·ρ`` (rows whose upper bound reaches the sample's K-th
+        lower bound, scaled to N)."""
         torch = self.torch
-        q64 = qq.double()
+        q64 = torch.as_tensor(qq, device=self.device).double()
         proj = q64 @ self.basis
         rq = _residual_norm(q64, proj).float()
         est = proj.float() @ self._sample_scan[:, : self._width].float().T  # (b, S)
@@ -303,8 +307,10 @@ class TorchBF16Index(_TorchIndex):
         return float(((est + err) >= kth_lo).float().mean(1).sum()) * self.n
 
     def __repr__(self) -> str:
-        how = " (the flat index's, of the memory's keys)" if self._flat is not None else ""
-        if self._keys is not None:
+        how = ""
+        if self._flat_only:
+            how = " (the flat index's, of the memory's keys)"
+        elif self._keys is not None:
             how = "; the flat scan of the memory's keys for batches whose shortlists would hold N rows"
         return super().__repr__()[:-1] + f", scan {self.precision}{how}, bf16 {self.bf16})"
 
@@ -426,7 +432,7 @@ class TorchBF16Index(_TorchIndex):
     def nbytes(self) -> int:
         """Bytes of the scan structure: bf16 rows and sample rows, norms (and with a basis, the
         basis and the residual norms); 0 where it scans the memory's own keys."""
-        if self._flat is not None:
+        if self._flat_only:
             return 0
         extra = 0 if self.basis is None else self.basis.numel() * 8 + self._resid.numel() * 4
         size = self.scan.element_size()
