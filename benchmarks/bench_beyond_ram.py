@@ -17,7 +17,11 @@ Steps: ``numpy`` (chunked matmul + running top-k over ``np.load(mmap_mode="r")``
 ``faiss`` (``faiss.knn`` over the same map), ``trajmem-exact`` (``from_keys`` of the map, exact
 search), ``save-h5`` (that memory saved to HDF5), ``load-h5`` (loaded memory-mapped, exact
 search from disk), ``reduced`` (the reduced index on the loaded memory: cold batch-1 queries
-with gathers through the random-access twin and, for comparison, through the scan map).
+with gathers through the random-access twin and, for comparison, through the scan map),
+``save-zarr``/``load-zarr`` (the zarr container: keys streamed into a spill file),
+``append-h5`` (50,000 rows appended to the loaded HDF5 memory and saved into its reserved room),
+``sharded`` (2,016-d Fourier keys of the same trajectories in 20 HDF5 shards, built and searched
+on 2 Dask workers of 1.2 GB inside the limit: the workers map the shards in place).
 Writes ``benchmarks/results/bench_beyond_ram.json``.
 """
 
@@ -37,6 +41,7 @@ from _common import median_time, print_table, write_json  # the script folder is
 
 K = 300
 FP = "bench:beyond-ram"
+SHARD_FORMAT = "h5"  # the sharded step's shards: mapped in place by the workers
 
 
 # -- measurement inside a step ------------------------------------------------------------------
@@ -217,20 +222,28 @@ def step(name: str, d: Path) -> dict:
                           dashboard_address=None) as cluster, Client(cluster) as client:  # fmt: skip
             t0 = time.perf_counter()
             report = trajmem.build_sharded(str(d / "traj.zarr"), enc, str(d / "sharded"), shard_rows=50_000,
-                                           client=client)  # fmt: skip
+                                           client=client, shard_format=SHARD_FORMAT)  # fmt: skip
             out["build_s"] = time.perf_counter() - t0
-            out["shards"], out["rows_built"] = report.shards, report.rows
+            out["shards"], out["rows_built"], out["shard_format"] = report.shards, report.rows, SHARD_FORMAT
             sm = trajmem.ShardedMemory.open(str(d / "sharded"), client=client)
             rows = np.array([7, len(traj) // 2 + 1, len(traj) - 1])
             q = trajmem.Query(enc.encode(np.asarray(traj[rows])), enc.fingerprint)
             t0 = time.perf_counter()
             res = sm.search(q, K)
-            out["b3_s"] = time.perf_counter() - t0
+            out["first_b3_s"] = time.perf_counter() - t0  # every worker loads (and checks) its shards
             out["top1_is_the_query_row"] = bool((res.ids[:, 0] == rows).all())
+            t0 = time.perf_counter()
+            again = sm.search(q, K)
+            out["b3_s"] = time.perf_counter() - t0  # the shards stay loaded: a scan from disk
+            out["same_result"] = bool((again.ids == res.ids).all() and (again.scores == res.scores).all())
             q64 = trajmem.Query(enc.encode(np.asarray(traj[:64]) + 0.05), enc.fingerprint)
             t0 = time.perf_counter()
             sm.search(q64, K)
             out["b64_s"] = time.perf_counter() - t0
+            out["workers_alive"] = len(client.scheduler_info()["workers"])
+            out["worker_rss_mb"] = [
+                w["metrics"]["memory"] / 1e6 for w in client.scheduler_info()["workers"].values()
+            ]
         out |= probe.done()
         peak = Path(os.environ.get("TRAJMEM_CGROUP", "")) / "memory.peak"
         if os.environ.get("TRAJMEM_CGROUP") and peak.exists():
@@ -358,7 +371,8 @@ def main(argv: list[str] | None = None) -> dict:
         "--dir", default="/tmp/trajmem-beyond-ram", help="where the keys and memories are written"
     )
     ap.add_argument(
-        "--steps", default="numpy,faiss,trajmem-exact,save-h5,load-h5,reduced,save-zarr,load-zarr,append-h5"
+        "--steps",
+        default="numpy,faiss,trajmem-exact,save-h5,load-h5,reduced,save-zarr,load-zarr,append-h5,sharded",
     )
     ap.add_argument("--step", default=None, help=argparse.SUPPRESS)  # inside a child process
     ap.add_argument("--cgroup", default=None, help=argparse.SUPPRESS)
@@ -420,8 +434,10 @@ def main(argv: list[str] | None = None) -> dict:
         f"limit {a.limit_gb} GB ({kind})"
     )
     print_table([{c: r.get(c, "") for c in cols} for r in rows], cols)
-    red = base.get("reduced")
-    if red:
+    for extra in ("reduced", "sharded"):
+        red = base.get(extra)
+        if not red:
+            continue
         print_table(
             [{k: v for k, v in red.items() if k not in ("stderr",)}], [k for k in red if k != "stderr"]
         )

@@ -56,9 +56,12 @@ from .storage.fsspec_store import is_url
 from .storage.locations import exists, join, read_text, write_text_atomic
 from .storage.schema import MANIFEST, make_manifest, parse_manifest
 
+#: the containers a shard can be saved in, by their file suffix
+SHARD_FORMATS = {"zarr": ".zarr", "h5": ".h5"}
 
-def _shard_name(i: int) -> str:
-    return f"shard-{i:05d}.zarr"
+
+def _shard_name(i: int, shard_format: str = "zarr") -> str:
+    return f"shard-{i:05d}{SHARD_FORMATS[shard_format]}"
 
 
 def is_sharded(root: str | Path, storage_options: dict | None = None) -> bool:
@@ -179,6 +182,7 @@ def build_sharded(
     component: str | None = None,
     storage_options: dict | None = None,
     metadata: dict[str, Any] | None = None,
+    shard_format: str = "zarr",
 ) -> BuildReport:
     """Build a sharded memory in ``root`` from the zarr array ``source`` (``(N, T, 2|3)``,
     optionally ``component`` inside a group), ``shard_rows`` rows per shard, on ``client``
@@ -186,11 +190,20 @@ def build_sharded(
     ``metadata`` maps column names to ``(N,)`` arrays (``log``, ``source``, ``t`` …, as for
     :meth:`TrajectoryMemory.build`); each shard keeps the columns of its rows, so a sharded
     search excludes by them like a single memory. ``source`` and ``root`` are local paths or
-    fsspec URLs (``storage_options`` for both)."""
+    fsspec URLs (``storage_options`` for both). ``shard_format``: ``"zarr"`` (any file system;
+    a worker streams a shard's keys above 256 MB into a spill file once) or ``"h5"`` (local
+    roots: a worker maps each shard's keys in place, nothing copied)."""
     from ._validate import as_metadata
 
     if isinstance(shard_rows, bool) or not isinstance(shard_rows, int) or shard_rows < 1:
         raise ConfigError(f"shard_rows must be a positive integer, got {shard_rows!r}")
+    if shard_format not in SHARD_FORMATS:
+        raise ConfigError(f"shard_format must be one of {sorted(SHARD_FORMATS)}, got {shard_format!r}")
+    if shard_format == "h5" and is_url(str(root)):
+        raise ConfigError(
+            f"shard_format 'h5' needs a local root (HDF5 files are mapped in place), got the URL "
+            f"{str(root)!r}: use shard_format='zarr' on fsspec file systems"
+        )
     source, root = str(source), str(root)
     arr = _open_source(source, component, storage_options)
     if arr.ndim != 3 or arr.shape[2] not in (2, 3):
@@ -201,7 +214,10 @@ def build_sharded(
         Path(root).mkdir(parents=True, exist_ok=True)
     spec = encoder_spec(encoder)
     ranges = [(s, min(n, s + shard_rows)) for s in range(0, n, shard_rows)]
-    args = [(source, component, s, e, spec, join(root, _shard_name(i))) for i, (s, e) in enumerate(ranges)]
+    args = [
+        (source, component, s, e, spec, join(root, _shard_name(i, shard_format)))
+        for i, (s, e) in enumerate(ranges)
+    ]
 
     def cols(a: tuple) -> dict[str, np.ndarray] | None:
         return {c: v[a[2] : a[3]] for c, v in meta.items()} or None
@@ -273,22 +289,37 @@ def shard_cache_budget() -> float:
 
 
 def _held_bytes(mem: Any) -> int:
-    """What a loaded shard costs a worker: every array, a memory-mapped key matrix included —
-    once searched its pages are resident, and the process's resident memory is what a Dask
-    worker's memory limit is enforced on (the nanny restarts a worker past 95 % of it)."""
+    """What a loaded shard costs a worker between calls: its arrays held in memory. Arrays
+    mapped from a file (HDF5 keys mapped in place, zarr keys streamed into a spill file) cost
+    nothing there: every call on the shard drops their pages from the process again
+    (:func:`_release`), and the process's resident memory is what a Dask worker's memory
+    limit is enforced on (the nanny restarts a worker past 95 % of it)."""
+    from .storage.random_access import file_mapped
+
     st = mem._store
     arrays = [st.keys, st.trajectories, st.ids, *st.metadata.values()]
-    return int(sum(a.nbytes for a in arrays))
+    return int(sum(a.nbytes for a in arrays if not file_mapped(a)))
 
 
 def _incoming_bytes(path: str, storage_options: dict | None) -> int:
-    """What loading the shard at ``path`` will hold, from its header alone: its keys, its
-    trajectories and ids (metadata columns are small beside them)."""
+    """What loading the shard at ``path`` will hold in memory, from its header alone: its
+    trajectories and ids (metadata columns are small beside them), and its keys unless the load
+    maps them (an HDF5 shard; a zarr shard on a local path above the spill threshold)."""
+    from .storage.zarr_store import SPILL_BYTES
+
     try:
         info = TrajectoryMemory.inspect(path, storage_options=storage_options)
     except StorageError:
         return 0  # the load itself names the problem
-    return int(info.key_bytes + info.n * (info.horizon * 3 * 4 + 8))
+    mapped = info.container == "hdf5" or (not is_url(path) and info.key_bytes > SPILL_BYTES)
+    return int((0 if mapped else info.key_bytes) + info.n * (info.horizon * 3 * 4 + 8))
+
+
+def _release(mem: Any) -> None:
+    """Drop the pages a call read from the shard's file-mapped keys out of this process."""
+    from .storage.random_access import release
+
+    release(mem._store.keys)
 
 
 def _make_room(cache: Any, incoming: int) -> None:
@@ -338,6 +369,7 @@ def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None
         if mem is None:
             _make_room(cache, _incoming_bytes(path, storage_options))
             mem = TrajectoryMemory.load(path, storage_options=storage_options)
+            _release(mem)  # the load's checks read every key page
             for old in [k for k in cache if k[0] == path]:
                 del cache[old]  # a rebuilt shard replaces its stale copy
             cache[key] = mem
@@ -352,7 +384,12 @@ def _load_shard(path: str, fingerprint: str, storage_options: dict | None = None
 
 
 def _pointer_of(path: str, storage_options: dict | None) -> str:
-    """The shard's root ``zarr.json`` (names the current version and its sequence number)."""
+    """What names the shard's current version: a zarr shard's root ``zarr.json`` (its version
+    and sequence number); an HDF5 shard's file identity (a save replaces the file, an append
+    into its reserved room changes its size and time)."""
+    if path.endswith(SHARD_FORMATS["h5"]) and not is_url(path):
+        st = os.stat(path)
+        return f"{st.st_dev}:{st.st_ino}:{st.st_size}:{st.st_mtime_ns}"
     return read_text(join(path, "zarr.json"), storage_options)
 
 
@@ -369,7 +406,10 @@ def add_shard_index(
     over the same keys is loaded instead of rebuilt). Returns the shard's name."""
     mem = _load_shard(path, fingerprint, storage_options)
     if spec not in mem.indexes:
-        mem.add_index(spec, directory=bool(directory) and not is_url(path), **(build or {}))
+        try:
+            mem.add_index(spec, directory=bool(directory) and not is_url(path), **(build or {}))
+        finally:
+            _release(mem)
     return path.rstrip("/").rsplit("/", 1)[-1]
 
 
@@ -394,7 +434,10 @@ def search_shard(
     mem = _load_shard(path, fingerprint, storage_options)
     if index != "flat" and index not in mem.indexes:
         add_shard_index(path, fingerprint, index, index_params, storage_options, directory)
-    res = mem.search_available(q32, k, exclude=exclude, where=where, index=index, params=params)
+    try:
+        res = mem.search_available(q32, k, exclude=exclude, where=where, index=index, params=params)
+    finally:
+        _release(mem)
     rows = np.where(res.rows >= 0, res.rows + start, -1)
     return replace(res, rows=rows)
 

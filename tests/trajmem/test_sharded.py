@@ -477,14 +477,6 @@ def test_a_shard_cache_within_a_memory_budget_gives_the_single_memorys_result(
     monkeypatch.setattr(sh.TrajectoryMemory, "load", staticmethod(load))
     sharded.search(q, 30)
     assert seen and max(seen) + one <= 1.5 * one
-    # a memory-mapped (spilled) shard's keys count: once searched they are resident
-    from trajmem.storage import zarr_store
-
-    monkeypatch.setattr(sh.TrajectoryMemory, "load", real_load)
-    monkeypatch.setattr(zarr_store, "SPILL_BYTES", 0)
-    monkeypatch.setenv("TRAJMEM_SPILL", str(tmp_path / "spill"))
-    mapped = trajmem.TrajectoryMemory.load(tmp_path / "m" / "shard-00000.zarr")
-    assert isinstance(mapped.keys, np.memmap) and sh._held_bytes(mapped) >= mapped.keys.nbytes
     monkeypatch.setenv(sh.CACHE_ENV, "lots")
     with pytest.raises(ConfigError, match="number of bytes"):
         sh.shard_cache_budget()
@@ -498,3 +490,60 @@ def test_worker_memory_is_checked(capsys):
             dask_client("local:1", bad)
     with pytest.raises(ConfigError, match="running cluster has its own"):
         dask_client("tcp://127.0.0.1:1", "1GB")
+
+
+def _resident_bytes(a: np.ndarray) -> int:
+    """The resident bytes of the memory mapping holding ``a`` (``/proc/self/smaps``)."""
+    address = int(a.ctypes.data)
+    lines = open("/proc/self/smaps").read().splitlines()
+    inside = False
+    for line in lines:
+        head = line.split()[0]
+        if "-" in head and not head.endswith(":"):
+            lo, hi = (int(x, 16) for x in head.split("-"))
+            inside = lo <= address < hi
+        elif inside and head == "Rss:":
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no mapping holds the array")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="needs Linux's /proc/self/smaps")
+@pytest.mark.parametrize("shard_format", ["h5", "zarr"])
+def test_memory_mapped_shards_stay_loaded_without_holding_their_keys_pages(
+    source, synth_set, tmp_path, monkeypatch, shard_format
+):
+    """A shard whose keys are mapped from a file (HDF5 in place, zarr through a spill file)
+    costs its worker only what it holds in memory: every shard stays loaded within a budget
+    that holds the keys of none, each call drops the pages it read from the process again
+    (what a Dask worker's memory limit counts), and the result is the single memory's."""
+    from trajmem import sharded as sh
+    from trajmem.storage import zarr_store
+
+    src, traj = source
+    enc = FourierEncoder()
+    build_sharded(src, enc, tmp_path / "m", shard_rows=400, shard_format=shard_format)
+    names = sorted(p.name for p in (tmp_path / "m").iterdir() if p.name.startswith("shard-"))
+    assert [n for n in names if not n.endswith(".source.json")] == [
+        f"shard-0000{i}.{shard_format}" for i in range(4)
+    ]
+    monkeypatch.setattr(zarr_store, "SPILL_BYTES", 0)  # every zarr shard's keys spill
+    monkeypatch.setenv("TRAJMEM_SPILL", str(tmp_path / "spill"))
+    one = trajmem.TrajectoryMemory.load(tmp_path / "m" / names[0])
+    keys_bytes = one.keys.nbytes
+    assert sh._held_bytes(one) < keys_bytes / 5  # the keys do not count, the rest does
+    assert sh._held_bytes(one) == sh._incoming_bytes(str(tmp_path / "m" / names[0]), None)
+    monkeypatch.setenv(sh.CACHE_ENV, str(int(4.5 * sh._held_bytes(one))))  # no room for one shard's keys
+    monkeypatch.setattr(sh, "_WORKER_CACHE", None)
+    sharded = ShardedMemory.open(tmp_path / "m")
+    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False)
+    q = _queries(synth_set)
+    for _ in range(2):
+        a, b = sharded.search(q, 30), single.search(q, 30)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.scores, b.scores)
+        np.testing.assert_array_equal(a.trajectories, b.trajectories)
+        cache = sh._shard_cache()
+        assert len(cache) == 4  # every shard stays loaded: nothing is read again
+        for mem in cache.values():
+            assert isinstance(mem.keys, np.memmap)
+            assert _resident_bytes(mem.keys) == 0  # the scan's pages left the process

@@ -266,3 +266,27 @@ def test_spilled_and_appended_keys_gather_through_a_random_access_twin(tmp_path,
     np.testing.assert_array_equal(g, mem.keys)
     q = trajmem.Query(keys[[1, 2999]], FP)
     assert mem.search(q, 1).ids[:, 0].tolist() == [1, 2999]
+
+
+def test_releasing_a_maps_pages_keeps_every_value_and_spares_private_maps(tmp_path):
+    """``release`` drops a shared file map's pages (read-only or written: the values live in the
+    file), never a copy-on-write map's (its changes exist only in this process), and ignores
+    arrays in ordinary memory."""
+    from trajmem.storage.random_access import file_mapped, release
+
+    keys = unit_keys(300, 64)
+    path = tmp_path / "k.npy"
+    np.save(path, keys)
+    ro = np.load(path, mmap_mode="r")
+    assert file_mapped(ro) and file_mapped(ro[10:20]) and not file_mapped(keys)
+    assert release(ro) >= ro.nbytes
+    np.testing.assert_array_equal(ro, keys)
+    rw = np.load(path, mmap_mode="r+")
+    rw[5] = 0.5  # written through a shared map: the file holds it
+    assert release(rw) >= rw.nbytes
+    assert (rw[5] == 0.5).all()
+    cow = np.load(path, mmap_mode="c")
+    cow[7] = 2.0  # a private change
+    assert release(cow) == 0
+    assert (cow[7] == 2.0).all()
+    assert release(keys) == 0

@@ -57,6 +57,7 @@ def cmd_build_sharded(args: Any, scenes: Any, enc: Any) -> int:
             shard_rows=args.shard_rows,
             client=client,
             metadata=_build_metadata(args, scenes)[0],
+            shard_format=args.shard_format,
         )
     info = {
         "output": root,
@@ -354,6 +355,12 @@ def register(sub: Any) -> None:
         "s3://bucket/m) on this Dask scheduler address, or local:N for N local worker processes",
     )
     b.add_argument("--shard-rows", type=int, default=100_000, help="rows per shard with --dask")
+    b.add_argument(
+        "--shard-format",
+        choices=("zarr", "h5"),
+        default="zarr",
+        help="container of each shard with --dask: zarr (any file system) or h5 (local: mapped in place)",
+    )
     add_worker_memory(b)
     b.add_argument(
         "--overwrite", action="store_true", help="replace a memory already at OUTPUT (refused otherwise)"

@@ -174,3 +174,53 @@ def _twin_by_path(a: np.ndarray) -> np.ndarray | None:
         return _map(fd, offset, a.dtype, a.shape)
     finally:
         os.close(fd)
+
+
+def _file_map(a: np.ndarray) -> tuple[mmap.mmap, bool] | None:
+    """The ``mmap`` behind ``a`` (walking its bases) and whether it is shared (not
+    copy-on-write), or ``None`` for memory that is no file map."""
+    found = _map_of(a)
+    if found is not None:
+        return found[0], True  # a twin: read-only, shared
+    obj: object = a
+    for _ in range(8):
+        if isinstance(obj, np.memmap) and isinstance(getattr(obj, "_mmap", None), mmap.mmap):
+            return obj._mmap, obj.mode in ("r", "r+", "w+", "readonly", "readwrite", "write")
+        if isinstance(obj, mmap.mmap):
+            return obj, False  # who made it (and whether it is private) is unknown: keep it
+        obj = getattr(obj, "base", None)
+        if obj is None:
+            return None
+    return None
+
+
+def file_mapped(a: np.ndarray) -> bool:
+    """Whether ``a`` lives in a map of a file (its pages are the file's, not anonymous memory)."""
+    return _file_map(a) is not None
+
+
+def release(a: np.ndarray) -> int:
+    """Drop this process's resident pages of the file-mapped array ``a`` and of its
+    random-access twin (``MADV_DONTNEED`` on the whole map): the values stay in the file and the
+    kernel's page cache, and the next read maps them in again. A process whose resident size is
+    watched (a Dask worker's memory limit counts mapped file pages) holds a searched memory-mapped
+    memory without it counting. Copy-on-write maps (whose changes live only in this process) and
+    arrays that are no file map are left alone. Returns the bytes advised."""
+    if not hasattr(mmap, "MADV_DONTNEED"):
+        return 0
+    done, seen = 0, set()
+    twin = getattr(a, _TWIN, None)
+    if twin is None:
+        twin = _twin_of_owner(a)  # only a twin already made: a fresh one has no pages to drop
+    for arr in (a, a if twin is None else twin):
+        found = _file_map(arr)
+        if found is None or not found[1] or id(found[0]) in seen:
+            continue
+        mm = found[0]
+        seen.add(id(mm))
+        try:
+            mm.madvise(mmap.MADV_DONTNEED)
+            done += len(mm)
+        except (OSError, ValueError):  # advice only: a refusal changes no value
+            continue
+    return done
