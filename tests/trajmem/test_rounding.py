@@ -123,6 +123,37 @@ def test_compiled_and_numpy_paths_give_identical_batches(monkeypatch):
         np.testing.assert_array_equal(a[1], c[1])
 
 
+def test_a_batch_of_alike_and_unlike_queries_equals_each_query_alone():
+    """The grouped pass multiplies a group's shared rows by all its queries and re-scores a group
+    whose queries share few rows query by query: both within one batch give what each query
+    alone gives, ids and scores."""
+    from trajmem.index import canonical
+
+    rng = np.random.default_rng(42)
+    n, d, k = 4000, 128, 30
+    keys = rng.standard_normal((n, d))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    base = rng.standard_normal((4, d))
+    alike = np.repeat(base, 4, axis=0) + 1e-3 * rng.standard_normal((16, d))  # 4 groups of near-copies
+    unlike = rng.standard_normal((12, d))
+    q = np.concatenate([alike, unlike])
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32).astype(np.float64)
+    ids = rng.permutation(n).astype(np.int64)
+    shared = [np.sort(rng.choice(n, 350, replace=False)) for _ in range(4)]
+    short = [shared[i // 4][rng.random(350) < 0.9] for i in range(16)]  # a group shares most rows
+    short += [rng.choice(n, 300, replace=False) for _ in range(12)]  # these share almost none
+    groups = canonical._groups(q, canonical.GROUP_QUERIES)
+    share = [
+        len(np.unique(np.concatenate([short[i] for i in g]))) / sum(len(short[i]) for i in g) for g in groups
+    ]
+    assert min(share) <= canonical.GROUP_MAX_UNION_SHARE < max(share)  # both passes run
+    rows, scores = canonical_topk(keys, short, q, ids, k)
+    for i in range(len(q)):
+        r1, s1 = canonical_topk(keys, short[i : i + 1], q[i : i + 1], ids, k)
+        np.testing.assert_array_equal(rows[i], r1[0])
+        np.testing.assert_array_equal(scores[i], s1[0])
+
+
 def test_concurrent_batches_leave_the_blas_threads_as_they_were():
     """The grouped pass holds numpy's BLAS to one thread while it runs; searches from many
     threads at once must hand the user's setting back when the last one leaves."""

@@ -80,6 +80,10 @@ __attribute__((target("avx2,fma"))) static void dot64_avx2(const float *keys, in
 {
     for (int64_t i = 0; i < n; i++) {
         const float *k = keys + rows[i] * d;
+        if (i + 1 < n) { /* as the AVX-512 path: the next row's first lines, then the prefetcher */
+            const char *next = (const char *)(keys + rows[i + 1] * d);
+            for (int c = 0; c < 512; c += 64) _mm_prefetch(next + c, _MM_HINT_T0);
+        }
         for (int64_t j0 = 0; j0 < nq; j0 += GROUP) {
             int m = (int)(nq - j0 < GROUP ? nq - j0 : GROUP);
             __m256d a0[GROUP], a1[GROUP];

@@ -278,6 +278,14 @@ GROUP_BLOCK_ROWS = 16
 GROUP_MIN_QUERIES = 8
 
 
+#: A group whose distinct rows are more than this share of the rows its queries read one by one
+#: is re-scored query by query: its product would multiply every query by rows it never
+#: shortlisted (IVF shortlists of unlike queries share 0-8 % of their rows: 1.5x slower grouped;
+#: at 0.73-0.75 both ways were within 10 %, at 0.25-0.29 grouped was 5-25 % faster; AVX2,
+#: 200k x 1,024, batch 64, compiled kernel)
+GROUP_MAX_UNION_SHARE = 0.7
+
+
 _GROUP_WINDOW = 512  # queries grouped within windows of this many (the similarity matrix stays small)
 
 
@@ -287,7 +295,10 @@ def _groups(queries64: np.ndarray, size: int) -> list[list[int]]:
     out = []
     for w in range(0, len(queries64), _GROUP_WINDOW):
         q = queries64[w : w + _GROUP_WINDOW].astype(np.float32)
-        sim = q @ q.T
+        # one BLAS thread: OpenBLAS's threads spin after a threaded product and slowed the
+        # next search's FAISS (IVF) threads 1.6x on two cores
+        with one_blas_thread():
+            sim = q @ q.T
         left = np.ones(len(q), bool)
         for a in range(len(q)):
             if not left[a]:
@@ -319,6 +330,11 @@ def _grouped_topk(
 
     def work(grp: list[int]) -> None:
         union = np.unique(np.concatenate([rows[i] for i in grp]))
+        if len(union) > GROUP_MAX_UNION_SHARE * sum(len(rows[i]) for i in grp):
+            for i in grp:  # the queries share few rows: one product per query
+                s64 = _dots64(keys, rows[i], queries64[i : i + 1])[:, 0]
+                out[i] = _top(keys, rows[i], s64, queries64[i], ids, k)
+            return
         table = _dots64(keys, union, queries64[grp])
         for j, i in enumerate(grp):
             at = np.searchsorted(union, rows[i])
