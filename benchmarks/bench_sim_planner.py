@@ -83,6 +83,14 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--replan", type=float, nargs="+", default=[0.5], help="closed-loop replanning periods (s)"
     )
+    ap.add_argument(
+        "--closed-loop-drivers",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="only the learned closed-loop drivers whose name contains one of these (e.g. 'full planner'); "
+        "IDM/MOBIL always drives",
+    )
     roads = (
         "procedural roads: every training scene on a training road of its own; held-out rows on the "
         "training roads (new traffic) and on test roads (new roads); closed loop on new roads"
@@ -223,7 +231,7 @@ def main(argv: list[str] | None = None) -> dict:
         t0 = time.perf_counter()
         episodes = closed_loop_episodes(envs, a.closed_loop, a.roads, a.test_seeds)
         cl_rows, strips = sp.closed_loop(
-            models, r, episodes, a.duration, tuple(a.replan), a.closed_loop_k, RESULTS
+            models, r, episodes, a.duration, tuple(a.replan), a.closed_loop_k, RESULTS, a.closed_loop_drivers
         )
         timing["closed_loop"] = time.perf_counter() - t0
         print(
