@@ -547,3 +547,32 @@ def test_memory_mapped_shards_stay_loaded_without_holding_their_keys_pages(
         for mem in cache.values():
             assert isinstance(mem.keys, np.memmap)
             assert _resident_bytes(mem.keys) == 0  # the scan's pages left the process
+
+
+def test_hdf5_shards_need_a_local_root_and_a_known_format(source, tmp_path):
+    src, _ = source
+    with pytest.raises(ConfigError, match="needs a local root"):
+        build_sharded(src, FourierEncoder(), f"file://{tmp_path}/m", shard_rows=500, shard_format="h5")
+    with pytest.raises(ConfigError, match="shard_format must be one of"):
+        build_sharded(src, FourierEncoder(), tmp_path / "m", shard_rows=500, shard_format="parquet")
+
+
+def test_cli_builds_hdf5_shards(tmp_path, synth_set, capsys):
+    from trajmem.cli import main
+
+    np.save(tmp_path / "traj.npy", synth_set.future[:600])
+    args = ["build", str(tmp_path / "sharded"), "--data", str(tmp_path / "traj.npy"), "--split", "all"]
+    args += ["--dask", "local:1", "--shard-rows", "300", "--shard-format", "h5", "--json", "--quiet"]
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out)["shards"] == 2
+    assert sorted(p.name for p in (tmp_path / "sharded").glob("shard-*.h5")) == [
+        "shard-00000.h5",
+        "shard-00001.h5",
+    ]
+    q = trajmem.Query(FourierEncoder().encode(synth_set.future[700:703]), FourierEncoder().fingerprint)
+    got = ShardedMemory.open(tmp_path / "sharded").search(q, 5)
+    ref = trajmem.TrajectoryMemory.build(synth_set.future[:600], FourierEncoder(), progress=False).search(
+        q, 5
+    )
+    np.testing.assert_array_equal(got.ids, ref.ids)
+    np.testing.assert_array_equal(got.scores, ref.scores)
