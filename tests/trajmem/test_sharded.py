@@ -445,6 +445,22 @@ def test_a_sharded_memory_is_a_memory_like_the_single_one(tmp_path):
     assert not [p for p in (tmp_path / "m").iterdir() if p.name.endswith(".indexes")]
 
 
+def _within_budget(monkeypatch, root, budget, traj, enc):
+    """The sharded memory at ``root`` searched in this process with a shard cache of ``budget``
+    bytes, and the single memory of the same trajectories."""
+    from trajmem import sharded as sh
+
+    monkeypatch.setenv(sh.CACHE_ENV, str(budget))
+    monkeypatch.setattr(sh, "_WORKER_CACHE", None)
+    return ShardedMemory.open(root), trajmem.TrajectoryMemory.build(traj, enc, progress=False)
+
+
+def _assert_same(a, b):
+    np.testing.assert_array_equal(a.ids, b.ids)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    np.testing.assert_array_equal(a.trajectories, b.trajectories)
+
+
 def test_a_shard_cache_within_a_memory_budget_gives_the_single_memorys_result(
     source, synth_set, tmp_path, monkeypatch
 ):
@@ -456,15 +472,10 @@ def test_a_shard_cache_within_a_memory_budget_gives_the_single_memorys_result(
     enc = FourierEncoder()
     build_sharded(src, enc, tmp_path / "m", shard_rows=400)
     one = sh._held_bytes(trajmem.TrajectoryMemory.load(tmp_path / "m" / "shard-00000.zarr"))
-    monkeypatch.setenv(sh.CACHE_ENV, str(int(1.5 * one)))
-    monkeypatch.setattr(sh, "_WORKER_CACHE", None)
-    sharded = ShardedMemory.open(tmp_path / "m")
-    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False)
+    sharded, single = _within_budget(monkeypatch, tmp_path / "m", int(1.5 * one), traj, enc)
     q = _queries(synth_set)
     for _ in range(2):
-        a, b = sharded.search(q, 30), single.search(q, 30)
-        np.testing.assert_array_equal(a.ids, b.ids)
-        np.testing.assert_array_equal(a.scores, b.scores)
+        _assert_same(sharded.search(q, 30), single.search(q, 30))
         cache = sh._shard_cache()
         assert len(cache) == 1 and sum(sh._held_bytes(m) for m in cache.values()) <= 1.5 * one
     # room is made before a load: the shards held and the one coming never pass the budget
@@ -532,16 +543,11 @@ def test_memory_mapped_shards_stay_loaded_without_holding_their_keys_pages(
     keys_bytes = one.keys.nbytes
     assert sh._held_bytes(one) < keys_bytes / 5  # the keys do not count, the rest does
     assert sh._held_bytes(one) == sh._incoming_bytes(str(tmp_path / "m" / names[0]), None)
-    monkeypatch.setenv(sh.CACHE_ENV, str(int(4.5 * sh._held_bytes(one))))  # no room for one shard's keys
-    monkeypatch.setattr(sh, "_WORKER_CACHE", None)
-    sharded = ShardedMemory.open(tmp_path / "m")
-    single = trajmem.TrajectoryMemory.build(traj, enc, progress=False)
+    budget = int(4.5 * sh._held_bytes(one))  # no room for one shard's keys
+    sharded, single = _within_budget(monkeypatch, tmp_path / "m", budget, traj, enc)
     q = _queries(synth_set)
     for _ in range(2):
-        a, b = sharded.search(q, 30), single.search(q, 30)
-        np.testing.assert_array_equal(a.ids, b.ids)
-        np.testing.assert_array_equal(a.scores, b.scores)
-        np.testing.assert_array_equal(a.trajectories, b.trajectories)
+        _assert_same(sharded.search(q, 30), single.search(q, 30))
         cache = sh._shard_cache()
         assert len(cache) == 4  # every shard stays loaded: nothing is read again
         for mem in cache.values():
