@@ -184,8 +184,9 @@ def _file_map(a: np.ndarray) -> tuple[mmap.mmap, bool] | None:
         return found[0], True  # a twin: read-only, shared
     obj: object = a
     for _ in range(8):
-        if isinstance(obj, np.memmap) and isinstance(getattr(obj, "_mmap", None), mmap.mmap):
-            return obj._mmap, obj.mode in ("r", "r+", "w+", "readonly", "readwrite", "write")
+        mm = getattr(obj, "_mmap", None) if isinstance(obj, np.memmap) else None
+        if isinstance(mm, mmap.mmap):
+            return mm, getattr(obj, "mode", None) in ("r", "r+", "w+", "readonly", "readwrite", "write")
         if isinstance(obj, mmap.mmap):
             return obj, False  # who made it (and whether it is private) is unknown: keep it
         obj = getattr(obj, "base", None)
