@@ -434,13 +434,10 @@ def main(argv: list[str] | None = None) -> dict:
         f"limit {a.limit_gb} GB ({kind})"
     )
     print_table([{c: r.get(c, "") for c in cols} for r in rows], cols)
-    for extra in ("reduced", "sharded"):
-        red = base.get(extra)
-        if not red:
-            continue
-        print_table(
-            [{k: v for k, v in red.items() if k not in ("stderr",)}], [k for k in red if k != "stderr"]
-        )
+    for extra in ("reduced", "sharded"):  # their own figures, one table each
+        row = base.get(extra)
+        if row:
+            print_table([{k: v for k, v in row.items() if k != "stderr"}], [k for k in row if k != "stderr"])
     payload = {
         "rows": a.rows,
         "dim": a.dim,

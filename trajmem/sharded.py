@@ -305,13 +305,13 @@ def _incoming_bytes(path: str, storage_options: dict | None) -> int:
     """What loading the shard at ``path`` will hold in memory, from its header alone: its
     trajectories and ids (metadata columns are small beside them), and its keys unless the load
     maps them (an HDF5 shard; a zarr shard on a local path above the spill threshold)."""
-    from .storage.zarr_store import SPILL_BYTES
+    from .storage.zarr_store import spills_by_default
 
     try:
         info = TrajectoryMemory.inspect(path, storage_options=storage_options)
     except StorageError:
         return 0  # the load itself names the problem
-    mapped = info.container == "hdf5" or (not is_url(path) and info.key_bytes > SPILL_BYTES)
+    mapped = info.container == "hdf5" or (not is_url(path) and spills_by_default(info.key_bytes))
     return int((0 if mapped else info.key_bytes) + info.n * (info.horizon * 3 * 4 + 8))
 
 

@@ -186,7 +186,7 @@ def _file_map(a: np.ndarray) -> tuple[mmap.mmap, bool] | None:
     for _ in range(8):
         mm = getattr(obj, "_mmap", None) if isinstance(obj, np.memmap) else None
         if isinstance(mm, mmap.mmap):
-            return mm, getattr(obj, "mode", None) in ("r", "r+", "w+", "readonly", "readwrite", "write")
+            return mm, getattr(obj, "mode", "c") != "c"  # numpy's modes: r, r+, w+, c
         if isinstance(obj, mmap.mmap):
             return obj, False  # who made it (and whether it is private) is unknown: keep it
         obj = getattr(obj, "base", None)
@@ -213,7 +213,7 @@ def release(a: np.ndarray) -> int:
     twin = getattr(a, _TWIN, None)
     if twin is None:
         twin = _twin_of_owner(a)  # only a twin already made: a fresh one has no pages to drop
-    for arr in (a, a if twin is None else twin):
+    for arr in [a] if twin is None else [a, twin]:
         found = _file_map(arr)
         if found is None or not found[1] or id(found[0]) in seen:
             continue

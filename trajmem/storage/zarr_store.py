@@ -258,6 +258,12 @@ def _link_full_chunks(old: Path, new: Path, full: int) -> int:
 SPILL_BYTES = 1 << 28
 
 
+def spills_by_default(key_bytes: int) -> bool:
+    """Whether a default load (``mmap=None``) of a local zarr memory with ``key_bytes`` of keys
+    streams them into a spill file (and maps it) instead of reading them into memory."""
+    return key_bytes > SPILL_BYTES
+
+
 def read_arrays(path: Path, *, spill: bool | None = None) -> tuple[Header, dict[str, np.ndarray]]:
     """Header and arrays of the current version. A writer may replace the version (and delete
     the one before the previous) while this reads: then the read starts over on the new one.
@@ -288,7 +294,7 @@ def _read_version(path: Path, spill: bool | None) -> tuple[Header, dict[str, np.
     spec = header.arrays.get("keys")
     if spill is None and spec is not None:
         row_bytes = np.dtype(spec.dtype).itemsize * int(np.prod(spec.row_shape))
-        spill = header.n * row_bytes > SPILL_BYTES
+        spill = spills_by_default(header.n * row_bytes)
     missing = lambda name, z: _missing_chunks(vdir / name, z)  # noqa: E731
     return header, read_group(group, header, where, missing, spill=("keys",) if spill else ())
 
