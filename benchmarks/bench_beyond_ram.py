@@ -22,7 +22,11 @@ with gathers through the random-access twin and, for comparison, through the sca
 ``append-h5`` (50,000 rows appended to the loaded HDF5 memory and saved into its reserved room),
 ``sharded`` (2,016-d Fourier keys of the same trajectories in 20 HDF5 shards, built and searched
 on 2 Dask workers of 1.2 GB inside the limit: the workers map the shards in place).
-Writes ``benchmarks/results/bench_beyond_ram.json``.
+``--repeat N`` runs the read-only steps N times in turns (numpy, then each trajmem step, then
+numpy again …): on a VM whose disk streams the same file at 3.2–5.9 s from one run to the next,
+a single turn decides little. The table then shows each step's medians and, per step, the median
+of its ratios to the numpy run of the same turn (paired). Writes
+``benchmarks/results/bench_beyond_ram.json``.
 """
 
 from __future__ import annotations
@@ -362,6 +366,29 @@ def cgroup(limit: int) -> tuple[Path | None, str]:
     return None, "none (unlimited: no writable memory cgroup)"
 
 
+#: steps that only read: run once per turn with ``--repeat`` (the others write, once)
+REPEATED = ("numpy", "faiss", "trajmem-exact", "load-h5", "load-zarr", "reduced")
+
+
+def _summary(turns: list[dict]) -> dict:
+    """One row for a step run in several turns: the median of each number over the turns that
+    completed (the first turn's row where only one did); the status of the worst turn."""
+    ok = [t for t in turns if t["status"] == "ok"]
+    if len(ok) < len(turns):
+        return {**next(t for t in turns if t["status"] != "ok"), "turns": len(turns), "turns_ok": len(ok)}
+    if len(ok) == 1:
+        return {**ok[0], "turns": 1}
+    out = {"step": ok[0]["step"], "status": "ok", "turns": len(ok)}
+    for key, value in ok[0].items():
+        if key in out:
+            continue
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[key] = float(np.median([t[key] for t in ok if key in t]))
+        else:
+            out[key] = value
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=1_000_000)
@@ -373,6 +400,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument(
         "--steps",
         default="numpy,faiss,trajmem-exact,save-h5,load-h5,reduced,save-zarr,load-zarr,append-h5,sharded",
+    )
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="run the read-only steps this many times in turns (medians)"
     )
     ap.add_argument("--step", default=None, help=argparse.SUPPRESS)  # inside a child process
     ap.add_argument("--cgroup", default=None, help=argparse.SUPPRESS)
@@ -389,38 +419,55 @@ def main(argv: list[str] | None = None) -> dict:
     make(d, a.rows, a.dim)
     made = time.perf_counter() - t0
     cg, kind = cgroup(int(a.limit_gb * 1e9))
-    rows = []
+    runs: dict[str, list[dict]] = {}
+    order = a.steps.split(",")
     try:
-        for name in a.steps.split(","):
-            cmd = [sys.executable, __file__, "--step", name, "--dir", str(d)]
-            cmd += ["--cgroup", str(cg)] if cg else []
-            t1 = time.perf_counter()
-            done = subprocess.run(cmd, capture_output=True, text=True)
-            wall = time.perf_counter() - t1
-            if done.returncode == 0:
-                got = json.loads(done.stdout.strip().splitlines()[-1])
-                rows.append({"step": name, "status": "ok", "wall_s": wall, **got})
-            else:
-                why = (
-                    "killed (memory limit)" if done.returncode in (-9, 137) else f"failed ({done.returncode})"
-                )
-                rows.append({"step": name, "status": why, "wall_s": wall, "stderr": done.stderr[-2000:]})
-            print(rows[-1] if rows[-1]["status"] != "ok" else {k: v for k, v in rows[-1].items()}, flush=True)
+        for rep in range(a.repeat):  # the timed steps in turns: a drift of the VM's disk hits all alike
+            for name in order:
+                if rep and name not in REPEATED:
+                    continue
+                cmd = [sys.executable, __file__, "--step", name, "--dir", str(d)]
+                cmd += ["--cgroup", str(cg)] if cg else []
+                t1 = time.perf_counter()
+                done = subprocess.run(cmd, capture_output=True, text=True)
+                wall = time.perf_counter() - t1
+                if done.returncode == 0:
+                    got = json.loads(done.stdout.strip().splitlines()[-1])
+                    row = {"step": name, "status": "ok", "wall_s": wall, **got}
+                else:
+                    why = (
+                        "killed (memory limit)"
+                        if done.returncode in (-9, 137)
+                        else f"failed ({done.returncode})"
+                    )
+                    row = {"step": name, "status": why, "wall_s": wall, "stderr": done.stderr[-2000:]}
+                runs.setdefault(name, []).append(row)
+                print({"turn": rep + 1, **row}, flush=True)
     finally:
         if cg:
             try:
                 cg.rmdir()
             except OSError:
                 pass
+    rows = [_summary(runs[name]) for name in order if name in runs]
     base = {r["step"]: r for r in rows if r["status"] == "ok"}
-    if "numpy" in base:
-        for r in rows:
-            for b in ("b1_s", "b64_s"):
-                if b in r and r is not base["numpy"]:
-                    r[f"{b[:-2]} vs numpy"] = r[b] / base["numpy"][b]
+    if "numpy" in runs:
+        for name in order:
+            if name == "numpy" or name not in base:
+                continue
+            for b in ("b1_s", "b64_s"):  # paired: each turn's step against that turn's numpy
+                pairs = [
+                    x[b] / y[b]
+                    for x, y in zip(runs[name], runs["numpy"])
+                    if x["status"] == y["status"] == "ok" and b in x
+                ]
+                if pairs:
+                    base[name][f"{b[:-2]} vs numpy"] = float(np.median(pairs))
+                    base[name][f"{b[:-2]} vs numpy, turns"] = pairs
     cols = [
         "step",
         "status",
+        "turns",
         "wall_s",
         "peak_anon_mb",
         "read_mb",
@@ -444,7 +491,9 @@ def main(argv: list[str] | None = None) -> dict:
         "limit_gb": a.limit_gb,
         "cgroup": kind,
         "make_s": made,
+        "repeat": a.repeat,
         "steps": rows,
+        "turns": runs,
     }
     path = write_json("bench_beyond_ram", payload, a.out)
     print(f"wrote {path}")

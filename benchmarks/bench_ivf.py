@@ -7,7 +7,8 @@ FAISS on the same index at equal recall (the same lists probed), batch 1 and bat
 trajmem asks the index for its shortlist (``ceil(α·K)`` rows; α defaults to 1 for
 ``IVF…,Flat``) and re-scores it canonically (float64, ties by id); raw FAISS returns its own
 float32 top-K. Recall@K of both against the exact top-K; the ratio is raw FAISS's time over
-trajmem's (1.0: as fast). Writes ``benchmarks/results/bench_ivf.json``.
+trajmem's (1.0: as fast), each the median of ``--turns`` turns taken alternately. Writes
+``benchmarks/results/bench_ivf.json``.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--dim", type=int, default=1024)
     ap.add_argument("--lists", type=int, default=1024)
     ap.add_argument("--k", type=int, default=300)
+    ap.add_argument("--turns", type=int, default=5, help="timed turns per setting (median reported)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     k, spec = a.k, f"faiss:IVF{a.lists},Flat"
@@ -70,12 +72,16 @@ def main(argv: list[str] | None = None) -> dict:
             def ours(qq, params=params):
                 return mem.search(qq, k, unchecked=True, index=spec, params=params).ids
 
-            out = {}
-            for name, fn in (("faiss", raw), ("trajmem", ours)):
+            out: dict[str, tuple[float, float]] = {}
+            times: dict[str, list[float]] = {"faiss": [], "trajmem": []}
+            for fn in (raw, ours):
                 fn(q[:batch])  # warm
-                t0 = time.perf_counter()
-                ids = np.concatenate([fn(q[i : i + batch]) for i in range(0, 64, batch)])
-                out[name] = ((time.perf_counter() - t0) / 64, recall(ids))
+            for _ in range(a.turns):  # in turns, so a drift of the machine hits both alike
+                for name, fn in (("faiss", raw), ("trajmem", ours)):
+                    t0 = time.perf_counter()
+                    ids = np.concatenate([fn(q[i : i + batch]) for i in range(0, 64, batch)])
+                    times[name].append((time.perf_counter() - t0) / 64)
+                    out[name] = (float(np.median(times[name])), recall(ids))
             rows.append({"batch": batch, "nprobe": nprobe, "recall faiss": out["faiss"][1],
                          "recall trajmem": out["trajmem"][1], "faiss ms/q": 1e3 * out["faiss"][0],
                          "trajmem ms/q": 1e3 * out["trajmem"][0],
@@ -83,7 +89,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"\n{a.rows:,} x {a.dim:,} keys, {spec} (built in {build_s:.1f} s), k = {k}, alpha {index.alpha:g}")
     table = print_table(rows, list(rows[0]))
     payload = {"rows": a.rows, "dim": a.dim, "spec": spec, "k": k, "alpha": index.alpha,
-               "build_s": build_s, "results": rows, "table": table}  # fmt: skip
+               "turns": a.turns, "build_s": build_s, "results": rows, "table": table}  # fmt: skip
     write_json("bench_ivf", payload, a.out)
     return payload
 

@@ -115,8 +115,13 @@ def check_finite(arr: np.ndarray, name: str, offset: int = 0) -> None:
     key matrix is never shadowed by a mask of its size. ``offset`` is added to the first index
     (for arrays the caller itself checks in row chunks).
     """
-    if np.ndim(arr) == 0 or len(arr) == 0:
-        parts: list[tuple[int, np.ndarray]] = [(0, np.asarray(arr))]
+    size = getattr(arr, "size", None)
+    if size is not None and size <= FINITE_CHUNK_ELEMENTS and isinstance(arr, np.ndarray):
+        if np.isfinite(arr).all():  # the common case of a small array in one step
+            return
+        parts: list[tuple[int, np.ndarray]] = [(0, arr)]
+    elif np.ndim(arr) == 0 or len(arr) == 0:
+        parts = [(0, np.asarray(arr))]
     else:
         row = max(1, int(np.prod(np.shape(arr)[1:], dtype=np.int64)))
         step = max(1, FINITE_CHUNK_ELEMENTS // row)

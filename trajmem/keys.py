@@ -69,14 +69,16 @@ def normalize(
         part = arr[start : start + step].astype(np.float64)
         # squares would overflow or underflow: bring to unit scale first — the whole row for
         # "flat", each token for "per_token" (its tokens are normalised one by one)
-        axes = (1, 2) if normalization == "flat" else 2
-        peak = np.maximum(part.max(axis=axes), -part.min(axis=axes))  # |x| max, no temporary copy
-        extreme = (peak > 1e150) | ((peak < 1e-150) & (peak > 0))
-        if extreme.any():
-            part[extreme] /= (
-                peak[extreme][:, None, None] if normalization == "flat" else peak[extreme][:, None]
-            )
-        rescaled = extreme if normalization == "flat" else extreme.any(axis=1)
+        rescaled = None
+        if arr.dtype != np.float32:  # squares of float32 values never leave float64's range
+            axes = (1, 2) if normalization == "flat" else 2
+            peak = np.maximum(part.max(axis=axes), -part.min(axis=axes))  # |x| max, no temporary copy
+            extreme = (peak > 1e150) | ((peak < 1e-150) & (peak > 0))
+            if extreme.any():
+                part[extreme] /= (
+                    peak[extreme][:, None, None] if normalization == "flat" else peak[extreme][:, None]
+                )
+            rescaled = extreme if normalization == "flat" else extreme.any(axis=1)
         if normalization == "flat":
             norms = np.sqrt(np.einsum("ntd,ntd->n", part, part))
             _reject_zero(norms, name, row_offset + start)
@@ -87,7 +89,8 @@ def normalize(
             _reject_zero(norms, name, row_offset + start, per_token=True)
             unit = (np.abs(norms * np.sqrt(t) - 1.0) <= _UNIT_TOL).all(axis=1)
             part /= norms[:, :, None] * np.sqrt(t)
-        unit &= ~rescaled  # a rescaled row was not unit as given
+        if rescaled is not None:
+            unit &= ~rescaled  # a rescaled row was not unit as given
         if out is None:
             if unit.all():
                 continue  # still the input itself

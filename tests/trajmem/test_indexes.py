@@ -64,6 +64,34 @@ def test_k_beyond_what_an_index_answers_raises(real):
         mem.search(q, 300, index="faiss:IVF256,Flat", params={"nprobe": 1})
 
 
+def test_faiss_batch_rescore_and_the_index_own_nprobe(real):
+    """A FAISS search re-scores its (B, m) shortlists as one batch: the same rows and scores as
+    the same shortlists re-scored query by query. Per-call parameters are built once per
+    nprobe, but a search without them still follows the index's own nprobe when its owner
+    changes it between calls."""
+    pytest.importorskip("faiss", reason="faiss-cpu is not installed")
+    from trajmem.index import IVFParams
+
+    mem, q, _ = real
+    idx = mem.add_index("faiss:IVF64,Flat", directory=False)
+    qk = mem.query_keys(q)
+    short = idx.shortlists(qk, 40, params=IVFParams(nprobe=4))
+    assert short.matrix is not None and short.matrix.shape == (len(qk), 40)
+    whole = canonical_topk(mem.keys, short, qk.astype(np.float64), mem.ids, 30)
+    alone = canonical_topk(mem.keys, [r.copy() for r in short], qk.astype(np.float64), mem.ids, 30)
+    for a, b in zip(whole, alone):
+        np.testing.assert_array_equal(a, b)
+    for nprobe in (1, 32, 2):
+        idx.index.nprobe = nprobe
+        mine = mem.search(q, 20, index="faiss:IVF64,Flat")
+        given = mem.search(q, 20, index="faiss:IVF64,Flat", params=IVFParams(nprobe=nprobe))
+        np.testing.assert_array_equal(mine.ids, given.ids)
+    assert not np.array_equal(
+        mem.search(q, 20, index="faiss:IVF64,Flat", params=IVFParams(nprobe=1)).ids,
+        mem.search(q, 20, index="faiss:IVF64,Flat", params=IVFParams(nprobe=32)).ids,
+    )
+
+
 def test_index_errors(real, synth_set):
     mem, q, _ = real
     with pytest.raises(ConfigError, match="no index"):

@@ -183,3 +183,112 @@ def test_concurrent_batches_leave_the_blas_threads_as_they_were():
     after = [(i["filepath"], i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
     assert not errors
     assert after == before
+
+
+@given(seed=st.integers(0, 2**31 - 1), d=st.integers(1, 40), b=st.integers(1, 4), push=st.floats(-1.0, 1.0))
+def test_a_batch_rounds_each_score_as_its_exact_product(seed, d, b, push):
+    """correctly_rounded_each (each query with its own rows) equals the exact rounding of every
+    product, whatever order the float64 sums came in."""
+    from trajmem.index.rounding import correctly_rounded_each
+
+    rng = np.random.default_rng(seed)
+    keys = rng.standard_normal((15, d))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    q = rng.standard_normal((b, d))
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32).astype(np.float64)
+    rows = rng.integers(0, 15, (b, 6))
+    s64 = np.einsum("jmd,jd->jm", keys[rows].astype(np.float64), q)
+    s64 = s64 + push * float64_error_bound(d) * np.einsum(
+        "jmd,jd->jm", np.abs(keys[rows].astype(np.float64)), np.abs(q)
+    )
+    got = correctly_rounded_each(keys, rows, q, s64)
+    want = np.array([[_exact_round(keys[r], q[j]) for r in rows[j]] for j in range(b)], np.float32)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("wrong_side", [-1.0, 1.0])
+def test_a_batch_on_a_rounding_midpoint_rounds_exactly(wrong_side):
+    """A score exactly on a float32 midpoint (ties to even) and one a float64 ulp beside it, in
+    one batch with a plain score: each is the exact rounding."""
+    from trajmem.index.rounding import correctly_rounded_each
+
+    a = np.float32(0.75)
+    half = (float(np.nextafter(a, np.float32(1.0))) - float(a)) / 2
+    k = np.zeros((3, 8), np.float32)
+    k[0, :2] = [a, half]  # exactly on the midpoint
+    k[1, :3] = [a, half, 2.0**-60]  # just above it
+    k[2, 0] = 0.5  # nowhere near one
+    q = np.zeros((1, 8))
+    q[0, :3] = 1.0
+    exact = np.array([[float(a) + half, float(a) + half + 2.0**-60, 0.5]])
+    got = correctly_rounded_each(k, np.array([[0, 1, 2]]), q, exact + wrong_side * 2.0**-50)
+    np.testing.assert_array_equal(got[0], [_exact_round(k[i], q[0]) for i in range(3)])
+
+
+def test_kernel_each_query_against_its_own_rows():
+    if not kernels.available():
+        pytest.skip("the compiled kernel was not built here")
+    rng = np.random.default_rng(42)
+    for d in (1, 7, 16, 33, 300):
+        keys = rng.standard_normal((50, d)).astype(np.float32)
+        q = rng.standard_normal((4, d)).astype(np.float32).astype(np.float64)
+        rows = rng.integers(0, 50, (4, 9))
+        got = kernels.gather_dot64_each(keys, rows, q)
+        assert got.shape == (4, 9)
+        for j in range(4):
+            for i, r in enumerate(rows[j]):
+                exact = sum(Fraction(float(a)) * Fraction(float(c)) for a, c in zip(keys[r], q[j]))
+                bound = float64_error_bound(d) * float(np.abs(keys[r].astype(np.float64) * q[j]).sum())
+                assert abs(Fraction(got[j, i]) - exact) <= Fraction(bound)
+    assert kernels.gather_dot64_each(keys, np.zeros((4, 0), np.int64), q).shape == (4, 0)
+    assert kernels.gather_dot64_each(keys.astype(np.float64), rows, q) is None
+    with pytest.raises(ValueError, match="must agree"):
+        kernels.gather_dot64_each(keys, rows[:3], q)
+    for bad in (-1, 50):
+        with pytest.raises(IndexError, match=f"row {bad} is outside the 50 rows"):
+            kernels.gather_dot64_each(keys, np.array([[0, bad]] * 4), q)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("b", [1, 3, GROUP_MIN_QUERIES + 2])
+def test_shortlists_as_one_matrix_give_what_the_lists_give(threads, b):
+    """A FAISS search hands its shortlists over as one (B, m) matrix, re-scored as a whole batch:
+    the same rows and scores as the same shortlists handed over as a list (query by query, in
+    groups), in FAISS's order or any other; a matrix in which a query repeats a row goes the
+    general way and still agrees."""
+    from trajmem.index.base import Shortlists
+
+    rng = np.random.default_rng(42)
+    n, d, k, m = 3000, 64, 25, 40
+    keys = rng.standard_normal((n, d))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    q = rng.standard_normal((b, d))
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32).astype(np.float64)
+    ids = rng.permutation(n).astype(np.int64)
+    ids[:200] = ids[:200] // 2 * 2 - ids[:200] % 2  # still unique, in another order
+    mat = np.stack([rng.choice(n, m, replace=False) for _ in range(b)])
+    keys[mat[0, 1]] = keys[mat[0, 0]]  # a tie on the score: the id decides
+    want = canonical_topk(keys, [r.copy() for r in mat], q, ids, k, threads=threads)
+    got = canonical_topk(keys, Shortlists.from_matrix(mat, np.arange(m) < k), q, ids, k, threads=threads)
+    for a, c in zip(want, got):
+        np.testing.assert_array_equal(a, c)
+    dup = mat.copy()
+    dup[:, -1] = dup[:, 0]  # each query repeats one row: its m - 1 distinct rows decide
+    want = canonical_topk(keys, [r.copy() for r in dup], q, ids, k, threads=threads)
+    got = canonical_topk(keys, Shortlists.from_matrix(dup), q, ids, k, threads=threads)
+    for a, c in zip(want, got):
+        np.testing.assert_array_equal(a, c)
+
+
+def test_a_matrix_with_a_row_outside_the_memory_is_refused():
+    from trajmem.errors import ConfigError
+    from trajmem.index.base import Shortlists
+
+    keys = np.eye(8, dtype=np.float32)
+    q = np.eye(8)[:2]
+    for bad in (-1, 8):
+        mat = np.array([[0, 1, 2], [3, 4, bad]])
+        with pytest.raises(ConfigError, match=f"row {bad}, outside the memory's 8 rows"):
+            canonical_topk(keys, Shortlists.from_matrix(mat), q, np.arange(8), 2)
+    with pytest.raises(ConfigError, match="fewer than k=4"):
+        canonical_topk(keys, Shortlists.from_matrix(np.array([[0, 1, 2]])), q[:1], np.arange(8), 4)

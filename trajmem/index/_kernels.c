@@ -112,6 +112,54 @@ __attribute__((target("avx2,fma"))) static void dot64_avx2(const float *keys, in
         }
     }
 }
+
+/* One query against its own rows, eight rows at a time: eight independent gathers in flight
+ * keep more of the memory's bandwidth busy than one row and a prefetch of the next (6.0 against
+ * 8.3 ms for 64 queries x 300 rows of 1,024 dims from 800 MB, AVX2 EPYC); the rest one by one,
+ * four accumulators each. */
+__attribute__((target("avx2,fma"))) static void dot64_avx2_one(const float *keys, int64_t d,
+                                                                const int64_t *rows, int64_t n,
+                                                                const double *q, double *out)
+{
+    int64_t i = 0;
+    for (; i + 8 <= n; i += 8) {
+        const float *k[8];
+        __m256d a[8];
+        for (int r = 0; r < 8; r++) {
+            k[r] = keys + rows[i + r] * d;
+            a[r] = _mm256_setzero_pd();
+        }
+        int64_t t = 0;
+        for (; t + 4 <= d; t += 4) {
+            __m256d qq = _mm256_loadu_pd(q + t);
+            for (int r = 0; r < 8; r++)
+                a[r] = _mm256_fmadd_pd(_mm256_cvtps_pd(_mm_loadu_ps(k[r] + t)), qq, a[r]);
+        }
+        for (int r = 0; r < 8; r++) {
+            double lanes[4];
+            _mm256_storeu_pd(lanes, a[r]);
+            double s = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+            for (int64_t u = t; u < d; u++) s += (double)k[r][u] * q[u];
+            out[i + r] = s;
+        }
+    }
+    for (; i < n; i++) {
+        const float *k = keys + rows[i] * d;
+        __m256d a0 = _mm256_setzero_pd(), a1 = a0, a2 = a0, a3 = a0;
+        int64_t t = 0;
+        for (; t + 16 <= d; t += 16) {
+            a0 = _mm256_fmadd_pd(_mm256_cvtps_pd(_mm_loadu_ps(k + t)), _mm256_loadu_pd(q + t), a0);
+            a1 = _mm256_fmadd_pd(_mm256_cvtps_pd(_mm_loadu_ps(k + t + 4)), _mm256_loadu_pd(q + t + 4), a1);
+            a2 = _mm256_fmadd_pd(_mm256_cvtps_pd(_mm_loadu_ps(k + t + 8)), _mm256_loadu_pd(q + t + 8), a2);
+            a3 = _mm256_fmadd_pd(_mm256_cvtps_pd(_mm_loadu_ps(k + t + 12)), _mm256_loadu_pd(q + t + 12), a3);
+        }
+        double lanes[4];
+        _mm256_storeu_pd(lanes, _mm256_add_pd(_mm256_add_pd(a0, a1), _mm256_add_pd(a2, a3)));
+        double s = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+        for (; t < d; t++) s += (double)k[t] * q[t];
+        out[i] = s;
+    }
+}
 #endif
 
 /* The entry point ctypes calls. Returns which path ran: 2 AVX-512, 1 AVX2, 0 portable C. */
@@ -130,6 +178,30 @@ int trajmem_gather_dot64(const float *keys, int64_t d, const int64_t *rows, int6
 #endif
     dot64_scalar(keys, d, rows, n, q, nq, out);
     return 0;
+}
+
+/* Each query against its own rows: out[j * m + i] = keys[rows[j * m + i]] . q[j] for nq queries
+ * of m rows each (the shortlists of a batch as one matrix). Returns the path, as above. */
+int trajmem_gather_dot64_each(const float *keys, int64_t d, const int64_t *rows, int64_t nq,
+                              int64_t m, const double *q, double *out)
+{
+    int path = 0;
+    for (int64_t j = 0; j < nq; j++) {
+#ifdef TRAJMEM_X86
+        if (__builtin_cpu_supports("avx512f")) {
+            dot64_avx512(keys, d, rows + j * m, m, q + j * d, 1, out + j * m);
+            path = 2;
+            continue;
+        }
+        if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+            dot64_avx2_one(keys, d, rows + j * m, m, q + j * d, out + j * m);
+            path = 1;
+            continue;
+        }
+#endif
+        dot64_scalar(keys, d, rows + j * m, m, q + j * d, 1, out + j * m);
+    }
+    return path;
 }
 
 static struct PyModuleDef kernels_module = {PyModuleDef_HEAD_INIT, "_kernels",

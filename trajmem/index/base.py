@@ -93,6 +93,20 @@ class Shortlists(list):
     never a result."""
 
     likely: list[np.ndarray] | None = None
+    #: the same rows as one ``(B, m)`` int64 matrix, where every query has ``m`` of them (a
+    #: FAISS search): the re-score then takes the whole batch at once (``None`` otherwise)
+    matrix: np.ndarray | None = None
+
+    @classmethod
+    def from_matrix(cls, rows: np.ndarray, likely: np.ndarray | None = None) -> Shortlists:
+        """Shortlists of ``rows (B, m)`` (each query's row a view of it), with ``likely (m,)``
+        (one mask for every query) where given."""
+        rows = np.ascontiguousarray(rows, np.int64)
+        out = cls(rows)
+        out.matrix = rows
+        if likely is not None:
+            out.likely = [likely] * len(rows)
+        return out
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from ..errors import ConfigError
 from ..storage.random_access import mapped, prefetch
 from . import kernels
 from .pool import each, one_blas_thread, thread_pool
-from .rounding import centred_error_bound, correctly_rounded, shortlist_slack
+from .rounding import centred_error_bound, correctly_rounded, correctly_rounded_each, shortlist_slack
 
 _CPUS = os.cpu_count() or 1  # read once: os.cpu_count() costs a syscall per search
 
@@ -345,6 +345,45 @@ def _grouped_topk(
     return out
 
 
+def _matrix_topk(
+    keys: np.ndarray, matrix: np.ndarray, queries64: np.ndarray, ids: np.ndarray, k: int, n_threads: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`canonical_topk` of shortlists that come as one matrix ``(B, m)`` of distinct rows
+    per query (a FAISS search), the whole batch at once: one compiled call per thread for the
+    float64 sums, then the rounding and the (−score, id) order of every query together, so a
+    query costs no Python of its own (at batch 1 that was as long as FAISS's search). ``None``
+    where a query repeats a row (the caller's general path merges the copies)."""
+    rows = np.sort(matrix, axis=1)
+    b, m = rows.shape
+    if m > 1 and bool((rows[:, 1:] == rows[:, :-1]).any()):
+        return None
+    lo, hi = int(rows[:, 0].min()), int(rows[:, -1].max())
+    if lo < 0 or hi >= len(keys):
+        raise ConfigError(
+            f"an index returned row {lo if lo < 0 else hi}, outside the memory's {len(keys)} rows"
+        )
+    if m < k:
+        raise ConfigError(f"an index returned {m} distinct rows for query 0, fewer than k={k}")
+    if mapped(keys):  # a file on disk: ask for every row at once
+        prefetch(keys, np.unique(rows) if b > 1 else rows[0])
+    q = np.ascontiguousarray(queries64, np.float64)
+    # queries split across the pool; fewer queries than threads stay on this one (handing a
+    # few hundred rows to the pool costs more than their sums: 0.4 against 0.16 ms at batch 1)
+    if n_threads > 1 and b >= n_threads:
+        parts = [p for p in np.array_split(np.arange(b), n_threads) if len(p)]
+        spans = [(int(p[0]), int(p[-1]) + 1) for p in parts]
+        done = thread_pool().map(
+            lambda s: kernels.gather_dot64_each(keys, rows[s[0] : s[1]], q[s[0] : s[1]]), spans
+        )
+        s64 = np.concatenate(list(done))
+    else:
+        s64 = kernels.gather_dot64_each(keys, rows, q)
+    s32 = correctly_rounded_each(keys, rows, q, s64)
+    order = np.lexsort((ids[rows], -s32), axis=-1)[:, :k]
+    at = np.arange(b)[:, None]
+    return rows[at, order], s32[at, order]
+
+
 def canonical_topk(
     keys: np.ndarray,
     shortlists: Sequence[np.ndarray],
@@ -365,11 +404,16 @@ def canonical_topk(
     query as it finishes one (shortlist lengths differ by 20× within a batch).
     """
     b = len(shortlists)
+    pool_threads = _CPUS if threads is None else max(1, threads)
+    matrix = getattr(shortlists, "matrix", None)
+    if matrix is not None and kernels.available() and 0 < matrix.shape[1] < SHARED_MIN_ROWS:
+        done = _matrix_topk(keys, matrix, queries64, ids, k, pool_threads)
+        if done is not None:
+            return done
     if likely is None:
         likely = getattr(shortlists, "likely", None)
     out_rows = np.empty((b, k), dtype=np.int64)
     out_scores = np.empty((b, k), dtype=np.float32)
-    pool_threads = _CPUS if threads is None else max(1, threads)
     n_threads = min(b, pool_threads)
     dist = [_distinct(shortlists[i], None if likely is None else likely[i]) for i in range(b)]
     for i, (r, _) in enumerate(dist):

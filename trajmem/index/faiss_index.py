@@ -9,7 +9,7 @@ a ``-1`` placeholder never reaches the user: too few rows is an error.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -48,6 +48,9 @@ class FaissIndex:
     factory: str
     index: Any
     alpha: float = 2.0
+    #: FAISS SearchParameters by (m, nprobe, efSearch), built once (without a selector only:
+    #: a selector's bitmap differs per call)
+    _params_cache: dict = field(default_factory=dict, compare=False)
 
     @property
     def name(self) -> str:
@@ -112,6 +115,11 @@ class FaissIndex:
         ef_search = params.ef_search if isinstance(params, HNSWParams) else None
         if nprobe is None and ef_search is None and sel is None and "HNSW" not in self.factory:
             return None
+        key = (m, nprobe, ef_search)
+        # without nprobe the parameters read the index's own nprobe, which its owner may change
+        cacheable = sel is None and (nprobe is not None or "IVF" not in self.factory)
+        if cacheable and key in self._params_cache:
+            return self._params_cache[key]
 
         def build(index: Any) -> Any:
             index = faiss.downcast_index(index)
@@ -130,7 +138,10 @@ class FaissIndex:
                 return out
             return faiss.SearchParameters(sel=sel) if sel is not None else faiss.SearchParameters()
 
-        return build(self.index)
+        out = build(self.index)
+        if cacheable:
+            self._params_cache[key] = out
+        return out
 
     def shortlists(
         self,
@@ -161,10 +172,15 @@ class FaissIndex:
                 _, rows[members] = self.index.search(
                     q[members], m, params=self._native_params(m, params, sel)
                 )
+        found = rows >= 0
+        if found.all():  # every query has its m rows: one matrix for the whole batch
+            if m < k:
+                raise InvalidKError(f"{self.name} holds only {m} rows, fewer than k={k}")
+            return Shortlists.from_matrix(rows, np.arange(m) < k)  # FAISS's own K best come first
         out = Shortlists()
         out.likely = []
         for i, r in enumerate(rows):
-            r = r[r >= 0]
+            r = r[found[i]]
             if len(r) < k:
                 raise InvalidKError(
                     f"{self.name} found only {len(r)} rows for query {i}, fewer than k={k}: raise "

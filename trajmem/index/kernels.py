@@ -14,11 +14,12 @@ import os
 import numpy as np
 
 _LIB = None
+_EACH = None  # trajmem_gather_dot64_each (absent from a kernel compiled before it existed)
 _LOADED = False
 
 
 def _lib():
-    global _LIB, _LOADED
+    global _LIB, _EACH, _LOADED
     if not _LOADED:
         _LOADED = True
         if os.environ.get("TRAJMEM_NO_KERNELS"):
@@ -33,6 +34,11 @@ def _lib():
         fn.argtypes = [p, i64, p, i64, p, i64, p]
         fn.restype = ctypes.c_int
         _LIB = fn
+        each = getattr(lib, "trajmem_gather_dot64_each", None)
+        if each is not None:
+            each.argtypes = [p, i64, p, i64, i64, p, p]
+            each.restype = ctypes.c_int
+            _EACH = each
     return _LIB
 
 
@@ -69,4 +75,41 @@ def gather_dot64(keys: np.ndarray, rows: np.ndarray, queries64: np.ndarray) -> n
     if len(rows) and len(q):
         d = keys.shape[1]
         fn(keys.ctypes.data, d, rows.ctypes.data, len(rows), q.ctypes.data, len(q), out.ctypes.data)
+    return out
+
+
+def gather_dot64_each(keys: np.ndarray, rows: np.ndarray, queries64: np.ndarray) -> np.ndarray | None:
+    """float64 scores ``(nq, m)`` of each query ``queries64[j] (d,)`` against its own float32
+    rows ``keys[rows[j]]`` (``rows (nq, m)``: a batch's shortlists as one matrix), or ``None``
+    where :func:`gather_dot64` would be (the caller then goes query by query). Row numbers must
+    lie inside the keys (``IndexError`` otherwise). Releases the GIL while it runs."""
+    fn = _lib()
+    if fn is None or keys.dtype != np.float32 or keys.ndim != 2 or not keys.flags.c_contiguous:
+        return None
+    rows = np.ascontiguousarray(rows, np.int64)
+    q = np.ascontiguousarray(queries64, np.float64)
+    if rows.ndim != 2 or q.ndim != 2 or len(q) != len(rows) or q.shape[1] != keys.shape[1]:
+        raise ValueError(
+            f"rows (nq, m) and queries (nq, {keys.shape[1]}) must agree, got {rows.shape} and {q.shape}"
+        )
+    if rows.size and (int(rows.min()) < 0 or int(rows.max()) >= len(keys)):  # C reads no bounds
+        bad = int(rows.min()) if int(rows.min()) < 0 else int(rows.max())
+        raise IndexError(f"row {bad} is outside the {len(keys)} rows of the keys")
+    out = np.empty(rows.shape, np.float64)
+    if rows.size == 0:
+        return out
+    if _EACH is None:  # an older build of the kernel: one call per query
+        for j in range(len(q)):
+            fn(keys.ctypes.data, keys.shape[1], rows[j].ctypes.data, rows.shape[1], q[j].ctypes.data, 1,
+               out[j].ctypes.data)  # fmt: skip
+        return out
+    _EACH(
+        keys.ctypes.data,
+        keys.shape[1],
+        rows.ctypes.data,
+        len(q),
+        rows.shape[1],
+        q.ctypes.data,
+        out.ctypes.data,
+    )
     return out

@@ -61,26 +61,45 @@ def correctly_rounded(
     rounding midpoint lies that close; those few (~3e-5 of unit-scale scores at d = 8,192) are
     summed exactly (``math.fsum`` of the products, which are exact in float64).
     """
-    s32 = np.asarray(scores64, np.float64).astype(np.float32)
-    if len(s32) == 0:
+    rows = np.asarray(rows)
+    return correctly_rounded_each(keys, rows[None], np.asarray(query)[None], np.asarray(scores64)[None])[0]
+
+
+def correctly_rounded_each(
+    keys: np.ndarray, rows: np.ndarray, queries: np.ndarray, scores64: np.ndarray
+) -> np.ndarray:
+    """:func:`correctly_rounded` for a batch: each query ``queries[j] (d,)`` with its own rows
+    ``rows[j]`` and float64 sums ``scores64[j]`` (``rows``, ``scores64``: ``(B, m)``); ``(B, m)``
+    float32, every score the rounding of its exact inner product."""
+    scores64 = np.asarray(scores64, np.float64)
+    s32 = scores64.astype(np.float32)
+    if s32.size == 0:
         return s32
-    eps = float64_error_bound(keys.shape[1]) * KEY_NORM_BOUND * float(np.linalg.norm(query)) * (1 + 1e-6)
-    r64 = s32.astype(np.float64)
-    up = (r64 + np.nextafter(s32, np.float32(np.inf))) * 0.5  # midpoints: exact in float64
-    down = (r64 + np.nextafter(s32, np.float32(-np.inf))) * 0.5
-    near = np.flatnonzero((up - scores64 <= eps) | (scores64 - down <= eps))
-    for i in near:
-        products = np.asarray(keys[rows[i]], np.float64) * query
-        f = math.fsum(products.tolist())  # the exact sum, rounded once to float64
-        r = np.float32(f)
-        if float(r) != f:
-            other = np.nextafter(r, np.float32(np.inf if float(r) < f else -np.inf))
-            lo, hi = min(r, other), max(r, other)
-            if (float(lo) + float(hi)) * 0.5 == f:  # f is a midpoint: the side of the exact sum decides
-                side = math.fsum([*products.tolist(), -f])
-                r = hi if side > 0 else lo if side < 0 else r
-        s32[i] = r
+    qnorm = np.linalg.norm(np.asarray(queries, np.float64), axis=1)
+    # the exact value lies within eps of its float64 sum; eps also covers the rounding of
+    # s ± eps below (|s| <= |q| * KEY_NORM_BOUND), so where both ends round to one float32 every
+    # value between them does too (a midpoint inside would split them), and otherwise the
+    # exact sum decides
+    bound = KEY_NORM_BOUND * qnorm[:, None]
+    eps = float64_error_bound(keys.shape[1]) * (1 + 1e-6) * bound + 2.0**-51 * bound
+    near = np.argwhere((scores64 - eps).astype(np.float32) != (scores64 + eps).astype(np.float32))
+    for j, i in near:
+        s32[j, i] = _exact_float32(np.asarray(keys[rows[j, i]], np.float64) * queries[j])
     return s32
+
+
+def _exact_float32(products: np.ndarray) -> np.float32:
+    """The float32 rounding (to nearest, ties to even) of the exact sum of ``products`` (each
+    exact in float64)."""
+    f = math.fsum(products.tolist())  # the exact sum, rounded once to float64
+    r = np.float32(f)
+    if float(r) != f:
+        other = np.nextafter(r, np.float32(np.inf if float(r) < f else -np.inf))
+        lo, hi = min(r, other), max(r, other)
+        if (float(lo) + float(hi)) * 0.5 == f:  # f is a midpoint: the side of the exact sum decides
+            side = math.fsum([*products.tolist(), -f])
+            r = hi if side > 0 else lo if side < 0 else r
+    return r
 
 
 def centred_error_bound(norms: np.ndarray, qnorm: float, cnorm: float, dim: int) -> np.ndarray:
