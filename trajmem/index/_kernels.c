@@ -204,6 +204,27 @@ int trajmem_gather_dot64_each(const float *keys, int64_t d, const int64_t *rows,
     return path;
 }
 
+/* The float32 rounding of n float64 sums s64 (nq rows of m), and which of them lie so close to a
+ * float32 rounding midpoint that only their exact sum can decide: near[i] = 1 where
+ * (float)(s - eps) != (float)(s + eps), eps[j] the error bound of row j's sums (the caller's:
+ * trajmem.index.rounding.correctly_rounded_each). Returns how many are near. */
+int64_t trajmem_round_each(const double *s64, int64_t nq, int64_t m, const double *eps, float *s32,
+                           unsigned char *near)
+{
+    int64_t count = 0;
+    for (int64_t j = 0; j < nq; j++) {
+        const double e = eps[j];
+        for (int64_t i = 0; i < m; i++) {
+            const double s = s64[j * m + i];
+            s32[j * m + i] = (float)s;
+            const unsigned char z = (float)(s - e) != (float)(s + e);
+            near[j * m + i] = z;
+            count += z;
+        }
+    }
+    return count;
+}
+
 static struct PyModuleDef kernels_module = {PyModuleDef_HEAD_INIT, "_kernels",
                                             "C kernels of trajmem.index (called through ctypes).", -1,
                                             NULL};

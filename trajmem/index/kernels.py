@@ -15,11 +15,12 @@ import numpy as np
 
 _LIB = None
 _EACH = None  # trajmem_gather_dot64_each (absent from a kernel compiled before it existed)
+_ROUND = None  # trajmem_round_each (likewise)
 _LOADED = False
 
 
 def _lib():
-    global _LIB, _EACH, _LOADED
+    global _LIB, _EACH, _ROUND, _LOADED
     if not _LOADED:
         _LOADED = True
         if os.environ.get("TRAJMEM_NO_KERNELS"):
@@ -39,6 +40,11 @@ def _lib():
             each.argtypes = [p, i64, p, i64, i64, p, p]
             each.restype = ctypes.c_int
             _EACH = each
+        rnd = getattr(lib, "trajmem_round_each", None)
+        if rnd is not None:
+            rnd.argtypes = [p, i64, i64, p, p, p]
+            rnd.restype = ctypes.c_int64
+            _ROUND = rnd
     return _LIB
 
 
@@ -113,3 +119,20 @@ def gather_dot64_each(keys: np.ndarray, rows: np.ndarray, queries64: np.ndarray)
         out.ctypes.data,
     )
     return out
+
+
+def round_each(scores64: np.ndarray, eps: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The float32 roundings ``(B, m)`` of float64 sums ``scores64 (B, m)`` and the flat indices
+    of those within ``eps[j]`` (per row, ``(B,)``) of a float32 rounding midpoint, where both
+    ends of ``s ± eps`` round differently (only their exact sums decide); ``None`` where the
+    kernel is missing (the caller uses numpy)."""
+    if not available() or _ROUND is None:
+        return None
+    s64 = np.ascontiguousarray(scores64, np.float64)
+    e = np.ascontiguousarray(eps, np.float64)
+    if s64.ndim != 2 or e.shape != (len(s64),):
+        raise ValueError(f"scores (B, m) and eps (B,) must agree, got {s64.shape} and {e.shape}")
+    s32 = np.empty(s64.shape, np.float32)
+    near = np.empty(s64.shape, np.uint8)
+    count = _ROUND(s64.ctypes.data, s64.shape[0], s64.shape[1], e.ctypes.data, s32.ctypes.data, near.ctypes.data)
+    return s32, (np.flatnonzero(near) if count else np.zeros(0, np.int64))

@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+from . import kernels
+
 #: λ of the probabilistic bound below: a failure probability of 2·exp(−λ²/2) ≈ 4e-22 per score.
 PROBABILISTIC_LAMBDA = 10.0
 
@@ -72,17 +74,23 @@ def correctly_rounded_each(
     ``rows[j]`` and float64 sums ``scores64[j]`` (``rows``, ``scores64``: ``(B, m)``); ``(B, m)``
     float32, every score the rounding of its exact inner product."""
     scores64 = np.asarray(scores64, np.float64)
-    s32 = scores64.astype(np.float32)
-    if s32.size == 0:
-        return s32
+    if scores64.size == 0:
+        return scores64.astype(np.float32)
     qnorm = np.linalg.norm(np.asarray(queries, np.float64), axis=1)
     # the exact value lies within eps of its float64 sum; eps also covers the rounding of
     # s ± eps below (|s| <= |q| * KEY_NORM_BOUND), so where both ends round to one float32 every
     # value between them does too (a midpoint inside would split them), and otherwise the
     # exact sum decides
-    bound = KEY_NORM_BOUND * qnorm[:, None]
+    bound = KEY_NORM_BOUND * qnorm
     eps = float64_error_bound(keys.shape[1]) * (1 + 1e-6) * bound + 2.0**-51 * bound
-    near = np.argwhere((scores64 - eps).astype(np.float32) != (scores64 + eps).astype(np.float32))
+    fast = kernels.round_each(scores64, eps) if scores64.ndim == 2 else None
+    if fast is not None:
+        s32, flat = fast
+        near = np.column_stack(np.unravel_index(flat, s32.shape)) if len(flat) else ()
+    else:
+        s32 = scores64.astype(np.float32)
+        e = eps[:, None]
+        near = np.argwhere((scores64 - e).astype(np.float32) != (scores64 + e).astype(np.float32))
     for j, i in near:
         s32[j, i] = _exact_float32(np.asarray(keys[rows[j, i]], np.float64) * queries[j])
     return s32
