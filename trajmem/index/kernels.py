@@ -134,5 +134,7 @@ def round_each(scores64: np.ndarray, eps: np.ndarray) -> tuple[np.ndarray, np.nd
         raise ValueError(f"scores (B, m) and eps (B,) must agree, got {s64.shape} and {e.shape}")
     s32 = np.empty(s64.shape, np.float32)
     near = np.empty(s64.shape, np.uint8)
-    count = _ROUND(s64.ctypes.data, s64.shape[0], s64.shape[1], e.ctypes.data, s32.ctypes.data, near.ctypes.data)
+    count = _ROUND(
+        s64.ctypes.data, s64.shape[0], s64.shape[1], e.ctypes.data, s32.ctypes.data, near.ctypes.data
+    )
     return s32, (np.flatnonzero(near) if count else np.zeros(0, np.int64))
