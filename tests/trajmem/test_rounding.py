@@ -292,3 +292,28 @@ def test_a_matrix_with_a_row_outside_the_memory_is_refused():
             canonical_topk(keys, Shortlists.from_matrix(mat), q, np.arange(8), 2)
     with pytest.raises(ConfigError, match="fewer than k=4"):
         canonical_topk(keys, Shortlists.from_matrix(np.array([[0, 1, 2]])), q[:1], np.arange(8), 4)
+
+
+def test_a_matrix_over_keys_the_kernel_cannot_read_and_from_a_pool_worker():
+    """Keys that are not C-contiguous float32 (the kernel's None) take the general path; a batch
+    re-scored from inside one of the pool's own workers stays on that worker (no wait on the
+    pool it runs in). Both give what the list path gives."""
+    from trajmem.index.base import Shortlists
+    from trajmem.index.pool import thread_pool
+
+    rng = np.random.default_rng(42)
+    n, d, k, b = 500, 32, 10, 6
+    keys = rng.standard_normal((n, d))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    q = rng.standard_normal((b, d))
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32).astype(np.float64)
+    ids = np.arange(n, dtype=np.int64)
+    mat = np.stack([rng.choice(n, 30, replace=False) for _ in range(b)])
+    want = canonical_topk(keys, [r.copy() for r in mat], q, ids, k)
+    short = Shortlists.from_matrix(mat)
+    for got in (
+        canonical_topk(np.asfortranarray(keys), short, q, ids, k, threads=2),
+        thread_pool().submit(canonical_topk, keys, short, q, ids, k, threads=2).result(),
+    ):
+        for a, c in zip(want, got):
+            np.testing.assert_array_equal(a, c)

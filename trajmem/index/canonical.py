@@ -17,13 +17,14 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from contextlib import nullcontext
+from threading import current_thread
 
 import numpy as np
 
 from ..errors import ConfigError
 from ..storage.random_access import mapped, prefetch
 from . import kernels
-from .pool import each, one_blas_thread, thread_pool
+from .pool import POOL_PREFIX, each, one_blas_thread, thread_pool
 from .rounding import centred_error_bound, correctly_rounded, correctly_rounded_each, shortlist_slack
 
 _CPUS = os.cpu_count() or 1  # read once: os.cpu_count() costs a syscall per search
@@ -369,15 +370,18 @@ def _matrix_topk(
     q = np.ascontiguousarray(queries64, np.float64)
     # queries split across the pool; fewer queries than threads stay on this one (handing a
     # few hundred rows to the pool costs more than their sums: 0.4 against 0.16 ms at batch 1)
-    if n_threads > 1 and b >= n_threads:
+    if n_threads > 1 and b >= n_threads and not current_thread().name.startswith(POOL_PREFIX):
         parts = [p for p in np.array_split(np.arange(b), n_threads) if len(p)]
         spans = [(int(p[0]), int(p[-1]) + 1) for p in parts]
         done = thread_pool().map(
             lambda s: kernels.gather_dot64_each(keys, rows[s[0] : s[1]], q[s[0] : s[1]]), spans
         )
-        s64 = np.concatenate(list(done))
+        got = list(done)
+        s64 = None if any(g is None for g in got) else np.concatenate(got)
     else:
         s64 = kernels.gather_dot64_each(keys, rows, q)
+    if s64 is None:  # keys the kernel cannot read (not C-contiguous float32): the general path
+        return None
     s32 = correctly_rounded_each(keys, rows, q, s64)
     order = np.lexsort((ids[rows], -s32), axis=-1)[:, :k]
     at = np.arange(b)[:, None]
