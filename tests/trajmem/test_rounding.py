@@ -29,6 +29,21 @@ def _exact_round(k: np.ndarray, q: np.ndarray) -> np.float32:
     return min(ties, key=lambda c: int(np.array(c).view(np.uint32)) & 1)  # even mantissa wins
 
 
+def _unit_keys_and_queries(rng: np.random.Generator, n: int, b: int, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` unit float32 keys and ``b`` unit queries (float64 holding float32 values) of ``d`` dims."""
+    keys = rng.standard_normal((n, d))
+    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
+    q = rng.standard_normal((b, d))
+    return keys, (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32).astype(np.float64)
+
+
+def _within_float64_bound(value: float, key: np.ndarray, query: np.ndarray) -> bool:
+    """Whether a float64 sum lies within the float64 error bound of the exact Σ kᵢqᵢ."""
+    exact = sum((Fraction(float(a)) * Fraction(float(b)) for a, b in zip(key, query)), Fraction(0))
+    bound = float64_error_bound(len(key)) * float(np.abs(key.astype(np.float64) * query).sum())
+    return abs(Fraction(float(value)) - exact) <= Fraction(bound)
+
+
 @given(seed=st.integers(0, 2**31 - 1), d=st.integers(1, 48), push=st.floats(-1.0, 1.0))
 def test_any_float64_sum_within_the_bound_rounds_as_the_exact_product(seed, d, push):
     rng = np.random.default_rng(seed)
@@ -76,28 +91,38 @@ def test_the_compiled_kernel_is_built_where_a_compiler_is():
     assert kernels.available(), "setup.py should have compiled trajmem/index/_kernels.c"
 
 
-def test_kernel_sums_within_the_float64_bound_of_the_exact_product():
+@pytest.mark.parametrize("each", [False, True])
+def test_kernel_sums_within_the_float64_bound_of_the_exact_product(each):
+    """gather_dot64 (rows x every query) and gather_dot64_each (each query its own rows): every
+    float64 sum within the float64 bound of the exact product; empty, float64 keys (numpy's turn),
+    mismatched shapes and rows outside the keys handled."""
     if not kernels.available():
         pytest.skip("the compiled kernel was not built here")
     rng = np.random.default_rng(42)
     for d in (1, 7, 16, 33, 300):
         keys = rng.standard_normal((50, d)).astype(np.float32)
         q = rng.standard_normal((6, d)).astype(np.float32).astype(np.float64)
-        rows = rng.integers(0, 50, 40)
-        got = kernels.gather_dot64(keys, rows, q)
-        assert got.shape == (40, 6)
-        for i, r in enumerate(rows):
-            for j in range(6):
-                exact = sum(Fraction(float(a)) * Fraction(float(b)) for a, b in zip(keys[r], q[j]))
-                bound = float64_error_bound(d) * float(np.abs(keys[r].astype(np.float64) * q[j]).sum())
-                assert abs(Fraction(got[i, j]) - exact) <= Fraction(bound)
-    assert kernels.gather_dot64(keys, np.zeros(0, np.int64), q).shape == (0, 6)
-    assert kernels.gather_dot64(keys.astype(np.float64), rows, q) is None  # not float32: numpy's turn
-    with pytest.raises(ValueError, match="queries must have shape"):
-        kernels.gather_dot64(keys, rows, q[:, :-1])
+        if each:
+            rows = rng.integers(0, 50, (6, 9))
+            got = kernels.gather_dot64_each(keys, rows, q)
+            pairs = [(got[j, i], r, j) for j in range(6) for i, r in enumerate(rows[j])]
+        else:
+            rows = rng.integers(0, 50, 40)
+            got = kernels.gather_dot64(keys, rows, q)
+            pairs = [(got[i, j], r, j) for i, r in enumerate(rows) for j in range(6)]
+        assert got.shape == (rows.shape if each else (40, 6))
+        for value, r, j in pairs:
+            assert _within_float64_bound(value, keys[r], q[j])
+    fn = kernels.gather_dot64_each if each else kernels.gather_dot64
+    empty = np.zeros((6, 0) if each else 0, np.int64)
+    assert fn(keys, empty, q).shape == ((6, 0) if each else (0, 6))
+    assert fn(keys.astype(np.float64), rows, q) is None  # not float32: numpy's turn
+    with pytest.raises(ValueError, match="must agree" if each else "queries must have shape"):
+        fn(keys, rows, q[:, :-1])
     for bad in (-1, 50):  # never a read outside the keys
+        where = np.array([[0, bad]] * 6) if each else np.array([0, bad])
         with pytest.raises(IndexError, match=f"row {bad} is outside the 50 rows"):
-            kernels.gather_dot64(keys, np.array([0, bad]), q)
+            fn(keys, where, q)
 
 
 def test_compiled_and_numpy_paths_give_identical_batches(monkeypatch):
@@ -225,30 +250,6 @@ def test_a_batch_on_a_rounding_midpoint_rounds_exactly(wrong_side):
     np.testing.assert_array_equal(got[0], [_exact_round(k[i], q[0]) for i in range(3)])
 
 
-def test_kernel_each_query_against_its_own_rows():
-    if not kernels.available():
-        pytest.skip("the compiled kernel was not built here")
-    rng = np.random.default_rng(42)
-    for d in (1, 7, 16, 33, 300):
-        keys = rng.standard_normal((50, d)).astype(np.float32)
-        q = rng.standard_normal((4, d)).astype(np.float32).astype(np.float64)
-        rows = rng.integers(0, 50, (4, 9))
-        got = kernels.gather_dot64_each(keys, rows, q)
-        assert got.shape == (4, 9)
-        for j in range(4):
-            for i, r in enumerate(rows[j]):
-                exact = sum(Fraction(float(a)) * Fraction(float(c)) for a, c in zip(keys[r], q[j]))
-                bound = float64_error_bound(d) * float(np.abs(keys[r].astype(np.float64) * q[j]).sum())
-                assert abs(Fraction(got[j, i]) - exact) <= Fraction(bound)
-    assert kernels.gather_dot64_each(keys, np.zeros((4, 0), np.int64), q).shape == (4, 0)
-    assert kernels.gather_dot64_each(keys.astype(np.float64), rows, q) is None
-    with pytest.raises(ValueError, match="must agree"):
-        kernels.gather_dot64_each(keys, rows[:3], q)
-    for bad in (-1, 50):
-        with pytest.raises(IndexError, match=f"row {bad} is outside the 50 rows"):
-            kernels.gather_dot64_each(keys, np.array([[0, bad]] * 4), q)
-
-
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("b", [1, 3, GROUP_MIN_QUERIES + 2])
 def test_shortlists_as_one_matrix_give_what_the_lists_give(threads, b):
@@ -260,10 +261,7 @@ def test_shortlists_as_one_matrix_give_what_the_lists_give(threads, b):
 
     rng = np.random.default_rng(42)
     n, d, k, m = 3000, 64, 25, 40
-    keys = rng.standard_normal((n, d))
-    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
-    q = rng.standard_normal((b, d))
-    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32).astype(np.float64)
+    keys, q = _unit_keys_and_queries(rng, n, b, d)
     ids = rng.permutation(n).astype(np.int64)
     ids[:200] = ids[:200] // 2 * 2 - ids[:200] % 2  # still unique, in another order
     mat = np.stack([rng.choice(n, m, replace=False) for _ in range(b)])
@@ -303,10 +301,7 @@ def test_a_matrix_over_keys_the_kernel_cannot_read_and_from_a_pool_worker():
 
     rng = np.random.default_rng(42)
     n, d, k, b = 500, 32, 10, 6
-    keys = rng.standard_normal((n, d))
-    keys = (keys / np.linalg.norm(keys, axis=1, keepdims=True)).astype(np.float32)
-    q = rng.standard_normal((b, d))
-    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32).astype(np.float64)
+    keys, q = _unit_keys_and_queries(rng, n, b, d)
     ids = np.arange(n, dtype=np.int64)
     mat = np.stack([rng.choice(n, 30, replace=False) for _ in range(b)])
     want = canonical_topk(keys, [r.copy() for r in mat], q, ids, k)
