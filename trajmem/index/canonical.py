@@ -376,8 +376,8 @@ def _matrix_topk(
         done = thread_pool().map(
             lambda s: kernels.gather_dot64_each(keys, rows[s[0] : s[1]], q[s[0] : s[1]]), spans
         )
-        got = list(done)
-        s64 = None if any(g is None for g in got) else np.concatenate(got)
+        got = [g for g in done if g is not None]
+        s64: np.ndarray | None = np.concatenate(got) if len(got) == len(spans) else None
     else:
         s64 = kernels.gather_dot64_each(keys, rows, q)
     if s64 is None:  # keys the kernel cannot read (not C-contiguous float32): the general path
@@ -411,9 +411,9 @@ def canonical_topk(
     pool_threads = _CPUS if threads is None else max(1, threads)
     matrix = getattr(shortlists, "matrix", None)
     if matrix is not None and kernels.available() and 0 < matrix.shape[1] < SHARED_MIN_ROWS:
-        done = _matrix_topk(keys, matrix, queries64, ids, k, pool_threads)
-        if done is not None:
-            return done
+        whole = _matrix_topk(keys, matrix, queries64, ids, k, pool_threads)
+        if whole is not None:
+            return whole
     if likely is None:
         likely = getattr(shortlists, "likely", None)
     out_rows = np.empty((b, k), dtype=np.int64)
