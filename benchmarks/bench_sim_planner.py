@@ -91,6 +91,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="only the learned closed-loop drivers whose name contains one of these (e.g. 'full planner'); "
         "IDM/MOBIL always drives",
     )
+    ap.add_argument(
+        "--closed-loop-envs",
+        nargs="+",
+        default=None,
+        metavar="ENV",
+        help="closed loop in these environments only (the same episodes as in a run over all)",
+    )
     roads = (
         "procedural roads: every training scene on a training road of its own; held-out rows on the "
         "training roads (new traffic) and on test roads (new roads); closed loop on new roads"
@@ -230,6 +237,11 @@ def main(argv: list[str] | None = None) -> dict:
     if a.closed_loop:
         t0 = time.perf_counter()
         episodes = closed_loop_episodes(envs, a.closed_loop, a.roads, a.test_seeds)
+        if a.closed_loop_envs:
+            unknown = sorted(set(a.closed_loop_envs) - set(envs))
+            if unknown:
+                raise SystemExit(f"--closed-loop-envs: unknown environment(s) {unknown}; the envs are {envs}")
+            episodes = [e for e in episodes if e[0] in a.closed_loop_envs]
         cl_rows, strips = sp.closed_loop(
             models, r, episodes, a.duration, tuple(a.replan), a.closed_loop_k, RESULTS, a.closed_loop_drivers
         )

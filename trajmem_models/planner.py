@@ -1,8 +1,11 @@
 """The retrieval planner: query → search (excluding the scene's own log) → score → gate → select.
 
-``RetrievalPlanner(producer, memory, k=300, scorer=None, gate=None, tau=0.2)``; ``plan(batch,
-context)`` returns the chosen trajectory of every scene with its diagnostics. Without a scorer
-the retrieval ranking decides; without a gate nothing is masked (docs/conventions.md's ``select``).
+``RetrievalPlanner(producer, memory, k=300, scorer=None, gate=None, tau=0.2,
+fallback="ungated")``; ``plan(batch, context)`` returns the chosen trajectory of every scene with
+its diagnostics. Without a scorer the retrieval ranking decides; without a gate nothing is
+masked; where the gate rejects every candidate, ``fallback`` decides as in ``trajmem.select``
+(``"ungated"``: the paper's, the scores over all; ``"least_risk"``: the lowest failure
+probability) (docs/conventions.md's ``select``).
 """
 
 from __future__ import annotations
@@ -15,13 +18,14 @@ import numpy as np
 
 import trajmem
 from trajmem.errors import ConfigError, ExclusionWarning
+from trajmem.gating import FALLBACKS
 
 
 @dataclass(frozen=True, eq=False)
 class Plan:
     """``trajectory (B, 8, 3)`` chosen; ``id``, ``rank`` (0 = the retrieval's best), ``score``
     and ``failure_probability`` of the chosen candidate ``(B,)``; ``fell_back (B,)``: every
-    candidate was gated out and the ungated ranking decided; ``candidates`` the search result,
+    candidate was gated out and the fallback decided; ``candidates`` the search result,
     ``scores`` and ``failure_probabilities`` ``(B, K)`` of all candidates."""
 
     trajectory: np.ndarray
@@ -46,6 +50,7 @@ class RetrievalPlanner:
         gate: Any = None,
         tau: float = 0.2,
         exclude_column: str | None = "log",
+        fallback: str = "ungated",
     ) -> None:
         if not isinstance(producer, trajmem.QueryProducer):
             raise ConfigError(
@@ -63,6 +68,9 @@ class RetrievalPlanner:
             raise ConfigError(f"k must be in 1..{len(memory)}, got {k!r}")
         if not (isinstance(tau, (int, float)) and 0.0 <= tau <= 1.0):
             raise ConfigError(f"tau must be a probability in [0, 1], got {tau!r}")
+        if fallback not in FALLBACKS:
+            raise ConfigError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+        self.fallback = fallback
         self.producer, self.memory, self.k = producer, memory, int(k)
         self.scorer, self.gate, self.tau = scorer, gate, float(tau)
         self.exclude_column = exclude_column
@@ -82,7 +90,9 @@ class RetrievalPlanner:
             raise ConfigError("a planner with a scorer or a gate needs the scene context")
         scores = res.scores.astype(np.float64) if self.scorer is None else self.scorer.score(res, context)
         probs = None if self.gate is None else self.gate.failure_probability(res, context)
-        sel = trajmem.select(res, scores=scores, failure_probability=probs, tau=self.tau)
+        sel = trajmem.select(
+            res, scores=scores, failure_probability=probs, tau=self.tau, fallback=self.fallback
+        )
         return Plan(
             trajectory=sel.trajectories,
             id=sel.ids,

@@ -8,7 +8,8 @@ from the current ego state at 10 Hz (:func:`trajmem_models.dynamics.tracker.simu
 tracker), the agents move on at their current velocity and heading, and the footprints are the
 ego vehicle's (nuPlan's Pacifica) and each agent's box, tested with the separating-axis test the
 built-in evaluator uses for NC. A :class:`SafetyFilter` is a :class:`trajmem.Gate` (failure
-probability 1 for a colliding candidate, 0 otherwise), so :func:`trajmem.select` applies it.
+probability 0.99–1 for a colliding candidate, lower the later it first touches an agent; 0
+otherwise), so :func:`trajmem.select` applies it.
 """
 
 from __future__ import annotations
@@ -52,12 +53,31 @@ def colliding(
     """``(K,)`` bool: which candidates ``(K, 8, 3)`` (ego rear-axle frame, 0.5 s poses), tracked
     from the ego state (``speed`` m/s, ``acceleration`` m/s², ``yaw_rate`` rad/s), touch a
     constant-velocity forecast of ``agents (A, 7)`` within ``horizon_s`` seconds."""
+    return np.isfinite(
+        first_contact(
+            candidates, agents, speed=speed, acceleration=acceleration, yaw_rate=yaw_rate, horizon_s=horizon_s
+        )
+    )
+
+
+def first_contact(
+    candidates: np.ndarray,
+    agents: np.ndarray,
+    *,
+    speed: float,
+    acceleration: float = 0.0,
+    yaw_rate: float = 0.0,
+    horizon_s: float = 4.0,
+) -> np.ndarray:
+    """``(K,)`` seconds from now at which each candidate's tracked rollout first touches a
+    constant-velocity forecast of ``agents`` (as :func:`colliding`; at the tracker's 0.1 s
+    steps), ``inf`` for one that touches none within ``horizon_s``."""
     cand = np.asarray(candidates, np.float64)
     if cand.ndim != 3 or cand.shape[1:] != (8, 3):
         raise ShapeError(f"candidates must be (K, 8, 3), got {cand.shape}")
     ag = np.asarray(agents, np.float64)
     if ag.size == 0:
-        return np.zeros(len(cand), bool)
+        return np.full(len(cand), np.inf)
     if ag.ndim != 2 or ag.shape[1] != 7:
         raise ShapeError(f"agents must be (A, 7) {AGENT_FIELDS}, got {ag.shape}")
     if not (np.isfinite(cand).all() and np.isfinite(ag).all() and np.isfinite(speed)):
@@ -73,7 +93,7 @@ def colliding(
     dx = cx[:, :, None] - fc[None, :, :, 0]
     dy = cy[:, :, None] - fc[None, :, :, 1]
     near = dx * dx + dy * dy <= (reach * reach)[None]
-    out = np.zeros(len(cand), bool)
+    out = np.full(len(cand), np.inf)
     if near.any():
         k, s, a = np.nonzero(near)
         hit = boxes_overlap(
@@ -86,7 +106,7 @@ def colliding(
             fc[s, a, 5],
             fc[s, a, 6],
         )
-        out[np.unique(k[hit])] = True
+        np.minimum.at(out, k[hit], s[hit] * DT)  # the earliest touching step of each candidate
     return out
 
 
@@ -121,12 +141,20 @@ class SafetyContext:
     yaw_rate: np.ndarray | None = None
 
 
+#: failure probabilities of colliding candidates lie in ``[1 − CONTACT_SPREAD, 1]``
+CONTACT_SPREAD = 0.01
+
+
 class SafetyFilter:
-    """A :class:`trajmem.Gate`: failure probability 1 for candidates that collide with the
-    constant-velocity forecast of the live agents (:func:`colliding`), 0 for the others. With
-    ``gate`` (another Gate) the larger of both: a colliding candidate is rejected whatever the
-    learned gate says. ``context`` is a :class:`SafetyContext`, or an object with a
-    ``safety`` attribute holding one (and whatever ``gate`` reads)."""
+    """A :class:`trajmem.Gate`: failure probability 0 for candidates that touch no
+    constant-velocity forecast of the live agents within ``horizon_s`` (:func:`first_contact`),
+    and ``1 − 0.01 · t / horizon_s`` for one that first touches one after ``t`` seconds: at
+    least 0.99, so rejected at every threshold below that, and where every candidate collides
+    the one that meets an agent last has the lowest (what ``select(..., fallback="least_risk")``
+    then takes: braking buys time to re-plan). With ``gate`` (another Gate) the larger of both:
+    a colliding candidate is rejected whatever the learned gate says. ``context`` is a
+    :class:`SafetyContext`, or an object with a ``safety`` attribute holding one (and whatever
+    ``gate`` reads)."""
 
     def __init__(self, gate: Any = None, *, horizon_s: float = 4.0) -> None:
         if not 0 < horizon_s <= 4.0:
@@ -143,13 +171,15 @@ class SafetyFilter:
             raise ShapeError(f"the safety context holds {len(ctx.speed)} scenes, the candidates {b}")
         acc = np.zeros(b) if ctx.acceleration is None else np.asarray(ctx.acceleration, np.float64)
         yaw = np.zeros(b) if ctx.yaw_rate is None else np.asarray(ctx.yaw_rate, np.float64)
-        p = np.stack(
+        t = np.stack(
             [
-                colliding(traj[i], ctx.agents[i], speed=float(ctx.speed[i]), acceleration=float(acc[i]),
-                          yaw_rate=float(yaw[i]), horizon_s=self.horizon_s).astype(np.float64)
+                first_contact(traj[i], ctx.agents[i], speed=float(ctx.speed[i]), acceleration=float(acc[i]),
+                              yaw_rate=float(yaw[i]), horizon_s=self.horizon_s)
                 for i in range(b)
             ]
         )  # fmt: skip
+        hit = np.isfinite(t)
+        p = np.where(hit, 1.0 - CONTACT_SPREAD * np.where(hit, t, 0.0) / self.horizon_s, 0.0)
         if self.gate is not None:
             p = np.maximum(p, np.asarray(self.gate.failure_probability(candidates, context), np.float64))
         return p

@@ -545,9 +545,16 @@ def closed_loop_drivers(m: Models, r: Retrieval, k: int) -> dict[str, Any]:
     mem = r.mems.mem
     cv = trajmem.ConstantVelocityProducer(r.mems.enc)
 
-    def full(gate: Any) -> Any:
+    def full(gate: Any, fallback: str = "ungated") -> Any:
         return RetrievalPlanner(
-            m.pred, mem, k=k, scorer=m.scorer, gate=gate, tau=PAPER_TAU, exclude_column=None
+            m.pred,
+            mem,
+            k=k,
+            scorer=m.scorer,
+            gate=gate,
+            tau=PAPER_TAU,
+            exclude_column=None,
+            fallback=fallback,
         )
 
     return {
@@ -557,6 +564,10 @@ def closed_loop_drivers(m: Models, r: Retrieval, k: int) -> dict[str, Any]:
         ),  # fmt: skip
         f"full planner, K={k}": SceneRetrievalDriver(full(m.gate), m.vec),
         f"{SAFETY_ROW}, K={k}": SceneRetrievalDriver(full(SafetyFilter(m.gate)), m.vec, safety=True),
+        # where every candidate collides, the one whose first contact comes last (not the score)
+        f"{SAFETY_ROW}, least-risk fallback, K={k}": SceneRetrievalDriver(
+            full(SafetyFilter(m.gate), "least_risk"), m.vec, safety=True
+        ),
     }
 
 

@@ -10,7 +10,7 @@ pytest.importorskip("shapely", reason="the labels need the models extra (shapely
 
 import trajmem  # noqa: E402
 from trajmem.errors import ConfigError  # noqa: E402
-from trajmem_models.safety import SafetyContext, SafetyFilter, colliding, forecast  # noqa: E402
+from trajmem_models.safety import SafetyContext, SafetyFilter, colliding, first_contact, forecast  # noqa: E402
 
 T = 0.5 * np.arange(1, 9)
 
@@ -48,7 +48,7 @@ def test_the_filter_as_a_gate_makes_select_choose_the_safe_candidate():
     )
     ctx = SafetyContext(speed=np.array([10.0]), agents=[np.array([[32.0, 0, 0, 0, 0, 4.5, 1.9]])])
     p = SafetyFilter().failure_probability(res, ctx)
-    assert p.tolist() == [[1.0, 0.0]]
+    assert 0.99 <= p[0, 0] < 1.0 and p[0, 1] == 0.0  # colliding: at least 0.99; safe: 0
     assert trajmem.select(res, failure_probability=p, tau=0.5).index.tolist() == [1]
     assert trajmem.select(res).index.tolist() == [0]  # without it: the retrieval's first
 
@@ -78,3 +78,37 @@ def test_scene_agents_are_the_live_agents_in_the_ego_frame():
     assert scene_agents(scene, 0).shape == (2, 7)
     with pytest.raises(ConfigError, match="time index"):
         scene_agents(scene, 3)
+
+
+def test_where_every_candidate_collides_the_latest_contact_is_the_least_risk():
+    """Two candidates that both reach a car standing 32 m ahead, one at 10 m/s and one braking
+    gently: the filter rates the later first contact lower (both at least 0.99, so both are
+    rejected), and select's least-risk fallback takes it where the paper's takes the score."""
+    stopped = np.array([[32.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9]])
+    cruise, gentle = _straight(10.0 * T), _straight(10.0 * T - 0.3 * T**2)
+    t = first_contact(np.stack([cruise, gentle, _straight(10.0 * T - 1.25 * T**2)]), stopped, speed=10.0)
+    assert 2.0 < t[0] < t[1] < 4.0 and np.isinf(t[2])  # the hard brake stops short of it
+    res = trajmem.SearchResult(
+        ids=np.array([[0, 1]]),
+        scores=np.array([[0.9, 0.8]], np.float32),
+        trajectories=np.stack([cruise, gentle])[None].astype(np.float32),
+        rows=np.array([[0, 1]]),
+        fingerprint="sha256:x",
+    )
+    ctx = SafetyContext(speed=np.array([10.0]), agents=[stopped])
+    p = SafetyFilter().failure_probability(res, ctx)
+    assert 0.99 <= p[0, 1] < p[0, 0] <= 1.0
+    assert trajmem.select(res, failure_probability=p, tau=0.6, fallback="least_risk").index.tolist() == [1]
+    assert trajmem.select(res, failure_probability=p, tau=0.6).index.tolist() == [0]  # the paper's fallback
+
+
+def test_the_planner_takes_a_fallback_by_name():
+    from trajmem_models.planner import RetrievalPlanner
+
+    mem = trajmem.TrajectoryMemory.from_keys(
+        np.eye(4, dtype=np.float32), np.zeros((4, 8, 3), np.float32), fingerprint="sha256:x"
+    )
+    producer = trajmem.ConstantVelocityProducer(trajmem.encoders.CoordinateEncoder())
+    with pytest.raises(ConfigError, match="fallback must be one of"):
+        RetrievalPlanner(producer, mem, k=2, fallback="safest")
+    assert RetrievalPlanner(producer, mem, k=2, fallback="least_risk").fallback == "least_risk"
