@@ -122,6 +122,10 @@ def main(argv: list[str] | None = None) -> dict:
         f"({c.tau.score:.4f}), nc+dac tau {c.tau_nd.setting} ({c.tau_nd.score:.4f}), ECE {c.ece}",
         flush=True,
     )
+    if c.geometry is not None:
+        g = c.geometry
+        print(f"validation, with geometry: fusion {g.fusion.setting} ({g.fusion.score:.4f}), "
+              f"tau {g.tau.setting} ({g.tau.score:.4f})", flush=True)  # fmt: skip
     with timer("test"):  # once
         test = pools.evaluated(split["test"], a.stride)
         producers = {"constant velocity": trajmem.ConstantVelocityProducer(enc),

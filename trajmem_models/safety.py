@@ -83,6 +83,19 @@ def first_contact(
     if not (np.isfinite(cand).all() and np.isfinite(ag).all() and np.isfinite(speed)):
         raise ConfigError("candidates, agents and speed must be finite")
     states = simulate(reference(cand), initial_state(float(speed), float(acceleration), float(yaw_rate)))
+    return contact(states, ag, horizon_s)[0]
+
+
+def contact(states: np.ndarray, agents: np.ndarray, horizon_s: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(first contact (K,) s, clearance (K,) m)`` of tracked rollouts ``states (K, S, 11)``
+    (:func:`~trajmem_models.dynamics.tracker.simulate`, 0.1 s steps) against constant-velocity
+    forecasts of ``agents (A, 7)`` within ``horizon_s``: the first touching step's time
+    (``inf`` for none) and the smallest centre distance less both bounding radii (``inf``
+    without agents; negative where the circles overlap)."""
+    ag = np.asarray(agents, np.float64).reshape(-1, 7)
+    k_all = len(states)
+    if len(ag) == 0:
+        return np.full(k_all, np.inf), np.full(k_all, np.inf)
     steps = min(states.shape[1], int(round(horizon_s / DT)) + 1)
     fc = forecast(ag, steps)
     v = PACIFICA
@@ -92,8 +105,10 @@ def first_contact(
     reach = np.hypot(v.length, v.width) / 2 + np.hypot(fc[..., 5], fc[..., 6]) / 2  # (S, A)
     dx = cx[:, :, None] - fc[None, :, :, 0]
     dy = cy[:, :, None] - fc[None, :, :, 1]
-    near = dx * dx + dy * dy <= (reach * reach)[None]
-    out = np.full(len(cand), np.inf)
+    d2 = dx * dx + dy * dy
+    near = d2 <= (reach * reach)[None]
+    clearance = (np.sqrt(d2) - reach[None]).min(axis=(1, 2))
+    out = np.full(k_all, np.inf)
     if near.any():
         k, s, a = np.nonzero(near)
         hit = boxes_overlap(
@@ -107,7 +122,7 @@ def first_contact(
             fc[s, a, 6],
         )
         np.minimum.at(out, k[hit], s[hit] * DT)  # the earliest touching step of each candidate
-    return out
+    return out, clearance
 
 
 def scene_agents(scene: Any, t: int) -> np.ndarray:

@@ -16,6 +16,8 @@ import trajmem
 from .scenes import SUB, Labeller, windows
 
 KS = (1, 10, 50, 100, 200, 300)
+#: the rows of the cross-fit recipe whose scorer also reads the candidates' geometry
+GEO = "cross-fit + geometry"
 PAPER_TAU = 0.2
 TAUS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0)
 LAMBDAS = (0.0, 0.1, 0.3, 1.0, 3.0)
@@ -139,7 +141,10 @@ class Pools:
         return self.mem.search(q, k, exclude=excl)
 
     def item(self, sc: Any, times: np.ndarray, w: Any, res: Any, cand: np.ndarray | None = None) -> dict:
-        """A candidate set: the search result (or its candidates ``cand``) and its context."""
+        """A candidate set: the search result (or its candidates ``cand``) and its context (the
+        geometry's features are computed once per candidate, whatever K scores them)."""
+        from trajmem_models.scorer.geometry import GeometryContext
+
         if cand is not None:
             res = head(res, 0, cand)
         return {
@@ -148,6 +153,7 @@ class Pools:
             "win": w,
             "tok": self.tokens(self.model[1], sc, times),
             "res": res,
+            "geo": GeometryContext.of(sc, times),
         }
 
     def labelled(self, items: list[dict]) -> list[dict]:
@@ -210,6 +216,7 @@ def selection_data(items: list[dict]) -> Any:
         command=torch.as_tensor(cat([p["win"].command for p in items])),
         scene=torch.as_tensor(cat([p["tok"] for p in items])),
         prior=torch.as_tensor(cat([p["res"].scores for p in items]), dtype=torch.float32),
+        geometry=torch.as_tensor(cat([p["geo"].features(p["res"].trajectories) for p in items])),
     )
     data.labels["l2"] = imitation_distances(data.traj, torch.as_tensor(cat([p["win"].future for p in items])))
     return data
@@ -231,6 +238,8 @@ class Models:
     scorer_cf: Any
     gate_cf: Any
     gate_nd: Any
+    scorer_geo: Any
+    gate_geo: Any
     info: dict[str, dict]
 
 
@@ -238,7 +247,9 @@ def train_models(paper_items: list[dict], cf_items: list[dict], scene_dim: int, 
     """The paper's decoder scorer and attending gate (positive weight 8, τ-selected) on its
     pools; the cross-fit single-head scorer (prior, imitation) and two per-candidate, unbiased
     gates (DAC; NC + DAC) kept at their best validation log-loss (thresholds come later, on
-    validation, after calibration)."""
+    validation, after calibration); and the cross-fit recipe once more with the candidates'
+    geometry as a scorer input (``ScorerConfig(geometry=True)``, beyond the paper) and its DAC
+    gate."""
     from trajmem_models.scorer import ScorerConfig, SelectionTrainConfig, train_gate, train_scorer
     from trajmem_models.scorer.training import GATE_TRAIN
 
@@ -262,9 +273,12 @@ def train_models(paper_items: list[dict], cf_items: list[dict], scene_dim: int, 
     }
     g_cf, gi_cf = train_gate(sc_cf, tr_c, va_c, **unbiased)
     g_nd, gi_nd = train_gate(sc_cf, tr_c, va_c, target="nc+dac", **unbiased)
+    sc_geo, s_geo = train_scorer(tr_c, va_c, cfg=replace(cfg_c, geometry=True), tc=stc, progress=False)
+    g_geo, gi_geo = train_gate(sc_geo, tr_c, va_c, **unbiased)
     info = {"scorer_paper": s_paper, "gate_paper": gi_paper, "scorer_cross_fit": s_cf,
-            "gate_cross_fit": gi_cf, "gate_cross_fit_nc_dac": gi_nd}  # fmt: skip
-    return Models(sc_paper, g_paper, sc_cf, g_cf, g_nd, info)
+            "gate_cross_fit": gi_cf, "gate_cross_fit_nc_dac": gi_nd, "scorer_geometry": s_geo,
+            "gate_geometry": gi_geo}  # fmt: skip
+    return Models(sc_paper, g_paper, sc_cf, g_cf, g_nd, sc_geo, g_geo, info)
 
 
 def context(p: dict) -> Any:
@@ -274,7 +288,7 @@ def context(p: dict) -> Any:
 
     w = p["win"]
     return SelectionContext(speed=torch.as_tensor(w.speed), command=torch.as_tensor(w.command),
-                            scene=torch.as_tensor(p["tok"]))  # fmt: skip
+                            scene=torch.as_tensor(p["tok"]), geometry=p["geo"])  # fmt: skip
 
 
 def predictions(items: list[dict], kk: int, m: Models) -> list[dict]:
@@ -291,6 +305,8 @@ def predictions(items: list[dict], kk: int, m: Models) -> list[dict]:
                 "cf_m": m.scorer_cf.metric_probabilities(r, c),
                 "cf_fp": m.gate_cf.failure_probability(r, c),
                 "nd_fp": m.gate_nd.failure_probability(r, c),
+                "geo_m": m.scorer_geo.metric_probabilities(r, c),
+                "geo_fp": m.gate_geo.failure_probability(r, c),
             }
         )
     return out
@@ -308,11 +324,12 @@ def failed(items: list[dict], target: str) -> np.ndarray:
 
 
 # -- choices on validation --------------------------------------------------------------------
-def cf_choice(o: dict, setting: tuple, fp: np.ndarray | None = None) -> np.ndarray:
-    """The cross-fit recipe's choice per query: the fused score with ``setting = ((weights, λ,
-    T), τ)``, gated by failure probabilities ``fp``, the least risky when all are rejected."""
+def cf_choice(o: dict, setting: tuple, fp: np.ndarray | None = None, key: str = "cf") -> np.ndarray:
+    """The choice per query of a cross-fit recipe (``key``: ``"cf"``, or ``"geo"`` with the
+    geometry): the fused score with ``setting = ((weights, λ, T), τ)``, gated by failure
+    probabilities ``fp``, the least risky when all are rejected."""
     (w, lam, temp), tau = setting
-    s = trajmem.gating.fuse_scores(o["cf_m"], w, o["res"].scores, prior_weight=lam, temperature=temp)
+    s = trajmem.gating.fuse_scores(o[f"{key}_m"], w, o["res"].scores, prior_weight=lam, temperature=temp)
     return trajmem.select(o["res"], scores=s, failure_probability=fp, tau=tau, fallback="least_risk").index
 
 
@@ -324,8 +341,10 @@ def mean_pdms(items: list[dict], outs: list[dict], choose: Any) -> float:
 
 @dataclass
 class Choices:
-    """Everything chosen on validation: the Platt scalings of both gates, the fusion setting,
-    both thresholds; ECEs and the reliability inputs."""
+    """Everything chosen on validation for a cross-fit recipe (``key``): the Platt scalings of
+    its gates, the fusion setting, the thresholds; ECEs and the reliability inputs. The ``"cf"``
+    recipe also has the NC + DAC gate (``platt_nd``, ``tau_nd``) and, in ``geometry``, the
+    choices of the recipe with the geometry (``"geo"``)."""
 
     platt: Any
     platt_nd: Any
@@ -334,39 +353,67 @@ class Choices:
     tau_nd: Any
     ece: dict[str, float]
     reliability: dict[str, tuple[np.ndarray, np.ndarray]]
+    key: str = "cf"
+    geometry: Any = None
 
     def calibrate(self, outs: list[dict]) -> list[dict]:
-        """``outs`` with calibrated failure probabilities (``cf_fp_cal``, ``nd_fp_cal``)."""
+        """``outs`` with calibrated failure probabilities (``<key>_fp_cal``, ``nd_fp_cal``)."""
         for o in outs:
-            o["cf_fp_cal"] = self.platt(o["cf_fp"])
-            o["nd_fp_cal"] = self.platt_nd(o["nd_fp"])
+            o[f"{self.key}_fp_cal"] = self.platt(o[f"{self.key}_fp"])
+            if self.platt_nd is not None:
+                o["nd_fp_cal"] = self.platt_nd(o["nd_fp"])
+        if self.geometry is not None:
+            self.geometry.calibrate(outs)
         return outs
 
     def full(self, o: dict) -> np.ndarray:
-        return cf_choice(o, (self.fusion.setting, self.tau.setting), o["cf_fp_cal"])
+        return cf_choice(o, (self.fusion.setting, self.tau.setting), o[f"{self.key}_fp_cal"], self.key)
 
     def as_dict(self) -> dict:
-        return {
+        out = {
             "fusion": {
                 "chosen": list(self.fusion.setting),
                 "grid": [[list(s), v] for s, v in self.fusion.grid],
             },
             "tau": {"chosen": self.tau.setting, "grid": self.tau.grid},
             "platt": self.platt.as_dict(),
-            "tau nc+dac": {"chosen": self.tau_nd.setting, "grid": self.tau_nd.grid},
-            "platt nc+dac": self.platt_nd.as_dict(),
         }
+        if self.platt_nd is not None:
+            out["tau nc+dac"] = {"chosen": self.tau_nd.setting, "grid": self.tau_nd.grid}
+            out["platt nc+dac"] = self.platt_nd.as_dict()
+        if self.geometry is not None:
+            out.update({f"geometry {k}": v for k, v in self.geometry.as_dict().items()})
+        return out
 
 
-def choose(val: list[dict], pv: list[dict]) -> Choices:
-    """Every choice on the validation items ``val`` and their predictions ``pv``."""
+def choose(val: list[dict], pv: list[dict], key: str = "cf") -> Choices:
+    """Every choice on the validation items ``val`` and their predictions ``pv`` for the
+    cross-fit recipe ``key`` (for ``"cf"``, also the recipe with the geometry's, ``"geo"``)."""
     from trajmem_models.calibration import PlattScaling, expected_calibration_error
     from trajmem_models.protocol import choose_on_validation
 
-    fail_v, fail_nd = failed(val, "dac"), failed(val, "nc+dac")
-    raw_v = np.concatenate([o["cf_fp"].ravel() for o in pv])
+    fail_v = failed(val, "dac")
+    raw_v = np.concatenate([o[f"{key}_fp"].ravel() for o in pv])
+    platt = PlattScaling.fit(raw_v, fail_v)
+    grid = [
+        (w, lam, t) for w in WEIGHTS for lam in LAMBDAS for t in (TEMPERATURES if lam else TEMPERATURES[:1])
+    ]
+    fusion = choose_on_validation(
+        grid, lambda st: mean_pdms(val, pv, lambda o: cf_choice(o, (st, 1.0), key=key))
+    )
+    if key != "cf":
+        c = Choices(platt, None, fusion, None, None, {}, {}, key=key)
+        c.calibrate(pv)
+        fp = f"{key}_fp_cal"
+        c.tau = choose_on_validation(
+            TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o[fp], key))
+        )
+        c.ece = {"raw": expected_calibration_error(raw_v, fail_v),
+                 "platt (validation)": expected_calibration_error(platt(raw_v), fail_v)}  # fmt: skip
+        return c
+    fail_nd = failed(val, "nc+dac")
     raw_nd = np.concatenate([o["nd_fp"].ravel() for o in pv])
-    platt, platt_nd = PlattScaling.fit(raw_v, fail_v), PlattScaling.fit(raw_nd, fail_nd)
+    platt_nd = PlattScaling.fit(raw_nd, fail_nd)
     paper_v = np.concatenate([o["paper_fp"].ravel() for o in pv])
     ece = {
         "paper gate (positive weight 8), validation": expected_calibration_error(paper_v, fail_v),
@@ -376,11 +423,10 @@ def choose(val: list[dict], pv: list[dict]) -> Choices:
         "nc+dac platt (validation)": expected_calibration_error(platt_nd(raw_nd), fail_nd),
     }
     reliability = {"paper gate": (paper_v, fail_v), "cross-fit gate, Platt": (platt(raw_v), fail_v)}
-    grid = [
-        (w, lam, t) for w in WEIGHTS for lam in LAMBDAS for t in (TEMPERATURES if lam else TEMPERATURES[:1])
-    ]
-    fusion = choose_on_validation(grid, lambda st: mean_pdms(val, pv, lambda o: cf_choice(o, (st, 1.0))))
-    c = Choices(platt, platt_nd, fusion, None, None, ece, reliability)
+    geo = choose(val, pv, "geo") if "geo_fp" in pv[0] else None
+    if geo is not None:
+        ece.update({f"geometry gate {k}": v for k, v in geo.ece.items()})
+    c = Choices(platt, platt_nd, fusion, None, None, ece, reliability, geometry=geo)
     c.calibrate(pv)
     c.tau = choose_on_validation(
         TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o["cf_fp_cal"]))
@@ -429,9 +475,17 @@ def test_rows(pools: Pools, test: list[dict], ks: tuple[int, ...], m: Models, c:
     def paper_gate(o: dict) -> np.ndarray:
         return trajmem.select(o["res"], failure_probability=o["paper_fp"], tau=PAPER_TAU).index
 
-    def cf_gate(o: dict) -> np.ndarray:
-        fp, tau = o["cf_fp_cal"], c.tau.setting
-        return trajmem.select(o["res"], failure_probability=fp, tau=tau, fallback="least_risk").index
+    def gate_only(ch: Choices) -> Any:
+        def pick(o: dict) -> np.ndarray:
+            fp, tau = o[f"{ch.key}_fp_cal"], ch.tau.setting
+            return trajmem.select(o["res"], failure_probability=fp, tau=tau, fallback="least_risk").index
+
+        return pick
+
+    def scorer_only(ch: Choices) -> Any:
+        return lambda o: cf_choice(o, (ch.fusion.setting, 1.0), key=ch.key)
+
+    g = c.geometry
 
     rows.record("intent, K=1", [np.zeros(len(p["times"]), int) for p in test], lambda z: z)
     for kk in ks:
@@ -441,22 +495,31 @@ def test_rows(pools: Pools, test: list[dict], ks: tuple[int, ...], m: Models, c:
         )
         rows.record(f"paper: full planner, K={kk}", po, paper_full)
         rows.record(f"cross-fit: full planner, K={kk}", po, c.full)
+        if g is not None:
+            rows.record(f"{GEO}: full planner, K={kk}", po, g.full)
         if kk != big:
             continue
         rows.record(f"cross-fit: full planner, NC+DAC gate, K={kk}", po,
                     lambda o: cf_choice(o, (c.fusion.setting, c.tau_nd.setting), o["nd_fp_cal"]))  # fmt: skip
         rows.record("paper: scorer, no gate", po, lambda o: o["paper_s"].argmax(1))
         rows.record("paper: gate, no scorer", po, paper_gate)
-        rows.record("cross-fit: scorer, no gate", po, lambda o: cf_choice(o, (c.fusion.setting, 1.0)))
-        rows.record("cross-fit: gate, no scorer", po, cf_gate)
+        rows.record("cross-fit: scorer, no gate", po, scorer_only(c))
+        rows.record("cross-fit: gate, no scorer", po, gate_only(c))
         cal_t = np.concatenate([o["cf_fp_cal"].ravel() for o in po])
         c.ece["platt, test"] = expected_calibration_error(cal_t, failed(test, "dac"))
+        if g is not None:
+            rows.record(f"{GEO}: scorer, no gate", po, scorer_only(g))
+            rows.record(f"{GEO}: gate, no scorer", po, gate_only(g))
+            cal_g = np.concatenate([o["geo_fp_cal"].ravel() for o in po])
+            c.ece["geometry gate platt, test"] = expected_calibration_error(cal_g, failed(test, "dac"))
     rows.per_row["logged driver"] = {f: np.concatenate([p["human"][f] for p in test]) for f in SUB}
     for qname, producer in producers.items():  # what intent adds, apart from what selection adds
         other = pools.of_producer(producer, scene_list, stride)
         oo = c.calibrate(predictions(other, big, m))
         rows.record(f"{qname}, K=1", [np.zeros(len(p["times"]), int) for p in other], lambda z: z, other)
         rows.record(f"{qname} + cross-fit scorer + gate, K={big}", oo, c.full, other)
+        if g is not None:
+            rows.record(f"{qname} + {GEO} scorer + gate, K={big}", oo, g.full, other)
     return rows
 
 
@@ -480,7 +543,9 @@ def differences(rows: Rows, ks: tuple[int, ...], queries: tuple[str, ...]) -> di
     K, s, per_row = ks[-1], rows.scene_of, rows.per_row
     pd = {n: 100 * v["pdms"] for n, v in per_row.items()}
     diffs: dict[str, Any] = {}
-    for recipe in ("paper", "cross-fit"):
+    for recipe in ("paper", "cross-fit", GEO):
+        if f"{recipe}: full planner, K={K}" not in pd:
+            continue
         full = pd[f"{recipe}: full planner, K={K}"]
         diffs[f"{recipe}: full - intent@1"] = paired_difference(full, pd["intent, K=1"], s)
         diffs[f"{recipe}: full - scorer, no gate"] = paired_difference(
@@ -505,6 +570,14 @@ def differences(rows: Rows, ks: tuple[int, ...], queries: tuple[str, ...]) -> di
         diffs[f"{q} + selection - {q}, K=1"] = paired_difference(
             pd[f"{q} + cross-fit scorer + gate, K={K}"], pd[f"{q}, K=1"], s
         )
+    if f"{GEO}: full planner, K={K}" in pd:
+        diffs[f"{GEO} - cross-fit, full planner"] = paired_difference(
+            pd[f"{GEO}: full planner, K={K}"], pd[f"cross-fit: full planner, K={K}"], s
+        )
+        for q in queries:
+            diffs[f"{q} + {GEO} selection - {q}, K=1"] = paired_difference(
+                pd[f"{q} + {GEO} scorer + gate, K={K}"], pd[f"{q}, K=1"], s
+            )
     return diffs
 
 
@@ -531,8 +604,11 @@ def plot_k_curve(ks: tuple[int, ...], rows: Rows, path: Path) -> Path | None:
     for name, style in (
         ("paper: full planner", "o-"),
         ("cross-fit: full planner", "s-"),
+        (f"{GEO}: full planner", "^-"),
         ("oracle-best", "k--"),
     ):
+        if f"{name}, K={ks[-1]}" not in pd:
+            continue
         ax.plot(ks, [pd[f"{name}, K={k}"].mean() for k in ks], style, label=name)
     ax.axhline(pd["intent, K=1"].mean(), color="grey", ls=":", label="intent, K=1")
     ax.set_xscale("log")

@@ -16,6 +16,8 @@ from torch import nn
 from trajmem.errors import ConfigError, ShapeError
 from trajmem.storage import atomic
 
+from .geometry import GEOMETRY_FEATURES, GeometryContext
+
 HEADS = ("nc", "dac", "ttc", "c", "ep")
 
 
@@ -23,12 +25,16 @@ HEADS = ("nc", "dac", "ttc", "c", "ep")
 class SelectionContext:
     """What the scorer and gate see besides the candidates: ``speed (B,)`` m/s, ``command
     (B,)`` int, ``scene (B, N, D)`` scene tokens (torch); ``safety``: the live agents for a
-    :class:`~trajmem_models.safety.SafetyFilter` gate (a ``SafetyContext``), if one is used."""
+    :class:`~trajmem_models.safety.SafetyFilter` gate (a ``SafetyContext``), if one is used;
+    ``geometry``: for a scorer with ``ScorerConfig(geometry=True)``, a
+    :class:`~.geometry.GeometryContext` (the features computed for whatever candidates are
+    scored) or the features themselves, ``(B, K, len(GEOMETRY_FEATURES))``."""
 
     speed: Any
     command: Any
     scene: Any
     safety: Any = None
+    geometry: Any = None
 
 
 #: ``"decoder"``: ``depth`` blocks of candidate self-attention + cross-attention to the scene
@@ -54,6 +60,9 @@ class ScorerConfig:
     #: an imitation logit (Hydra-MDP, GTRS): trained towards ``softmax(−L2 / σ)`` over the set,
     #: the L2 distance of each candidate to the logged future (:func:`~.losses.scorer_loss`)
     imitation: bool = False
+    #: per-candidate geometry against the agents' forecasts and the drivable area as an input
+    #: (:mod:`.geometry`; beyond the paper)
+    geometry: bool = False
 
     @property
     def outputs(self) -> tuple[str, ...]:
@@ -110,7 +119,8 @@ class SceneScorer(nn.Module):
         super().__init__()
         self.cfg = cfg
         w = cfg.width
-        self.cand = nn.Sequential(nn.Linear(4 * cfg.horizon + int(cfg.prior), w), nn.GELU(), nn.Linear(w, w))
+        n_in = 4 * cfg.horizon + int(cfg.prior) + (len(GEOMETRY_FEATURES) if cfg.geometry else 0)
+        self.cand = nn.Sequential(nn.Linear(n_in, w), nn.GELU(), nn.Linear(w, w))
         self.ego_adapter = nn.Sequential(nn.Linear(1 + 4, w), nn.GELU(), nn.Linear(w, w))
         self.scene_in = nn.Sequential(nn.LayerNorm(cfg.scene_dim), nn.Linear(cfg.scene_dim, w))
         self.norm = nn.LayerNorm(w)
@@ -156,6 +166,8 @@ class SceneScorer(nn.Module):
                     f"{tuple(traj.shape[:2])} cosines, got {got}"
                 )
             inp = torch.cat([inp, torch.as_tensor(prior, dtype=inp.dtype, device=dev)[..., None]], -1)
+        if self.cfg.geometry:
+            inp = torch.cat([inp, self._geometry(traj, ctx).to(device=dev, dtype=inp.dtype)], -1)
         x = self.cand(inp) + ego[:, None]
         mem = self.scene_in(torch.as_tensor(ctx.scene, device=dev).float())
         if self.cfg.layout == "decoder":
@@ -163,6 +175,20 @@ class SceneScorer(nn.Module):
         q = self.q_norm(x)
         x = x + self.cross(q, mem, mem, need_weights=False)[0]
         return self.norm(x + self.ff(x))
+
+    @staticmethod
+    def _geometry(traj: torch.Tensor, ctx: SelectionContext) -> torch.Tensor:
+        g = ctx.geometry
+        want = (*traj.shape[:2], len(GEOMETRY_FEATURES))
+        if isinstance(g, GeometryContext):
+            return torch.from_numpy(g.features(traj.detach().cpu().numpy()))
+        if g is None or tuple(g.shape) != want:
+            got = None if g is None else tuple(g.shape)
+            raise ShapeError(
+                "this scorer reads the candidates' geometry: need a GeometryContext or "
+                f"{want} features in context.geometry, got {got}"
+            )
+        return torch.as_tensor(g)
 
     def forward(
         self, traj: torch.Tensor, ctx: SelectionContext, prior: torch.Tensor | None = None

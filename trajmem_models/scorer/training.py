@@ -89,7 +89,8 @@ def two_phase(step: int, total: int, phase1_fraction: float) -> int:
 class SelectionData:
     """Candidate sets ``traj (B, K, 8, 3)``, labels ``(B, K)`` per field, context arrays, and
     ``prior (B, K)``: the candidates' retrieval cosines (needed by a scorer with
-    ``ScorerConfig(prior=True)``)."""
+    ``ScorerConfig(prior=True)``); ``geometry (B, K, G)``: their geometric features (needed
+    by a scorer with ``ScorerConfig(geometry=True)``, :mod:`.geometry`)."""
 
     traj: torch.Tensor
     labels: dict[str, torch.Tensor]
@@ -97,9 +98,15 @@ class SelectionData:
     command: torch.Tensor
     scene: torch.Tensor
     prior: torch.Tensor | None = None
+    geometry: torch.Tensor | None = None
 
-    def ctx(self, idx: Any) -> SelectionContext:
-        return SelectionContext(speed=self.speed[idx], command=self.command[idx], scene=self.scene[idx])
+    def ctx(self, idx: Any, cand: Any = None) -> SelectionContext:
+        geo = None if self.geometry is None else self.geometry[idx]
+        if geo is not None and cand is not None:
+            geo = geo[:, cand]
+        return SelectionContext(
+            speed=self.speed[idx], command=self.command[idx], scene=self.scene[idx], geometry=geo
+        )
 
     def to(self, device: Any) -> SelectionData:
         """The same sets with every tensor on ``device``."""
@@ -110,6 +117,7 @@ class SelectionData:
             command=torch.as_tensor(self.command).to(device),
             scene=torch.as_tensor(self.scene).to(device),
             prior=None if self.prior is None else torch.as_tensor(self.prior).to(device),
+            geometry=None if self.geometry is None else torch.as_tensor(self.geometry).to(device),
         )
 
     def batch(self, idx: torch.Tensor, cand: torch.Tensor | None = None) -> tuple[Any, ...]:
@@ -119,7 +127,7 @@ class SelectionData:
         if cand is not None:
             traj, labels = traj[:, cand], {k: v[:, cand] for k, v in labels.items()}
             prior = None if prior is None else prior[:, cand]
-        return traj, self.ctx(idx), prior, labels
+        return traj, self.ctx(idx, cand), prior, labels
 
     def __len__(self) -> int:
         return len(self.traj)
