@@ -19,6 +19,12 @@ logit is added, trained with the cross-entropy of its softmax over the set again
 ``softmax(−L2 / σ)`` (``labels["l2"]``: each candidate's mean distance to the logged future,
 :func:`.losses.imitation_distances`; Hydra-MDP's and GTRS's imitation target).
 
+With ``ScorerConfig(geometry=True)`` (beyond the paper) the scorer also reads each candidate's
+geometry (:mod:`.geometry`): contact with constant-velocity forecasts of the live agents, the
+clearance to them and the steps its footprint spends off the drivable area, given in
+``SelectionContext.geometry`` as a :class:`~.geometry.GeometryContext` (computed for whatever
+candidates are scored) or as the features.
+
 Gate: the scorer's frozen candidate features, 7 kinematic features (ego speed, the first two
 candidate speeds, signed and absolute initial speed mismatch, two finite-difference
 accelerations), candidate-set self-attention, hidden 256, dropout 0.1; loss weighted BCE
@@ -29,6 +35,7 @@ trains a gate whose probabilities are unbiased, kept at its best validation log-
 threshold chosen afterwards (after calibration, :class:`trajmem_models.calibration.PlattScaling`).
 """
 
+from .geometry import GEOMETRY_FEATURES, GeometryContext, SceneGeometry, candidate_geometry
 from .losses import failures, gate_loss, imitation_distances, ranking_loss, scorer_loss
 from .models import (
     HEADS,
@@ -45,14 +52,18 @@ from .models import (
 from .training import SelectionData, SelectionTrainConfig, selected_pdms, train_gate, train_scorer, two_phase
 
 __all__ = [
+    "GEOMETRY_FEATURES",
     "HEADS",
     "SCORER_LAYOUTS",
     "FeasibilityGate",
+    "GeometryContext",
+    "SceneGeometry",
     "SceneScorer",
     "ScorerConfig",
     "SelectionContext",
     "SelectionData",
     "SelectionTrainConfig",
+    "candidate_geometry",
     "failures",
     "gate_loss",
     "imitation_distances",
