@@ -440,10 +440,13 @@ class SceneRetrievalDriver:
             from ..safety import SafetyContext, scene_agents
 
             safety = SafetyContext(speed=np.array([speed]), agents=[scene_agents(scene, int(t))])
+        from ..scorer.geometry import GeometryContext
+
         ctx = SelectionContext(
             speed=torch.tensor([speed], dtype=torch.float32),
             command=torch.tensor([cmd]),
             scene=tok,
             safety=safety,
+            geometry=GeometryContext.of(scene, [int(t)]),  # read by a scorer with geometry=True
         )
         return self.planner.plan(batch, ctx).trajectory[0]
