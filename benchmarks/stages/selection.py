@@ -388,7 +388,8 @@ class Choices:
 
 def choose(val: list[dict], pv: list[dict], key: str = "cf") -> Choices:
     """Every choice on the validation items ``val`` and their predictions ``pv`` for the
-    cross-fit recipe ``key`` (for ``"cf"``, also the recipe with the geometry's, ``"geo"``)."""
+    cross-fit recipe ``key`` (for ``"cf"``, also its NC + DAC gate and the recipe with the
+    geometry, ``"geo"``)."""
     from trajmem_models.calibration import PlattScaling, expected_calibration_error
     from trajmem_models.protocol import choose_on_validation
 
@@ -401,39 +402,33 @@ def choose(val: list[dict], pv: list[dict], key: str = "cf") -> Choices:
     fusion = choose_on_validation(
         grid, lambda st: mean_pdms(val, pv, lambda o: cf_choice(o, (st, 1.0), key=key))
     )
-    if key != "cf":
-        c = Choices(platt, None, fusion, None, None, {}, {}, key=key)
-        c.calibrate(pv)
-        fp = f"{key}_fp_cal"
-        c.tau = choose_on_validation(
-            TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o[fp], key))
-        )
-        c.ece = {"raw": expected_calibration_error(raw_v, fail_v),
-                 "platt (validation)": expected_calibration_error(platt(raw_v), fail_v)}  # fmt: skip
-        return c
-    fail_nd = failed(val, "nc+dac")
-    raw_nd = np.concatenate([o["nd_fp"].ravel() for o in pv])
-    platt_nd = PlattScaling.fit(raw_nd, fail_nd)
-    paper_v = np.concatenate([o["paper_fp"].ravel() for o in pv])
-    ece = {
-        "paper gate (positive weight 8), validation": expected_calibration_error(paper_v, fail_v),
-        "raw": expected_calibration_error(raw_v, fail_v),
-        "platt (validation)": expected_calibration_error(platt(raw_v), fail_v),
-        "nc+dac raw": expected_calibration_error(raw_nd, fail_nd),
-        "nc+dac platt (validation)": expected_calibration_error(platt_nd(raw_nd), fail_nd),
-    }
-    reliability = {"paper gate": (paper_v, fail_v), "cross-fit gate, Platt": (platt(raw_v), fail_v)}
-    geo = choose(val, pv, "geo") if "geo_fp" in pv[0] else None
-    if geo is not None:
-        ece.update({f"geometry gate {k}": v for k, v in geo.ece.items()})
-    c = Choices(platt, platt_nd, fusion, None, None, ece, reliability, geometry=geo)
+    ece = {"raw": expected_calibration_error(raw_v, fail_v),
+           "platt (validation)": expected_calibration_error(platt(raw_v), fail_v)}  # fmt: skip
+    c = Choices(platt, None, fusion, None, None, ece, {}, key=key)
+    if key == "cf":
+        fail_nd = failed(val, "nc+dac")
+        raw_nd = np.concatenate([o["nd_fp"].ravel() for o in pv])
+        c.platt_nd = PlattScaling.fit(raw_nd, fail_nd)
+        paper_v = np.concatenate([o["paper_fp"].ravel() for o in pv])
+        c.ece = {
+            "paper gate (positive weight 8), validation": expected_calibration_error(paper_v, fail_v),
+            **ece,
+            "nc+dac raw": expected_calibration_error(raw_nd, fail_nd),
+            "nc+dac platt (validation)": expected_calibration_error(c.platt_nd(raw_nd), fail_nd),
+        }
+        c.reliability = {"paper gate": (paper_v, fail_v), "cross-fit gate, Platt": (platt(raw_v), fail_v)}
+        c.geometry = choose(val, pv, "geo") if "geo_fp" in pv[0] else None
+        if c.geometry is not None:
+            c.ece.update({f"geometry gate {k}": v for k, v in c.geometry.ece.items()})
     c.calibrate(pv)
+    fp = f"{key}_fp_cal"
     c.tau = choose_on_validation(
-        TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o["cf_fp_cal"]))
+        TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o[fp], key))
     )
-    c.tau_nd = choose_on_validation(
-        TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o["nd_fp_cal"]))
-    )
+    if key == "cf":
+        c.tau_nd = choose_on_validation(
+            TAUS, lambda t: mean_pdms(val, pv, lambda o: cf_choice(o, (fusion.setting, t), o["nd_fp_cal"]))
+        )
     return c
 
 

@@ -138,5 +138,6 @@ class GeometryContext:
             if todo:
                 for k, f in zip(todo, candidate_geometry(traj[b, todo], g)):
                     memo[keys[k]] = f
-            out[b] = [memo[key] for key in keys] if keys else out[b]
+            if keys:
+                out[b] = np.stack([memo[key] for key in keys])
         return out
