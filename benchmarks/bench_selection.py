@@ -5,6 +5,7 @@ the full planner on simulated scenes (highway-env), every choice made on validat
     python benchmarks/bench_selection.py --train 48 --validation 16 --test 16 --keys fourier \\
         --epochs 1 --stage1-epochs 1 --duration 6                     # a quick look (~1 min)
     python benchmarks/bench_selection.py --test-seeds 100000           # test scenes nobody looked at
+    python benchmarks/bench_selection.py --test 1600 --producer-scenes 600  # a tighter interval
 
 Splits by seed (``trajmem_models.sim.split_seeds`` with ``n_validation``): **train** (the
 memory, the intent predictors, the scorer and gate), **validation** (no model trains on it;
@@ -33,7 +34,8 @@ Test: every ``--stride``-th eligible time of the test scenes; the full planner o
 recipes at K = 1, 10, 50, 100, 200, 300 **scored on sets of that size** (the top-K of the
 search, each scored anew), the oracle-best at each K, the intent predictor's top-1 and the
 ablations (scorer without gate, gate without scorer, the NC + DAC gate), constant-velocity and
-medoid queries into the same selection (what intent adds, apart from what selection adds);
+medoid queries into the same selection (what intent adds, apart from what selection adds;
+``--producer-scenes N`` keeps those rows to a balanced share of the test scenes);
 95 % bootstrap intervals over scenes and **paired** intervals of the differences
 (:func:`trajmem_models.protocol.paired_difference`).
 Writes ``benchmarks/results/bench_selection.json`` (the command, commit, seeds, versions, every
@@ -62,6 +64,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--validation", type=int, default=300, help="validation scenes in all")
     ap.add_argument("--test", type=int, default=600, help="test scenes in all")
     ap.add_argument("--test-seeds", type=int, default=1, metavar="START", help="test seeds from START on")
+    ap.add_argument("--producer-scenes", type=int, default=None, metavar="N",
+                    help="constant-velocity and medoid rows on the first N/envs test scenes of "
+                         "each environment (default: all; they cost 2/3 of the test labels)")  # fmt: skip
     ap.add_argument("--duration", type=float, default=12.0)
     ap.add_argument("--stride", type=int, default=20, help="evaluate every STRIDE-th eligible time")
     ap.add_argument("--label-stride", type=int, default=20, help="label every N-th training time")
@@ -130,9 +135,11 @@ def main(argv: list[str] | None = None) -> dict:
         test = pools.evaluated(split["test"], a.stride)
         producers = {"constant velocity": trajmem.ConstantVelocityProducer(enc),
                      "medoid query": trajmem.MedoidProducer(mem)}  # fmt: skip
-        rows = sel.test_rows(pools, test, ks, models, choices, producers, split["test"], a.stride)
+        their = sel.balanced(split["test"], a.producer_scenes)
+        rows = sel.test_rows(pools, test, ks, models, choices, producers, their, a.stride)
     table = sel.table(rows)
-    print(f"\ntest: {len(set(rows.scene_of))} scenes, {len(rows.scene_of)} scene times, K = {K}")
+    print(f"\ntest: {len(set(rows.scene_of))} scenes, {len(rows.scene_of)} scene times, K = {K}; "
+          f"constant velocity and medoid on {len(their)} of them")  # fmt: skip
     print_table(table, ["row", "PDMS", "95% CI", "NC", "DAC", "TTC", "C", "EP"])
     diffs = sel.differences(rows, ks, tuple(producers))
     print_table(sel.difference_table(diffs), ["difference (paired, PDMS points)", "mean", "95% CI"])
@@ -159,6 +166,7 @@ def main(argv: list[str] | None = None) -> dict:
     headline = {k: payload[k] for k in ("config", "k", "test", "differences", "ece", "timing_s")}
     headline["validation"] = {k: v["chosen"] for k, v in payload["validation"].items() if "chosen" in v}
     headline["test_scenes"], headline["test_scene_times"] = len(set(rows.scene_of)), len(rows.scene_of)
+    headline["producer_test_scenes"] = len(their)
     write_json("bench_selection.headline", headline, str(path.with_name(path.stem + ".headline.json")))
     label.close()
     return payload

@@ -433,18 +433,46 @@ def choose(val: list[dict], pv: list[dict], key: str = "cf") -> Choices:
 
 
 # -- test, once -------------------------------------------------------------------------------
+def scene_of(items: list[dict]) -> np.ndarray:
+    """The scene name of every scene time of ``items``, in order."""
+    return np.concatenate([[p["scene"].name] * len(p["times"]) for p in items])
+
+
+def balanced(scene_list: list, n: int | None) -> list:
+    """The first ``ceil(n / environments)`` scenes of every environment (names ``<env>-...``)
+    of ``scene_list``, in its order; all of them when ``n`` is None."""
+    if n is None:
+        return scene_list
+    envs = {sc.name.split("-")[0] for sc in scene_list}
+    per, seen = -(-n // max(len(envs), 1)), dict.fromkeys(envs, 0)
+    out = []
+    for sc in scene_list:
+        env = sc.name.split("-")[0]
+        if seen[env] < per:
+            out.append(sc)
+            seen[env] += 1
+    return out
+
+
 class Rows:
     """Per row name, the metrics ``(scene times,)`` of the candidates a rule picks."""
 
     def __init__(self, test: list[dict]) -> None:
         self.test = test
         self.per_row: dict[str, dict[str, np.ndarray]] = {}
-        self.scene_of = np.concatenate([[p["scene"].name] * len(p["times"]) for p in test])
+        self.scene_of = scene_of(test)
+        self.scenes: dict[str, np.ndarray] = {}  # per row, the scene of each scene time
+
+    def scenes_of(self, name: str) -> np.ndarray:
+        """The scene of each of row ``name``'s scene times (the whole test set by default)."""
+        return self.scenes.get(name, self.scene_of)
 
     def record(self, name: str, outs: list, choose: Any, items: list[dict] | None = None) -> None:
         """The metrics of the candidates ``choose`` picks from each of ``outs`` (of ``items``,
         by default the intent predictor's test sets)."""
         idx = [choose(o) for o in outs]
+        if items is not None:
+            self.scenes[name] = scene_of(items)
         self.per_row[name] = {
             f: np.concatenate([p["labels"][f][np.arange(len(i)), i] for p, i in zip(items or self.test, idx)])
             for f in SUB
@@ -455,8 +483,9 @@ def test_rows(pools: Pools, test: list[dict], ks: tuple[int, ...], m: Models, c:
               producers: dict[str, Any], scene_list: list, stride: int) -> Rows:  # fmt: skip
     """Every test row, scored once: intent@1, per K the oracle-best and both recipes' full
     planners (scored on sets of that size), the ablations at the headline K, the logged driver,
-    and other queries (``producers``) into the cross-fit selection. Adds the test ECE to
-    ``c.ece``."""
+    and other queries (``producers``) into the cross-fit selection, at every ``stride``-th time
+    of ``scene_list`` (all or a share of the test scenes: their rows carry their own scenes).
+    Adds the test ECE to ``c.ece``."""
     from trajmem_models.calibration import expected_calibration_error
 
     big = ks[-1]
@@ -524,7 +553,7 @@ def table(rows: Rows) -> list[dict]:
 
     out = []
     for name, v in rows.per_row.items():
-        iv = bootstrap_interval(100 * v["pdms"], rows.scene_of)
+        iv = bootstrap_interval(100 * v["pdms"], rows.scenes_of(name))
         out.append({"row": name, "PDMS": iv.mean, "95% CI": f"{iv.lo:.1f}-{iv.hi:.1f}",
                     **{f.upper(): 100 * float(np.mean(v[f])) for f in SUB if f != "pdms"}})  # fmt: skip
     return out
@@ -561,9 +590,9 @@ def differences(rows: Rows, ks: tuple[int, ...], queries: tuple[str, ...]) -> di
     diffs["cross-fit: NC+DAC gate - DAC gate"] = paired_difference(
         pd[f"cross-fit: full planner, NC+DAC gate, K={K}"], pd[f"cross-fit: full planner, K={K}"], s
     )
-    for q in queries:
+    for q in queries:  # on the producers' own scenes (``--producer-scenes``)
         diffs[f"{q} + selection - {q}, K=1"] = paired_difference(
-            pd[f"{q} + cross-fit scorer + gate, K={K}"], pd[f"{q}, K=1"], s
+            pd[f"{q} + cross-fit scorer + gate, K={K}"], pd[f"{q}, K=1"], rows.scenes_of(f"{q}, K=1")
         )
     if f"{GEO}: full planner, K={K}" in pd:
         diffs[f"{GEO} - cross-fit, full planner"] = paired_difference(
@@ -571,7 +600,7 @@ def differences(rows: Rows, ks: tuple[int, ...], queries: tuple[str, ...]) -> di
         )
         for q in queries:
             diffs[f"{q} + {GEO} selection - {q}, K=1"] = paired_difference(
-                pd[f"{q} + {GEO} scorer + gate, K={K}"], pd[f"{q}, K=1"], s
+                pd[f"{q} + {GEO} scorer + gate, K={K}"], pd[f"{q}, K=1"], rows.scenes_of(f"{q}, K=1")
             )
     return diffs
 

@@ -148,3 +148,31 @@ def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
     headline = json.loads(out.with_name("sel.headline.json").read_text())
     assert headline["test"] == got["test"] and headline["provenance"]["git"] == got["provenance"]["git"]
     assert headline["validation"]["tau"] == got["validation"]["tau"]["chosen"]
+
+
+def test_rows_on_a_share_of_the_test_scenes_keep_their_own_scenes(monkeypatch):
+    """bench_selection's ``--producer-scenes``: a balanced share (the first scenes of every
+    environment), and a row recorded on it is bootstrapped over its own scenes, not the test
+    set's."""
+    from types import SimpleNamespace
+
+    from tests.conftest import REPO
+
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from stages import selection as sel
+
+    scenes = [SimpleNamespace(name=f"{env}-{s:06d}") for env in ("highway", "merge") for s in range(1, 4)]
+    share = sel.balanced(scenes, 4)
+    assert [sc.name for sc in share] == ["highway-000001", "highway-000002", "merge-000001", "merge-000002"]
+    assert sel.balanced(scenes, None) is scenes and sel.balanced(scenes, 100) == scenes
+
+    def items(scs: list) -> list[dict]:
+        labels = {f: np.tile([0.0, 1.0], (2, 1)) for f in sel.SUB}
+        return [{"scene": sc, "times": np.arange(2), "labels": labels} for sc in scs]
+
+    rows = sel.Rows(items(scenes))
+    rows.record("all, best", [np.ones(2, int)] * len(scenes), lambda i: i)
+    rows.record("share, worst", [np.zeros(2, int)] * len(share), lambda i: i, items(share))
+    assert len(rows.scenes_of("share, worst")) == 4 * 2 and len(rows.scenes_of("all, best")) == 6 * 2
+    got = {r["row"]: r["PDMS"] for r in sel.table(rows)}
+    assert got == {"all, best": 100.0, "share, worst": 0.0}
