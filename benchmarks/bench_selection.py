@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> dict:
     timer = sel.Timer()
     with timer("scenes"):  # three splits by seed
         seeds = split_seeds(a.train, a.test, sorted(ENVS), n_validation=a.validation, test_start=a.test_seeds)
-        split, paths = make_splits(seeds, ("train", "validation", "test"), a.duration, a.workers)
+        split, paths, skipped = make_splits(seeds, ("train", "validation", "test"), a.duration, a.workers)
     print({w: len(v) for w, v in split.items()}, f"scenes ({timer.seconds['scenes']:.0f} s)", flush=True)
     label = Labeller(paths, a.workers)
     ckpt = (
@@ -152,6 +152,7 @@ def main(argv: list[str] | None = None) -> dict:
     payload = {
         "config": vars(a),
         "seeds": {f"{e}/{w}": s for (e, w), s in seeds.items()},
+        "skipped_scenes": skipped,
         "k": K,
         "test": table,
         "differences": {n: d if isinstance(d, float) else d.as_dict() for n, d in diffs.items()},

@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
     held_out = ("test",)
     if a.roads:
         seeds, held_out = on_roads(seeds, envs), ("test", "test-new-roads")
-    split, paths = make_splits(seeds, ("train", *held_out), a.duration, a.workers)
+    split, paths, _ = make_splits(seeds, ("train", *held_out), a.duration, a.workers)
     train, test = split["train"], split["test"]
     env_of = {sc.name: sc.meta["env"] for w in ("train", *held_out) for sc in split[w]}
     timing["scenes"] = time.perf_counter() - t_start

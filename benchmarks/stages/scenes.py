@@ -66,22 +66,29 @@ class Labeller:
 
 
 # -- scenes -----------------------------------------------------------------------------------
-def _gen(job: tuple[str, list[tuple[int, int | None]], float]) -> list[str]:
+def _gen(job: tuple[str, list[tuple[int, int | None]], float]) -> list[str | None]:
+    """The cached scene paths of ``job``'s seeds; ``None`` for a seed that has no scene."""
     from trajmem_models.sim import generate_scenes
+    from trajmem_models.sim.highway import UnusableSceneError
 
     env, seeds, duration = job
-    return [
-        str(generate_scenes(env, 1, seed=s, duration_s=duration, progress=False, road_seed=road)[0])
-        for s, road in seeds
-    ]
+    out: list[str | None] = []
+    for s, road in seeds:
+        try:
+            made = generate_scenes(env, 1, seed=s, duration_s=duration, progress=False, road_seed=road)
+            out.append(str(made[0]))
+        except UnusableSceneError:
+            out.append(None)
+    return out
 
 
 def make_splits(
     seeds: dict[tuple[str, str], list], splits: tuple[str, ...], duration: float, workers: int
-) -> tuple[dict[str, list], dict[str, str]]:
+) -> tuple[dict[str, list], dict[str, str], list[str]]:
     """The scenes of every ``(env, split)`` seed list (made in ``workers`` processes, cached in
-    ``$TRAJMEM_CACHE/sim``): ``({split: [Scene, ...]}, {scene name: path})``. A seed is a
-    traffic seed on highway-env's own road, or a ``(traffic seed, road seed)`` pair on that
+    ``$TRAJMEM_CACHE/sim``): ``({split: [Scene, ...]}, {scene name: path}, skipped names)``; a
+    seed whose scene highway-env cannot give (every vehicle crashed) is skipped, by name. A
+    seed is a traffic seed on highway-env's own road, or a ``(traffic seed, road seed)`` pair on that
     procedural road (:mod:`trajmem_models.sim.roads`)."""
     from trajmem_models.labels import load_scene
     from trajmem_models.sim import scene_name
@@ -94,10 +101,18 @@ def make_splits(
         (env, pairs[(env, w)][i::workers], duration) for env in envs for w in splits for i in range(workers)
     ]
     with ProcessPoolExecutor(workers) as pool:
-        paths = [p for part in pool.map(_gen, jobs) for p in part]
+        got = [p for part in pool.map(_gen, jobs) for p in part]
+    names = [scene_name(env, s, r) for (env, part, _) in jobs for s, r in part]
+    skipped = sorted(n for n, p in zip(names, got) if p is None)
+    if skipped:
+        print(f"skipped {len(skipped)} seeds without a scene (every vehicle crashed): {skipped}", flush=True)
+    paths = [p for p in got if p is not None]
     scenes = {sc.name: sc for sc in map(load_scene, paths)}
-    split = {w: [scenes[scene_name(env, s, r)] for env in envs for s, r in pairs[(env, w)]] for w in splits}
-    return split, {sc.name: p for sc, p in zip(scenes.values(), paths)}
+    split = {
+        w: [scenes[n] for env in envs for s, r in pairs[(env, w)] if (n := scene_name(env, s, r)) in scenes]
+        for w in splits
+    }
+    return split, {sc.name: p for sc, p in zip(scenes.values(), paths)}, skipped
 
 
 def windows(scene_list: list, stride: int) -> list[tuple[Any, np.ndarray, Any]]:

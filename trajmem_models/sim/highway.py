@@ -50,6 +50,11 @@ LANE_MARGIN = 80.0
 DEAD_END_EXTENSION = 150.0
 
 
+class UnusableSceneError(ConfigError):
+    """highway-env gave no vehicle of a seed's scene that could be the logged ego (every one
+    crashed or left the road before the end): that seed has no scene."""
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """What one scene is made of (drawn from its seed by :func:`config_for`)."""
@@ -320,7 +325,7 @@ def simulate_scene(env: str, seed: int, *, duration_s: float = 20.0, road_seed: 
     moving = [k for k in full if np.nanmean(np.hypot(tracks[k][:, 3], tracks[k][:, 4])) > 2.0]
     pool = moving or full
     if not pool:
-        raise ConfigError(f"{env} seed {seed}: no vehicle drove the whole scene without a crash")
+        raise UnusableSceneError(f"{env} seed {seed}: no vehicle drove the whole scene without a crash")
     ego_key = pool[int(np.random.default_rng(int(seed)).integers(len(pool)))]
     ego = tracks[ego_key]
     commands = [  # the ego's route command per step (route.py's rule, as closed loop drives)
