@@ -5,7 +5,9 @@ fallback="ungated")``; ``plan(batch, context)`` returns the chosen trajectory of
 its diagnostics. Without a scorer the retrieval ranking decides; without a gate nothing is
 masked; where the gate rejects every candidate, ``fallback`` decides as in ``trajmem.select``
 (``"ungated"``: the paper's, the scores over all; ``"least_risk"``: the lowest failure
-probability) (docs/conventions.md's ``select``).
+probability) (docs/conventions.md's ``select``), or ``"brake"`` (beyond the paper; a gate that is
+a :class:`~trajmem_models.safety.SafetyFilter`): the least-risk candidate's path, re-timed to
+brake until no forecast agent is touched (:meth:`~trajmem_models.safety.SafetyFilter.brake`).
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ class Plan:
     """``trajectory (B, 8, 3)`` chosen; ``id``, ``rank`` (0 = the retrieval's best), ``score``
     and ``failure_probability`` of the chosen candidate ``(B,)``; ``fell_back (B,)``: every
     candidate was gated out and the fallback decided; ``candidates`` the search result,
-    ``scores`` and ``failure_probabilities`` ``(B, K)`` of all candidates."""
+    ``scores`` and ``failure_probabilities`` ``(B, K)`` of all candidates; ``braked (B,)``: the
+    trajectory is the chosen candidate's path re-timed to brake (``fallback="brake"``)."""
 
     trajectory: np.ndarray
     id: np.ndarray
@@ -37,6 +40,7 @@ class Plan:
     candidates: trajmem.SearchResult
     scores: np.ndarray
     failure_probabilities: np.ndarray
+    braked: np.ndarray | None = None
 
 
 class RetrievalPlanner:
@@ -68,8 +72,13 @@ class RetrievalPlanner:
             raise ConfigError(f"k must be in 1..{len(memory)}, got {k!r}")
         if not (isinstance(tau, (int, float)) and 0.0 <= tau <= 1.0):
             raise ConfigError(f"tau must be a probability in [0, 1], got {tau!r}")
-        if fallback not in FALLBACKS:
-            raise ConfigError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+        if fallback not in (*FALLBACKS, "brake"):
+            raise ConfigError(f"fallback must be one of {(*FALLBACKS, 'brake')}, got {fallback!r}")
+        if fallback == "brake" and not callable(getattr(gate, "brake", None)):
+            raise ConfigError(
+                "fallback='brake' needs a gate that can brake along a path (trajmem_models.safety."
+                f"SafetyFilter), got {type(gate).__name__}"
+            )
         self.fallback = fallback
         self.producer, self.memory, self.k = producer, memory, int(k)
         self.scorer, self.gate, self.tau = scorer, gate, float(tau)
@@ -90,11 +99,21 @@ class RetrievalPlanner:
             raise ConfigError("a planner with a scorer or a gate needs the scene context")
         scores = res.scores.astype(np.float64) if self.scorer is None else self.scorer.score(res, context)
         probs = None if self.gate is None else self.gate.failure_probability(res, context)
+        brake = self.fallback == "brake"
         sel = trajmem.select(
-            res, scores=scores, failure_probability=probs, tau=self.tau, fallback=self.fallback
-        )
+            res, scores=scores, failure_probability=probs, tau=self.tau,
+            fallback="least_risk" if brake else self.fallback,
+        )  # fmt: skip
+        trajectory = sel.trajectories
+        braked = np.zeros(len(trajectory), bool)
+        if brake and sel.fell_back.any():
+            trajectory = np.array(trajectory, copy=True)
+            for b in np.flatnonzero(sel.fell_back):
+                trajectory[b] = self.gate.brake(trajectory[b], context, int(b))
+                braked[b] = True
         return Plan(
-            trajectory=sel.trajectories,
+            braked=braked,
+            trajectory=trajectory,
             id=sel.ids,
             rank=sel.index,
             score=sel.score,

@@ -159,6 +159,34 @@ class SafetyContext:
 #: failure probabilities of colliding candidates lie in ``[1 − CONTACT_SPREAD, 1]``
 CONTACT_SPREAD = 0.01
 
+#: the constant decelerations (m/s², mildest first) :meth:`SafetyFilter.brake` tries along a path
+BRAKES = (1.0, 2.0, 3.0, 4.5, 6.0, 8.0)
+
+
+def brake_along(trajectory: np.ndarray, speed: float, deceleration: float) -> np.ndarray:
+    """The path of ``trajectory (8, 3)`` (rear-axle ego frame, poses at 0.5 … 4 s, from the
+    origin) driven from ``speed`` (m/s) at a constant ``deceleration`` (m/s², > 0) until it
+    stops: ``(8, 3)`` poses at the same 0.5 s steps, at arc length ``v·t − a·t²/2`` along the
+    polyline origin → poses (x, y and the unwrapped heading interpolated; never beyond the
+    path's end)."""
+    traj = np.asarray(trajectory, np.float64)
+    if traj.shape != (8, 3) or not np.isfinite(traj).all():
+        raise ShapeError(f"trajectory must be a finite (8, 3) array, got {traj.shape}")
+    for name, v in (("speed", speed), ("deceleration", deceleration)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not np.isfinite(v):
+            raise ConfigError(f"{name} must be a finite number, got {v!r}")
+    if speed < 0 or deceleration <= 0:
+        raise ConfigError(f"speed must be >= 0 and deceleration > 0, got {speed!r} and {deceleration!r}")
+    path = np.concatenate([np.zeros((1, 3)), traj])
+    path[:, 2] = np.unwrap(path[:, 2])
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path[:, :2], axis=0).T))])
+    t = np.arange(1, 9) * 0.5
+    stop = speed / deceleration
+    s = np.where(t < stop, speed * t - 0.5 * deceleration * t * t, 0.5 * speed * stop)
+    s = np.minimum(s, arc[-1])
+    keep = np.concatenate([[True], np.diff(arc) > 1e-9])  # a standing path: repeated poses
+    return np.stack([np.interp(s, arc[keep], path[keep, j]) for j in range(3)], axis=1)
+
 
 class SafetyFilter:
     """A :class:`trajmem.Gate`: failure probability 0 for candidates that touch no
@@ -176,10 +204,37 @@ class SafetyFilter:
             raise ConfigError(f"horizon_s must be in (0, 4] seconds, got {horizon_s!r}")
         self.gate, self.horizon_s = gate, float(horizon_s)
 
-    def failure_probability(self, candidates: Any, context: Any) -> np.ndarray:
+    @staticmethod
+    def _context(context: Any) -> SafetyContext:
         ctx = context if isinstance(context, SafetyContext) else getattr(context, "safety", None)
         if not isinstance(ctx, SafetyContext):
             raise ConfigError("SafetyFilter needs a SafetyContext (or a context with .safety)")
+        return ctx
+
+    def brake(self, trajectory: np.ndarray, context: Any, index: int = 0) -> np.ndarray:
+        """The path of ``trajectory (8, 3)`` re-timed to brake (:func:`brake_along`) at the
+        mildest of :data:`BRAKES` whose tracked rollout touches no forecast agent of scene
+        ``index`` of ``context`` within the horizon, else at the one that touches latest —
+        what a planner does when the gate rejects every candidate (``RetrievalPlanner(
+        fallback="brake")``): keep the least risky path, slow down along it. ``(8, 3)``."""
+        ctx = self._context(context)
+        if not 0 <= int(index) < len(ctx.speed):
+            raise ConfigError(
+                f"index must be a scene of the context (0..{len(ctx.speed) - 1}), got {index!r}"
+            )
+        b = int(index)
+        v0 = float(ctx.speed[b])
+        acc = 0.0 if ctx.acceleration is None else float(ctx.acceleration[b])
+        yaw = 0.0 if ctx.yaw_rate is None else float(ctx.yaw_rate[b])
+        options = np.stack([brake_along(trajectory, max(v0, 0.0), a) for a in BRAKES])
+        t = first_contact(
+            options, ctx.agents[b], speed=v0, acceleration=acc, yaw_rate=yaw, horizon_s=self.horizon_s
+        )
+        free = np.flatnonzero(~np.isfinite(t))
+        return options[free[0] if len(free) else int(np.argmax(t))]
+
+    def failure_probability(self, candidates: Any, context: Any) -> np.ndarray:
+        ctx = self._context(context)
         traj = np.asarray(candidates.trajectories)
         b = traj.shape[0]
         if len(ctx.speed) != b or len(ctx.agents) != b:

@@ -131,6 +131,7 @@ def memory_encoder(a: Any, tr_w: list, directory: Path) -> tuple[Any, dict]:
     small encoder; ``a.stage1_epochs`` epochs), reused from ``directory`` when it was trained
     with the same recipe on the same scenes. Returns ``(encoder, training info)``."""
     from trajmem.encoders import TrainConfig, TrajectoryEncoder, TrajectoryEncoderConfig, train_autoencoder
+    from trajmem_models.sim.highway import EXPORT_VERSION
 
     if a.keys == "fourier":
         return trajmem.encoders.FourierEncoder(), {"keys": "fourier"}
@@ -144,6 +145,7 @@ def memory_encoder(a: Any, tr_w: list, directory: Path) -> tuple[Any, dict]:
         "config": cfg.to_json(),
         "train": {k: getattr(tc, k) for k in ("epochs", "lr", "batch_size", "seed")},
         "scenes": hashlib.sha256("\n".join(names).encode()).hexdigest()[:16],
+        "export_version": EXPORT_VERSION,  # scenes of another export are other scenes
         "n_train": len(tr),
     }
     meta = directory / "config.json"

@@ -176,3 +176,21 @@ def test_rows_on_a_share_of_the_test_scenes_keep_their_own_scenes(monkeypatch):
     assert len(rows.scenes_of("share, worst")) == 4 * 2 and len(rows.scenes_of("all, best")) == 6 * 2
     got = {r["row"]: r["PDMS"] for r in sel.table(rows)}
     assert got == {"all, best": 100.0, "share, worst": 0.0}
+
+
+def test_a_seed_without_a_scene_is_skipped_by_name(monkeypatch, tmp_path):
+    """Intersection seed 100352: every vehicle of highway-env's scene crashes, so it has no
+    logged ego; the benchmarks' scene stage skips it by name instead of failing the run."""
+    pytest.importorskip("highway_env")
+    from tests.conftest import REPO
+    from trajmem_models.sim import simulate_scene
+    from trajmem_models.sim.highway import UnusableSceneError
+
+    monkeypatch.setenv("TRAJMEM_CACHE", str(tmp_path))
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from stages.scenes import _gen
+
+    with pytest.raises(UnusableSceneError, match="seed 100352: no vehicle drove"):
+        simulate_scene("intersection", 100352, duration_s=12.0)
+    got = _gen(("intersection", [(100352, None), (100344, None)], 12.0))
+    assert got[0] is None and got[1] is not None and got[1].endswith("scene-intersection-100344.npz")

@@ -112,3 +112,65 @@ def test_the_planner_takes_a_fallback_by_name():
     with pytest.raises(ConfigError, match="fallback must be one of"):
         RetrievalPlanner(producer, mem, k=2, fallback="safest")
     assert RetrievalPlanner(producer, mem, k=2, fallback="least_risk").fallback == "least_risk"
+
+
+def test_brake_along_keeps_the_path_and_slows_down_on_it():
+    from trajmem_models.safety import brake_along
+
+    arc = np.stack([10.0 * T, 0.02 * (10.0 * T) ** 2, np.arctan(0.04 * 10.0 * T)], -1)  # a curving path
+    got = brake_along(arc, 10.0, 2.0)  # stops after 5 s, 25 m: the first 4 s cover 24 m
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(np.vstack([[0, 0], got[:, :2]]), axis=0).T))])
+    np.testing.assert_allclose(s[1:], 10.0 * T - T**2, rtol=0, atol=0.05)  # v t - a t^2 / 2 along it
+    np.testing.assert_allclose(got[:, 1], 0.02 * got[:, 0] ** 2, atol=0.15)  # on the path's chords
+    hard = brake_along(arc, 10.0, 8.0)  # stops at 6.25 m, at 1.25 s, and stays
+    np.testing.assert_allclose(hard[2:], np.repeat(hard[2:3], 6, axis=0))
+    slow = brake_along(_straight(2.0 * T), 10.0, 1.0)  # never beyond the path's 8 m end
+    assert slow[:, 0].max() == pytest.approx(8.0)
+    standing = brake_along(np.zeros((8, 3)), 0.0, 1.0)
+    assert np.isfinite(standing).all() and not standing.any()
+    for bad in (dict(trajectory=np.zeros((7, 3))), dict(deceleration=0.0), dict(speed=float("nan"))):
+        kw = {"trajectory": arc, "speed": 10.0, "deceleration": 2.0, **bad}
+        with pytest.raises((ConfigError, trajmem.errors.ShapeError)):
+            brake_along(**kw)
+
+
+def test_where_every_candidate_collides_the_brake_fallback_stops_short_on_the_path():
+    """Every candidate drives at 10 m/s into a car standing 32 m ahead: fallback='brake' keeps
+    the least-risk candidate's path and brakes on it, the mildest deceleration that touches
+    nothing (2 m/s², stopping at 25 m; 1 m/s² would not stop before it); the plan says it braked."""
+    from types import SimpleNamespace
+
+    from trajmem_models.planner import RetrievalPlanner
+    from trajmem_models.safety import BRAKES, brake_along
+
+    stopped = np.array([[32.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.9]])
+    cruise = _straight(10.0 * T)
+    producer = trajmem.ConstantVelocityProducer(trajmem.encoders.CoordinateEncoder())
+    mem = trajmem.TrajectoryMemory.build(
+        np.stack([cruise] * 3).astype(np.float32), producer.encoder, progress=False
+    )
+    ctx = SimpleNamespace(safety=SafetyContext(speed=np.array([10.0]), agents=[stopped]))
+    batch = SimpleNamespace(history=np.zeros((1, 4, 3), np.float32), speed=np.array([10.0], np.float32))
+    gate = SafetyFilter()
+    plan = RetrievalPlanner(producer, mem, k=3, gate=gate, exclude_column=None, fallback="brake").plan(
+        batch, ctx
+    )
+    assert plan.fell_back.tolist() == [True] and plan.braked.tolist() == [True]
+    mild = [
+        a
+        for a in BRAKES
+        if np.isinf(first_contact(brake_along(cruise, 10.0, a)[None], stopped, speed=10.0))[0]
+    ]
+    np.testing.assert_allclose(plan.trajectory[0], brake_along(cruise, 10.0, mild[0]), atol=1e-5)
+    assert mild[0] == 2.0 and not colliding(plan.trajectory, stopped, speed=10.0).any()
+    paper = RetrievalPlanner(producer, mem, k=3, gate=gate, exclude_column=None).plan(batch, ctx)
+    assert not paper.braked.any() and colliding(paper.trajectory, stopped, speed=10.0).all()
+    free = SimpleNamespace(safety=SafetyContext(speed=np.array([10.0]), agents=[np.zeros((0, 7))]))
+    kept = RetrievalPlanner(producer, mem, k=3, gate=gate, exclude_column=None, fallback="brake").plan(
+        batch, free
+    )
+    assert not kept.braked.any() and np.allclose(kept.trajectory[0], cruise)  # nothing to avoid: not braked
+    with pytest.raises(ConfigError, match="fallback='brake' needs a gate"):
+        RetrievalPlanner(producer, mem, k=3, fallback="brake")
+    with pytest.raises(ConfigError, match="index must be a scene"):
+        gate.brake(cruise, ctx, 1)

@@ -98,8 +98,10 @@ def config_for(env: str, seed: int, *, duration_s: float = 20.0) -> SimConfig:
 #: as the nuScenes scenes; version 1 wrote microseconds, which NAVSIM's scorer read as seconds;
 #: 3: ``meta["route_command"]``, the ego's route command per step, the rule of closed loop;
 #: 4: roundabout drivers keep to the ring's curve speed, :func:`keep_to_curve_speed`; a dead
-#: end goes on as far as the traffic goes; exits go on straight, :func:`extend_exits`).
-EXPORT_VERSION = 4
+#: end goes on as far as the traffic goes; exits go on straight, :func:`extend_exits`; 5: every
+#: scene as its seed gives it in a fresh process, :func:`reset_driver_classes` — before, a scene
+#: made after an intersection scene in the same process had that scene's driver parameters).
+EXPORT_VERSION = 5
 #: The lateral acceleration (m/s²) roundabout drivers keep to, below NAVSIM's comfort bound of
 #: 4.89: highway-env's own drivers take its 20 m ring at 15–17 m/s (10–15 m/s², beyond any
 #: car's grip), which no tracker follows (the logged driver failed DAC at 10.6 % of roundabout
@@ -137,7 +139,45 @@ def _gym() -> Any:
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)
 
+    _driver_defaults()
     return gym
+
+
+#: Per highway-env vehicle class, its own upper-case class attributes (the driver models'
+#: parameters) as first seen in this process, before any environment was made.
+_DRIVER_DEFAULTS: dict[type, dict[str, Any]] = {}
+
+
+def _vehicle_classes() -> list[type]:
+    from highway_env.vehicle import behavior, controller, kinematics
+
+    mods = (kinematics, controller, behavior)
+    found = {
+        c for m in mods for c in vars(m).values() if isinstance(c, type) and issubclass(c, kinematics.Vehicle)
+    }
+    return sorted(found, key=lambda c: f"{c.__module__}.{c.__qualname__}")
+
+
+def _driver_defaults() -> dict[type, dict[str, Any]]:
+    if not _DRIVER_DEFAULTS:
+        for cls in _vehicle_classes():
+            _DRIVER_DEFAULTS[cls] = {k: v for k, v in vars(cls).items() if k.isupper()}
+    return _DRIVER_DEFAULTS
+
+
+def reset_driver_classes() -> None:
+    """Put highway-env's driver models back to their own parameters. highway-env's
+    IntersectionEnv writes ``DISTANCE_WANTED``, ``COMFORT_ACC_MAX`` and ``COMFORT_ACC_MIN`` onto
+    the class of its other vehicles (``_make_vehicles``) for the rest of the process, so a scene
+    (of any environment: every driver here is an ``IDMVehicle``) depended on which scenes the
+    process had made before it. :func:`make_environment` calls this first: every scene and
+    episode is what its seed gives in a fresh process."""
+    for cls, own in _driver_defaults().items():
+        for k in [k for k in vars(cls) if k.isupper() and k not in own]:
+            delattr(cls, k)
+        for k, v in own.items():
+            if vars(cls).get(k, object()) is not v:
+                setattr(cls, k, v)
 
 
 def _state(v: Any) -> list[float]:
@@ -260,6 +300,7 @@ def make_environment(cfg: SimConfig, road_seed: int | None = None, render_mode: 
     road ``road_seed`` (:mod:`.roads`) — reset with the scene's seed; and the road's parameters
     (``None`` for the named geometry)."""
     gym = _gym()
+    reset_driver_classes()
     params = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # highway-env's deprecation notices of older env ids
