@@ -537,7 +537,9 @@ CL_FIGURES = ("collisions_per_km", "collided", "offroad_s", "progress_m", "uncom
 def closed_loop_drivers(m: Models, r: Retrieval, k: int) -> dict[str, Any]:
     """The learned drivers of the closed loop: constant-velocity retrieval, the scene-token
     predictor at K = 1, the full planner at ``k`` and (beyond the paper) the full planner whose
-    gate is the safety filter around the learned gate."""
+    gate is the safety filter around the learned gate, with the paper's, the least-risk and the
+    brake fallback (where every candidate collides: the least-risk path, braked until it touches
+    nothing), and constant-velocity retrieval at ``k`` behind the safety filter alone."""
     from trajmem_models.planner import RetrievalPlanner
     from trajmem_models.safety import SafetyFilter
     from trajmem_models.sim.closed_loop import RetrievalDriver, SceneRetrievalDriver
@@ -568,6 +570,17 @@ def closed_loop_drivers(m: Models, r: Retrieval, k: int) -> dict[str, Any]:
         f"{SAFETY_ROW}, least-risk fallback, K={k}": SceneRetrievalDriver(
             full(SafetyFilter(m.gate), "least_risk"), m.vec, safety=True
         ),
+        # where every candidate collides, the least-risk one's path, braked until nothing is touched
+        f"{SAFETY_ROW}, brake fallback, K={k}": SceneRetrievalDriver(
+            full(SafetyFilter(m.gate), "brake"), m.vec, safety=True
+        ),
+        f"constant-velocity retrieval + safety filter, brake fallback, K={k}": SceneRetrievalDriver(
+            RetrievalPlanner(
+                cv, mem, k=k, gate=SafetyFilter(), tau=PAPER_TAU, exclude_column=None, fallback="brake"
+            ),
+            m.vec,
+            safety=True,
+        ),  # fmt: skip
     }
 
 

@@ -179,18 +179,24 @@ def test_rows_on_a_share_of_the_test_scenes_keep_their_own_scenes(monkeypatch):
 
 
 def test_a_seed_without_a_scene_is_skipped_by_name(monkeypatch, tmp_path):
-    """Intersection seed 100352: every vehicle of highway-env's scene crashes, so it has no
-    logged ego; the benchmarks' scene stage skips it by name instead of failing the run."""
+    """A seed whose scene highway-env cannot give (every vehicle crashed: UnusableSceneError)
+    is skipped by the benchmarks' scene stage, by name, instead of failing the run."""
     pytest.importorskip("highway_env")
+    import trajmem_models.sim as sim
     from tests.conftest import REPO
-    from trajmem_models.sim import simulate_scene
     from trajmem_models.sim.highway import UnusableSceneError
 
+    made = sim.generate_scenes
+
+    def generate(env, n, *, seed, **kw):
+        if seed == 9:
+            raise UnusableSceneError(f"{env} seed {seed}: no vehicle drove the whole scene without a crash")
+        return made(env, n, seed=seed, **kw)
+
     monkeypatch.setenv("TRAJMEM_CACHE", str(tmp_path))
+    monkeypatch.setattr(sim, "generate_scenes", generate)
     monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
     from stages.scenes import _gen
 
-    with pytest.raises(UnusableSceneError, match="seed 100352: no vehicle drove"):
-        simulate_scene("intersection", 100352, duration_s=12.0)
-    got = _gen(("intersection", [(100352, None), (100344, None)], 12.0))
-    assert got[0] is None and got[1] is not None and got[1].endswith("scene-intersection-100344.npz")
+    got = _gen(("merge", [(9, None), (1, None)], 2.0))
+    assert got[0] is None and got[1] is not None and got[1].endswith("scene-merge-000001.npz")

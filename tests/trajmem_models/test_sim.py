@@ -50,6 +50,23 @@ def test_the_export_is_deterministic_for_a_seed_and_varies_across_seeds(tmp_path
     assert back.meta == json.loads(json.dumps(a.meta)) and back.name == "merge-000011"
 
 
+def test_a_scene_is_the_same_whatever_the_process_made_before_it():
+    """highway-env's IntersectionEnv writes its driver parameters onto the IDMVehicle class (for
+    an intersection seed whose drivers are IDM) for the rest of the process: a highway scene
+    made after one must still be what its seed gives in a fresh process."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    assert config_for("intersection", 3).driver == "idm"
+    wanted = IDMVehicle.DISTANCE_WANTED
+    before = simulate_scene("highway", 2, duration_s=3.0)
+    simulate_scene("intersection", 3, duration_s=1.0)
+    assert IDMVehicle.DISTANCE_WANTED != wanted  # what highway-env did: the class is changed
+    after = simulate_scene("highway", 2, duration_s=3.0)
+    assert IDMVehicle.DISTANCE_WANTED == wanted
+    np.testing.assert_array_equal(before.ego, after.ego)
+    np.testing.assert_array_equal(before.agents, after.agents)
+
+
 def test_roundabout_drivers_keep_to_the_rings_curve_speed(scenes):
     """highway-env's drivers took its 20 m ring at 15–17 m/s (10–15 m/s² sideways): capped at
     √(4 m/s² · 20 m) on every lane of the roundabout, approaches included; a road without
