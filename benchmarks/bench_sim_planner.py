@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 from _common import RESULTS, print_table, vendor_on_path, write_json  # the script folder is on sys.path
 from stages import sim_planner as sp
-from stages.scenes import Labeller, make_splits, memory_encoder, windows
+from stages.scenes import Labeller, closed_loop_episodes, make_splits, memory_encoder, windows
 
 ROOT = Path(__file__).resolve().parents[2] / "shared"
 KS = sp.KS
@@ -134,19 +134,6 @@ def on_roads(seeds: dict[tuple[str, str], list[int]], envs: list[str]) -> dict[t
         out[(env, "test")] = [(s, train_roads[i % len(train_roads)]) for i, s in enumerate(te)]
         out[(env, "test-new-roads")] = list(zip(te, test_roads))
     return out
-
-
-def closed_loop_episodes(
-    envs: list[str], n: int, roads: bool, test_start: int
-) -> list[tuple[str, int, int | None]]:
-    """``n`` closed-loop episodes per environment: held-out traffic seeds (from ``test_start``),
-    each on a test road of its own with ``roads``, else on the environment's own road."""
-    from trajmem_models.sim import split_seeds
-    from trajmem_models.sim.roads import road_seeds
-
-    seeds = split_seeds(0, n * len(envs), envs, test_start=test_start)
-    test_roads = road_seeds("test", n) if roads else [None] * n
-    return [(env, s, road) for env in envs for s, road in zip(seeds[(env, "test")][:n], test_roads)]
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -115,6 +115,19 @@ def make_splits(
     return split, {sc.name: p for sc, p in zip(scenes.values(), paths)}, skipped
 
 
+def closed_loop_episodes(
+    envs: list[str], n: int, roads: bool, test_start: int
+) -> list[tuple[str, int, int | None]]:
+    """``n`` closed-loop episodes per environment: held-out traffic seeds (from ``test_start``),
+    each on a test road of its own with ``roads``, else on the environment's own road."""
+    from trajmem_models.sim import split_seeds
+    from trajmem_models.sim.roads import road_seeds
+
+    seeds = split_seeds(0, n * len(envs), envs, test_start=test_start)
+    test_roads = road_seeds("test", n) if roads else [None] * n
+    return [(env, s, road) for env in envs for s, road in zip(seeds[(env, "test")][:n], test_roads)]
+
+
 def windows(scene_list: list, stride: int) -> list[tuple[Any, np.ndarray, Any]]:
     """``(scene, times, SceneWindows)`` of every ``stride``-th eligible time of each scene that
     has one."""

@@ -680,3 +680,62 @@ class Timer:
 
     def total(self) -> dict[str, float]:
         return {**self.seconds, "total": time.perf_counter() - self.t0}
+
+
+# -- the chosen planner: saved, and driving ---------------------------------------------------
+def recipe_parts(m: Models, c: Choices, geometry: bool) -> tuple[Any, Any, float]:
+    """``(fused scorer, calibrated gate, τ)`` of the cross-fit recipe (``geometry``: the one
+    whose scorer reads the candidates' geometry) as validation chose them."""
+    from trajmem_models.scorer.fused import CalibratedGate, FusedScorer
+
+    ch = c.geometry if geometry else c
+    scorer, gate = (m.scorer_geo, m.gate_geo) if geometry else (m.scorer_cf, m.gate_cf)
+    w, lam, temp = ch.fusion.setting
+    return FusedScorer(scorer, w, lam, temp), CalibratedGate(gate, ch.platt), float(ch.tau.setting)
+
+
+def save_planner(directory: Path, pred: Any, vec: Any, m: Models, c: Choices) -> Path:
+    """The final intent predictor, its scene encoder and both cross-fit recipes' selections
+    (:func:`trajmem_models.scorer.fused.save_selection`) under ``directory``."""
+    from trajmem_models.scorer.fused import save_selection
+
+    pred.save(directory / "intent")
+    vec.save(directory / "vector-encoder")
+    save_selection(directory / "selection-cross-fit", *recipe_parts(m, c, False))
+    if c.geometry is not None:
+        save_selection(directory / "selection-geometry", *recipe_parts(m, c, True))
+    return directory
+
+
+def drivers(pred: Any, vec: Any, mem: Any, enc: Any, k: int, m: Models, c: Choices) -> dict[str, Any]:
+    """The closed-loop drivers of a selection run: constant-velocity retrieval and the intent
+    predictor at K = 1, the full planner of the recipe with geometry at ``k`` (the fused score,
+    the Platt-scaled gate at the validation τ, the least-risk fallback) and, beyond the paper,
+    that planner behind the safety filter with the brake fallback (every candidate colliding:
+    the least-risk path, braked until it touches nothing)."""
+    from trajmem_models.planner import RetrievalPlanner
+    from trajmem_models.safety import SafetyFilter
+    from trajmem_models.sim.closed_loop import RetrievalDriver, SceneRetrievalDriver
+
+    geo = c.geometry is not None
+    scorer, gate, tau = recipe_parts(m, c, geo)
+    name = GEO if geo else "cross-fit"
+    cv = trajmem.ConstantVelocityProducer(enc)  # the memory's encoder
+    plain = {"exclude_column": None}
+    return {
+        "constant-velocity retrieval, K=1": RetrievalDriver(RetrievalPlanner(cv, mem, k=1, **plain)),
+        "intent, K=1": SceneRetrievalDriver(RetrievalPlanner(pred, mem, k=1, **plain), vec),
+        f"{name}: full planner, K={k}": SceneRetrievalDriver(
+            RetrievalPlanner(
+                pred, mem, k=k, scorer=scorer, gate=gate, tau=tau, fallback="least_risk", **plain
+            ),
+            vec,
+        ),
+        f"{name}: full planner + safety filter, brake fallback, K={k}": SceneRetrievalDriver(
+            RetrievalPlanner(
+                pred, mem, k=k, scorer=scorer, gate=SafetyFilter(gate), tau=tau, fallback="brake", **plain
+            ),
+            vec,
+            safety=True,
+        ),  # fmt: skip
+    }

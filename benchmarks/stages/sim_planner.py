@@ -592,19 +592,26 @@ def closed_loop(m: Models, r: Retrieval, episodes: list[Spec], duration: float, 
                 only: list[str] | None = None) -> tuple[list[dict], dict[str, str]]:  # fmt: skip
     """Every episode ``(env, traffic seed, road seed or None)`` driven by each learned driver
     (:func:`closed_loop_drivers`; with ``only``, those whose name contains one of its strings)
-    replanning every ``periods`` seconds, by IDM/MOBIL at each of those control periods and at
-    its native 0.1 s; one row per environment, driver and period with 95 % intervals over
-    episodes (:func:`trajmem_models.sim.episodes.summarize`), and an image strip of one
-    full-planner episode per environment."""
+    and IDM/MOBIL, as :func:`drive_all`; the image strips of the full planner."""
+    every = closed_loop_drivers(m, r, k)
+    learned = {n: d for n, d in every.items() if not only or any(o in n for o in only)}
+    if not learned:
+        raise ValueError(f"no learned driver's name contains one of {only}: the drivers are {list(every)}")
+    return drive_all(learned, episodes, duration, periods, strips_dir, every[f"full planner, K={k}"])
+
+
+def drive_all(learned: dict[str, Any], episodes: list[Spec], duration: float, periods: tuple[float, ...],
+              strips_dir: Path, strip_driver: Any = None) -> tuple[list[dict], dict[str, str]]:  # fmt: skip
+    """Every episode ``(env, traffic seed, road seed or None)`` driven by each of the
+    ``learned`` drivers replanning every ``periods`` seconds, by IDM/MOBIL at each of those
+    control periods and at its native 0.1 s; one row per environment, driver and period with
+    95 % intervals over episodes (:func:`trajmem_models.sim.episodes.summarize`), and an image
+    strip of one episode of ``strip_driver`` per environment (none without one)."""
     from tqdm.auto import tqdm
 
     from trajmem_models.sim.closed_loop import drive
     from trajmem_models.sim.episodes import summarize
 
-    every = closed_loop_drivers(m, r, k)
-    learned = {n: d for n, d in every.items() if not only or any(o in n for o in only)}
-    if not learned:
-        raise ValueError(f"no learned driver's name contains one of {only}: the drivers are {list(every)}")
     runs: list[tuple[str, Any, dict]] = [("IDM/MOBIL (highway-env), native 0.1 s", "idm", {})]
     for period in periods:
         if abs(period - 0.1) > 1e-9:  # at 0.1 s IDM's own period: the native row
@@ -628,8 +635,8 @@ def closed_loop(m: Models, r: Retrieval, episodes: list[Spec], duration: float, 
                 row[f + "_ci"] = None if iv is None else [iv.lo, iv.hi]
             row["commands_lsr"] = "/".join(str(int(c)) for c in np.sum([e.commands for e in eps], axis=0))
             rows.append(row)
-        if mine:
-            path = strip(env, mine[0][0], every[f"full planner, K={k}"], duration, strips_dir, mine[0][1])
+        if mine and strip_driver is not None:
+            path = strip(env, mine[0][0], strip_driver, duration, strips_dir, mine[0][1])
             if path is not None:
                 strips[env] = str(path)
     bar.close()

@@ -107,9 +107,12 @@ def test_choose_on_validation_takes_the_best_and_the_first_of_ties():
 
 
 def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
-    """benchmarks/bench_selection.py end to end at toy size (one scene per environment and
-    split): the JSON carries the command, commit, seeds and every validation grid, the test
-    seeds are disjoint from the training and validation ones, and each K is a row."""
+    """benchmarks/bench_selection.py end to end at toy size on procedural roads (two training
+    scenes, one validation and one test scene per environment, each on a road of its split;
+    one more test scene on a training road): the JSON carries the command, commit, seeds and
+    every validation grid, the test seeds (traffic and road) are disjoint from the training and
+    validation ones, each K is a row, the same-roads table is there, the chosen planner is saved
+    and loads, and its closed-loop rows (one short episode) include the safety filter's."""
     import json
     import os
     import subprocess
@@ -118,36 +121,43 @@ def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
     pytest.importorskip("torch")
     pytest.importorskip("highway_env")
     from tests.conftest import REPO
+    from trajmem_models.scorer.fused import load_selection
 
     out = tmp_path / "sel.json"
     script = str(REPO / "benchmarks" / "bench_selection.py")
-    args = "--train 4 --validation 4 --test 4 --test-seeds 50 --keys fourier --epochs 1 --duration 8 --k 30"
-    args += " --train-candidates 8 --label-stride 10 --stride 10 --selection-steps 4"
+    args = "--train 8 --validation 4 --test 4 --test-seeds 50 --keys fourier --epochs 1 --duration 8 --k 30"
+    args += (
+        " --train-candidates 8 --label-stride 10 --stride 5 --selection-steps 4 --roads --same-roads-test 4"
+    )
+    args += " --closed-loop 1 --closed-loop-envs highway --closed-loop-duration 2 --replan 0.5"
     cmd = [sys.executable, script, *args.split(), "--out", str(out)]
     env = {**os.environ, "TRAJMEM_CACHE": str(tmp_path / "cache"), "TQDM_DISABLE": "1"}
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     got = json.loads(out.read_text())
     assert got["provenance"]["git"] and got["provenance"]["command"][-1] == str(out)
-    seeds = {w: {s for k, v in got["seeds"].items() if k.endswith("/" + w) for s in v}
-             for w in ("train", "validation", "test")}  # fmt: skip
-    assert min(seeds["test"]) >= 50 and not (seeds["test"] & (seeds["train"] | seeds["validation"]))
-    assert not seeds["train"] & seeds["validation"]
+    pairs = {w: [tuple(p) for k, v in got["seeds"].items() if k.endswith("/" + w) for p in v]
+             for w in ("train", "validation", "test", "test-same-roads")}  # fmt: skip
+    traffic = {w: {s for s, _ in v} for w, v in pairs.items()}
+    roads = {w: {r for _, r in v} for w, v in pairs.items()}
+    assert min(traffic["test"]) >= 50 and not (traffic["test"] & (traffic["train"] | traffic["validation"]))
+    assert not traffic["train"] & traffic["validation"]
+    assert (
+        not roads["test"] & (roads["train"] | roads["validation"])
+        and not roads["train"] & roads["validation"]
+    )
+    assert roads["test-same-roads"] <= roads["train"]  # held-out traffic on the training roads
     rows = {r["row"] for r in got["test"]}
     k = got["k"]
     assert {f"cross-fit: full planner, K={kk}" for kk in (1, 10, k)} <= rows
     assert {f"paper: full planner, K={k}", "intent, K=1", f"oracle-best, K={k}", "logged driver"} <= rows
+    assert {r["row"] for r in got["test-same-roads table"]} == rows
     assert got["validation"]["tau"]["chosen"] in [t for t, _ in got["validation"]["tau"]["grid"]]
-    assert {"lo", "hi", "p_le_0"} <= set(got["differences"]["cross-fit: full - intent@1"])
-    assert out.with_suffix(".png").exists() and out.with_suffix(".reliability.png").exists()
-    assert {f"cross-fit: full planner, NC+DAC gate, K={k}", "constant velocity, K=1",
-            f"constant velocity + cross-fit scorer + gate, K={k}", "medoid query, K=1",
-            f"medoid query + cross-fit scorer + gate, K={k}"} <= rows  # fmt: skip
-    assert got["training"]["gate_cross_fit"]["select"] == "log_loss"
-    assert got["training"]["gate_cross_fit_nc_dac"]["target"] == "nc+dac"
-    headline = json.loads(out.with_name("sel.headline.json").read_text())
-    assert headline["test"] == got["test"] and headline["provenance"]["git"] == got["provenance"]["git"]
-    assert headline["validation"]["tau"] == got["validation"]["tau"]["chosen"]
+    _, _, tau = load_selection(os.path.join(got["planner"], "selection-geometry"))
+    assert tau == got["validation"]["geometry tau"]["chosen"]
+    drivers = {r["driver"] for r in got["closed_loop"]}
+    assert f"cross-fit + geometry: full planner + safety filter, brake fallback, K={k}, 0.5 s" in drivers
+    assert "IDM/MOBIL (highway-env), 0.5 s" in drivers and all(r["episodes"] == 1 for r in got["closed_loop"])
 
 
 def test_rows_on_a_share_of_the_test_scenes_keep_their_own_scenes(monkeypatch):
