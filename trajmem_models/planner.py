@@ -108,8 +108,9 @@ class RetrievalPlanner:
         braked = np.zeros(len(trajectory), bool)
         if brake and sel.fell_back.any():
             trajectory = np.array(trajectory, copy=True)
+            safety: Any = self.gate  # a gate that brakes, checked in __init__
             for b in np.flatnonzero(sel.fell_back):
-                trajectory[b] = self.gate.brake(trajectory[b], context, int(b))
+                trajectory[b] = safety.brake(trajectory[b], context, int(b))
                 braked[b] = True
         return Plan(
             braked=braked,

@@ -33,8 +33,14 @@ passing candidates of a set. What fails: DAC < 1 (the paper's) or, with ``target
 NC < 1 or DAC < 1 (:func:`.losses.failures`). ``train_gate(pos_weight=1, select="log_loss")``
 trains a gate whose probabilities are unbiased, kept at its best validation log-loss, for a
 threshold chosen afterwards (after calibration, :class:`trajmem_models.calibration.PlattScaling`).
+
+The decision of the cross-fit recipe as a planner's scorer and gate (:mod:`.fused`):
+:class:`~.fused.FusedScorer` (GTRS's fused score over a scorer's metric probabilities and the
+retrieval cosines), :class:`~.fused.CalibratedGate` (a Platt-scaled gate), saved and loaded
+with the threshold as one directory (:func:`~.fused.save_selection`, :func:`~.fused.load_selection`).
 """
 
+from .fused import CalibratedGate, FusedScorer, load_selection, save_selection
 from .geometry import GEOMETRY_FEATURES, GeometryContext, SceneGeometry, candidate_geometry
 from .losses import failures, gate_loss, imitation_distances, ranking_loss, scorer_loss
 from .models import (
@@ -52,6 +58,10 @@ from .models import (
 from .training import SelectionData, SelectionTrainConfig, selected_pdms, train_gate, train_scorer, two_phase
 
 __all__ = [
+    "CalibratedGate",
+    "FusedScorer",
+    "load_selection",
+    "save_selection",
     "GEOMETRY_FEATURES",
     "HEADS",
     "SCORER_LAYOUTS",
