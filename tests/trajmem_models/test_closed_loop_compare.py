@@ -97,3 +97,39 @@ def test_training_windows_take_the_route_command_closed_loop_drives_with():
     scene.meta.pop("route_command")  # a log without a route (nuScenes): the rule on the logged future
     w = SceneWindows(scene, times)
     np.testing.assert_array_equal(w.command, [command_of(f) for f in w.future])
+
+
+def test_the_safety_benchmark_drives_both_fallbacks_against_idm(tmp_path):
+    """benchmarks/bench_safety_closed_loop.py at toy size (a memory of one training scene on a
+    training road, one short episode on a test road): a row per driver, both fallbacks and
+    IDM/MOBIL among them, and the JSON with the episodes it drove."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("highway_env")
+    pytest.importorskip("shapely")
+    from tests.conftest import REPO
+
+    out = tmp_path / "safety.json"
+    args = "--envs highway --episodes 1 --train 1 --k 20 --duration 2 --roads"
+    cmd = [
+        sys.executable,
+        str(REPO / "benchmarks" / "bench_safety_closed_loop.py"),
+        *args.split(),
+        "--out",
+        str(out),
+    ]
+    env = {**os.environ, "TRAJMEM_CACHE": str(tmp_path / "cache"), "TQDM_DISABLE": "1"}
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    got = json.loads(out.read_text())
+    drivers = [r["driver"] for r in got["rows"]]
+    assert drivers[0].startswith("IDM/MOBIL") and len(drivers) == 4
+    assert {
+        f"constant-velocity retrieval + safety filter, {f} fallback, K=20, 0.1 s"
+        for f in ("least-risk", "brake")
+    } <= set(drivers)
+    ((env_, seed, road),) = got["episodes"]
+    assert env_ == "highway" and road is not None and all(r["episodes"] == 1 for r in got["rows"])
