@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from _common import RESULTS, print_table, write_json  # the script folder is on sys.path
 from stages.scenes import closed_loop_episodes, make_splits, windows
-from stages.sim_planner import drive_all, plot_collisions, with_intervals
+from stages.sim_planner import cv_behind_safety, drive_all, plot_collisions, with_intervals
 
 import trajmem
 
@@ -55,8 +55,7 @@ def drivers(mem: Any, enc: Any, k: int) -> dict[str, Any]:
     """Constant-velocity retrieval at K = 1, and its top ``k`` behind the safety filter with
     the least-risk and the brake fallback."""
     from trajmem_models.planner import RetrievalPlanner
-    from trajmem_models.safety import SafetyFilter
-    from trajmem_models.sim.closed_loop import RetrievalDriver, SceneRetrievalDriver
+    from trajmem_models.sim.closed_loop import RetrievalDriver
     from trajmem_models.vector_scene import VectorSceneEncoder
 
     cv = trajmem.ConstantVelocityProducer(enc)
@@ -65,11 +64,8 @@ def drivers(mem: Any, enc: Any, k: int) -> dict[str, Any]:
         "constant-velocity retrieval, K=1": RetrievalDriver(RetrievalPlanner(cv, mem, k=1))
     }
     for fallback in ("least_risk", "brake"):
-        planner = RetrievalPlanner(
-            cv, mem, k=k, gate=SafetyFilter(), tau=0.2, fallback=fallback, exclude_column=None
-        )
         name = f"constant-velocity retrieval + safety filter, {fallback.replace('_', '-')} fallback, K={k}"
-        out[name] = SceneRetrievalDriver(planner, vec, safety=True)
+        out[name] = cv_behind_safety(cv, mem, k, fallback, vec)
     return out
 
 

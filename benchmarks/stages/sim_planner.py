@@ -574,14 +574,24 @@ def closed_loop_drivers(m: Models, r: Retrieval, k: int) -> dict[str, Any]:
         f"{SAFETY_ROW}, brake fallback, K={k}": SceneRetrievalDriver(
             full(SafetyFilter(m.gate), "brake"), m.vec, safety=True
         ),
-        f"constant-velocity retrieval + safety filter, brake fallback, K={k}": SceneRetrievalDriver(
-            RetrievalPlanner(
-                cv, mem, k=k, gate=SafetyFilter(), tau=PAPER_TAU, exclude_column=None, fallback="brake"
-            ),
-            m.vec,
-            safety=True,
-        ),  # fmt: skip
+        f"constant-velocity retrieval + safety filter, brake fallback, K={k}": cv_behind_safety(
+            cv, mem, k, "brake", m.vec
+        ),
     }
+
+
+def cv_behind_safety(cv: Any, mem: Any, k: int, fallback: str, vec: Any) -> Any:
+    """Constant-velocity retrieval's top ``k`` behind the safety filter alone (τ = 0.2) with
+    ``fallback`` where it rejects every candidate, as a scene driver (``vec``: its scene
+    encoder; nothing reads the tokens)."""
+    from trajmem_models.planner import RetrievalPlanner
+    from trajmem_models.safety import SafetyFilter
+    from trajmem_models.sim.closed_loop import SceneRetrievalDriver
+
+    planner = RetrievalPlanner(
+        cv, mem, k=k, gate=SafetyFilter(), tau=PAPER_TAU, fallback=fallback, exclude_column=None
+    )
+    return SceneRetrievalDriver(planner, vec, safety=True)
 
 
 Spec = tuple[str, int, "int | None"]  # an episode: environment, traffic seed, road seed
