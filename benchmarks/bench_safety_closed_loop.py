@@ -56,16 +56,14 @@ def drivers(mem: Any, enc: Any, k: int) -> dict[str, Any]:
     the least-risk and the brake fallback."""
     from trajmem_models.planner import RetrievalPlanner
     from trajmem_models.sim.closed_loop import RetrievalDriver
-    from trajmem_models.vector_scene import VectorSceneEncoder
 
     cv = trajmem.ConstantVelocityProducer(enc)
-    vec = VectorSceneEncoder()  # the driver's scene tokens; nothing here reads them
     out: dict[str, Any] = {
         "constant-velocity retrieval, K=1": RetrievalDriver(RetrievalPlanner(cv, mem, k=1))
     }
     for fallback in ("least_risk", "brake"):
         name = f"constant-velocity retrieval + safety filter, {fallback.replace('_', '-')} fallback, K={k}"
-        out[name] = cv_behind_safety(cv, mem, k, fallback, vec)
+        out[name] = cv_behind_safety(cv, mem, k, fallback)
     return out
 
 

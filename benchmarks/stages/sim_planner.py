@@ -575,15 +575,15 @@ def closed_loop_drivers(m: Models, r: Retrieval, k: int) -> dict[str, Any]:
             full(SafetyFilter(m.gate), "brake"), m.vec, safety=True
         ),
         f"constant-velocity retrieval + safety filter, brake fallback, K={k}": cv_behind_safety(
-            cv, mem, k, "brake", m.vec
+            cv, mem, k, "brake"
         ),
     }
 
 
-def cv_behind_safety(cv: Any, mem: Any, k: int, fallback: str, vec: Any) -> Any:
+def cv_behind_safety(cv: Any, mem: Any, k: int, fallback: str) -> Any:
     """Constant-velocity retrieval's top ``k`` behind the safety filter alone (τ = 0.2) with
-    ``fallback`` where it rejects every candidate, as a scene driver (``vec``: its scene
-    encoder; nothing reads the tokens)."""
+    ``fallback`` where it rejects every candidate, as a scene driver that reads no scene
+    tokens (needs no torch)."""
     from trajmem_models.planner import RetrievalPlanner
     from trajmem_models.safety import SafetyFilter
     from trajmem_models.sim.closed_loop import SceneRetrievalDriver
@@ -591,7 +591,7 @@ def cv_behind_safety(cv: Any, mem: Any, k: int, fallback: str, vec: Any) -> Any:
     planner = RetrievalPlanner(
         cv, mem, k=k, gate=SafetyFilter(), tau=PAPER_TAU, fallback=fallback, exclude_column=None
     )
-    return SceneRetrievalDriver(planner, vec, safety=True)
+    return SceneRetrievalDriver(planner, None, safety=True)
 
 
 Spec = tuple[str, int, "int | None"]  # an episode: environment, traffic seed, road seed

@@ -83,6 +83,23 @@ def test_a_safety_driver_needs_a_safety_filter_gate():
     assert SceneRetrievalDriver(SimpleNamespace(gate=SafetyFilter()), object(), safety=True).safety
 
 
+def test_a_driver_without_scene_tokens_refuses_a_planner_that_reads_them():
+    """scene_encoder=None is for a planner that reads no scene tokens; a scorer or a learned
+    gate behind the safety filter would read tokens that are not there."""
+    from types import SimpleNamespace
+
+    from trajmem_models.safety import SafetyFilter
+    from trajmem_models.sim.closed_loop import SceneRetrievalDriver
+
+    with pytest.raises(ConfigError, match="scorer"):
+        SceneRetrievalDriver(SimpleNamespace(gate=SafetyFilter(), scorer=object()), None, safety=True)
+    with pytest.raises(ConfigError, match="learned gate"):
+        SceneRetrievalDriver(SimpleNamespace(gate=SafetyFilter(object()), scorer=None), None, safety=True)
+    with pytest.raises(ConfigError, match="learned gate"):
+        SceneRetrievalDriver(SimpleNamespace(gate=object(), scorer=None), None)
+    assert SceneRetrievalDriver(SimpleNamespace(gate=SafetyFilter(), scorer=None), None, safety=True).safety
+
+
 def test_training_windows_take_the_route_command_closed_loop_drives_with():
     pytest.importorskip("highway_env", reason="simulated scenes need highway-env (the models extra)")
     from trajmem_models.labels.job import SceneWindows, command_of

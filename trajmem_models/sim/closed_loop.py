@@ -401,7 +401,10 @@ class SceneRetrievalDriver:
     :class:`RetrievalDriver` (default: the route's). ``safety=True`` hands the planner's gate
     the live agents as well (``SelectionContext.safety``): the planner's gate is then a
     :class:`~trajmem_models.safety.SafetyFilter` (around the learned gate), which rejects every
-    candidate whose tracked rollout meets a constant-velocity forecast of them."""
+    candidate whose tracked rollout meets a constant-velocity forecast of them.
+    ``scene_encoder=None``: a planner that reads no scene tokens (a producer that ignores them,
+    no scorer, no learned gate — constant-velocity retrieval behind the safety filter); each
+    plan then hands the planner the safety context alone and needs no torch."""
 
     uses_scene = True
     uses_command = True
@@ -411,14 +414,37 @@ class SceneRetrievalDriver:
     ) -> None:
         self.planner, self.scene_encoder, self.command = planner, scene_encoder, _check_command(command)
         self.safety = bool(safety)
-        if self.safety and type(getattr(planner, "gate", None)).__name__ != "SafetyFilter":
+        gate = getattr(planner, "gate", None)
+        if self.safety and type(gate).__name__ != "SafetyFilter":
             raise ConfigError(
                 "safety=True needs a planner whose gate is a SafetyFilter (trajmem_models.safety)"
             )
+        if scene_encoder is None:
+            learned_gate = getattr(gate, "gate", None) if self.safety else gate
+            readers = [
+                n
+                for n, v in (("scorer", getattr(planner, "scorer", None)), ("learned gate", learned_gate))
+                if v is not None
+            ]
+            if readers:
+                raise ConfigError(
+                    f"scene_encoder=None leaves no scene tokens, but the planner's {' and '.join(readers)} "
+                    "read them: pass the vector scene encoder the models were trained with"
+                )
 
     def plan(self, history: np.ndarray, speed: float, scene: Any, t: int, command: int = 1) -> np.ndarray:
         from types import SimpleNamespace
 
+        cmd = command if self.command is None else self.command
+        if self.scene_encoder is None:
+            batch = SimpleNamespace(
+                history=history[None].astype(np.float32),
+                speed=np.array([speed], np.float32),
+                command=np.array([cmd]),
+                scene=None,
+                history_keep=None,
+            )
+            return self.planner.plan(batch, self._safety(speed, scene, t)).trajectory[0]
         import torch
 
         from ..scorer import SelectionContext
@@ -427,7 +453,6 @@ class SceneRetrievalDriver:
         agents, lanes = featurize(scene, int(t), self.scene_encoder.cfg)
         with torch.no_grad():
             tok = self.scene_encoder(torch.as_tensor(agents[None]), torch.as_tensor(lanes[None]))
-        cmd = command if self.command is None else self.command
         batch = SimpleNamespace(
             history=history[None].astype(np.float32),
             speed=np.array([speed], np.float32),
@@ -435,11 +460,7 @@ class SceneRetrievalDriver:
             scene=tok.numpy(),
             history_keep=None,
         )
-        safety = None
-        if self.safety:
-            from ..safety import SafetyContext, scene_agents
-
-            safety = SafetyContext(speed=np.array([speed]), agents=[scene_agents(scene, int(t))])
+        safety = self._safety(speed, scene, t)
         from ..scorer.geometry import GeometryContext
 
         ctx = SelectionContext(
@@ -450,3 +471,11 @@ class SceneRetrievalDriver:
             geometry=GeometryContext.of(scene, [int(t)]),  # read by a scorer with geometry=True
         )
         return self.planner.plan(batch, ctx).trajectory[0]
+
+    def _safety(self, speed: float, scene: Any, t: int) -> Any:
+        """The live agents as the safety filter's context, or None without ``safety``."""
+        if not self.safety:
+            return None
+        from ..safety import SafetyContext, scene_agents
+
+        return SafetyContext(speed=np.array([speed]), agents=[scene_agents(scene, int(t))])
