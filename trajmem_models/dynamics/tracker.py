@@ -96,7 +96,10 @@ def _profiles(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     band[:, :-1] = -np.eye(m - 2)
     r = np.block([np.zeros((m - 2, 1)), band])
     at = a.transpose(0, 2, 1)
-    x = np.einsum("bij,bj->bi", np.linalg.pinv(at @ a + JERK_PENALTY * (r.T @ r)) @ at, y)
+    # NAVSIM takes pinv(M) @ Aᵀ y; M is symmetric positive definite here (A has full column
+    # rank, the penalties add a positive semi-definite and, below, a positive diagonal), so
+    # pinv(M) = M⁻¹ and a solve gives the same to rounding at a fraction of a batched SVD's cost
+    x = _solve(at @ a + JERK_PENALTY * (r.T @ r), np.einsum("bij,bj->bi", at, y))
     velocity = x[:, :1] + np.pad(np.cumsum(x[:, 1:] * DT, axis=-1), [(0, 0), (1, 0)])
     a2 = np.repeat(np.tri(m)[None], n, axis=0)
     a2[:, :, 0] = velocity * DT
@@ -104,34 +107,39 @@ def _profiles(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q = CURVATURE_RATE_PENALTY * np.eye(m)
     q[0, 0] = INITIAL_CURVATURE_PENALTY
     a2t = a2.transpose(0, 2, 1)
-    k = np.einsum("bij,bj->bi", np.linalg.pinv(a2t @ a2 + q) @ a2t, dh)
+    k = _solve(a2t @ a2 + q, np.einsum("bij,bj->bi", a2t, dh))
     curvature = k[:, :1] + np.pad(np.cumsum(k[:, 1:] * DT, axis=-1), [(0, 0), (1, 0)])
     return velocity, curvature
 
 
+def _solve(m: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``M⁻¹ b`` for symmetric positive definite ``m (N, n, n)``, ``b (N, n)``: ``(N, n)``."""
+    return np.linalg.solve(m, b[..., None])[..., 0]
+
+
 def _lateral_command(state0: np.ndarray, velocity: np.ndarray, curvature: np.ndarray) -> np.ndarray:
-    """Steering-rate command of the lateral LQR: ``state0 (B, 3)``, profiles ``(B, HORIZON)``."""
-    b = len(state0)
-    eye = np.eye(3)
-    step = np.tile(eye, (HORIZON, b, 1, 1))
-    step[:, :, 0, 1] = velocity.T * DT
-    step[:, :, 1, 2] = velocity.T * DT / PACIFICA.wheel_base
-    affine = np.zeros((HORIZON, b, 3))
-    affine[:, :, 1] = -velocity.T * curvature.T * DT
-    a = np.tile(eye, (b, 1, 1))
-    bm = np.zeros((b, 3, 1))
-    g = np.zeros((b, 3))
-    inp = np.zeros((3, 1))
-    inp[2] = DT
-    for s, c in zip(step, affine):
-        a = s @ a
-        bm = s @ bm + inp
-        g = np.einsum("bij,bj->bi", s, g) + c
-    err = np.einsum("bij,bj->bi", a, state0) + g
-    err[:, 1:] = _wrap(err[:, 1:])
-    btq = bm.transpose(0, 2, 1) @ Q_LAT
-    inv = -1.0 / (np.einsum("bij,bji->bi", btq, bm) + R_LAT)
-    return (inv * np.einsum("bij,bj->bi", btq, err))[:, 0]
+    """Steering-rate command of the lateral LQR: ``state0 (B, 3)``, profiles ``(B, HORIZON)``.
+
+    Each step's transition is ``[[1, v·dt, 0], [0, 1, v·dt/L], [0, 0, 1]]`` with the affine
+    term ``−v·κ·dt`` on the heading error, so the horizon's error ``A·x0 + g`` and input
+    response ``B`` are propagated as vectors — the products NAVSIM forms as 3×3 matrices, with
+    the same sums in the same order."""
+    err = np.asarray(state0, np.float64).T.copy()  # (3, B): lateral, heading, steering
+    resp = np.zeros_like(err)  # the response to a unit steering rate held over the horizon
+    for v, kappa in zip(velocity.T, curvature.T):
+        s, u = v * DT, v * DT / PACIFICA.wheel_base
+        for x, c in ((err, -v * kappa * DT), (resp, None)):
+            x[0] = x[0] + s * x[1]
+            x[1] = x[1] + u * x[2]
+            if c is None:
+                x[2] = x[2] + DT
+            else:
+                x[1] = x[1] + c
+    err[1:] = _wrap(err[1:])
+    q = np.diag(Q_LAT)
+    btq = resp * q[:, None]  # Bᵀ Q (Q_LAT is diagonal)
+    inv = -1.0 / ((btq * resp).sum(0) + R_LAT)
+    return inv * (btq * err).sum(0)
 
 
 def simulate(ref: np.ndarray, initial: np.ndarray) -> np.ndarray:
