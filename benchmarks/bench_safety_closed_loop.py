@@ -5,6 +5,9 @@ candidate or braking along its path, against IDM/MOBIL at the same period.
     python benchmarks/bench_safety_closed_loop.py --envs highway --episodes 10   # ~20 min, 2 cores
     python benchmarks/bench_safety_closed_loop.py --roads --episodes 50          # new roads
 
+Two processes share 2 cores: drive half the environments each from one memory of all four,
+``--envs highway merge --memory-envs highway intersection merge roundabout`` and the rest.
+
 The memory: every future of ``--train`` training scenes per environment (Fourier keys, no
 training; on training roads with ``--roads``). Drivers: constant-velocity retrieval at K = 1;
 the same query's top ``--k`` behind :class:`trajmem_models.safety.SafetyFilter` (every
@@ -36,7 +39,10 @@ SHOWN = ("collisions_per_km", "collided", "offroad_s", "completion", "route_comp
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--envs", nargs="+", default=None, help="default: every environment")
+    ap.add_argument("--envs", nargs="+", default=None, help="the environments driven (default: every one)")
+    ap.add_argument(
+        "--memory-envs", nargs="+", default=None, help="the environments the memory holds (default: --envs)"
+    )
     ap.add_argument("--episodes", type=int, default=10, help="episodes per environment")
     ap.add_argument("--train", type=int, default=200, help="training scenes per environment (the memory)")
     ap.add_argument("--k", type=int, default=300)
@@ -73,7 +79,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     a = parse(argv)
     envs = a.envs or sorted(ENVS)
-    seeds: dict = split_seeds(a.train * len(envs), 0, envs)
+    mem_envs = sorted(a.memory_envs or envs)
+    seeds: dict = split_seeds(a.train * len(mem_envs), 0, mem_envs)
     if a.roads:
         seeds = {
             key: list(zip(v, road_seeds("train", len(v)))) for key, v in seeds.items() if key[1] == "train"
