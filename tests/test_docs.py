@@ -132,3 +132,29 @@ def test_the_selection_tables_of_benchmarks_readme_are_the_committed_headline():
     for name, d in diffs.items():
         if name in cells:
             assert float(cells[name][0]) == pytest.approx(d["mean"], abs=0.051), name
+
+
+def test_the_safety_closed_loop_table_of_benchmarks_readme_is_the_committed_headline():
+    """The closed-loop table of the safety filter's fallbacks in benchmarks/README.md shows the
+    rows of ``benchmarks/results/bench_safety_closed_loop.headline.json`` (collisions per km and
+    the share of episodes with a collision, with their intervals, to the digits shown) and names
+    the commit that produced them."""
+    import json
+
+    path = REPO / "benchmarks" / "results" / "bench_safety_closed_loop.headline.json"
+    head = json.loads(path.read_text())
+    text = (REPO / "benchmarks" / "README.md").read_text()
+    section = text.split("### The brake fallback in closed loop", 1)[1].split("\n### ", 1)[0]
+    assert head["provenance"]["git"][:7] in section
+    rows = {(r["env"], r["driver"]): r for r in head["rows"]}
+    shown = 0
+    for line in section.splitlines():
+        parts = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(parts) < 4 or (parts[0], parts[1]) not in rows:
+            continue
+        r, shown = rows[(parts[0], parts[1])], shown + 1
+        for cell, key in zip(parts[2:4], ("collisions_per_km", "collided")):
+            mean, lo, hi = (float(x) for x in re.findall(r"[-\d.]+", cell))
+            assert mean == pytest.approx(r[key], abs=0.0051), (parts[:2], key)
+            assert [lo, hi] == pytest.approx(r[key + "_ci"], abs=0.0051), (parts[:2], key)
+    assert shown >= 16, f"the README shows {shown} of the committed rows"
