@@ -122,19 +122,17 @@ def _lateral_command(state0: np.ndarray, velocity: np.ndarray, curvature: np.nda
 
     Each step's transition is ``[[1, v·dt, 0], [0, 1, v·dt/L], [0, 0, 1]]`` with the affine
     term ``−v·κ·dt`` on the heading error, so the horizon's error ``A·x0 + g`` and input
-    response ``B`` are propagated as vectors — the products NAVSIM forms as 3×3 matrices, with
-    the same sums in the same order."""
+    response ``B`` are propagated as vectors — equal to rounding to the products NAVSIM forms
+    as 3×3 matrices."""
     err = np.asarray(state0, np.float64).T.copy()  # (3, B): lateral, heading, steering
     resp = np.zeros_like(err)  # the response to a unit steering rate held over the horizon
     for v, kappa in zip(velocity.T, curvature.T):
         s, u = v * DT, v * DT / PACIFICA.wheel_base
-        for x, c in ((err, -v * kappa * DT), (resp, None)):
-            x[0] = x[0] + s * x[1]
-            x[1] = x[1] + u * x[2]
-            if c is None:
-                x[2] = x[2] + DT
-            else:
-                x[1] = x[1] + c
+        err[0] = err[0] + s * err[1]  # each row from the previous step's rows above it
+        err[1] = err[1] + u * err[2] - v * kappa * DT
+        resp[0] = resp[0] + s * resp[1]
+        resp[1] = resp[1] + u * resp[2]
+        resp[2] = resp[2] + DT
     err[1:] = _wrap(err[1:])
     q = np.diag(Q_LAT)
     btq = resp * q[:, None]  # Bᵀ Q (Q_LAT is diagonal)

@@ -436,15 +436,16 @@ class SceneRetrievalDriver:
         from types import SimpleNamespace
 
         cmd = command if self.command is None else self.command
+        batch = SimpleNamespace(
+            history=history[None].astype(np.float32),
+            speed=np.array([speed], np.float32),
+            command=np.array([cmd]),
+            scene=None,
+            history_keep=None,
+        )
+        safety = self._safety(speed, scene, t)
         if self.scene_encoder is None:
-            batch = SimpleNamespace(
-                history=history[None].astype(np.float32),
-                speed=np.array([speed], np.float32),
-                command=np.array([cmd]),
-                scene=None,
-                history_keep=None,
-            )
-            return self.planner.plan(batch, self._safety(speed, scene, t)).trajectory[0]
+            return self.planner.plan(batch, safety).trajectory[0]
         import torch
 
         from ..scorer import SelectionContext
@@ -453,14 +454,7 @@ class SceneRetrievalDriver:
         agents, lanes = featurize(scene, int(t), self.scene_encoder.cfg)
         with torch.no_grad():
             tok = self.scene_encoder(torch.as_tensor(agents[None]), torch.as_tensor(lanes[None]))
-        batch = SimpleNamespace(
-            history=history[None].astype(np.float32),
-            speed=np.array([speed], np.float32),
-            command=np.array([cmd]),
-            scene=tok.numpy(),
-            history_keep=None,
-        )
-        safety = self._safety(speed, scene, t)
+        batch.scene = tok.numpy()
         from ..scorer.geometry import GeometryContext
 
         ctx = SelectionContext(
