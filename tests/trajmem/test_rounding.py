@@ -103,7 +103,7 @@ def test_kernel_sums_within_the_float64_bound_of_the_exact_product(each):
         keys = rng.standard_normal((50, d)).astype(np.float32)
         q = rng.standard_normal((6, d)).astype(np.float32).astype(np.float64)
         if each:
-            rows = rng.integers(0, 50, (6, 9))
+            rows = rng.integers(0, 50, (6, 9 if d % 2 else 17))  # one and two blocks of eight
             got = kernels.gather_dot64_each(keys, rows, q)
             pairs = [(got[j, i], r, j) for j in range(6) for i, r in enumerate(rows[j])]
         else:

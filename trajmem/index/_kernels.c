@@ -113,6 +113,43 @@ __attribute__((target("avx2,fma"))) static void dot64_avx2(const float *keys, in
     }
 }
 
+/* The AVX-512 form of dot64_avx2_one below: one query against its own rows, eight rows at a
+ * time (eight gathers in flight), the rest one by one. */
+__attribute__((target("avx512f"))) static void dot64_avx512_one(const float *keys, int64_t d,
+                                                                  const int64_t *rows, int64_t n,
+                                                                  const double *q, double *out)
+{
+    int64_t i = 0;
+    for (; i + 8 <= n; i += 8) {
+        const float *k[8];
+        __m512d a[8];
+        for (int r = 0; r < 8; r++) {
+            k[r] = keys + rows[i + r] * d;
+            a[r] = _mm512_setzero_pd();
+        }
+        if (i + 16 <= n) { /* the next eight rows' first lines */
+            for (int r = 0; r < 8; r++) {
+                const char *next = (const char *)(keys + rows[i + 8 + r] * d);
+                _mm_prefetch(next, _MM_HINT_T0);
+                _mm_prefetch(next + 64, _MM_HINT_T0);
+            }
+        }
+        int64_t t = 0;
+        for (; t + 8 <= d; t += 8) {
+            __m512d qq = _mm512_loadu_pd(q + t);
+            for (int r = 0; r < 8; r++)
+                a[r] = _mm512_fmadd_pd(_mm512_cvtps_pd(_mm256_loadu_ps(k[r] + t)), qq, a[r]);
+        }
+        for (int r = 0; r < 8; r++) {
+            double s = _mm512_reduce_add_pd(a[r]);
+            for (int64_t u = t; u < d; u++) s += (double)k[r][u] * q[u];
+            out[i + r] = s;
+        }
+    }
+    if (i < n)
+        dot64_avx512(keys, d, rows + i, n - i, q, 1, out + i);
+}
+
 /* One query against its own rows, eight rows at a time: eight independent gathers in flight
  * keep more of the memory's bandwidth busy than one row and a prefetch of the next (6.0 against
  * 8.3 ms for 64 queries x 300 rows of 1,024 dims from 800 MB, AVX2 EPYC); the rest one by one,
@@ -189,7 +226,7 @@ int trajmem_gather_dot64_each(const float *keys, int64_t d, const int64_t *rows,
     for (int64_t j = 0; j < nq; j++) {
 #ifdef TRAJMEM_X86
         if (__builtin_cpu_supports("avx512f")) {
-            dot64_avx512(keys, d, rows + j * m, m, q + j * d, 1, out + j * m);
+            dot64_avx512_one(keys, d, rows + j * m, m, q + j * d, out + j * m);
             path = 2;
             continue;
         }
