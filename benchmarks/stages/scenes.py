@@ -137,12 +137,13 @@ def windows(scene_list: list, stride: int) -> list[tuple[Any, np.ndarray, Any]]:
 
 
 # -- the memory's encoder ---------------------------------------------------------------------
-def memory_encoder(a: Any, tr_w: list, directory: Path) -> tuple[Any, dict]:
+def memory_encoder(a: Any, tr_w: list, directory: Path, *, reuse_only: bool = False) -> tuple[Any, dict]:
     """The memory's trajectory encoder: Fourier keys (``a.keys == "fourier"``), or a small
     Stage-1 encoder trained on the training scenes' futures (a twentieth of the scenes
     validates; dropout 0, lr 2e-3, batch 256, float32: the recipe of benchmarks/README's best
     small encoder; ``a.stage1_epochs`` epochs), reused from ``directory`` when it was trained
-    with the same recipe on the same scenes. Returns ``(encoder, training info)``."""
+    with the same recipe on the same scenes (``reuse_only``: never trains, a clear error where
+    ``directory`` holds no such encoder). Returns ``(encoder, training info)``."""
     from trajmem.encoders import TrainConfig, TrajectoryEncoder, TrajectoryEncoderConfig, train_autoencoder
     from trajmem_models.sim.highway import EXPORT_VERSION
 
@@ -165,6 +166,10 @@ def memory_encoder(a: Any, tr_w: list, directory: Path) -> tuple[Any, dict]:
     if meta.exists() and json.loads(meta.read_text()).get("training", {}).get("recipe") == recipe:
         print(f"stage 1: reusing {directory}", flush=True)
         return TrajectoryEncoder.load(directory), json.loads(meta.read_text())["training"]
+    if reuse_only:
+        raise SystemExit(
+            f"{str(directory)!r} holds no Stage-1 encoder trained on these scenes with this recipe"
+        )
     r = train_autoencoder(tr, va, config=cfg, train_config=tc, progress=True)
     info = {**r.summary(), "recipe": recipe}
     r.encoder.save(directory, extra={"training": info})

@@ -708,18 +708,24 @@ def save_planner(directory: Path, pred: Any, vec: Any, m: Models, c: Choices) ->
 
 
 def drivers(pred: Any, vec: Any, mem: Any, enc: Any, k: int, m: Models, c: Choices) -> dict[str, Any]:
-    """The closed-loop drivers of a selection run: constant-velocity retrieval and the intent
-    predictor at K = 1, the full planner of the recipe with geometry at ``k`` (the fused score,
-    the Platt-scaled gate at the validation τ, the least-risk fallback) and, beyond the paper,
-    that planner behind the safety filter with the brake fallback (every candidate colliding:
-    the least-risk path, braked until it touches nothing)."""
+    """The closed-loop drivers of a selection run (:func:`planner_drivers`) with the recipe
+    with geometry where validation chose one, else the cross-fit recipe."""
+    geo = c.geometry is not None
+    return planner_drivers(pred, vec, mem, enc, k, recipe_parts(m, c, geo), GEO if geo else "cross-fit")
+
+
+def planner_drivers(
+    pred: Any, vec: Any, mem: Any, enc: Any, k: int, selection: tuple[Any, Any, float], name: str
+) -> dict[str, Any]:
+    """Constant-velocity retrieval and the intent predictor at K = 1, the full planner of
+    ``selection = (fused scorer, calibrated gate, τ)`` at ``k`` (the least-risk fallback) and,
+    beyond the paper, that planner behind the safety filter with the brake fallback (every
+    candidate colliding: the least-risk path, braked until it touches nothing)."""
     from trajmem_models.planner import RetrievalPlanner
     from trajmem_models.safety import SafetyFilter
     from trajmem_models.sim.closed_loop import RetrievalDriver, SceneRetrievalDriver
 
-    geo = c.geometry is not None
-    scorer, gate, tau = recipe_parts(m, c, geo)
-    name = GEO if geo else "cross-fit"
+    scorer, gate, tau = selection
     cv = trajmem.ConstantVelocityProducer(enc)  # the memory's encoder
     plain = {"exclude_column": None}
     return {

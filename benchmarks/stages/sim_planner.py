@@ -531,7 +531,7 @@ def plot_k(tables: dict[str, list[dict]], envs: list[str], path: Path) -> Path |
 # -- closed loop ------------------------------------------------------------------------------
 #: The closed-loop figures with their intervals (trajmem_models.sim.episodes.summarize).
 CL_FIGURES = ("collisions_per_km", "collided", "offroad_s", "progress_m", "uncomfortable_plans", "completion",
-              "route_completion")  # fmt: skip
+              "route_completion", "fallback_plans")  # fmt: skip
 
 
 def closed_loop_drivers(m: Models, r: Retrieval, k: int) -> dict[str, Any]:

@@ -150,3 +150,34 @@ def test_the_safety_benchmark_drives_both_fallbacks_against_idm(tmp_path):
     } <= set(drivers)
     ((env_, seed, road),) = got["episodes"]
     assert env_ == "highway" and road is not None and all(r["episodes"] == 1 for r in got["rows"])
+
+
+def test_an_episode_counts_the_plans_its_fallback_decided():
+    """A gate that rejects every candidate hands every plan to the fallback: the episode says so
+    (1.0); a planner without a gate never falls back (0.0); IDM reports no plan (None)."""
+    pytest.importorskip("highway_env", reason="simulated scenes need highway-env (the models extra)")
+    import trajmem
+    from trajmem_models.planner import RetrievalPlanner
+    from trajmem_models.sim import simulate_scene
+    from trajmem_models.sim.closed_loop import RetrievalDriver, drive
+
+    class RejectAll:
+        def failure_probability(self, candidates, context):
+            return np.ones(candidates.ids.shape)
+
+    sc = simulate_scene("highway", 1, duration_s=8.0)
+    fut = np.stack([sc.window(int(t))[1] for t in sc.eligible_times()])
+    enc = trajmem.encoders.FourierEncoder()
+    mem = trajmem.TrajectoryMemory.build(fut, enc, progress=False)
+    cv = trajmem.ConstantVelocityProducer(enc)
+    gated = RetrievalPlanner(cv, mem, k=5, gate=RejectAll(), fallback="least_risk", exclude_column=None)
+    driver = RetrievalDriver(gated, lambda h, v: "context")
+    rejecting = drive("highway", 3, driver, duration_s=1.0, replan_s=0.5)
+    plain = drive("highway", 3, RetrievalDriver(RetrievalPlanner(cv, mem, k=5, exclude_column=None)),
+                  duration_s=1.0, replan_s=0.5)  # fmt: skip
+    idm = drive("highway", 3, "idm", duration_s=1.0)
+    assert (rejecting.fallback_plans, plain.fallback_plans, idm.fallback_plans) == (1.0, 0.0, None)
+    assert rejecting.as_dict()["fallback_plans"] == 1.0
+    out = summarize([rejecting, plain, idm])
+    assert out["fallback_plans"].mean == pytest.approx(0.5) and out["fallback_plans"].scenes == 2
+    assert summarize([idm])["fallback_plans"] is None

@@ -158,6 +158,30 @@ def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
     drivers = {r["driver"] for r in got["closed_loop"]}
     assert f"cross-fit + geometry: full planner + safety filter, brake fallback, K={k}, 0.5 s" in drivers
     assert "IDM/MOBIL (highway-env), 0.5 s" in drivers and all(r["episodes"] == 1 for r in got["closed_loop"])
+    safety = next(r for r in got["closed_loop"] if "safety filter" in r["driver"])
+    assert 0.0 <= safety["fallback_plans"] <= 1.0  # the share of plans its fallback decided
+    # the saved planner, driven apart from the training (bench_planner_closed_loop.py), drives the
+    # same episode as the planner the run drove: the memory is rebuilt, the models loaded
+    again = tmp_path / "again.json"
+    script = str(REPO / "benchmarks" / "bench_planner_closed_loop.py")
+    args = f"--run {out} --episodes 1 --envs highway --duration 2 --replan 0.5 --drivers full safety"
+    args += " --workers 1"
+    done = subprocess.run([sys.executable, script, *args.split(), "--out", str(again)],
+                          capture_output=True, text=True, env=env, timeout=600)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    rerun = {r["driver"]: r for r in json.loads(again.read_text())["rows"]}
+    assert set(rerun) == {
+        f"cross-fit + geometry: full planner, K={k}, 0.5 s",
+        f"cross-fit + geometry: full planner + safety filter, brake fallback, K={k}, 0.5 s",
+        "IDM/MOBIL (highway-env), 0.5 s",
+        "IDM/MOBIL (highway-env), native 0.1 s",
+    }
+    for r in got["closed_loop"]:
+        if r["driver"] in rerun:
+            assert rerun[r["driver"]] == r, r["driver"]
+    bad = subprocess.run([sys.executable, script, "--run", str(tmp_path / "none.json")],
+                         capture_output=True, text=True, env=env, timeout=60)  # fmt: skip
+    assert bad.returncode != 0 and "is not the JSON of a bench_selection.py run" in bad.stderr
 
 
 def test_rows_on_a_share_of_the_test_scenes_keep_their_own_scenes(monkeypatch):

@@ -63,6 +63,9 @@ class Episode:
     commands: list[int] = field(default_factory=lambda: [0, 0, 0])
     #: progress along the planned route over its length (``None`` without a route)
     route_completion: float | None = None
+    #: the share of plans in which the planner's gate rejected every candidate and its fallback
+    #: decided (``None`` for a driver that reports no plan, e.g. IDM or a plain callable)
+    fallback_plans: float | None = None
 
     @property
     def collisions_per_km(self) -> float:
@@ -82,6 +85,7 @@ class Episode:
             "completed": self.completed,
             "commands": list(self.commands),
             "route_completion": self.route_completion,
+            "fallback_plans": self.fallback_plans,
         }
 
 
@@ -199,6 +203,7 @@ def drive(
     state[3] = ego.speed
     distance, collisions, offroad, plans, uncomfortable, frames = 0.0, 0, 0, 0, 0, []
     commands = [0, 0, 0]
+    fell_back: int | None = None  # plans decided by the fallback, where the driver reports its plans
     progress = _RouteProgress(road, ego, route) if route else None
     executed = None
     step = 0
@@ -224,6 +229,9 @@ def drive(
             tracked = simulate(reference(traj[None]), init)  # (1, 41, 11) in the plan's frame
             plans += 1
             uncomfortable += int(not bool(is_comfortable(tracked)[0]))
+            last = getattr(driver, "last_plan", None)
+            if last is not None:
+                fell_back = (fell_back or 0) + int(bool(np.asarray(last.fell_back)[0]))
             executed = (origin, tracked[0])
         if render:
             frames.append(genv.render())
@@ -278,6 +286,7 @@ def drive(
         frames=frames,
         commands=commands,
         route_completion=None if progress is None else progress.completion,
+        fallback_plans=None if fell_back is None or not plans else fell_back / plans,
     )
 
 
@@ -316,6 +325,8 @@ class RetrievalDriver:
         self.planner = planner
         self.context = context
         self.command = _check_command(command)
+        #: the planner's last :class:`~trajmem_models.planner.Plan` (``None`` before the first)
+        self.last_plan: Any = None
 
     def plan(self, history: np.ndarray, speed: float, command: int = 1) -> np.ndarray:
         from types import SimpleNamespace
@@ -329,7 +340,8 @@ class RetrievalDriver:
             history_keep=None,
         )
         ctx = None if self.context is None else self.context(history, speed)
-        return self.planner.plan(batch, ctx).trajectory[0]
+        self.last_plan = self.planner.plan(batch, ctx)
+        return self.last_plan.trajectory[0]
 
 
 class _LiveScene:
@@ -414,6 +426,8 @@ class SceneRetrievalDriver:
     ) -> None:
         self.planner, self.scene_encoder, self.command = planner, scene_encoder, _check_command(command)
         self.safety = bool(safety)
+        #: the planner's last :class:`~trajmem_models.planner.Plan` (``None`` before the first)
+        self.last_plan: Any = None
         gate = getattr(planner, "gate", None)
         if self.safety and type(gate).__name__ != "SafetyFilter":
             raise ConfigError(
@@ -445,7 +459,8 @@ class SceneRetrievalDriver:
         )
         safety = self._safety(speed, scene, t)
         if self.scene_encoder is None:
-            return self.planner.plan(batch, safety).trajectory[0]
+            self.last_plan = self.planner.plan(batch, safety)
+            return self.last_plan.trajectory[0]
         import torch
 
         from ..scorer import SelectionContext
@@ -464,7 +479,8 @@ class SceneRetrievalDriver:
             safety=safety,
             geometry=GeometryContext.of(scene, [int(t)]),  # read by a scorer with geometry=True
         )
-        return self.planner.plan(batch, ctx).trajectory[0]
+        self.last_plan = self.planner.plan(batch, ctx)
+        return self.last_plan.trajectory[0]
 
     def _safety(self, speed: float, scene: Any, t: int) -> Any:
         """The live agents as the safety filter's context, or None without ``safety``."""
