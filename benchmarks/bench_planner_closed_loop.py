@@ -22,13 +22,11 @@ strip of one full-planner episode per environment.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from _common import RESULTS, print_table, write_json  # the script folder is on sys.path
 
 SHOWN = ("collisions_per_km", "collided", "offroad_s", "route_completion", "fallback_plans")
@@ -54,64 +52,20 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
-def run_config(path: str) -> tuple[argparse.Namespace, Path, int]:
-    """``(the run's configuration, its checkpoint directory, its K)`` from a bench_selection
-    JSON; a clear error where the file is no such run or its planner is not saved."""
-    p = Path(path)
-    try:
-        payload = json.loads(p.read_text())
-        config, planner, k = payload["config"], Path(payload["planner"]), int(payload["k"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise SystemExit(f"{path!r} is not the JSON of a bench_selection.py run: {e}") from e
-    for part in ("intent", "vector-encoder"):
-        if not (planner / part).is_dir():
-            raise SystemExit(
-                f"the run's planner {str(planner)!r} has no {part}/ (was it saved on this machine?)"
-            )
-    return argparse.Namespace(**config), planner, k
-
-
-def memory_of(c: argparse.Namespace, ckpt: Path, workers: int) -> tuple[Any, Any]:
-    """The run's memory rebuilt as bench_selection.py builds it: ``(memory, encoder)``."""
-    import bench_selection
-    from stages.scenes import make_splits, memory_encoder, windows
-
-    import trajmem
-    from trajmem_models.sim import ENVS, split_seeds
-
-    envs = sorted(ENVS)
-    seeds: dict = split_seeds(c.train, c.test, envs, n_validation=c.validation, test_start=c.test_seeds)
-    if c.roads:
-        seeds = bench_selection.on_roads(seeds, envs, 0)
-    seeds = {key: v for key, v in seeds.items() if key[1] == "train"}
-    split, _, _ = make_splits(seeds, ("train",), c.duration, workers)
-    tr_w = windows(split["train"], 1)
-    enc, _ = memory_encoder(c, tr_w, ckpt / "stage1", reuse_only=True)
-    logs = np.concatenate([[sc.name] * len(t) for sc, t, _ in tr_w])
-    fut = np.concatenate([w.future for _, _, w in tr_w])
-    return trajmem.TrajectoryMemory.build(fut, enc, metadata={"log": logs}, progress=False), enc
-
-
 def chosen_drivers(planner: Path, mem: Any, enc: Any, k: int, names: list[str]) -> dict[str, Any]:
-    """The drivers ``names`` (:data:`DRIVERS`) of the saved planner: the recipe with geometry
-    where the run saved one, else the cross-fit recipe."""
+    """The drivers ``names`` (:data:`DRIVERS`) of the saved planner."""
     from stages import selection as sel
+    from stages.saved_planner import planner_parts
 
-    from trajmem_models.intent import IntentPredictor
-    from trajmem_models.scorer.fused import load_selection
-    from trajmem_models.vector_scene import VectorSceneEncoder
-
-    pred = IntentPredictor.load(planner / "intent", trajectory_fingerprint=enc.fingerprint)
-    vec = VectorSceneEncoder.load(planner / "vector-encoder")
-    geo = (planner / "selection-geometry").is_dir()
-    selection = load_selection(planner / ("selection-geometry" if geo else "selection-cross-fit"))
-    every = sel.planner_drivers(pred, vec, mem, enc, k, selection, sel.GEO if geo else "cross-fit")
+    pred, vec, selection, recipe = planner_parts(planner, enc)
+    every = sel.planner_drivers(pred, vec, mem, enc, k, selection, recipe)
     return {n: d for n, d in every.items() if any(DRIVERS[w] in n for w in names)}
 
 
 def _drive(job: tuple[str, list[str], dict[str, Any], str]) -> tuple[list[dict], dict[str, str]]:
     """One process's share: the environments ``envs`` driven by every chosen driver."""
     import torch
+    from stages.saved_planner import memory_of, run_config
     from stages.scenes import closed_loop_episodes
     from stages.sim_planner import drive_all
 
@@ -126,6 +80,7 @@ def _drive(job: tuple[str, list[str], dict[str, Any], str]) -> tuple[list[dict],
 
 
 def main(argv: list[str] | None = None) -> dict:
+    from stages.saved_planner import run_config
     from stages.scenes import closed_loop_episodes
     from stages.sim_planner import plot_collisions, with_intervals
 

@@ -179,6 +179,19 @@ def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
     for r in got["closed_loop"]:
         if r["driver"] in rerun:
             assert rerun[r["driver"]] == r, r["driver"]
+    nuscenes = REPO.parent / "shared" / "data" / "scenes_nuscenes_mini"
+    if nuscenes.is_dir():  # the same saved planner on the real nuScenes scenes (open loop)
+        moved = tmp_path / "transfer.json"
+        cmd = [sys.executable, str(REPO / "benchmarks" / "bench_planner_transfer.py"), "--run", str(out),
+               "--stride", "60", "--workers", "1", "--out", str(moved)]  # fmt: skip
+        done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+        assert done.returncode == 0, done.stderr[-3000:]
+        t = json.loads(moved.read_text())
+        names = {r["row"] for r in t["table"]}
+        assert {"constant velocity, K=1", "intent, K=1", f"oracle-best, K={k}", "logged driver"} <= names
+        assert f"cross-fit + geometry: full planner, K={k}" in names and len(t["scenes"]) == 7
+        best = {r["row"]: r["PDMS"] for r in t["table"]}
+        assert best[f"oracle-best, K={k}"] >= best[f"cross-fit + geometry: full planner, K={k}"]
     bad = subprocess.run([sys.executable, script, "--run", str(tmp_path / "none.json")],
                          capture_output=True, text=True, env=env, timeout=60)  # fmt: skip
     assert bad.returncode != 0 and "is not the JSON of a bench_selection.py run" in bad.stderr
