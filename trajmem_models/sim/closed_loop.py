@@ -229,9 +229,9 @@ def drive(
             tracked = simulate(reference(traj[None]), init)  # (1, 41, 11) in the plan's frame
             plans += 1
             uncomfortable += int(not bool(is_comfortable(tracked)[0]))
-            last = getattr(driver, "last_plan", None)
-            if last is not None:
-                fell_back = (fell_back or 0) + int(bool(np.asarray(last.fell_back)[0]))
+            fb = getattr(getattr(driver, "last_plan", None), "fell_back", None)  # a Plan's (1,)
+            if fb is not None:
+                fell_back = (fell_back or 0) + int(bool(np.asarray(fb).ravel()[0]))
             executed = (origin, tracked[0])
         if render:
             frames.append(genv.render())
