@@ -15,8 +15,8 @@ processes. Episodes: ``--episodes`` held-out traffic seeds per environment (the 
 ``--test-seeds`` on), each on a test road of its own with ``--roads``; every driver drives the
 same episodes; replanning every ``--replan`` s (IDM/MOBIL at the same period and at its native
 0.1 s); 95 % intervals over episodes, and per driver the share of plans its fallback decided.
-Writes ``results/bench_planner_closed_loop.json``, a plot of collisions per km and an image
-strip of one full-planner episode per environment.
+Writes ``results/bench_planner_closed_loop.json`` (and its rows as ``….headline.json``), a
+plot of collisions per km and an image strip of one full-planner episode per environment.
 """
 
 from __future__ import annotations
@@ -119,7 +119,11 @@ def main(argv: list[str] | None = None) -> dict:
         "strips": strip_paths,
         "plot": str(plot) if plot else None,
     }
-    write_json("bench_planner_closed_loop", payload, str(out))
+    path = write_json("bench_planner_closed_loop", payload, str(out))
+    headline = {key: payload[key] for key in ("config", "run_config", "k", "rows")}
+    write_json(
+        "bench_planner_closed_loop.headline", headline, str(path.with_name(path.stem + ".headline.json"))
+    )
     return payload
 
 
