@@ -182,7 +182,7 @@ def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
     nuscenes = REPO.parent / "shared" / "data" / "scenes_nuscenes_mini"
     if nuscenes.is_dir():  # the same saved planner on the real nuScenes scenes (open loop)
         moved = tmp_path / "transfer.json"
-        cmd = [sys.executable, str(REPO / "benchmarks" / "bench_planner_transfer.py"), "--run", str(out),
+        cmd = [sys.executable, str(REPO / "benchmarks" / "bench_planner_open_loop.py"), "--run", str(out),
                "--stride", "60", "--workers", "1", "--out", str(moved)]  # fmt: skip
         done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
         assert done.returncode == 0, done.stderr[-3000:]
@@ -192,6 +192,21 @@ def test_a_tiny_run_of_the_selection_protocol_writes_its_json(tmp_path):
         assert f"cross-fit + geometry: full planner, K={k}" in names and len(t["scenes"]) == 7
         best = {r["row"]: r["PDMS"] for r in t["table"]}
         assert best[f"oracle-best, K={k}"] >= best[f"cross-fit + geometry: full planner, K={k}"]
+    # on the run's own test scenes, one candidate per query: intent@1 and constant velocity as
+    # the run measured them, and their paired difference
+    again = tmp_path / "test_k1.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "bench_planner_open_loop.py"), "--run", str(out),
+           "--split", "test", "--k", "1", "--workers", "1", "--out", str(again)]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    t = json.loads(again.read_text())
+    ran = {r["row"]: r for r in got["test"]}
+    mine = {r["row"]: r for r in t["table"]}
+    assert set(mine) == {"constant velocity, K=1", "intent, K=1", "logged driver"}
+    for name in mine:
+        assert mine[name]["PDMS"] == pytest.approx(ran[name]["PDMS"], abs=1e-9), name
+    d = t["differences"]["intent@1 - constant velocity"]
+    assert d["mean"] == pytest.approx(ran["intent, K=1"]["PDMS"] - ran["constant velocity, K=1"]["PDMS"])
     bad = subprocess.run([sys.executable, script, "--run", str(tmp_path / "none.json")],
                          capture_output=True, text=True, env=env, timeout=60)  # fmt: skip
     assert bad.returncode != 0 and "is not the JSON of a bench_selection.py run" in bad.stderr
