@@ -467,6 +467,18 @@ class Rows:
         """The scene of each of row ``name``'s scene times (the whole test set by default)."""
         return self.scenes.get(name, self.scene_of)
 
+    def aligned(self, name: str, like: str) -> dict[str, np.ndarray]:
+        """Row ``name``'s metrics at the scene times of row ``like`` (a row on a share of the
+        test scenes: every scene of it is a test scene, its times the same), in ``like``'s
+        order, for a paired difference."""
+        src, dst = self.scenes_of(name), self.scenes_of(like)
+        order = list(dict.fromkeys(dst.tolist()))
+        idx = [np.flatnonzero(src == sc) for sc in order]
+        if any(len(i) != int((dst == sc).sum()) for i, sc in zip(idx, order)):
+            raise ValueError(f"rows {name!r} and {like!r} hold other times of a scene")
+        at = np.concatenate(idx) if idx else np.zeros(0, int)
+        return {f: v[at] for f, v in self.per_row[name].items()}
+
     def record(self, name: str, outs: list, choose: Any, items: list[dict] | None = None) -> None:
         """The metrics of the candidates ``choose`` picks from each of ``outs`` (of ``items``,
         by default the intent predictor's test sets)."""
@@ -591,6 +603,11 @@ def differences(rows: Rows, ks: tuple[int, ...], queries: tuple[str, ...]) -> di
         pd[f"cross-fit: full planner, NC+DAC gate, K={K}"], pd[f"cross-fit: full planner, K={K}"], s
     )
     for q in queries:  # on the producers' own scenes (``--producer-scenes``)
+        diffs[f"intent@1 - {q}, K=1"] = paired_difference(
+            rows.aligned("intent, K=1", f"{q}, K=1")["pdms"] * 100,
+            pd[f"{q}, K=1"],
+            rows.scenes_of(f"{q}, K=1"),
+        )
         diffs[f"{q} + selection - {q}, K=1"] = paired_difference(
             pd[f"{q} + cross-fit scorer + gate, K={K}"], pd[f"{q}, K=1"], rows.scenes_of(f"{q}, K=1")
         )

@@ -238,6 +238,17 @@ def test_rows_on_a_share_of_the_test_scenes_keep_their_own_scenes(monkeypatch):
     assert len(rows.scenes_of("share, worst")) == 4 * 2 and len(rows.scenes_of("all, best")) == 6 * 2
     got = {r["row"]: r["PDMS"] for r in sel.table(rows)}
     assert got == {"all, best": 100.0, "share, worst": 0.0}
+    # a row on all scenes, paired with the share's at its scene times (in the share's order)
+    rows.per_row["all, best"]["pdms"] = np.arange(12.0)  # scene i's times: 2i, 2i + 1
+    rows.scenes["share, reversed"] = rows.scenes_of("share, worst")[::-1]
+    rows.per_row["share, reversed"] = rows.per_row["share, worst"]
+    np.testing.assert_array_equal(rows.aligned("all, best", "share, worst")["pdms"], [0, 1, 2, 3, 6, 7, 8, 9])
+    np.testing.assert_array_equal(
+        rows.aligned("all, best", "share, reversed")["pdms"], [8, 9, 6, 7, 2, 3, 0, 1]
+    )
+    rows.scenes["one time short"] = rows.scene_of[:-1]
+    with pytest.raises(ValueError, match="other times"):
+        rows.aligned("all, best", "one time short")
 
 
 def test_a_seed_without_a_scene_is_skipped_by_name(monkeypatch, tmp_path):
