@@ -146,15 +146,83 @@ def test_the_safety_closed_loop_table_of_benchmarks_readme_is_the_committed_head
     text = (REPO / "benchmarks" / "README.md").read_text()
     section = text.split("### The brake fallback in closed loop", 1)[1].split("\n### ", 1)[0]
     assert head["provenance"]["git"][:7] in section
-    rows = {(r["env"], r["driver"]): r for r in head["rows"]}
-    shown = 0
+    shown = _check_closed_loop_rows(section, head["rows"], {2: "collisions_per_km", 3: "collided"})
+    assert len(shown) >= 16, f"the README shows {shown} of the committed rows"
+
+
+def _check_closed_loop_rows(section: str, rows: list[dict], columns: dict[int, str]) -> set:
+    """Every table line of ``section`` naming a row ``(env, driver)`` of ``rows`` shows, in the
+    cells ``columns`` names (cell index → key), the row's mean and 95 % interval (``–`` where
+    the row has none); returns the rows named."""
+    by_name = {(r["env"], r["driver"]): r for r in rows}
+    shown = set()
     for line in section.splitlines():
         parts = [c.strip() for c in line.strip().strip("|").split("|")]
-        if len(parts) < 4 or (parts[0], parts[1]) not in rows:
+        if len(parts) <= max(columns) or (parts[0], parts[1]) not in by_name:
             continue
-        r, shown = rows[(parts[0], parts[1])], shown + 1
-        for cell, key in zip(parts[2:4], ("collisions_per_km", "collided")):
-            mean, lo, hi = (float(x) for x in re.findall(r"[-\d.]+", cell))
+        r = by_name[(parts[0], parts[1])]
+        shown.add((parts[0], parts[1]))
+        for i, key in columns.items():
+            if r[key] is None:
+                assert parts[i] == "–", (parts[:2], key)
+                continue
+            mean, lo, hi = (float(x) for x in re.findall(r"[-\d.]+", parts[i]))
             assert mean == pytest.approx(r[key], abs=0.0051), (parts[:2], key)
             assert [lo, hi] == pytest.approx(r[key + "_ci"], abs=0.0051), (parts[:2], key)
-    assert shown >= 16, f"the README shows {shown} of the committed rows"
+    return shown
+
+
+def test_the_planner_closed_loop_tables_of_benchmarks_readme_are_the_committed_headlines():
+    """The closed-loop tables of the full planner trained on procedural roads in
+    benchmarks/README.md show the rows of every committed
+    ``benchmarks/results/bench_planner_closed_loop*.headline.json`` (collisions per km, the share
+    of episodes with a collision and the share of plans the fallback decided, with their
+    intervals, to the digits shown) and name the commit that produced each."""
+    import json
+
+    text = (REPO / "benchmarks" / "README.md").read_text()
+    section = text.split("### The full planner trained on new roads", 1)[1].split("\n### ", 1)[0]
+    paths = sorted((REPO / "benchmarks" / "results").glob("bench_planner_closed_loop*.headline.json"))
+    assert paths, "no committed closed-loop headline of the planner"
+    for path in paths:
+        head = json.loads(path.read_text())
+        assert head["provenance"]["git"].split("-dirty")[0][:7] in section, path.name
+        columns = {2: "collisions_per_km", 3: "collided", 6: "fallback_plans"}
+        shown = _check_closed_loop_rows(section, head["rows"], columns)
+        missing = sorted({(r["env"], r["driver"]) for r in head["rows"]} - shown)
+        assert not missing, f"the README does not show the rows {missing} of {path.name}"
+
+
+def test_the_roads_selection_tables_of_benchmarks_readme_are_the_committed_headline():
+    """The open-loop tables of the planner trained on procedural roads in benchmarks/README.md
+    show, per row, the pooled PDMS and interval of
+    ``benchmarks/results/bench_selection_roads.headline.json`` on new roads and on the training
+    roads, and its paired differences, to the digits shown; the README names the run's commit."""
+    import json
+
+    head = json.loads((REPO / "benchmarks" / "results" / "bench_selection_roads.headline.json").read_text())
+    text = (REPO / "benchmarks" / "README.md").read_text()
+    section = text.split("### The full planner trained on new roads", 1)[1].split("\n### ", 1)[0]
+    assert head["provenance"]["git"].split("-dirty")[0][:7] in section
+    tables = {
+        "rows": ({r["row"]: r for r in head["test"]}, {r["row"]: r for r in head["test-same-roads table"]}),
+        "diffs": (head["differences"], head["test-same-roads differences"]),
+    }
+    shown = {"rows": 0, "diffs": 0}
+    for line in section.splitlines():
+        parts = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(parts) != 3:
+            continue
+        for kind, (new, same) in tables.items():
+            if parts[0] not in new or not isinstance(new[parts[0]], dict):
+                continue
+            shown[kind] += 1
+            for cell, r in zip(parts[1:], (new[parts[0]], same[parts[0]])):
+                mean, lo, hi = (float(x) for x in re.findall(r"[-+]?\d+\.\d+", cell.replace("–", " ")))
+                if kind == "rows":
+                    assert mean == pytest.approx(r["PDMS"], abs=0.051), parts[0]
+                    assert [lo, hi] == [float(x) for x in r["95% CI"].split("-")], parts[0]
+                else:
+                    want = [r["mean"], r["lo"], r["hi"]]
+                    assert [mean, lo, hi] == pytest.approx(want, abs=0.0051), parts[0]
+    assert shown["rows"] >= 8 and shown["diffs"] >= 5, shown
