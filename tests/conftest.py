@@ -74,3 +74,14 @@ def kernel_mode(request, monkeypatch):
         monkeypatch.setattr(kernels, "available", lambda: False)
         monkeypatch.setattr(kernels, "gather_dot64", lambda *a, **k: None)
     return request.param
+
+
+@pytest.fixture
+def ctrl_c_reaches_the_process():
+    """SIGINT handled as in a terminal (KeyboardInterrupt), however pytest was started — a shell
+    starts a background job or ``nohup`` with SIGINT ignored; given back afterwards."""
+    import signal
+
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)

@@ -266,7 +266,8 @@ class DeferredInterrupt:
     """Ctrl-C deferred to the next step boundary (``with DeferredInterrupt(on) as ctl``): a
     first SIGINT sets ``ctl.requested`` and the loop saves a state of where it is before it
     raises :class:`KeyboardInterrupt`; a second one interrupts at once. Only in the main thread
-    of a single process (``enabled``); otherwise Ctrl-C behaves as usual."""
+    of a single process (``enabled``); otherwise Ctrl-C behaves as usual. A process started with
+    SIGINT ignored (``nohup``, a shell's background job) keeps ignoring it."""
 
     def __init__(self, enabled: bool = True) -> None:
         import threading
@@ -285,6 +286,8 @@ class DeferredInterrupt:
         if self.enabled:
             import signal
 
+            if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+                return self  # whoever started the process chose that Ctrl-C does not reach it
             self._old = signal.signal(signal.SIGINT, self._handle)
         return self
 

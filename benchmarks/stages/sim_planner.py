@@ -687,7 +687,7 @@ def plot_collisions(rows: list[dict], path: Path) -> Path | None:
         axi.set_yticklabels(drivers, fontsize=7)
         axi.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # long driver names: widen, do not clip
     plt.close(fig)
     return path
 

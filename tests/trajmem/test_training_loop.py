@@ -48,7 +48,9 @@ def _weights(stage: Stage) -> list:
     return [v.clone() for v in stage.module.state_dict().values()]
 
 
-def test_a_ctrl_c_inside_an_epoch_resumes_bit_for_bit_with_per_batch_draws(tmp_path, monkeypatch):
+def test_a_ctrl_c_inside_an_epoch_resumes_bit_for_bit_with_per_batch_draws(
+    tmp_path, monkeypatch, ctrl_c_reaches_the_process
+):
     run = TrainRun.start("cpu", seed=42)
     whole_stage = _stage(run)
     whole = fit(whole_stage, run, run_dir=tmp_path / "a", progress=False)
@@ -110,3 +112,17 @@ def test_a_resume_over_a_state_of_another_loop_or_stage_is_refused_by_name(tmp_p
     rt.save_state(tmp_path / "old" / "epoch-0000", {**old, "train_config": {"lr": 1e-2, "batch_size": 8}})
     with pytest.raises(CheckpointError, match="not written by this training loop.*best_state"):
         fit(_stage(run), run, run_dir=tmp_path / "old", resume=True, progress=False)
+
+
+def test_a_process_started_with_ctrl_c_ignored_keeps_ignoring_it(tmp_path):
+    """Under ``nohup`` or as a shell's background job SIGINT is ignored: training does not take
+    it over (a SIGINT changes nothing) and leaves it ignored."""
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with rt.DeferredInterrupt() as ctl:
+            signal.raise_signal(signal.SIGINT)
+            assert not ctl.requested
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)

@@ -55,7 +55,9 @@ def test_an_interrupted_training_resumed_reproduces_the_uninterrupted_run(tmp_pa
         train_autoencoder(tr, va, config=TINY, train_config=tc, run_dir=tmp_path / "c", resume=True)
 
 
-def test_ctrl_c_mid_epoch_keeps_a_state_that_resumes_exactly(tmp_path, monkeypatch, capsys):
+def test_ctrl_c_mid_epoch_keeps_a_state_that_resumes_exactly(
+    tmp_path, monkeypatch, capsys, ctrl_c_reaches_the_process
+):
     """A first Ctrl-C is deferred to the end of the step: the state of that very step is saved
     (``epoch-NNNN-interrupted``) before KeyboardInterrupt; --resume continues inside the epoch
     and reproduces the uninterrupted run bit for bit; the finished epoch supersedes the state."""

@@ -98,7 +98,7 @@ def test_stage_2_resumed_from_its_epoch_state_reproduces_the_longer_run(tmp_path
     assert [x["total"] for x in whole.losses] == [x["total"] for x in again.losses]
 
 
-def test_stage_2_ctrl_c_mid_epoch_resumes_exactly(tmp_path, monkeypatch):
+def test_stage_2_ctrl_c_mid_epoch_resumes_exactly(tmp_path, monkeypatch, ctrl_c_reaches_the_process):
     """Ctrl-C during an epoch: the state of that step is kept and --resume continues inside the
     epoch, reproducing the uninterrupted run bit for bit."""
     import signal
