@@ -6,6 +6,7 @@ line of them must parse with the real command-line parser, and Python templates 
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import shlex
@@ -177,7 +178,8 @@ def test_the_planner_closed_loop_tables_of_benchmarks_readme_are_the_committed_h
     benchmarks/README.md show the rows of every committed
     ``benchmarks/results/bench_planner_closed_loop*.headline.json`` (collisions per km, the share
     of episodes with a collision and the share of plans the fallback decided, with their
-    intervals, to the digits shown) and name the commit that produced each."""
+    intervals, to the digits shown) and name the commit that produced each. Each headline's
+    table is the first after the README names its file."""
     import json
 
     text = (REPO / "benchmarks" / "README.md").read_text()
@@ -187,8 +189,12 @@ def test_the_planner_closed_loop_tables_of_benchmarks_readme_are_the_committed_h
     for path in paths:
         head = json.loads(path.read_text())
         assert head["provenance"]["git"].split("-dirty")[0][:7] in section, path.name
+        assert f"`benchmarks/results/{path.name}`" in section, f"the README does not name {path.name}"
+        after = section.split(f"`benchmarks/results/{path.name}`", 1)[1].splitlines()
+        start = next(i for i, line in enumerate(after) if line.startswith("|"))
+        table = "\n".join(itertools.takewhile(lambda line: line.startswith("|"), after[start:]))
         columns = {2: "collisions_per_km", 3: "collided", 6: "fallback_plans"}
-        shown = _check_closed_loop_rows(section, head["rows"], columns)
+        shown = _check_closed_loop_rows(table, head["rows"], columns)
         missing = sorted({(r["env"], r["driver"]) for r in head["rows"]} - shown)
         assert not missing, f"the README does not show the rows {missing} of {path.name}"
 
