@@ -232,3 +232,29 @@ def test_the_roads_selection_tables_of_benchmarks_readme_are_the_committed_headl
                     want = [r["mean"], r["lo"], r["hi"]]
                     assert [mean, lo, hi] == pytest.approx(want, abs=0.0051), parts[0]
     assert shown["rows"] >= 8 and shown["diffs"] >= 5, shown
+
+
+def test_the_second_roads_training_of_benchmarks_readme_is_its_committed_headline():
+    """The second training on procedural roads that benchmarks/README.md quotes in prose names
+    its committed headlines and commit, and quotes its intent@1 and full-planner PDMS (with
+    intervals), the paired full − intent@1 difference and the paired intent@1 − constant
+    velocity of its K = 1 run on every test scene as the headlines have them."""
+    import json
+
+    path = REPO / "benchmarks" / "results" / "bench_selection_roads_b6a89c5.headline.json"
+    head = json.loads(path.read_text())
+    text = (REPO / "benchmarks" / "README.md").read_text()
+    section = text.split("### The full planner trained on new roads", 1)[1].split("\n### ", 1)[0]
+    assert f"`benchmarks/results/{path.name}`" in section
+    assert head["provenance"]["git"].split("-dirty")[0][:7] in section
+    rows = {r["row"]: r for r in head["test"]}
+    for name in ("intent, K=1", "cross-fit + geometry: full planner, K=300"):
+        lo, hi = rows[name]["95% CI"].split("-")
+        assert f"{rows[name]['PDMS']:.1f} ({lo}–{hi}" in section, name
+    d = head["differences"]["cross-fit + geometry: full - intent@1"]
+    assert f"{d['mean']:+.2f} ({d['lo']:+.2f} to {d['hi']:+.2f})" in section
+    k1 = REPO / "benchmarks" / "results" / "bench_planner_open_loop_test_k1_b6a89c5.headline.json"
+    assert f"`benchmarks/results/{k1.name}`" in section
+    d = json.loads(k1.read_text())["differences"]["intent@1 - constant velocity"]
+    quoted = f"{d['mean']:+.2f} ({d['lo']:+.2f} to {d['hi']:+.2f})".replace("-", "−")
+    assert quoted in section
