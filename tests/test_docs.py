@@ -144,11 +144,21 @@ def test_the_safety_closed_loop_table_of_benchmarks_readme_is_the_committed_head
 
     path = REPO / "benchmarks" / "results" / "bench_safety_closed_loop.headline.json"
     head = json.loads(path.read_text())
-    text = (REPO / "benchmarks" / "README.md").read_text()
-    section = text.split("### The brake fallback in closed loop", 1)[1].split("\n### ", 1)[0]
+    section = _benchmarks_subsection("The brake fallback in closed loop")
     assert head["provenance"]["git"][:7] in section
     shown = _check_closed_loop_rows(section, head["rows"], {2: "collisions_per_km", 3: "collided"})
     assert len(shown) >= 16, f"the README shows {shown} of the committed rows"
+
+
+def _benchmarks_subsection(heading: str) -> str:
+    """The text of benchmarks/README.md under ``### heading`` up to the next ``###`` heading."""
+    text = (REPO / "benchmarks" / "README.md").read_text()
+    return text.split(f"### {heading}", 1)[1].split("\n### ", 1)[0]
+
+
+def _short_commit(head: dict) -> str:
+    """The abbreviated commit a headline JSON was written at (``-dirty`` dropped)."""
+    return head["provenance"]["git"].split("-dirty")[0][:7]
 
 
 def _check_closed_loop_rows(section: str, rows: list[dict], columns: dict[int, str]) -> set:
@@ -182,13 +192,12 @@ def test_the_planner_closed_loop_tables_of_benchmarks_readme_are_the_committed_h
     table is the first after the README names its file."""
     import json
 
-    text = (REPO / "benchmarks" / "README.md").read_text()
-    section = text.split("### The full planner trained on new roads", 1)[1].split("\n### ", 1)[0]
+    section = _benchmarks_subsection("The full planner trained on new roads")
     paths = sorted((REPO / "benchmarks" / "results").glob("bench_planner_closed_loop*.headline.json"))
     assert paths, "no committed closed-loop headline of the planner"
     for path in paths:
         head = json.loads(path.read_text())
-        assert head["provenance"]["git"].split("-dirty")[0][:7] in section, path.name
+        assert _short_commit(head) in section, path.name
         assert f"`benchmarks/results/{path.name}`" in section, f"the README does not name {path.name}"
         after = section.split(f"`benchmarks/results/{path.name}`", 1)[1].splitlines()
         start = next(i for i, line in enumerate(after) if line.startswith("|"))
@@ -207,9 +216,8 @@ def test_the_roads_selection_tables_of_benchmarks_readme_are_the_committed_headl
     import json
 
     head = json.loads((REPO / "benchmarks" / "results" / "bench_selection_roads.headline.json").read_text())
-    text = (REPO / "benchmarks" / "README.md").read_text()
-    section = text.split("### The full planner trained on new roads", 1)[1].split("\n### ", 1)[0]
-    assert head["provenance"]["git"].split("-dirty")[0][:7] in section
+    section = _benchmarks_subsection("The full planner trained on new roads")
+    assert _short_commit(head) in section
     tables = {
         "rows": ({r["row"]: r for r in head["test"]}, {r["row"]: r for r in head["test-same-roads table"]}),
         "diffs": (head["differences"], head["test-same-roads differences"]),
@@ -243,10 +251,9 @@ def test_the_second_roads_training_of_benchmarks_readme_is_its_committed_headlin
 
     path = REPO / "benchmarks" / "results" / "bench_selection_roads_b6a89c5.headline.json"
     head = json.loads(path.read_text())
-    text = (REPO / "benchmarks" / "README.md").read_text()
-    section = text.split("### The full planner trained on new roads", 1)[1].split("\n### ", 1)[0]
+    section = _benchmarks_subsection("The full planner trained on new roads")
     assert f"`benchmarks/results/{path.name}`" in section
-    assert head["provenance"]["git"].split("-dirty")[0][:7] in section
+    assert _short_commit(head) in section
     rows = {r["row"]: r for r in head["test"]}
     for name in ("intent, K=1", "cross-fit + geometry: full planner, K=300"):
         lo, hi = rows[name]["95% CI"].split("-")
